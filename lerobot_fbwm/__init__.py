@@ -6,8 +6,8 @@ Importing this package registers, with LeRobot's registries:
 - the robot ``r1lite_follower`` and the teleoperators ``r1lite_scripted`` / ``r1lite_passthrough``.
 """
 
-from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
 from lerobot_fbwm import envs, robots, teleoperators  # noqa: F401  (registration side effects)
+from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
 
 __all__ = ["FeedbackGuidedDiffusionConfig", "FeedbackGuidedDiffusionPolicy"]
 __version__ = "0.1.0"

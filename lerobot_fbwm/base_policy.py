@@ -1,0 +1,56 @@
+"""Wrapping an already trained plain LeRobot ``diffusion`` checkpoint (frozen) inside ``fbwm``."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from huggingface_hub import hf_hub_download
+from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
+from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
+from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+CONFIG_NAME = "config.json"
+
+
+def resolve_checkpoint_file(
+    path_or_repo_id: str, filename: str, required: bool = True, revision: str | None = None
+) -> Path | None:
+    """Local path of ``filename`` inside a checkpoint directory or Hub repo (None if absent and optional)."""
+    if os.path.isdir(path_or_repo_id):
+        candidate = Path(path_or_repo_id) / filename
+        if candidate.is_file():
+            return candidate
+        if required:
+            raise FileNotFoundError(
+                f"`{filename}` is missing from the checkpoint directory {path_or_repo_id}."
+            )
+        return None
+    try:
+        return Path(hf_hub_download(repo_id=path_or_repo_id, filename=filename, revision=revision))
+    except (HfHubHTTPError, LocalEntryNotFoundError, ValueError, OSError) as err:
+        if required:
+            raise FileNotFoundError(
+                f"Could not get `{filename}` of `{path_or_repo_id}`: not a local directory, and the Hub "
+                f"download failed ({type(err).__name__}: {err})."
+            ) from err
+        return None
+
+
+def load_base_diffusion_config(path_or_repo_id: str, required: bool = True) -> DiffusionConfig | None:
+    """The DiffusionConfig of a plain ``diffusion`` checkpoint, refusing other policy types."""
+    config_file = resolve_checkpoint_file(path_or_repo_id, CONFIG_NAME, required=required)
+    if config_file is None:
+        return None
+    policy_type = json.loads(config_file.read_text()).get("type")
+    if policy_type != "diffusion":
+        raise ValueError(
+            f"`base_policy_path` must point to a LeRobot `diffusion` checkpoint; {path_or_repo_id} holds "
+            f"a `{policy_type}` policy."
+        )
+    return DiffusionConfig.from_pretrained(str(config_file.parent))
+
+
+def base_policy_weights_file(path_or_repo_id: str) -> Path:
+    return resolve_checkpoint_file(path_or_repo_id, SAFETENSORS_SINGLE_FILE, required=True)

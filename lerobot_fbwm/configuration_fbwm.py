@@ -1,0 +1,226 @@
+"""Configuration of the ``fbwm`` policy: LeRobot's diffusion policy plus a feedback world model.
+
+Every baseline and ablation of the paper is a switch on this config, so one checkpoint serves all of
+them (``--policy.guidance``, ``--policy.action_aware_beta``, ``--policy.feedback_gain``, ...).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from lerobot.configs import FeatureType, PreTrainedConfig
+from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
+
+GUIDANCE_MODES = ("off", "open_loop", "feedback")
+GUIDANCE_GRADIENTS = ("noisy_action", "x0")
+# The diffusion RGB encoder (ResNet, stride 32, then spatial softmax) needs a feature map of at least
+# 1x1; below 32 px per side the backbone output is empty.
+MIN_IMAGE_SIDE = 32
+
+
+@PreTrainedConfig.register_subclass("fbwm")
+@dataclass
+class FeedbackGuidedDiffusionConfig(DiffusionConfig):
+    """Diffusion policy guided by a latent world model with a feedback observer (METHOD.md).
+
+    Guidance:
+        guidance: ``off`` (base diffusion policy), ``open_loop`` (standard world-model guidance, LPB
+            style: the energy uses the raw prediction f(z, A)) or ``feedback`` (the paper's corrected
+            prediction f(z, A) + dt * L * e).
+        guidance_scale: lambda, the weight of the energy gradient in the guided score.
+        guidance_steps: tau_g, how many of the last (low-noise) denoising steps are guided.
+        action_aware_beta: beta in [0, 1]; 0 gives uniform weights, 1 the full controllability weights.
+        feedback_gain: L, a positive scalar or one value per latent dimension (diagonal gain).
+        feedback_dt: dt, the duration of one control step (one executed chunk). Only L * dt matters.
+        guidance_grad: ``noisy_action`` (gradient w.r.t. the noisy sample, as in the paper; costs world
+            model backward passes only) or ``x0`` (gradient of the energy of the Tweedie estimate
+            x0(A_tau), back-propagated through the U-Net: one extra U-Net backward per guided step).
+
+    World model f_theta(z_t, A_t) -> z_{t+1} (a small Transformer over latent + action tokens):
+        wm_dim, wm_depth, wm_heads, wm_dropout: width, number of layers, attention heads, dropout.
+        wm_lr, wm_weight_decay: its own optimizer parameter group.
+        wm_loss_weight: weight of ``wm_loss`` in the training loss.
+        wm_start_step: training step from which the world model is trained (its loss is 0 before).
+
+    Expert memory and controllability weights (computed with the final encoder when training saves a
+    checkpoint, or by ``lerobot-fbwm-calibrate``):
+        memory_max_frames: cap on the number of expert latents (uniformly spaced frames); None = all.
+        memory_on_save: build memory + weights whenever ``lerobot-train`` saves a checkpoint, so the
+            checkpoint is ready for guided inference.
+        controllability_num_states: M, demo states at uniformly spaced indices (paper: 200).
+        controllability_num_actions: demo action chunks per state (paper: 32).
+        calibration_batch_size: batch size when encoding the dataset.
+
+    Wrapping a trained plain ``diffusion`` checkpoint:
+        base_policy_path: local dir or Hub repo id of a LeRobot ``diffusion`` policy. Its architecture
+            fields and weights are taken over, the diffusion policy is frozen and only the world model
+            is trained (``--policy.type=fbwm --policy.base_policy_path=...``).
+    """
+
+    # Offline-safe defaults: no ImageNet download at construction; group norm is then allowed.
+    pretrained_backbone_weights: str | None = None
+    use_group_norm: bool = True
+    # LeRobot defaults this to True, which makes every local training run require a Hub repo id.
+    push_to_hub: bool = False
+
+    # Guidance (METHOD.md "Equations").
+    guidance: str = "feedback"
+    guidance_scale: float = 1.0
+    guidance_steps: int = 10
+    action_aware_beta: float = 0.5
+    feedback_gain: float | list[float] = 0.5
+    feedback_dt: float = 1.0
+    guidance_grad: str = "noisy_action"
+
+    # Latent world model.
+    wm_dim: int = 128
+    wm_depth: int = 2
+    wm_heads: int = 4
+    wm_dropout: float = 0.0
+    wm_lr: float = 3e-4
+    wm_weight_decay: float = 1e-5
+    wm_loss_weight: float = 1.0
+    wm_start_step: int = 0
+
+    # Expert latent memory and action-aware (controllability) weights.
+    memory_max_frames: int | None = None
+    memory_on_save: bool = True
+    controllability_num_states: int = 200
+    controllability_num_actions: int = 32
+    calibration_batch_size: int = 256
+
+    # Wrap an already trained LeRobot diffusion checkpoint (frozen) and train only the world model.
+    base_policy_path: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.base_policy_path is not None:
+            self._adopt_base_policy_architecture()
+        super().__post_init__()
+        if self.guidance not in GUIDANCE_MODES:
+            raise ValueError(f"`guidance` must be one of {GUIDANCE_MODES}, got {self.guidance!r}.")
+        if self.guidance_grad not in GUIDANCE_GRADIENTS:
+            raise ValueError(
+                f"`guidance_grad` must be one of {GUIDANCE_GRADIENTS}, got {self.guidance_grad!r}."
+            )
+        if not 0.0 <= self.action_aware_beta <= 1.0:
+            raise ValueError(f"`action_aware_beta` (beta) must lie in [0, 1], got {self.action_aware_beta}.")
+        if self.guidance_scale < 0:
+            raise ValueError(f"`guidance_scale` (lambda) must be >= 0, got {self.guidance_scale}.")
+        if not 0 <= self.guidance_steps <= self.resolved_num_inference_steps:
+            raise ValueError(
+                f"`guidance_steps` ({self.guidance_steps}) must lie in [0, number of denoising steps at "
+                f"inference = {self.resolved_num_inference_steps}]."
+            )
+        if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
+            raise ValueError(
+                f"`n_action_steps` ({self.n_action_steps}) must be <= horizon - n_obs_steps + 1 "
+                f"({self.horizon - self.n_obs_steps + 1}): the executed chunk must lie inside the horizon."
+            )
+        for name in ("controllability_num_states", "controllability_num_actions", "calibration_batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
+        if self.wm_dim % self.wm_heads != 0:
+            raise ValueError(f"`wm_dim` ({self.wm_dim}) must be divisible by `wm_heads` ({self.wm_heads}).")
+        # Imported here: the observer module owns the stability check (METHOD.md error dynamics).
+        from lerobot_fbwm.observer import check_feedback_gain
+
+        check_feedback_gain(self.feedback_gain, self.feedback_dt)
+
+    def _adopt_base_policy_architecture(self) -> None:
+        """Copy the architecture fields of the wrapped diffusion checkpoint, so its weights fit.
+
+        Idempotent; silently skipped when the base checkpoint is not reachable (e.g. when a trained fbwm
+        checkpoint is reloaded on another machine: its config already holds the adopted fields).
+        """
+        from lerobot_fbwm.base_policy import load_base_diffusion_config
+
+        base = load_base_diffusion_config(self.base_policy_path, required=False)
+        if base is None:
+            return
+        for name in DIFFUSION_ARCHITECTURE_FIELDS:
+            setattr(self, name, getattr(base, name))
+
+    @property
+    def resolved_num_inference_steps(self) -> int:
+        return self.num_inference_steps if self.num_inference_steps is not None else self.num_train_timesteps
+
+    @property
+    def observation_delta_indices(self) -> list:
+        # Past/current frames for the diffusion policy, plus the frame right after the executed chunk
+        # as the world model's one-step target.
+        return [*range(1 - self.n_obs_steps, 1), self.n_action_steps]
+
+    @property
+    def latent_dim(self) -> int:
+        """Size of the per-frame latent z = psi(o): [state, rgb features per camera, env state]."""
+        dim = self.robot_state_feature.shape[0] if self.robot_state_feature else 0
+        dim += len(self.image_features) * 2 * self.spatial_softmax_num_keypoints
+        if self.env_state_feature:
+            dim += self.env_state_feature.shape[0]
+        return dim
+
+    def validate_features(self) -> None:
+        if self.robot_state_feature is None:
+            raise ValueError(
+                f"The fbwm policy needs a `{OBS_STATE}` input feature (proprioception); got inputs "
+                f"{sorted(self.input_features)}."
+            )
+        if self.action_feature is None or len(self.action_feature.shape) != 1:
+            raise ValueError(
+                f"The fbwm policy needs a 1-D `action` output feature, got {self.output_features}."
+            )
+        usable = {FeatureType.STATE, FeatureType.VISUAL, FeatureType.ENV}
+        for key, feature in self.input_features.items():
+            if feature.type not in usable:
+                raise ValueError(
+                    f"Input feature `{key}` has type {feature.type}, which the policy cannot use."
+                )
+            if feature.type in (FeatureType.STATE, FeatureType.ENV) and len(feature.shape) != 1:
+                raise ValueError(f"Input feature `{key}` must be a vector, got shape {feature.shape}.")
+            if feature.type is FeatureType.VISUAL:
+                if len(feature.shape) != 3 or feature.shape[0] != 3:
+                    raise ValueError(f"Camera `{key}` must be (3, H, W) RGB, got shape {feature.shape}.")
+                side = min(self.crop_shape or self.resize_shape or feature.shape[1:])
+                if side < MIN_IMAGE_SIDE:
+                    raise ValueError(
+                        f"Camera `{key}` gives {side} px images to the encoder; it needs at least "
+                        f"{MIN_IMAGE_SIDE} px per side."
+                    )
+        env_state_keys = [k for k, f in self.input_features.items() if f.type is FeatureType.ENV]
+        if env_state_keys and env_state_keys != [OBS_ENV_STATE]:
+            raise ValueError(f"Environment state must be called `{OBS_ENV_STATE}`, got {env_state_keys}.")
+        super().validate_features()
+        from lerobot_fbwm.observer import check_feedback_gain
+
+        check_feedback_gain(self.feedback_gain, self.feedback_dt, latent_dim=self.latent_dim)
+
+
+# DiffusionConfig fields that define the network and the noise schedule of a diffusion checkpoint.
+DIFFUSION_ARCHITECTURE_FIELDS = (
+    "n_obs_steps",
+    "horizon",
+    "n_action_steps",
+    "vision_backbone",
+    "resize_shape",
+    "crop_ratio",
+    "crop_shape",
+    "crop_is_random",
+    "use_group_norm",
+    "spatial_softmax_num_keypoints",
+    "use_separate_rgb_encoder_per_camera",
+    "down_dims",
+    "kernel_size",
+    "n_groups",
+    "diffusion_step_embed_dim",
+    "use_film_scale_modulation",
+    "noise_scheduler_type",
+    "num_train_timesteps",
+    "beta_schedule",
+    "beta_start",
+    "beta_end",
+    "prediction_type",
+    "clip_sample",
+    "clip_sample_range",
+    "normalization_mapping",
+)

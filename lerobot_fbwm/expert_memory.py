@@ -1,0 +1,121 @@
+"""Expert latent memory Z^E and its exact nearest-neighbour search (METHOD.md "Equations").
+
+    i* = argmin_i || z_fb(A) - z^E_i ||^2
+
+The memory holds psi(o) of every training frame (computed with the final encoder) and the raw
+controllability weights w_j; both are saved next to the policy as ``expert_memory.safetensors``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+
+EXPERT_MEMORY_FILE = "expert_memory.safetensors"
+MEMORY_FORMAT_VERSION = "1"
+CALIBRATE_HINT = (
+    "Build it with `lerobot-fbwm-calibrate --policy.path=<checkpoint> --dataset.repo_id=<demos> "
+    "[--dataset.root=<dir>]` (lerobot-train writes it automatically when it saves a checkpoint)."
+)
+
+
+class ExpertLatentMemory(nn.Module):
+    """Expert latents on the policy's device, with exact batched nearest-neighbour search.
+
+    Buffers are non-persistent: they travel with ``policy.to(device)`` but live in their own file, so a
+    memory can be rebuilt (``lerobot-fbwm-calibrate``) without touching the network weights.
+    """
+
+    def __init__(self, latent_dim: int):
+        super().__init__()
+        self.latent_dim = latent_dim
+        self.metadata: dict[str, str] = {}
+        self.register_buffer("latents", torch.empty(0, latent_dim), persistent=False)
+        self.register_buffer("squared_norms", torch.empty(0), persistent=False)
+        self.register_buffer("controllability", torch.ones(latent_dim), persistent=False)
+
+    @property
+    def is_empty(self) -> bool:
+        return self.latents.shape[0] == 0
+
+    def __len__(self) -> int:
+        return self.latents.shape[0]
+
+    def set(self, latents: Tensor, controllability: Tensor, metadata: dict[str, str] | None = None) -> None:
+        """Replace the memory (latents (N, D), raw controllability weights w_j (D,))."""
+        if latents.ndim != 2 or latents.shape[1] != self.latent_dim:
+            raise ValueError(f"Expert latents must be (N, {self.latent_dim}), got {tuple(latents.shape)}.")
+        if controllability.shape != (self.latent_dim,):
+            raise ValueError(
+                f"Controllability weights must be ({self.latent_dim},), got {tuple(controllability.shape)}."
+            )
+        if latents.shape[0] == 0:
+            raise ValueError("Expert memory must hold at least one latent.")
+        if not (torch.isfinite(latents).all() and torch.isfinite(controllability).all()):
+            raise ValueError("Expert memory contains NaN or inf values.")
+        device = self.latents.device
+        self.latents = latents.detach().to(device=device, dtype=torch.float32).contiguous()
+        self.squared_norms = (self.latents**2).sum(-1)
+        self.controllability = controllability.detach().to(device=device, dtype=torch.float32)
+        self.metadata = dict(metadata or {})
+
+    def nearest(self, query: Tensor) -> tuple[Tensor, Tensor]:
+        """Exact nearest expert latent for each query row.
+
+        Args:
+            query: (..., D).
+        Returns:
+            (indices (...,), nearest latents (..., D)); the search itself is not differentiated.
+        """
+        if self.is_empty:
+            raise RuntimeError(f"The expert latent memory is empty. {CALIBRATE_HINT}")
+        flat = query.detach().reshape(-1, self.latent_dim).to(self.latents.dtype)
+        # ||q - z||^2 = ||q||^2 - 2 q.z + ||z||^2; ||q||^2 is constant per row and dropped for argmin.
+        scores = torch.addmm(self.squared_norms[None, :], flat, self.latents.T, alpha=-2.0)
+        indices = scores.argmin(dim=-1)
+        return indices.reshape(query.shape[:-1]), self.latents[indices].reshape(query.shape)
+
+    def save(self, directory: Path | str) -> Path:
+        if self.is_empty:
+            raise RuntimeError(f"Cannot save an empty expert memory. {CALIBRATE_HINT}")
+        path = Path(directory) / EXPERT_MEMORY_FILE
+        metadata = {
+            **self.metadata,
+            "format_version": MEMORY_FORMAT_VERSION,
+            "latent_dim": str(self.latent_dim),
+        }
+        save_file(
+            {"latents": self.latents.cpu(), "controllability": self.controllability.cpu()},
+            str(path),
+            metadata={k: str(v) for k, v in metadata.items()},
+        )
+        return path
+
+    def load(self, path: Path | str) -> None:
+        path = Path(path)
+        try:
+            tensors = load_file(str(path))
+            with safe_open(str(path), framework="pt") as handle:
+                metadata = handle.metadata() or {}
+        except (SafetensorError, OSError) as err:
+            raise ValueError(
+                f"Expert memory file {path} is corrupt or unreadable: {err}. {CALIBRATE_HINT}"
+            ) from err
+        missing = {"latents", "controllability"} - tensors.keys()
+        if missing:
+            raise ValueError(f"Expert memory file {path} lacks tensors {sorted(missing)}. {CALIBRATE_HINT}")
+        if tensors["latents"].ndim != 2 or tensors["latents"].shape[1] != self.latent_dim:
+            raise ValueError(
+                f"Expert memory file {path} holds latents of shape {tuple(tensors['latents'].shape)}, but this "
+                f"policy's latent has {self.latent_dim} dimensions (different features or encoder?). "
+                f"{CALIBRATE_HINT}"
+            )
+        self.set(tensors["latents"], tensors["controllability"], metadata)
+
+    def describe(self) -> str:
+        return json.dumps({"size": len(self), "latent_dim": self.latent_dim, **self.metadata})

@@ -1,0 +1,295 @@
+"""``FeedbackGuidedDiffusionPolicy``: LeRobot's diffusion policy guided by a feedback world model.
+
+Training (one ``lerobot-train`` run): ``dp_loss`` (LeRobot's diffusion loss, unchanged) plus
+``wm_loss``, the one-step latent MSE of the world model f(z_t, A_t) against psi(o_{t+T_a}), with a
+stop-gradient into the policy encoder. Inference: the sampler is guided on its last steps by the
+energy of the (feedback-corrected) predicted latent against the nearest expert latent.
+"""
+
+from __future__ import annotations
+
+import contextvars
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file
+from torch import Tensor
+
+from lerobot_fbwm.base_policy import base_policy_weights_file, resolve_checkpoint_file
+from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
+from lerobot_fbwm.expert_memory import CALIBRATE_HINT, EXPERT_MEMORY_FILE, ExpertLatentMemory
+from lerobot_fbwm.guidance import FeedbackGuide, GuidedDiffusionModel
+from lerobot_fbwm.observer import FeedbackObserver
+from lerobot_fbwm.world_model import LatentWorldModel
+
+# Set while ``from_pretrained`` builds the instance: its weights come from the checkpoint, so the
+# wrapped base diffusion checkpoint must not be (re)loaded.
+_LOADING_CHECKPOINT = contextvars.ContextVar("fbwm_loading_checkpoint", default=False)
+
+
+class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
+    config_class = FeedbackGuidedDiffusionConfig
+    name = "fbwm"
+
+    def __init__(self, config: FeedbackGuidedDiffusionConfig, **kwargs: Any):
+        # kwargs: `dataset_stats` / `dataset_meta` from lerobot-train's make_policy.
+        super().__init__(config, **kwargs)
+        # Method-only subclass of DiffusionModel (overrides conditional_sample): swapping the class keeps
+        # the module, its weights and its state-dict keys, and avoids building the U-Net twice.
+        self.diffusion.__class__ = GuidedDiffusionModel
+        latent_dim = config.latent_dim
+        self.world_model = LatentWorldModel(
+            latent_dim=latent_dim,
+            action_dim=config.action_feature.shape[0],
+            chunk_length=config.n_action_steps,
+            width=config.wm_dim,
+            depth=config.wm_depth,
+            heads=config.wm_heads,
+            dropout=config.wm_dropout,
+        )
+        self.expert_memory = ExpertLatentMemory(latent_dim)
+        # Saved with the weights: gates `wm_start_step` and survives resume.
+        self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
+        self.observer = FeedbackObserver(config.feedback_gain, config.feedback_dt, latent_dim)
+        self.guide = FeedbackGuide(config, self.world_model, self.expert_memory, self.observer)
+        self.diffusion.guide = self.guide
+        self._dataset_meta = kwargs.get("dataset_meta")
+        self._dataset_stats = kwargs.get("dataset_stats")
+        self._memory_train_step: int | None = None
+        if config.base_policy_path is not None and not _LOADING_CHECKPOINT.get():
+            self._load_base_policy(config.base_policy_path)
+
+    # ------------------------------------------------------------------ wrapping a diffusion checkpoint
+    @property
+    def policy_frozen(self) -> bool:
+        return self.config.base_policy_path is not None
+
+    def _load_base_policy(self, path: str) -> None:
+        state = load_file(str(base_policy_weights_file(path)))
+        missing, unexpected = self.load_state_dict(state, strict=False)
+        missing_diffusion = [k for k in missing if k.startswith("diffusion.")]
+        if missing_diffusion or unexpected:
+            raise ValueError(
+                f"The diffusion checkpoint {path} does not fit this fbwm config: missing {missing_diffusion[:5]}, "
+                f"unexpected {unexpected[:5]}."
+            )
+        self.diffusion.requires_grad_(False)
+        logging.info(
+            "fbwm: wrapped the frozen diffusion policy from %s; training the world model only.", path
+        )
+
+    def get_optim_params(self) -> list[dict]:
+        world_model_group = {
+            "params": list(self.world_model.parameters()),
+            "lr": self.config.wm_lr,
+            "weight_decay": self.config.wm_weight_decay,
+        }
+        if self.policy_frozen:
+            return [world_model_group]
+        return [{"params": list(self.diffusion.parameters())}, world_model_group]
+
+    # ------------------------------------------------------------------ the latent psi(o)
+    def encode_frames(self, frames: dict[str, Tensor]) -> Tensor:
+        """psi(o) per frame: (B, S, ...) observation tensors -> (B, S, D) latents.
+
+        Uses the diffusion policy's own conditioning encoder in eval mode (deterministic crop, as at
+        deployment), without gradients: the world model never trains the policy encoder.
+        """
+        batch = {OBS_STATE: frames[OBS_STATE]}
+        if self.config.image_features:
+            batch[OBS_IMAGES] = torch.stack([frames[key] for key in self.config.image_features], dim=-4)
+        if self.config.env_state_feature:
+            batch[OBS_ENV_STATE] = frames[OBS_ENV_STATE]
+        batch_size, num_frames = batch[OBS_STATE].shape[:2]
+        was_training = self.diffusion.training
+        self.diffusion.eval()
+        try:
+            with torch.no_grad():
+                cond = self.diffusion._prepare_global_conditioning(batch)
+        finally:
+            self.diffusion.train(was_training)
+        return cond.reshape(batch_size, num_frames, -1)
+
+    # ------------------------------------------------------------------ training
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        n_obs = self.config.n_obs_steps
+        state = batch[OBS_STATE]
+        if state.ndim != 3 or state.shape[1] != n_obs + 1:
+            raise ValueError(
+                f"fbwm training batches need {n_obs + 1} frames per observation key (n_obs_steps plus the "
+                f"world model's look-ahead frame, see `observation_delta_indices`); got {tuple(state.shape)}."
+            )
+        observation_keys = [k for k in batch if k.startswith("observation.")]
+        policy_batch = dict(batch)
+        policy_batch.update({k: batch[k][:, :n_obs] for k in observation_keys})
+
+        if self.policy_frozen:
+            with torch.no_grad():
+                dp_loss, _ = super().forward(policy_batch)
+        else:
+            dp_loss, _ = super().forward(policy_batch)
+
+        wm_loss = self._world_model_loss(batch)
+        loss = (0.0 if self.policy_frozen else dp_loss) + self.config.wm_loss_weight * wm_loss
+        return loss, {"dp_loss": float(dp_loss.detach()), "wm_loss": float(wm_loss.detach())}
+
+    def _world_model_loss(self, batch: dict[str, Tensor]) -> Tensor:
+        n_obs = self.config.n_obs_steps
+        if int(self.train_step) < self.config.wm_start_step:
+            return torch.zeros((), device=batch[OBS_STATE].device)
+        frames = {k: batch[k][:, n_obs - 1 : n_obs + 1] for k in self.config.input_features}
+        latents = self.encode_frames(frames)  # (B, 2, D): z_t and z_{t+T_a}, both stop-gradient
+        executed = batch[ACTION][:, n_obs - 1 : n_obs - 1 + self.config.n_action_steps]
+        prediction = self.world_model(latents[:, 0], executed)
+        per_sample = ((prediction - latents[:, 1]) ** 2).mean(-1)
+        pad = batch.get(f"{OBS_STATE}_is_pad")
+        if pad is None:
+            return per_sample.mean()
+        valid = (~pad[:, n_obs]).to(per_sample.dtype)  # the look-ahead frame lies past the episode end
+        return (per_sample * valid).sum() / valid.sum().clamp(min=1.0)
+
+    def update(self) -> None:
+        """Called by lerobot-train after every optimizer step."""
+        self.train_step += 1
+
+    # ------------------------------------------------------------------ inference
+    def reset(self) -> None:
+        """Clear the observation/action queues and the feedback state (call at every episode start)."""
+        super().reset()
+        # DiffusionPolicy.__init__ calls reset() before the observer exists.
+        if hasattr(self, "observer"):
+            self.observer.reset()
+
+    def _check_observation(self, batch: dict[str, Tensor]) -> None:
+        for key, feature in self.config.input_features.items():
+            if key not in batch:
+                raise KeyError(
+                    f"Observation is missing `{key}` (expected inputs: {sorted(self.config.input_features)})."
+                )
+            value = batch[key]
+            if (
+                tuple(value.shape[-len(feature.shape) :]) != tuple(feature.shape)
+                or value.ndim > len(feature.shape) + 2
+            ):
+                raise ValueError(
+                    f"Observation `{key}` has shape {tuple(value.shape)}, but the policy was configured for "
+                    f"{tuple(feature.shape)} per sample (check the env/robot features and camera sizes)."
+                )
+            if not torch.isfinite(value).all():
+                raise ValueError(
+                    f"Observation `{key}` contains NaN or inf values; refusing to act on it (check the sensor "
+                    "or the normalisation stats)."
+                )
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        self._check_observation(batch)
+        actions = super().predict_action_chunk(batch, noise=noise)
+        if not torch.isfinite(actions).all():
+            raise RuntimeError("The policy produced non-finite actions; none were returned.")
+        return actions
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        self._check_observation(batch)
+        return super().select_action(batch, noise=noise)
+
+    # ------------------------------------------------------------------ expert memory
+    def calibrate(self, dataset: Any, preprocessor: Any) -> dict[str, float]:
+        """(Re)build the expert memory and controllability weights from demonstrations."""
+        from lerobot_fbwm.calibration import calibrate_policy
+
+        summary = calibrate_policy(self, dataset, preprocessor)
+        self._memory_train_step = int(self.train_step)
+        return summary
+
+    def _calibrate_from_training_dataset(self) -> None:
+        from lerobot_fbwm.calibration import open_demo_dataset
+        from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
+
+        meta = self._dataset_meta
+        dataset = open_demo_dataset(meta.repo_id, meta.root, self.config.n_action_steps)
+        # The same normalisation as training (its device step moves batches to config.device).
+        preprocessor, _ = make_fbwm_pre_post_processors(self.config, self._dataset_stats)
+        self.calibrate(dataset, preprocessor)
+
+    # ------------------------------------------------------------------ save / load
+    def _save_pretrained(self, save_directory: Path, state_dict: dict | None = None) -> None:
+        super()._save_pretrained(save_directory, state_dict=state_dict)
+        stale = self._memory_train_step != int(self.train_step)
+        if (
+            self.config.memory_on_save
+            and self._dataset_meta is not None
+            and (self.expert_memory.is_empty or stale)
+        ):
+            self._calibrate_from_training_dataset()
+        if not self.expert_memory.is_empty:
+            self.expert_memory.save(save_directory)
+
+    @classmethod
+    def from_pretrained(
+        cls, pretrained_name_or_path: str | Path, **kwargs: Any
+    ) -> FeedbackGuidedDiffusionPolicy:
+        token = _LOADING_CHECKPOINT.set(True)
+        try:
+            policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
+        finally:
+            _LOADING_CHECKPOINT.reset(token)
+        memory_file = resolve_checkpoint_file(
+            str(pretrained_name_or_path), EXPERT_MEMORY_FILE, required=False, revision=kwargs.get("revision")
+        )
+        if memory_file is not None:
+            policy.expert_memory.load(memory_file)
+            policy._memory_train_step = int(policy.train_step)
+        elif policy.config.guidance != "off":
+            logging.warning(
+                "fbwm checkpoint %s has no %s. %s",
+                pretrained_name_or_path,
+                EXPERT_MEMORY_FILE,
+                CALIBRATE_HINT,
+            )
+        return policy
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        check_checkpoint_tensors(model, model_file)
+        return super()._load_as_safetensor(model, model_file, map_location, strict)
+
+
+def check_checkpoint_tensors(model: torch.nn.Module, model_file: str | os.PathLike) -> None:
+    """Refuse a checkpoint whose tensors are missing, mis-shaped or non-finite (LeRobot only warns)."""
+    try:
+        with safe_open(str(model_file), framework="pt") as handle:
+            stored = {key: handle.get_slice(key).get_shape() for key in handle.keys()}  # noqa: SIM118
+            expected = model.state_dict()
+            missing = [k for k in expected if k not in stored]
+            if missing:
+                world_model_missing = [k for k in missing if k.startswith("world_model.")]
+                hint = (
+                    " It holds no world model: to use a plain diffusion checkpoint, wrap it with "
+                    "`--policy.type=fbwm --policy.base_policy_path=<it>` and train the world model."
+                    if world_model_missing
+                    else ""
+                )
+                raise ValueError(
+                    f"Checkpoint {model_file} lacks {len(missing)} tensors, e.g. {missing[:4]}.{hint}"
+                )
+            for key, tensor in expected.items():
+                if list(stored[key]) != list(tensor.shape):
+                    raise ValueError(
+                        f"Checkpoint tensor `{key}` has shape {stored[key]}, expected {list(tensor.shape)} "
+                        "(config and weights disagree)."
+                    )
+            for key in (k for k in stored if k.startswith("world_model.")):
+                if not torch.isfinite(handle.get_tensor(key)).all():
+                    raise ValueError(
+                        f"Checkpoint tensor `{key}` contains NaN or inf values (corrupt world model)."
+                    )
+    except SafetensorError as err:
+        raise ValueError(f"Checkpoint {model_file} is corrupt or unreadable: {err}") from err

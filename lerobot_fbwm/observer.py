@@ -1,0 +1,139 @@
+"""Feedback observer: the belief z_bar, the residual e and the corrected prediction (METHOD.md).
+
+Equations (one control step t = one generated chunk):
+
+    v_t(A)      = (f(z_t, A) - z_t) / dt                     velocity form of the world model
+    v_hat_t(A)  = v_t(A) + L e_t                              corrected velocity
+    z_fb(A)     = z_t + dt * v_hat_t(A) = f(z_t, A) + dt L e_t   corrected prediction (guidance)
+    z_bar_{t+1} = z_bar_t + dt * v_hat_t(A_exec)              belief update with the executed chunk
+    e_{t+1}     = z_{t+1} - z_bar_{t+1}                       residual when the next latent arrives
+    z_bar_0     = z_0  (so e_0 = 0)                           at every episode start
+
+Error dynamics: e_{t+1} = (I - dt L) e_t + d_t with d_t = z_{t+1} - f(z_t, A_t); stable iff the
+spectral radius of I - dt L is < 1, which ``check_feedback_gain`` enforces.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+
+def gain_vector(feedback_gain: float | Sequence[float], latent_dim: int | None = None) -> Tensor:
+    """The diagonal of L as a float32 tensor (a scalar gain is broadcast over ``latent_dim``)."""
+    if isinstance(feedback_gain, int | float):
+        values = torch.tensor([float(feedback_gain)])
+        return values if latent_dim is None else values.expand(latent_dim).clone()
+    values = torch.tensor([float(v) for v in feedback_gain])
+    if values.numel() == 1 and latent_dim is not None:
+        return values.expand(latent_dim).clone()
+    if latent_dim is not None and values.numel() != latent_dim:
+        raise ValueError(
+            f"`feedback_gain` has {values.numel()} values but the latent has {latent_dim} dimensions; "
+            "give one value or one per latent dimension."
+        )
+    return values
+
+
+def check_feedback_gain(
+    feedback_gain: float | Sequence[float], feedback_dt: float, latent_dim: int | None = None
+) -> Tensor:
+    """Refuse gains whose error dynamics I - dt L are unstable (spectral radius >= 1)."""
+    if feedback_dt <= 0:
+        raise ValueError(f"`feedback_dt` must be > 0, got {feedback_dt}.")
+    gains = gain_vector(feedback_gain, latent_dim)
+    if not torch.isfinite(gains).all():
+        raise ValueError(f"`feedback_gain` must be finite, got {gains.tolist()}.")
+    # L is diagonal, so the eigenvalues of I - dt L are 1 - dt * l_j.
+    radius = (1.0 - feedback_dt * gains).abs().max().item()
+    if radius >= 1.0:
+        worst = gains[(1.0 - feedback_dt * gains).abs().argmax()].item()
+        raise ValueError(
+            f"Unstable feedback gain: the spectral radius of I - dt*L is {radius:.3f} >= 1 "
+            f"(dt={feedback_dt}, gain {worst}). The residual e_t would not converge; every gain must "
+            f"satisfy 0 < dt*l < 2 (e.g. l in (0, {2.0 / feedback_dt:g}))."
+        )
+    return gains
+
+
+class FeedbackObserver:
+    """Batched feedback state: one belief z_bar and residual e per environment of the batch.
+
+    Lazily initialised from the first latent after ``reset()`` (the batch size is unknown before).
+    With ``record=True`` it keeps, per control step, the open-loop and corrected one-step prediction
+    errors and the latents, for evaluation (see ``history``).
+    """
+
+    def __init__(self, feedback_gain: float | Sequence[float], feedback_dt: float, latent_dim: int):
+        self.gain = check_feedback_gain(feedback_gain, feedback_dt, latent_dim)
+        self.dt = float(feedback_dt)
+        self.latent_dim = latent_dim
+        self.record = True
+        self.reset()
+
+    def reset(self) -> None:
+        self.belief: Tensor | None = None  # z_bar_t, (B, D)
+        self.residual: Tensor | None = None  # e_t, (B, D)
+        self._pending_open_loop: Tensor | None = None  # f(z_t, A_exec), compared with z_{t+1}
+        self._pending_feedback: Tensor | None = None  # z_fb(A_exec)
+        self.history: dict[str, list[Tensor]] = {
+            "latent": [],
+            "open_loop_prediction": [],
+            "feedback_prediction": [],
+            "open_loop_mse": [],
+            "feedback_mse": [],
+            "residual_norm": [],
+        }
+
+    @property
+    def initialized(self) -> bool:
+        return self.belief is not None
+
+    def correction(self) -> Tensor:
+        """dt * L * e_t, the shift of the prediction; constant over the denoising loop of step t."""
+        if self.residual is None:
+            raise RuntimeError("FeedbackObserver.correction() called before the first observe().")
+        return self.dt * self.gain.to(self.residual) * self.residual
+
+    def observe(self, latent: Tensor) -> Tensor:
+        """Take z_t = psi(o_t); set e_t = z_t - z_bar_t (e_0 = 0 at episode start). Returns e_t."""
+        latent = latent.detach()
+        if self.belief is None or self.belief.shape != latent.shape:
+            self.belief = latent.clone()
+            self.residual = torch.zeros_like(latent)
+        else:
+            self.residual = latent - self.belief
+            if self.record and self._pending_open_loop is not None:
+                self.history["open_loop_mse"].append(((self._pending_open_loop - latent) ** 2).mean(-1).cpu())
+                self.history["feedback_mse"].append(((self._pending_feedback - latent) ** 2).mean(-1).cpu())
+        if self.record:
+            self.history["latent"].append(latent.cpu())
+            self.history["residual_norm"].append(self.residual.norm(dim=-1).cpu())
+        return self.residual
+
+    def corrected_prediction(self, open_loop_prediction: Tensor) -> Tensor:
+        """z_fb = f(z_t, A) + dt L e_t (``open_loop_prediction`` may carry extra leading dims)."""
+        return open_loop_prediction + self.correction()
+
+    def advance(self, latent: Tensor, open_loop_prediction: Tensor) -> None:
+        """Belief update with the executed chunk: z_bar_{t+1} = z_bar_t + dt * v_hat_t(A_exec).
+
+        ``latent`` is z_t and ``open_loop_prediction`` is f(z_t, A_exec).
+        """
+        velocity = (open_loop_prediction.detach() - latent.detach()) / self.dt
+        corrected_velocity = velocity + self.gain.to(latent) * self.residual
+        self.belief = self.belief + self.dt * corrected_velocity
+        self._pending_open_loop = open_loop_prediction.detach()
+        self._pending_feedback = self.corrected_prediction(open_loop_prediction.detach())
+        if self.record:
+            self.history["open_loop_prediction"].append(self._pending_open_loop.cpu())
+            self.history["feedback_prediction"].append(self._pending_feedback.cpu())
+
+    def prediction_errors(self) -> dict[str, Tensor]:
+        """Per-step one-step latent MSE of the open-loop and the corrected prediction, shape (T, B)."""
+        return {
+            key: torch.stack(self.history[key]) if self.history[key] else torch.empty(0)
+            for key in ("open_loop_mse", "feedback_mse")
+        }
