@@ -171,14 +171,14 @@ class GuidedDiffusionModel(DiffusionModel):
         cfg, guide = self.config, self.guide
         sigma = (1 - alpha_bar).sqrt()
         if cfg.guidance_grad == "x0":
-            cond = global_cond.detach().clone()
 
             def x0_fn(noisy: Tensor) -> tuple[Tensor, Tensor]:
-                output = self.unet(noisy, t_batch, global_cond=cond)
-                x0 = (
-                    output if cfg.prediction_type == "sample" else (noisy - sigma * output) / alpha_bar.sqrt()
-                )
-                return output, x0
+                # Runs inside the autograd block: clone inference tensors into normal ones.
+                cond, steps, abar = global_cond.clone(), t_batch.clone(), alpha_bar.clone()
+                output = self.unet(noisy, steps, global_cond=cond)
+                if cfg.prediction_type == "sample":
+                    return output, output
+                return output, (noisy - (1 - abar).sqrt() * output) / abar.sqrt()
 
             gradient, model_output = guide.energy_gradient(sample, x0_fn)
         else:
