@@ -6,6 +6,7 @@ import json
 import shutil
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 from unittest.mock import patch
 
 import numpy as np
@@ -33,11 +34,20 @@ TINY_POLICY_FLAGS = [
     "--policy.controllability_num_states=20",
     "--policy.controllability_num_actions=8",
 ]
-TINY_TRAIN_FLAGS = ["--batch_size=8", "--num_workers=0", "--log_freq=1", "--wandb.enable=false", "--env_eval_freq=0"]
+TINY_TRAIN_FLAGS = [
+    "--dataset.video_backend=pyav",
+    "--batch_size=8",
+    "--num_workers=0",
+    "--log_freq=1",
+    "--wandb.enable=false",
+    "--env_eval_freq=0",
+]
 
 
-def make_synthetic_dataset(repo_id: str, root: Path, num_episodes: int, episode_length: int, image_size: int | None):
-    """A point-reaching task: state = (x, y, vx, vy), env state = goal, action moves towards the goal."""
+def make_synthetic_dataset(
+    repo_id: str, root: Path, num_episodes: int, episode_length: int, image_size: int | None
+):
+    """A point-tracking task: state = (x, y, vx, vy), env state = goal, action pushes the point."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     features = {
@@ -57,8 +67,10 @@ def make_synthetic_dataset(repo_id: str, root: Path, num_episodes: int, episode_
         position = rng.uniform(-1, 1, 2)
         goal = rng.uniform(-1, 1, 2)
         velocity = np.zeros(2)
-        for _ in range(episode_length):
-            push = np.clip(goal - position, -0.2, 0.2)
+        for step in range(episode_length):
+            # Track a point circling the goal, so the state keeps moving for the whole episode.
+            waypoint = goal + 0.5 * np.array([np.cos(0.4 * step), np.sin(0.4 * step)])
+            push = np.clip(waypoint - position, -0.2, 0.2)
             action = np.concatenate([push, push * 0.5]).astype(np.float32)
             frame = {
                 "observation.state": np.concatenate([position, velocity]).astype(np.float32),
@@ -163,9 +175,20 @@ class FolderHub:
         refs = self.cache_dir / f"models--{repo_id.replace('/', '--')}" / "refs"
         refs.mkdir(parents=True, exist_ok=True)
         (refs / "main").write_text("fake-commit")
-        return f"https://hub.invalid/{repo_id}"
+        from huggingface_hub import RepoUrl
 
-    def upload_folder(self, *, repo_id: str, folder_path, path_in_repo: str | None = None, allow_patterns=None, ignore_patterns=None, **kwargs):
+        return RepoUrl(f"https://huggingface.co/{repo_id}")
+
+    def upload_folder(
+        self,
+        *,
+        repo_id: str,
+        folder_path,
+        path_in_repo: str | None = None,
+        allow_patterns=None,
+        ignore_patterns=None,
+        **kwargs,
+    ):
         from huggingface_hub.utils import filter_repo_objects
 
         self.create_repo(repo_id)
@@ -178,6 +201,13 @@ class FolderHub:
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(folder / name, target)
         self.commits += 1
+        return self._commit_info(repo_id)
+
+    def _commit_info(self, repo_id: str) -> SimpleNamespace:
+        from huggingface_hub import RepoUrl
+
+        url = RepoUrl(f"https://huggingface.co/{repo_id}")
+        return SimpleNamespace(repo_url=url, commit_url=f"{url}/commit/fake-commit", oid="fake-commit")
 
     def upload_file(self, *, path_or_fileobj, path_in_repo: str, repo_id: str, **kwargs):
         self.create_repo(repo_id)
@@ -186,8 +216,11 @@ class FolderHub:
         if isinstance(path_or_fileobj, str | Path):
             shutil.copy2(path_or_fileobj, target)
         else:
-            target.write_bytes(path_or_fileobj if isinstance(path_or_fileobj, bytes) else path_or_fileobj.read())
+            target.write_bytes(
+                path_or_fileobj if isinstance(path_or_fileobj, bytes) else path_or_fileobj.read()
+            )
         self.commits += 1
+        return self._commit_info(repo_id)
 
     def files(self, repo_id: str) -> set[str]:
         root = self.snapshot(repo_id)

@@ -1,0 +1,221 @@
+"""`lerobot-train --policy.type=fbwm` end to end: logs, ready checkpoint, wrap path, save/load, Hub."""
+
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+from unittest.mock import patch
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
+from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+from tests.fbwm_helpers import (
+    TINY_POLICY_FLAGS,
+    TINY_TRAIN_FLAGS,
+    FolderHub,
+    observation,
+    pretrained_dir,
+    read_json,
+    run_cli,
+    run_lerobot_train,
+)
+
+pytestmark = pytest.mark.slow
+STEPS = 6
+
+
+def _train(
+    dataset: tuple[str, str], output_dir: Path, policy_type: str = "fbwm", extra: list[str] = ()
+) -> Path:
+    repo_id, root = dataset
+    flags = [f"--policy.type={policy_type}", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}"]
+    policy_flags = TINY_POLICY_FLAGS if policy_type == "fbwm" else _diffusion_flags()
+    run_lerobot_train(
+        [
+            *flags,
+            *policy_flags,
+            *TINY_TRAIN_FLAGS,
+            f"--steps={STEPS}",
+            f"--save_freq={STEPS}",
+            f"--output_dir={output_dir}",
+            *extra,
+        ]
+    )
+    return pretrained_dir(output_dir)
+
+
+def _diffusion_flags() -> list[str]:
+    fbwm_only = ("--policy.guidance", "--policy.wm_", "--policy.controllability", "--policy.push_to_hub")
+    flags = [f for f in TINY_POLICY_FLAGS if not f.startswith(fbwm_only)]
+    return [
+        *flags,
+        "--policy.push_to_hub=false",
+        "--policy.pretrained_backbone_weights=null",
+        "--policy.use_group_norm=true",
+    ]
+
+
+@pytest.fixture(scope="module")
+def state_checkpoint(state_dataset, tmp_path_factory) -> Path:
+    return _train(state_dataset, tmp_path_factory.mktemp("train") / "state")
+
+
+def _select_chunk(policy, obs, seed: int = 0) -> torch.Tensor:
+    policy.reset()
+    torch.manual_seed(seed)
+    with torch.inference_mode():
+        return torch.stack(
+            [policy.select_action(dict(obs)) for _ in range(policy.config.n_action_steps)], dim=1
+        )
+
+
+def test_train_state_logs_losses_and_writes_ready_checkpoint(state_dataset, tmp_path, capfd):
+    checkpoint = _train(state_dataset, tmp_path / "run")
+    logs = "".join(capfd.readouterr())
+    dp = [float(v) for v in re.findall(r"dp_loss:([0-9.]+)", logs)]
+    wm = [float(v) for v in re.findall(r"wm_loss:([0-9.]+)", logs)]
+    assert len(dp) == STEPS and len(wm) == STEPS, logs[-2000:]
+    assert all(v > 0 for v in dp + wm), (dp, wm)
+    files = {p.name for p in checkpoint.iterdir()}
+    assert {"config.json", "model.safetensors", EXPERT_MEMORY_FILE, "policy_preprocessor.json"} <= files
+    policy = FeedbackGuidedDiffusionPolicy.from_pretrained(checkpoint)
+    # Memory = every frame of the 4 x 30-frame dataset, encoded with the final encoder.
+    assert len(policy.expert_memory) == 120
+    assert policy.expert_memory.metadata["train_step"] == str(STEPS)
+    assert int(policy.train_step) == STEPS
+    assert policy.config.guidance == "feedback"
+    chunk = _select_chunk(policy, observation(batch_size=2))
+    assert chunk.shape == (2, 4, 4) and torch.isfinite(chunk).all()
+    assert policy.guide.last_chunk_energy is not None
+
+
+def test_train_with_camera(camera_dataset, tmp_path, capfd):
+    checkpoint = _train(camera_dataset, tmp_path / "cam")
+    logs = "".join(capfd.readouterr())
+    assert "wm_loss:" in logs and "dp_loss:" in logs
+    policy = FeedbackGuidedDiffusionPolicy.from_pretrained(checkpoint)
+    assert policy.config.latent_dim == 4 + 2 + 2 * 8  # state + env + 8 keypoints x 2
+    assert len(policy.expert_memory) == 60
+    chunk = _select_chunk(policy, observation(batch_size=1, image_size=32))
+    assert torch.isfinite(chunk).all()
+
+
+def test_wrap_trained_diffusion_checkpoint_trains_only_world_model(state_dataset, tmp_path, capfd):
+    base = _train(state_dataset, tmp_path / "base", policy_type="diffusion")
+    wrapped = _train(state_dataset, tmp_path / "wrapped", extra=[f"--policy.base_policy_path={base}"])
+    logs = "".join(capfd.readouterr())
+    assert "wm_loss:" in logs
+    base_weights, wrapped_weights = (
+        load_file(base / "model.safetensors"),
+        load_file(wrapped / "model.safetensors"),
+    )
+    diffusion_keys = [k for k in base_weights if k.startswith("diffusion.")]
+    assert diffusion_keys and all(torch.equal(base_weights[k], wrapped_weights[k]) for k in diffusion_keys)
+    initial = FeedbackGuidedDiffusionPolicy(FeedbackGuidedDiffusionPolicy.from_pretrained(wrapped).config)
+    assert any(
+        not torch.equal(v, initial.state_dict()[k])
+        for k, v in wrapped_weights.items()
+        if k.startswith("world_model.")
+    )
+    policy = FeedbackGuidedDiffusionPolicy.from_pretrained(wrapped)
+    assert torch.isfinite(_select_chunk(policy, observation())).all()
+
+
+def test_save_load_same_actions(state_checkpoint, tmp_path):
+    policy = FeedbackGuidedDiffusionPolicy.from_pretrained(state_checkpoint)
+    policy.save_pretrained(tmp_path / "copy")
+    reloaded = FeedbackGuidedDiffusionPolicy.from_pretrained(tmp_path / "copy")
+    obs = observation(batch_size=2, seed=5)
+    assert torch.equal(_select_chunk(policy, obs, seed=3), _select_chunk(reloaded, obs, seed=3))
+    assert torch.equal(policy.expert_memory.latents, reloaded.expert_memory.latents)
+
+
+def test_push_to_fake_hub_and_load_by_repo_id(state_dataset, tmp_path, monkeypatch):
+    from huggingface_hub import constants
+
+    hub = FolderHub(tmp_path / "hub_cache")
+    monkeypatch.setattr(constants, "HF_HUB_CACHE", str(hub.cache_dir))
+    repo_id = "fbwm-tests/tiny-policy"
+    with (
+        patch("huggingface_hub.HfApi.create_repo", lambda self, repo_id, **kw: hub.create_repo(repo_id)),
+        patch("huggingface_hub.HfApi.upload_folder", lambda self, **kw: hub.upload_folder(**kw)),
+        patch("huggingface_hub.ModelCard.validate", lambda self, *a, **kw: None),
+    ):
+        _train(
+            state_dataset,
+            tmp_path / "run",
+            extra=["--policy.push_to_hub=true", f"--policy.repo_id={repo_id}"],
+        )
+    pushed = hub.files(repo_id)
+    needed = {
+        "config.json",
+        "model.safetensors",
+        EXPERT_MEMORY_FILE,
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+    }
+    assert needed <= pushed, pushed
+    assert any(name.startswith("policy_preprocessor_step") for name in pushed)
+    from_hub = FeedbackGuidedDiffusionPolicy.from_pretrained(repo_id, cache_dir=str(hub.cache_dir))
+    local = FeedbackGuidedDiffusionPolicy.from_pretrained(pretrained_dir(tmp_path / "run"))
+    assert len(from_hub.expert_memory) == len(local.expert_memory) > 0
+    obs = observation()
+    assert torch.equal(_select_chunk(from_hub, obs), _select_chunk(local, obs))
+
+
+def test_missing_or_corrupt_world_model_tensors_are_refused(state_checkpoint, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(state_checkpoint, broken)
+    weights = load_file(broken / "model.safetensors")
+    save_file(
+        {k: v for k, v in weights.items() if not k.startswith("world_model.")}, broken / "model.safetensors"
+    )
+    with pytest.raises(ValueError, match="holds no world model"):
+        FeedbackGuidedDiffusionPolicy.from_pretrained(broken)
+    nan_weights = dict(weights)
+    key = next(k for k in weights if k.startswith("world_model."))
+    nan_weights[key] = torch.full_like(weights[key], float("nan"))
+    save_file(nan_weights, broken / "model.safetensors")
+    with pytest.raises(ValueError, match="NaN or inf"):
+        FeedbackGuidedDiffusionPolicy.from_pretrained(broken)
+    (broken / "model.safetensors").write_bytes((state_checkpoint / "model.safetensors").read_bytes()[:200])
+    with pytest.raises(ValueError, match="corrupt or unreadable"):
+        FeedbackGuidedDiffusionPolicy.from_pretrained(broken)
+
+
+def test_missing_memory_file_then_calibrate_command(state_checkpoint, state_dataset, tmp_path):
+    from lerobot_fbwm.scripts import calibrate
+
+    stripped = tmp_path / "no_memory"
+    shutil.copytree(state_checkpoint, stripped)
+    (stripped / EXPERT_MEMORY_FILE).unlink()
+    policy = FeedbackGuidedDiffusionPolicy.from_pretrained(stripped)
+    assert policy.expert_memory.is_empty
+    with pytest.raises(RuntimeError, match="lerobot-fbwm-calibrate"), torch.inference_mode():
+        policy.select_action(observation())
+    (stripped / EXPERT_MEMORY_FILE).write_bytes(b"not a safetensors file")
+    with pytest.raises(ValueError, match="corrupt or unreadable.*lerobot-fbwm-calibrate"):
+        FeedbackGuidedDiffusionPolicy.from_pretrained(stripped)
+
+    repo_id, root = state_dataset
+    (stripped / EXPERT_MEMORY_FILE).unlink()
+    run_cli(
+        calibrate.main,
+        [
+            "lerobot-fbwm-calibrate",
+            f"--policy.path={stripped}",
+            f"--dataset.repo_id={repo_id}",
+            f"--dataset.root={root}",
+        ],
+    )
+    recalibrated = FeedbackGuidedDiffusionPolicy.from_pretrained(stripped)
+    original = FeedbackGuidedDiffusionPolicy.from_pretrained(state_checkpoint)
+    assert torch.allclose(recalibrated.expert_memory.latents, original.expert_memory.latents, atol=1e-5)
+    assert torch.allclose(
+        recalibrated.expert_memory.controllability, original.expert_memory.controllability, rtol=1e-4
+    )
+    assert read_json(stripped / "config.json")["type"] == "fbwm"
