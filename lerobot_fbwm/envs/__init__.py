@@ -1,1 +1,16 @@
-"""Placeholder; filled in by its issue."""
+"""Simulated envs with the paper's OOD start protocol, their LeRobot configs and scripted experts.
+
+Importing this package registers, without importing mujoco or gymnasium-robotics (they load when an
+env is built):
+
+* gymnasium ids ``lerobot_fbwm/R1LitePickPlace-v0``, ``lerobot_fbwm/R1LiteTwoStage-v0``,
+  ``lerobot_fbwm/FetchPickAndPlace-v4`` and ``lerobot_fbwm/FetchPush-v4``;
+* LeRobot env configs ``--env.type=r1lite_sim`` and ``--env.type=fetch_ood``.
+"""
+
+from lerobot_fbwm.envs.configs import FetchOODEnvConfig, R1LiteSimEnvConfig
+from lerobot_fbwm.envs.spec import register_gym_envs
+
+register_gym_envs()
+
+__all__ = ["FetchOODEnvConfig", "R1LiteSimEnvConfig"]

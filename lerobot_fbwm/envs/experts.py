@@ -1,0 +1,282 @@
+"""Scripted experts for every simulated task (they read privileged simulator state).
+
+Python use::
+
+    expert = make_expert(env)          # env: a gym.make(...) env or its unwrapped R1LiteEnv / FetchOODEnv
+    obs, info = env.reset(seed=0); expert.reset()
+    action = expert.act(obs)           # in the env's action mode
+
+Teleoperator-like use (``lerobot-record`` style, no observation argument): ``ExpertTeleop(env)`` has
+``reset()``, ``get_action() -> {action_name: value}`` and ``action_features``.
+
+The R1-Lite expert additionally offers :meth:`R1LiteExpert.absolute_targets` (6 absolute joint targets
++ gripper stroke for the current sim state), which the ``r1lite_scripted`` teleoperator forwards to the
+robot plugin's sim transport.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+from lerobot_fbwm.envs.spec import FETCH_ACTION_NAMES
+
+
+class Expert(Protocol):
+    """What every scripted expert offers."""
+
+    action_names: tuple[str, ...]
+
+    def reset(self) -> None: ...
+
+    def act(self, observation: Any = None) -> np.ndarray: ...
+
+
+def make_expert(env: gym.Env) -> Expert:
+    """The scripted expert for ``env`` (any of this package's envs, wrapped or not)."""
+    from lerobot_fbwm.envs.r1lite import R1LiteEnv
+
+    base = env.unwrapped
+    if isinstance(base, R1LiteEnv):
+        return R1LiteExpert(base)
+    from lerobot_fbwm.envs.fetch import FetchOODEnv
+
+    if isinstance(base, FetchOODEnv):
+        return FetchPushExpert(base) if base.task_name == "push" else FetchPickAndPlaceExpert(base)
+    raise TypeError(f"no scripted expert for {type(base).__name__}")
+
+
+class ExpertTeleop:
+    """A LeRobot-teleoperator-like face for an expert: ``get_action()`` returns a named action dict."""
+
+    def __init__(self, env: gym.Env) -> None:
+        self.expert = make_expert(env)
+
+    @property
+    def action_features(self) -> dict[str, type]:
+        return dict.fromkeys(self.expert.action_names, float)
+
+    @property
+    def is_connected(self) -> bool:
+        return True
+
+    def connect(self, calibrate: bool = True) -> None:
+        """Nothing to connect: the expert reads the in-process simulator."""
+
+    def disconnect(self) -> None:
+        """Nothing to release."""
+
+    def reset(self) -> None:
+        self.expert.reset()
+
+    def get_action(self) -> dict[str, float]:
+        action = self.expert.act()
+        return {name: float(value) for name, value in zip(self.expert.action_names, action, strict=True)}
+
+
+# --------------------------------------------------------------------------------------- R1-Lite
+class _Phase(IntEnum):
+    HOVER = 0  # above the cube, gripper open, fingers aligned with the cube's yaw
+    DESCEND = 1
+    CLOSE = 2
+    LIFT = 3
+    CARRY = 4  # above the pad
+    LOWER = 5
+    RELEASE = 6  # open, then retreat upwards
+    DONE = 7  # every cube placed: hold still
+
+
+class R1LiteExpert:
+    """Closed-loop Cartesian waypoints (hover, descend, close, lift, carry, lower, release) per cube, in
+    task order, turned into joint targets by damped-least-squares IK. Steps are capped at 4 cm."""
+
+    STEP_M = 0.04
+    HOVER_HEIGHT, CARRY_HEIGHT = 0.10, 0.12
+    CLOSE_STEPS, RELEASE_STEPS = 4, 3
+    WAYPOINT_TIMEOUT = 25  # steps before accepting the closest reachable hover/carry waypoint
+
+    def __init__(self, env: Any) -> None:
+        from lerobot_fbwm.envs import r1lite
+
+        self._r1 = r1lite
+        self.env = env.unwrapped
+        self.action_names = self.env.action_names
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase, self.object_index, self._phase_steps = _Phase.HOVER, 0, 0
+        self._q_cmd: np.ndarray | None = None
+
+    def act(self, observation: Any = None) -> np.ndarray:
+        """Action in the env's action mode (``delta``: targets minus the measured joints)."""
+        target = self.absolute_targets()
+        if self.env.action_mode == "delta":
+            target[:6] -= self.env.joint_positions()
+        return target.astype(np.float32)
+
+    def absolute_targets(self) -> np.ndarray:
+        """6 absolute joint targets (rad) + gripper stroke (0..100) for the current sim state."""
+        env, r1 = self.env, self._r1
+        if self._q_cmd is None:
+            self._q_cmd = env.joint_positions()
+        if self.phase == _Phase.DONE:
+            return np.append(self._q_cmd, r1.GRIPPER_OPEN)
+        cube = env.cube_position(self.object_index)
+        pad = env.pad_position(self.object_index)
+        grip = env.grip_position()
+        waypoint, gripper = self._waypoint(cube, pad)
+        delta = waypoint - grip
+        distance = float(np.linalg.norm(delta))
+        next_point = grip + delta * min(1.0, self.STEP_M / max(distance, 1e-9))
+        yaw = (env.cube_yaw(self.object_index) + np.pi / 4) % (np.pi / 2) - np.pi / 4
+        self._q_cmd = env.kinematics.solve(
+            next_point,
+            r1.gripper_down_quat(yaw),
+            self._q_cmd,
+            iters=30,
+            approach_axis_only=self.phase >= _Phase.LIFT,  # after the grasp only "pointing down" matters
+        )
+        self._phase_steps += 1
+        self._advance(distance, cube)
+        return np.append(self._q_cmd, gripper)
+
+    def _waypoint(self, cube: np.ndarray, pad: np.ndarray) -> tuple[np.ndarray, float]:
+        r1, phase = self._r1, self.phase
+        grasp_z = r1.CUBE_HALF - 0.004
+        place_z = r1.CUBE_HALF + 0.01
+        closed = r1.GRIPPER_CLOSED
+        table = {
+            _Phase.HOVER: (cube, self.HOVER_HEIGHT, r1.GRIPPER_OPEN),
+            _Phase.DESCEND: (cube, grasp_z, r1.GRIPPER_OPEN),
+            _Phase.CLOSE: (cube, grasp_z, closed),
+            _Phase.LIFT: (cube, self.CARRY_HEIGHT, closed),
+            _Phase.CARRY: (pad, self.CARRY_HEIGHT, closed),
+            _Phase.LOWER: (pad, place_z, closed),
+        }
+        if phase == _Phase.RELEASE:  # open in place first, then back off upwards
+            height = place_z if self._phase_steps < self.RELEASE_STEPS else self.CARRY_HEIGHT
+            return np.array([pad[0], pad[1], height]), r1.GRIPPER_OPEN
+        anchor, height, gripper = table[phase]
+        return np.array([anchor[0], anchor[1], height]), gripper
+
+    def _next(self, phase: _Phase) -> None:
+        self.phase, self._phase_steps = phase, 0
+
+    def _advance(self, distance: float, cube: np.ndarray) -> None:
+        phase, k, dropped = self.phase, self._phase_steps, cube[2] < self._r1.CUBE_HALF + 0.005
+        if phase in (_Phase.HOVER, _Phase.CARRY) and k > self.WAYPOINT_TIMEOUT:
+            distance = 0.0
+        tolerance = 0.012 if phase in (_Phase.DESCEND, _Phase.LOWER) else 0.02
+        if phase == _Phase.CLOSE:
+            if k >= self.CLOSE_STEPS:
+                self._next(_Phase.LIFT)
+        elif phase in (_Phase.LIFT, _Phase.CARRY) and dropped and k > 6:
+            self._next(_Phase.HOVER)  # the cube slipped out: grasp it again
+        elif phase == _Phase.RELEASE:
+            if k > self.RELEASE_STEPS and distance < 0.02:
+                self.object_index += 1
+                self._next(
+                    _Phase.HOVER if self.object_index < self.env.task_spec.num_objects else _Phase.DONE
+                )
+        elif distance < tolerance:
+            self._next(_Phase(phase + 1))
+
+
+# ----------------------------------------------------------------------------------------- Fetch
+def _toward(target: np.ndarray, grip: np.ndarray, gain: float = 10.0) -> np.ndarray:
+    """Proportional end-effector displacement command, saturated to the action range."""
+    return np.clip((target - grip) * gain, -1.0, 1.0)
+
+
+class _FetchExpert:
+    action_names = FETCH_ACTION_NAMES
+
+    def __init__(self, env: Any) -> None:
+        self.env = env.unwrapped
+        self.reset()
+
+    def reset(self) -> None:
+        raise NotImplementedError
+
+    def act(self, observation: Any = None) -> np.ndarray:
+        grip, obj, goal = self.env.privileged_state()
+        return self._act(grip, obj, goal).astype(np.float32)
+
+    def _act(self, grip: np.ndarray, obj: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+
+class FetchPickAndPlaceExpert(_FetchExpert):
+    """Hover over the block, descend, close for 3 steps, carry to the goal; retry if the block drops."""
+
+    def reset(self) -> None:
+        self.phase, self._close_steps = 0, 0
+
+    def _act(self, grip: np.ndarray, obj: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        action = np.zeros(4)
+        if self.phase == 0:  # hover
+            target = obj + np.array([0.0, 0.0, 0.06])
+            action[:3], action[3] = _toward(target, grip), 1.0
+            if np.linalg.norm((target - grip)[:2]) < 0.01 and abs(target[2] - grip[2]) < 0.02:
+                self.phase = 1
+        elif self.phase == 1:  # descend
+            target = obj + np.array([0.0, 0.0, -0.005])
+            action[:3], action[3] = _toward(target, grip), 1.0
+            if np.linalg.norm(target - grip) < 0.01:
+                self.phase = 2
+        elif self.phase == 2:  # close
+            action[:3], action[3] = _toward(obj, grip), -1.0
+            self._close_steps += 1
+            if self._close_steps >= 3:
+                self.phase = 3
+        else:  # carry: move the block (not the gripper) onto the goal
+            action[:3], action[3] = _toward(goal + (grip - obj), grip), -1.0
+            if np.linalg.norm(obj - grip) > 0.04:
+                self.reset()
+        return action
+
+
+class FetchPushExpert(_FetchExpert):
+    """Lift, go behind the block on the block->goal line, descend, push while correcting sideways
+    drift; hold still once the block is near the goal."""
+
+    BEHIND_M = 0.075  # how far behind the block centre the gripper starts pushing
+
+    def reset(self) -> None:
+        self.mode = "approach"
+
+    def _act(self, grip: np.ndarray, obj: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        to_goal = (goal - obj)[:2]
+        distance = float(np.linalg.norm(to_goal))
+        direction = to_goal / (distance + 1e-8)
+        pre_push = np.array([*(obj[:2] - direction * self.BEHIND_M), obj[2] - 0.01])
+        action = np.zeros(4)
+        action[3] = -1.0  # fingers closed: a flat pusher
+        rel = (grip - obj)[:2]
+        along = float(rel @ direction)
+        sideways = rel - along * direction
+        if self.mode == "push" and (np.linalg.norm(sideways) > 0.04 or along > -0.015):
+            self.mode = "approach"  # lost contact or got ahead of the block: set up again
+        if distance < 0.03 or (self.mode == "push" and distance < 0.045):
+            return action
+        if self.mode == "approach":
+            target = pre_push.copy()
+            target[2] = obj[2] + 0.05
+            if grip[2] < obj[2] + 0.04 and np.linalg.norm((grip - target)[:2]) > 0.02:
+                target = grip.copy()  # lift first so the block is not knocked over
+                target[2] = obj[2] + 0.06
+            action[:3] = _toward(target, grip)
+            if np.linalg.norm((grip - pre_push)[:2]) < 0.015:
+                self.mode = "descend"
+        elif self.mode == "descend":
+            action[:3] = _toward(pre_push, grip)
+            if abs(grip[2] - pre_push[2]) < 0.015:
+                self.mode = "push"
+        else:
+            target = np.array([*(goal[:2] - direction * 0.045), obj[2] - 0.01])
+            action[:3] = np.clip((target - grip) * 6.0, -0.7, 0.7) * min(1.0, distance / 0.08 + 0.2)
+            action[:2] -= np.clip(sideways * 15.0, -0.4, 0.4)
+        return action

@@ -1,0 +1,260 @@
+"""Fetch tasks from gymnasium-robotics (``FetchPickAndPlace-v4``, ``FetchPush-v4``) with the OOD start
+protocol, mapped to LeRobot observation keys.
+
+* :class:`OODFetchPickAndPlace` / :class:`OODFetchPush` subclass the gymnasium-robotics envs: after the
+  normal reset they perturb the 7 arm joints (:mod:`lerobot_fbwm.envs.ood`) and move the mocap target
+  onto the perturbed gripper, so the mocap weld does not pull the arm back (Fetch is driven by a mocap
+  weld; its ``initial_qpos`` does not contain the arm).
+* :class:`FetchOODEnv` is the LeRobot-facing env: ``agent_pos`` (gripper position, finger positions,
+  gripper linear velocity, finger velocities), ``environment_state`` (object position, rotation,
+  linear and angular velocity, desired goal) and optionally ``pixels = {"front": HxWx3}`` from a
+  close-up free camera. Action: 4-D end-effector displacement + gripper, in [-1, 1]. 25 Hz; the
+  episode terminates on success; gymnasium's TimeLimit truncates at 50 steps.
+
+mujoco >= 3.12 compatibility: gymnasium-robotics 1.4.2's joint helpers test
+``joint_type in (mjJNT_HINGE, mjJNT_SLIDE)``; from mujoco 3.12 on, the enum's ``__eq__`` no longer
+accepts ``numpy.int32``, so every Fetch env dies in an ``AssertionError``. Our subclasses give their
+instance (``self._utils``) a copy of the helper module whose joint helpers compare plain ints
+(:class:`_JointSafeMujocoUtils`); nothing is patched globally.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from lerobot_fbwm.envs._render import import_mujoco, rendering_backend_error, validate_image_size
+from lerobot_fbwm.envs.ood import JointPerturbation
+from lerobot_fbwm.envs.spec import (
+    FETCH_ACTION_NAMES,
+    FETCH_AGENT_POS_NAMES,
+    FETCH_CAMERAS,
+    FETCH_CONTROL_HZ,
+    FETCH_ENVIRONMENT_STATE_NAMES,
+    FETCH_TASKS,
+    OBS_TYPES,
+    fetch_task_name,
+)
+
+mujoco = import_mujoco()
+
+from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv  # noqa: E402
+from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv  # noqa: E402
+from gymnasium_robotics.utils import mujoco_utils  # noqa: E402
+
+ARM_JOINT_NAMES: tuple[str, ...] = tuple(
+    f"robot0:{name}_joint"
+    for name in (
+        "shoulder_pan",
+        "shoulder_lift",
+        "upperarm_roll",
+        "elbow_flex",
+        "forearm_roll",
+        "wrist_flex",
+        "wrist_roll",
+    )
+)
+# Close-up free camera over the table (the default one is 2.5 m away: the block is ~2 px at 96 px).
+CLOSEUP_CAMERA = {
+    "distance": 1.0,
+    "azimuth": 180.0,
+    "elevation": -50.0,
+    "lookat": np.array([1.3, 0.75, 0.45]),
+}
+# Slices of gymnasium-robotics' 25-D "observation" vector (fetch_env.py, _get_obs).
+_GRIP_POS, _OBJ_POS, _GRIPPER_STATE = slice(0, 3), slice(3, 6), slice(9, 11)
+_OBJ_ROT, _OBJ_VELP, _OBJ_VELR = slice(11, 14), slice(14, 17), slice(17, 20)
+_GRIP_VELP, _GRIPPER_VEL = slice(20, 23), slice(23, 25)
+
+
+class _JointSafeMujocoUtils:
+    """``gymnasium_robotics.utils.mujoco_utils`` with int-comparing joint helpers (mujoco >= 3.12).
+
+    Attribute access falls through to the real module, so only the joint helpers differ.
+    """
+
+    _QPOS_WIDTH = {int(mujoco.mjtJoint.mjJNT_FREE): 7, int(mujoco.mjtJoint.mjJNT_BALL): 4}
+    _QVEL_WIDTH = {int(mujoco.mjtJoint.mjJNT_FREE): 6, int(mujoco.mjtJoint.mjJNT_BALL): 3}
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(mujoco_utils, name)
+
+    def _joint_slice(self, model: Any, name: str, velocity: bool) -> slice:
+        joint_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if joint_id == -1:
+            raise KeyError(f"joint {name!r} is not part of the model")
+        joint_type = int(model.jnt_type[joint_id])  # int() on both sides: the enum/np.int32 fix
+        widths, addresses = (
+            (self._QVEL_WIDTH, model.jnt_dofadr) if velocity else (self._QPOS_WIDTH, model.jnt_qposadr)
+        )
+        start = int(addresses[joint_id])
+        return slice(start, start + widths.get(joint_type, 1))  # hinge and slide joints: 1
+
+    def get_joint_qpos(self, model: Any, data: Any, name: str) -> np.ndarray:
+        return data.qpos[self._joint_slice(model, name, velocity=False)].copy()
+
+    def get_joint_qvel(self, model: Any, data: Any, name: str) -> np.ndarray:
+        return data.qvel[self._joint_slice(model, name, velocity=True)].copy()
+
+    def set_joint_qpos(self, model: Any, data: Any, name: str, value: Any) -> None:
+        data.qpos[self._joint_slice(model, name, velocity=False)] = value
+
+    def set_joint_qvel(self, model: Any, data: Any, name: str, value: Any) -> None:
+        data.qvel[self._joint_slice(model, name, velocity=True)] = value
+
+    def robot_get_obs(self, model: Any, data: Any, joint_names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        # The original calls the module-level (enum-broken) getters, so it is re-implemented here.
+        names = [n for n in joint_names if n.startswith("robot")]
+        if data.qpos is None or not names:
+            return np.zeros(0), np.zeros(0)
+        qpos = np.squeeze(np.array([self.get_joint_qpos(model, data, n) for n in names]))
+        qvel = np.squeeze(np.array([self.get_joint_qvel(model, data, n) for n in names]))
+        return qpos, qvel
+
+
+class _OODFetchMixin:
+    """Initial-joint perturbation for a gymnasium-robotics Fetch env (put first in the bases)."""
+
+    model: Any
+    data: Any
+    _utils: Any
+
+    def __init__(self, joint_noise_std: float = 0.0, **kwargs: Any) -> None:
+        self.joint_perturbation = JointPerturbation(joint_noise_std)
+        self.last_joint_offset = np.zeros(len(ARM_JOINT_NAMES))
+        super().__init__(**kwargs)
+
+    def _initialize_simulation(self) -> None:
+        self._utils = _JointSafeMujocoUtils()  # before the model is loaded: _env_setup uses it
+        super()._initialize_simulation()  # type: ignore[misc]
+        ids = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ARM_JOINT_NAMES]
+        self._arm_qadr = np.array([self.model.jnt_qposadr[j] for j in ids])
+        limited = np.array([bool(self.model.jnt_limited[j]) for j in ids])
+        ranges = self.model.jnt_range[ids]
+        # three roll joints have no limits: clipping is a no-op for them
+        self.arm_lower = np.where(limited, ranges[:, 0], -np.inf)
+        self.arm_upper = np.where(limited, ranges[:, 1], np.inf)
+        # cheaper offscreen rendering (measured ~2x): no anti-aliasing, no shadows
+        self.model.vis.quality.offsamples = 0
+        self.model.light_castshadow[:] = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        self.joint_perturbation.reseed(seed)
+        return super().reset(seed=seed, options=options)  # type: ignore[misc]
+
+    def _reset_sim(self) -> bool:
+        if not super()._reset_sim():  # type: ignore[misc]
+            return False
+        q = self.data.qpos[self._arm_qadr].copy()
+        q_tilde, self.last_joint_offset = self.joint_perturbation.perturb(q, self.arm_lower, self.arm_upper)
+        self.data.qpos[self._arm_qadr] = q_tilde
+        self.data.qvel[:] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+        # move the mocap target onto the perturbed gripper, otherwise the weld drags it back
+        mujoco_utils.reset_mocap2body_xpos(self.model, self.data)
+        mujoco.mj_forward(self.model, self.data)
+        return True
+
+
+class OODFetchPickAndPlace(_OODFetchMixin, MujocoFetchPickAndPlaceEnv):
+    """``FetchPickAndPlace-v4`` with the OOD start perturbation."""
+
+
+class OODFetchPush(_OODFetchMixin, MujocoFetchPushEnv):
+    """``FetchPush-v4`` with the OOD start perturbation."""
+
+
+_FETCH_CLASSES = {"pick_and_place": OODFetchPickAndPlace, "push": OODFetchPush}
+
+
+class FetchOODEnv(gym.Env):
+    """A perturbable Fetch task with LeRobot observation keys (see the module docstring)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": FETCH_CONTROL_HZ}
+
+    def __init__(
+        self,
+        task: str = "pick_and_place",
+        obs_type: str = "state",
+        joint_noise_std: float = 0.0,
+        image_height: int = 96,
+        image_width: int = 96,
+        render_mode: str | None = "rgb_array",
+    ) -> None:
+        self.task_name = fetch_task_name(task)
+        if obs_type not in OBS_TYPES:
+            raise ValueError(f"unknown obs_type {obs_type!r}; choose one of {OBS_TYPES}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
+        validate_image_size(image_height, image_width)
+        self.obs_type, self.render_mode = obs_type, render_mode
+        self.task_description = FETCH_TASKS[self.task_name].description
+        self.fetch = _FETCH_CLASSES[self.task_name](
+            joint_noise_std=joint_noise_std,
+            render_mode="rgb_array",
+            width=int(image_width),
+            height=int(image_height),
+            default_camera_config=CLOSEUP_CAMERA,
+        )
+        self.joint_noise_std = self.fetch.joint_perturbation.joint_noise_std
+        self.action_names = FETCH_ACTION_NAMES
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (len(FETCH_ACTION_NAMES),), np.float32)
+        spaces: dict[str, gym.spaces.Space] = {
+            "agent_pos": gym.spaces.Box(-np.inf, np.inf, (len(FETCH_AGENT_POS_NAMES),), np.float32),
+        }
+        if obs_type == "state":
+            spaces["environment_state"] = gym.spaces.Box(
+                -np.inf, np.inf, (len(FETCH_ENVIRONMENT_STATE_NAMES),), np.float32
+            )
+        else:
+            image = gym.spaces.Box(0, 255, (int(image_height), int(image_width), 3), np.uint8)
+            spaces["pixels"] = gym.spaces.Dict({cam: image for cam in FETCH_CAMERAS})
+        self.observation_space = gym.spaces.Dict(spaces)
+        self._raw: dict[str, np.ndarray] = {}
+
+    def environment_state_names(self) -> list[str]:
+        return list(FETCH_ENVIRONMENT_STATE_NAMES)
+
+    def privileged_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(gripper position, object position, desired goal) for the scripted experts."""
+        observation = self._raw["observation"]
+        return observation[_GRIP_POS].copy(), observation[_OBJ_POS].copy(), self._raw["desired_goal"].copy()
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        super().reset(seed=seed)
+        self._raw, _ = self.fetch.reset(seed=seed)
+        offset = self.fetch.last_joint_offset
+        info = {"is_success": False, **self.fetch.joint_perturbation.info(offset)}
+        return self._observation(), info
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
+        action = np.clip(np.asarray(action, dtype=np.float64).reshape(len(FETCH_ACTION_NAMES)), -1.0, 1.0)
+        self._raw, reward, _, _, fetch_info = self.fetch.step(action)
+        success = bool(fetch_info["is_success"])
+        return self._observation(), float(reward), success, False, {"is_success": success}
+
+    def _observation(self) -> dict[str, Any]:
+        raw = self._raw["observation"]
+        agent_pos = np.concatenate([raw[_GRIP_POS], raw[_GRIPPER_STATE], raw[_GRIP_VELP], raw[_GRIPPER_VEL]])
+        obs: dict[str, Any] = {"agent_pos": agent_pos.astype(np.float32)}
+        if self.obs_type == "state":
+            parts = [raw[_OBJ_POS], raw[_OBJ_ROT], raw[_OBJ_VELP], raw[_OBJ_VELR], self._raw["desired_goal"]]
+            obs["environment_state"] = np.concatenate(parts).astype(np.float32)
+        else:
+            obs["pixels"] = {FETCH_CAMERAS[0]: self._render_frame()}
+        return obs
+
+    def _render_frame(self) -> np.ndarray:
+        try:
+            return self.fetch.render()
+        except Exception as exc:  # mujoco.FatalError / GL errors: no usable OpenGL platform
+            raise rendering_backend_error(exc) from exc
+
+    def render(self) -> np.ndarray | None:
+        return None if self.render_mode is None else self._render_frame()
+
+    def close(self) -> None:
+        # Closing explicitly avoids an EGLError traceback from GLContext.__del__ at interpreter exit.
+        self.fetch.close()

@@ -1,0 +1,148 @@
+"""Interface facts of the simulated envs (ids, tasks, vector names), importable without mujoco.
+
+The env configs, the gym registration and the dataset collector need these before (or without) an env
+being built, so they live here rather than in the modules that import mujoco / gymnasium-robotics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+
+# ---------------------------------------------------------------------------------------- R1-Lite
+R1LITE_CONTROL_HZ = 10
+R1LITE_JOINT_NAMES: tuple[str, ...] = tuple(f"right_arm_joint{i}" for i in range(1, 7))
+# Named like the robot plugin's features, so sim and real datasets share names.
+R1LITE_ACTION_NAMES: tuple[str, ...] = (*(f"{name}.pos" for name in R1LITE_JOINT_NAMES), "gripper.pos")
+R1LITE_DELTA_ACTION_NAMES: tuple[str, ...] = (
+    *(f"{name}.delta" for name in R1LITE_JOINT_NAMES),
+    "gripper.pos",
+)
+R1LITE_STATE_NAMES = R1LITE_ACTION_NAMES
+R1LITE_CAMERAS: tuple[str, ...] = ("head", "wrist")
+R1LITE_ACTION_MODES = ("absolute", "delta")
+OBS_TYPES = ("state", "pixels_agent_pos")
+
+
+@dataclass(frozen=True)
+class R1LiteTask:
+    """One R1-Lite task: ``num_objects`` cube -> pad placements, in order."""
+
+    gym_id: str
+    num_objects: int
+    max_episode_steps: int
+    description: str
+
+
+R1LITE_TASKS: dict[str, R1LiteTask] = {
+    "pick_place": R1LiteTask(
+        "lerobot_fbwm/R1LitePickPlace-v0", 1, 80, "Pick up the red cube and place it on the green pad."
+    ),
+    "two_stage": R1LiteTask(
+        "lerobot_fbwm/R1LiteTwoStage-v0",
+        2,
+        160,
+        "Put the red cube on the green pad, then put the blue cube on the yellow pad.",
+    ),
+}
+
+
+def r1lite_task(task: str) -> R1LiteTask:
+    if task not in R1LITE_TASKS:
+        raise ValueError(f"unknown r1lite task {task!r}; choose one of {sorted(R1LITE_TASKS)}")
+    return R1LITE_TASKS[task]
+
+
+def r1lite_action_names(action_mode: str) -> tuple[str, ...]:
+    """Absolute mode: joint targets ``<joint>.pos``; delta mode: ``<joint>.delta``; gripper always absolute."""
+    if action_mode not in R1LITE_ACTION_MODES:
+        raise ValueError(f"unknown action_mode {action_mode!r}; choose one of {R1LITE_ACTION_MODES}")
+    return R1LITE_ACTION_NAMES if action_mode == "absolute" else R1LITE_DELTA_ACTION_NAMES
+
+
+def r1lite_environment_state_names(num_objects: int) -> list[str]:
+    """Per cube: position and 4x-yaw features (a cube looks the same every 90 degrees); per pad: xy;
+    with several cubes also the number placed so far (``stage``)."""
+    names = [f"cube{i}_{k}" for i in range(num_objects) for k in ("x", "y", "z", "sin4yaw", "cos4yaw")]
+    names += [f"pad{i}_{k}" for i in range(num_objects) for k in ("x", "y")]
+    if num_objects > 1:
+        names.append("stage")
+    return names
+
+
+# ------------------------------------------------------------------------------------------ Fetch
+FETCH_CONTROL_HZ = 25  # 20 substeps x 2 ms
+FETCH_CAMERAS: tuple[str, ...] = ("front",)
+
+
+@dataclass(frozen=True)
+class FetchTask:
+    gym_id: str
+    upstream_id: str
+    max_episode_steps: int
+    description: str
+
+
+FETCH_TASKS: dict[str, FetchTask] = {
+    "pick_and_place": FetchTask(
+        "lerobot_fbwm/FetchPickAndPlace-v4",
+        "FetchPickAndPlace-v4",
+        50,
+        "Pick up the black block and move it to the red target in the air or on the table.",
+    ),
+    "push": FetchTask(
+        "lerobot_fbwm/FetchPush-v4",
+        "FetchPush-v4",
+        50,
+        "Push the black block across the table onto the red target.",
+    ),
+}
+FETCH_ACTION_NAMES: tuple[str, ...] = ("dx", "dy", "dz", "gripper")
+FETCH_AGENT_POS_NAMES: tuple[str, ...] = (
+    *(f"grip_{a}" for a in "xyz"),
+    "finger_l",
+    "finger_r",
+    *(f"grip_v{a}" for a in "xyz"),
+    "finger_l_vel",
+    "finger_r_vel",
+)
+FETCH_ENVIRONMENT_STATE_NAMES: tuple[str, ...] = (
+    *(f"object_{a}" for a in "xyz"),
+    *(f"object_rot_{a}" for a in "xyz"),
+    *(f"object_rel_v{a}" for a in "xyz"),  # relative to the gripper, as in gymnasium-robotics
+    *(f"object_w{a}" for a in "xyz"),
+    *(f"goal_{a}" for a in "xyz"),
+)
+
+
+def fetch_task_name(task: str) -> str:
+    """Short task name (``pick_and_place`` / ``push``) for a short name or a gymnasium id."""
+    aliases = {name: name for name in FETCH_TASKS} | {"pick_place": "pick_and_place"}
+    aliases |= {t.upstream_id: name for name, t in FETCH_TASKS.items()}
+    aliases |= {t.gym_id: name for name, t in FETCH_TASKS.items()}
+    if task not in aliases:
+        valid = sorted(t.upstream_id for t in FETCH_TASKS.values())
+        raise ValueError(f"unknown fetch task {task!r}; choose one of {valid} (or pick_and_place / push)")
+    return aliases[task]
+
+
+# ---------------------------------------------------------------------------------- registration
+def register_gym_envs() -> None:
+    """Register every env with gymnasium by string entry point (mujoco loads on first gym.make)."""
+    for name, task in R1LITE_TASKS.items():
+        if task.gym_id not in gym.registry:
+            gym.register(
+                task.gym_id,
+                entry_point="lerobot_fbwm.envs.r1lite:R1LiteEnv",
+                max_episode_steps=task.max_episode_steps,
+                kwargs={"task": name},
+            )
+    for name, task in FETCH_TASKS.items():
+        if task.gym_id not in gym.registry:
+            gym.register(
+                task.gym_id,
+                entry_point="lerobot_fbwm.envs.fetch:FetchOODEnv",
+                max_episode_steps=task.max_episode_steps,
+                kwargs={"task": name},
+            )
