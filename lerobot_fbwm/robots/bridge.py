@@ -1,0 +1,938 @@
+#!/usr/bin/env python3
+"""Robot-side bridge between the R1 Lite's ROS graph and the ``r1lite_follower`` LeRobot plugin.
+
+Why a bridge: the robot's ROS 2 Humble ``rclpy`` is built for CPython 3.10 while LeRobot needs
+Python >= 3.12, so the LeRobot process cannot talk ROS itself. This file runs on the robot under its
+own ROS Python with only ``pyzmq`` and ``numpy`` installed, and needs nothing else from lerobot_fbwm
+than ``protocol.py`` (copy both files side by side)::
+
+    scp lerobot_fbwm/robots/{bridge,protocol}.py robot:~/fbwm_bridge/
+    ssh robot 'source /opt/ros/humble/setup.bash && python3 ~/fbwm_bridge/bridge.py --backend=ros2'
+
+Backends (``--backend``):
+
+* ``ros2`` (rclpy) and ``ros1`` (rospy): subscribe to ``/hdas/feedback_arm_right``,
+  ``/hdas/feedback_gripper_right`` and the compressed camera topics; in ``--mode=command`` publish
+  ``/motion_target/target_joint_state_arm_right`` and ``/motion_target/target_position_gripper_right``;
+  in ``--mode=passthrough`` subscribe to those two topics instead (the vendor's VR/leader teleop owns
+  the arm) and forward them, and refuse every command from the plugin.
+* ``sim``: the project's simulated R1-Lite-style arm (needs the full lerobot_fbwm install + mujoco),
+  ticking in real time, so plugin <-> ZMQ <-> bridge runs on loopback without ROS. It also answers
+  ``expert`` (the scripted expert's action) and ``reset`` requests for the ``r1lite_scripted``
+  teleoperator.
+
+``--check HOST`` instead runs a small client that prints what a bridge at HOST serves.
+The wire protocol is documented in ``protocol.py``.
+"""
+
+from __future__ import annotations
+
+import abc
+import argparse
+import contextlib
+import importlib
+import io
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import zmq
+
+if __package__:  # imported as lerobot_fbwm.robots.bridge (console script, tests)
+    from . import protocol as P
+else:  # run as a plain script on the robot, with protocol.py beside this file
+    import protocol as P  # type: ignore[no-redef]
+
+logger = logging.getLogger("fbwm_bridge")
+
+ARM_JOINT_NAMES = [f"right_arm_joint{i}" for i in range(1, 7)]
+TOPIC_ARM_FEEDBACK = "/hdas/feedback_arm_right"
+TOPIC_GRIPPER_FEEDBACK = "/hdas/feedback_gripper_right"
+TOPIC_ARM_TARGET = "/motion_target/target_joint_state_arm_right"
+TOPIC_GRIPPER_TARGET = "/motion_target/target_position_gripper_right"
+DEFAULT_CAMERA_TOPICS = {
+    "head": "/hdas/camera_head/left_raw/image_raw_color/compressed",
+    # Some SDK versions publish image_rect_raw instead of image_raw: verify with `ros2 topic list`.
+    "wrist": "/hdas/camera_wrist_right/color/image_raw/compressed",
+}
+DEFAULT_STATE_PORT = 5555
+DEFAULT_CMD_PORT = 5556
+
+
+# ---- data passed from a backend to the server ---------------------------------------------------
+
+
+@dataclass
+class JointStateData:
+    """A ``sensor_msgs/JointState`` reduced to what the bridge uses."""
+
+    names: list[str]
+    positions: list[float]
+    stamp: float
+
+
+@dataclass
+class ImageData:
+    """A ``sensor_msgs/CompressedImage``: ``fmt`` as published (e.g. ``"jpeg"``), raw bytes."""
+
+    fmt: str
+    data: bytes
+    stamp: float
+
+
+@dataclass
+class ArmState:
+    q: list[float]
+    gripper: float
+    stamp: float
+    counter: int  # increases with every new sample, so the server publishes each one once
+    cmd_seq: int = -1  # seq of the last command applied before this sample
+
+
+@dataclass
+class Target:
+    q: list[float]
+    gripper: float
+    stamp: float
+    counter: int = 0
+
+
+@dataclass
+class Frame:
+    image: ImageData
+    counter: int
+
+
+class UnsupportedRequest(Exception):
+    """The backend cannot serve this request (e.g. ``expert`` on a real robot)."""
+
+
+class Backend(abc.ABC):
+    """What the bridge server drives: a real robot through ROS, or the simulated arm."""
+
+    name = "abstract"
+    rate_hz = 0.0  # nominal state rate, reported to clients
+
+    def __init__(self, cameras: Sequence[str]) -> None:
+        self.cameras = list(cameras)
+
+    @abc.abstractmethod
+    def start(self) -> None:
+        """Open the ROS node / build the sim."""
+
+    @abc.abstractmethod
+    def stop(self) -> None:
+        """Release everything ``start`` created."""
+
+    def tick(self) -> float:
+        """Advance the backend if it has its own clock; return seconds until the next tick is due."""
+        return 0.005
+
+    @abc.abstractmethod
+    def latest_state(self) -> ArmState | None: ...
+
+    @abc.abstractmethod
+    def latest_frame(self, camera: str) -> Frame | None: ...
+
+    def latest_teleop_target(self) -> Target | None:
+        """Passthrough mode: the targets published by the robot's own teleoperation."""
+        return None
+
+    @abc.abstractmethod
+    def send_targets(self, q: list[float], gripper: float, cmd_seq: int) -> None: ...
+
+    def hold(self) -> bool:
+        """Command the last measured position; False when there is no measurement yet."""
+        state = self.latest_state()
+        if state is None:
+            return False
+        self.send_targets(list(state.q), state.gripper, state.cmd_seq)
+        return True
+
+    def expert_action(self) -> dict[str, Any]:
+        raise UnsupportedRequest(f"the {self.name} backend has no scripted expert (sim backend only)")
+
+    def reset(self, seed: int | None) -> None:
+        raise UnsupportedRequest(f"the {self.name} backend cannot reset the scene (sim backend only)")
+
+
+# ---- ROS adapters -------------------------------------------------------------------------------
+
+
+class RosAdapter(abc.ABC):
+    """The few ROS calls the bridge makes, so ROS 1 and ROS 2 (and fakes in tests) are interchangeable."""
+
+    @abc.abstractmethod
+    def start(self, node_name: str) -> None: ...
+
+    @abc.abstractmethod
+    def subscribe_joint_state(self, topic: str, callback: Callable[[JointStateData], None]) -> None: ...
+
+    @abc.abstractmethod
+    def subscribe_compressed_image(self, topic: str, callback: Callable[[ImageData], None]) -> None: ...
+
+    @abc.abstractmethod
+    def joint_state_publisher(self, topic: str) -> Callable[[list[str], list[float], list[float]], None]:
+        """Return ``publish(names, positions, velocities)`` for a ``sensor_msgs/JointState`` topic."""
+
+    @abc.abstractmethod
+    def spin_in_background(self) -> None: ...
+
+    @abc.abstractmethod
+    def shutdown(self) -> None: ...
+
+
+def _stamp_or_now(stamp: float) -> float:
+    # Unstamped messages (stamp 0) get the receive time, so ordering and freshness stay meaningful.
+    return stamp if stamp > 0 else time.time()
+
+
+def _joint_state_data(msg: Any, stamp: float) -> JointStateData:
+    return JointStateData(list(msg.name), [float(x) for x in msg.position], _stamp_or_now(stamp))
+
+
+def _image_data(msg: Any, stamp: float) -> ImageData:
+    # uint8[] is ``bytes`` in rospy and ``array('B')``/``bytes`` in rclpy: bytes() handles all.
+    return ImageData(str(msg.format), bytes(msg.data), _stamp_or_now(stamp))
+
+
+def _import_ros(module: str, hint: str) -> Any:
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        raise ImportError(f"cannot import {module!r} ({e}). {hint}") from e
+
+
+class Ros2Adapter(RosAdapter):
+    """ROS 2 (Humble) through ``rclpy``. Modules can be injected for tests."""
+
+    HINT = "Source ROS 2 first (`source /opt/ros/humble/setup.bash`) and run with the ROS Python (3.10)."
+
+    def __init__(
+        self, rclpy: Any = None, qos: Any = None, executors: Any = None, sensor_msgs: Any = None
+    ) -> None:
+        self._rclpy = rclpy or _import_ros("rclpy", self.HINT)
+        self._qos = qos or _import_ros("rclpy.qos", self.HINT)
+        self._executors = executors or _import_ros("rclpy.executors", self.HINT)
+        self._msgs = sensor_msgs or _import_ros("sensor_msgs.msg", self.HINT)
+        self._node: Any = None
+        self._executor: Any = None
+        self._thread: threading.Thread | None = None
+
+    @staticmethod
+    def _stamp(msg: Any) -> float:
+        return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+    def start(self, node_name: str) -> None:
+        self._rclpy.init(args=None)
+        self._node = self._rclpy.create_node(node_name)
+
+    def subscribe_joint_state(self, topic: str, callback: Callable[[JointStateData], None]) -> None:
+        # Sensor-data QoS (best effort, shallow): also matches reliable publishers, and never queues
+        # stale feedback behind fresh samples.
+        self._node.create_subscription(
+            self._msgs.JointState,
+            topic,
+            lambda m: callback(_joint_state_data(m, self._stamp(m))),
+            self._qos.qos_profile_sensor_data,
+        )
+
+    def subscribe_compressed_image(self, topic: str, callback: Callable[[ImageData], None]) -> None:
+        self._node.create_subscription(
+            self._msgs.CompressedImage,
+            topic,
+            lambda m: callback(_image_data(m, self._stamp(m))),
+            self._qos.qos_profile_sensor_data,
+        )
+
+    def joint_state_publisher(self, topic: str) -> Callable[[list[str], list[float], list[float]], None]:
+        pub = self._node.create_publisher(self._msgs.JointState, topic, 1)  # reliable: matches any subscriber
+
+        def publish(names: list[str], positions: list[float], velocities: list[float]) -> None:
+            msg = self._msgs.JointState()
+            msg.header.stamp = self._node.get_clock().now().to_msg()
+            msg.name = list(names)
+            msg.position = [float(x) for x in positions]
+            msg.velocity = [float(x) for x in velocities]
+            pub.publish(msg)
+
+        return publish
+
+    def spin_in_background(self) -> None:
+        self._executor = self._executors.SingleThreadedExecutor()
+        self._executor.add_node(self._node)
+        self._thread = threading.Thread(target=self._executor.spin, name="ros2-spin", daemon=True)
+        self._thread.start()
+
+    def shutdown(self) -> None:
+        # One init/shutdown per process: repeated cycles have corrupted Humble DDS participants.
+        if self._executor is not None:
+            self._executor.shutdown()
+        if self._node is not None:
+            self._node.destroy_node()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        try:
+            self._rclpy.shutdown()
+        except Exception as e:  # already shut down by a signal handler
+            logger.debug("rclpy.shutdown: %s", e)
+
+
+class Ros1Adapter(RosAdapter):
+    """ROS 1 (Noetic) through ``rospy``. Modules can be injected for tests.
+
+    Differences from ROS 2 that matter here: a ROS master must be running (``ROS_MASTER_URI``),
+    callbacks already run in rospy's own threads (no executor), stamps are ``rospy.Time``
+    (``to_sec()``), and there is no QoS (``queue_size=1`` plays the "latest only" role).
+    """
+
+    HINT = "Source ROS 1 first (`source /opt/ros/noetic/setup.bash`) and check ROS_MASTER_URI."
+
+    def __init__(self, rospy: Any = None, sensor_msgs: Any = None) -> None:
+        self._rospy = rospy or _import_ros("rospy", self.HINT)
+        self._msgs = sensor_msgs or _import_ros("sensor_msgs.msg", self.HINT)
+        self._subs: list[Any] = []
+
+    def start(self, node_name: str) -> None:
+        # disable_signals: the bridge installs its own SIGINT/SIGTERM handling and shuts down cleanly.
+        self._rospy.init_node(node_name, anonymous=True, disable_signals=True)
+
+    def subscribe_joint_state(self, topic: str, callback: Callable[[JointStateData], None]) -> None:
+        self._subs.append(
+            self._rospy.Subscriber(
+                topic,
+                self._msgs.JointState,
+                lambda m: callback(_joint_state_data(m, m.header.stamp.to_sec())),
+                queue_size=1,
+                tcp_nodelay=True,
+            )
+        )
+
+    def subscribe_compressed_image(self, topic: str, callback: Callable[[ImageData], None]) -> None:
+        self._subs.append(
+            self._rospy.Subscriber(
+                topic,
+                self._msgs.CompressedImage,
+                lambda m: callback(_image_data(m, m.header.stamp.to_sec())),
+                queue_size=1,
+                buff_size=2**24,  # room for a whole 1280x720 JPEG, or rospy drops into stale backlog
+            )
+        )
+
+    def joint_state_publisher(self, topic: str) -> Callable[[list[str], list[float], list[float]], None]:
+        pub = self._rospy.Publisher(topic, self._msgs.JointState, queue_size=1)
+
+        def publish(names: list[str], positions: list[float], velocities: list[float]) -> None:
+            msg = self._msgs.JointState()
+            msg.header.stamp = self._rospy.Time.now()
+            msg.name = list(names)
+            msg.position = [float(x) for x in positions]
+            msg.velocity = [float(x) for x in velocities]
+            pub.publish(msg)
+
+        return publish
+
+    def spin_in_background(self) -> None:
+        """Nothing to do: rospy dispatches callbacks on its own threads."""
+
+    def shutdown(self) -> None:
+        for sub in self._subs:
+            sub.unregister()
+        self._rospy.signal_shutdown("lerobot_fbwm bridge exiting")
+
+
+@dataclass
+class RosTopics:
+    arm_feedback: str = TOPIC_ARM_FEEDBACK
+    gripper_feedback: str = TOPIC_GRIPPER_FEEDBACK
+    arm_target: str = TOPIC_ARM_TARGET
+    gripper_target: str = TOPIC_GRIPPER_TARGET
+    cameras: dict[str, str] = field(default_factory=lambda: dict(DEFAULT_CAMERA_TOPICS))
+
+
+class RosBackend(Backend):
+    """The real arm: HDAS feedback in, mobiman targets out (or in, in passthrough mode)."""
+
+    def __init__(
+        self,
+        adapter: RosAdapter,
+        mode: str = P.MODE_COMMAND,
+        topics: RosTopics | None = None,
+        arm_indices: Sequence[int] = tuple(range(6)),
+        command_velocity: float | None = None,
+        name: str = "ros2",
+    ) -> None:
+        self.topics = topics or RosTopics()
+        super().__init__(list(self.topics.cameras))
+        self.name = name
+        self.adapter = adapter
+        self.mode = mode
+        self.arm_indices = list(arm_indices)
+        if len(self.arm_indices) != P.N_ARM_JOINTS:
+            raise ValueError(f"--arm-indices needs {P.N_ARM_JOINTS} indices, got {self.arm_indices}")
+        self.command_velocity = command_velocity
+        self._lock = threading.Lock()
+        self._arm: JointStateData | None = None
+        self._gripper: float | None = None
+        self._state_counter = 0
+        self._state_cmd_seq = -1
+        self._cmd_seq = -1
+        self._frames: dict[str, Frame] = {}
+        self._teleop_arm: JointStateData | None = None
+        self._teleop_gripper: float | None = None
+        self._teleop_counter = 0
+        self._warned: set[str] = set()
+        self._publish_arm: Callable[[list[str], list[float], list[float]], None] | None = None
+        self._publish_gripper: Callable[[list[str], list[float], list[float]], None] | None = None
+
+    def _warn_once(self, key: str, text: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            logger.warning(text)
+
+    # ---- ROS callbacks (run on the ROS threads) ----
+    def _on_arm_feedback(self, data: JointStateData) -> None:
+        n = len(data.positions)
+        if n <= max(self.arm_indices):
+            self._warn_once(
+                "short", f"{self.topics.arm_feedback} has {n} positions; need index {max(self.arm_indices)}"
+            )
+            return
+        if n != P.N_ARM_JOINTS:
+            self._warn_once(
+                "len",
+                f"{self.topics.arm_feedback} has {n} positions (names {data.names}); using indices "
+                f"{self.arm_indices}. Verify on the robot which entries are the 6 arm joints (--arm-indices).",
+            )
+        q = [data.positions[i] for i in self.arm_indices]
+        with self._lock:
+            self._arm = JointStateData(data.names, q, data.stamp)
+            self._state_counter += 1
+            self._state_cmd_seq = self._cmd_seq
+
+    def _on_gripper_feedback(self, data: JointStateData) -> None:
+        if not data.positions:
+            self._warn_once("grip", f"{self.topics.gripper_feedback} message without positions ignored")
+            return
+        with self._lock:
+            self._gripper = data.positions[0]
+
+    def _on_image(self, camera: str, image: ImageData) -> None:
+        with self._lock:
+            previous = self._frames.get(camera)
+            self._frames[camera] = Frame(image, (previous.counter + 1) if previous else 1)
+
+    def _on_teleop_arm(self, data: JointStateData) -> None:
+        if len(data.positions) < P.N_ARM_JOINTS:
+            self._warn_once("tarm", f"{self.topics.arm_target} has {len(data.positions)} positions; ignored")
+            return
+        with self._lock:
+            self._teleop_arm = JointStateData(data.names, data.positions[: P.N_ARM_JOINTS], data.stamp)
+            self._teleop_counter += 1
+
+    def _on_teleop_gripper(self, data: JointStateData) -> None:
+        if data.positions:
+            with self._lock:
+                self._teleop_gripper = data.positions[0]
+
+    # ---- Backend API ----
+    def start(self) -> None:
+        a = self.adapter
+        a.start("lerobot_fbwm_bridge")
+        a.subscribe_joint_state(self.topics.arm_feedback, self._on_arm_feedback)
+        a.subscribe_joint_state(self.topics.gripper_feedback, self._on_gripper_feedback)
+        for camera, topic in self.topics.cameras.items():
+            a.subscribe_compressed_image(topic, lambda img, cam=camera: self._on_image(cam, img))
+        if self.mode == P.MODE_COMMAND:
+            self._publish_arm = a.joint_state_publisher(self.topics.arm_target)
+            self._publish_gripper = a.joint_state_publisher(self.topics.gripper_target)
+        else:  # passthrough: listen to the vendor teleop's targets, never publish
+            a.subscribe_joint_state(self.topics.arm_target, self._on_teleop_arm)
+            a.subscribe_joint_state(self.topics.gripper_target, self._on_teleop_gripper)
+        a.spin_in_background()
+
+    def stop(self) -> None:
+        self.adapter.shutdown()
+
+    def latest_state(self) -> ArmState | None:
+        with self._lock:
+            if self._arm is None or self._gripper is None:
+                return None
+            return ArmState(
+                list(self._arm.positions),
+                self._gripper,
+                self._arm.stamp,
+                self._state_counter,
+                self._state_cmd_seq,
+            )
+
+    def latest_frame(self, camera: str) -> Frame | None:
+        with self._lock:
+            return self._frames.get(camera)
+
+    def latest_teleop_target(self) -> Target | None:
+        with self._lock:
+            if self._teleop_arm is None or self._teleop_gripper is None:
+                return None
+            arm = self._teleop_arm
+            return Target(list(arm.positions), self._teleop_gripper, arm.stamp, self._teleop_counter)
+
+    def send_targets(self, q: list[float], gripper: float, cmd_seq: int) -> None:
+        if self._publish_arm is None or self._publish_gripper is None:
+            raise RuntimeError("the ROS backend is in passthrough mode and never publishes targets")
+        velocity = [] if self.command_velocity is None else [self.command_velocity] * P.N_ARM_JOINTS
+        self._publish_arm(ARM_JOINT_NAMES, list(q), velocity)
+        self._publish_gripper([], [gripper], [])
+        with self._lock:
+            self._cmd_seq = cmd_seq
+
+
+# ---- simulated backend ----------------------------------------------------------------------------
+
+
+def encode_jpeg(rgb: Any, quality: int = 90) -> bytes:
+    """HxWx3 uint8 -> JPEG bytes (sim backend only; the robot's cameras publish JPEG already)."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+class SimBackend(Backend):
+    """The simulated arm in real time: one control period per tick, like a robot that never waits.
+
+    In passthrough mode the scripted expert plays the role of the vendor's teleoperation: it drives
+    the arm itself and its targets are forwarded as the ``teleop`` field.
+    """
+
+    name = "sim"
+
+    def __init__(
+        self,
+        mode: str = P.MODE_COMMAND,
+        image_size: tuple[int, int] | None = (96, 96),
+        cameras: Sequence[str] = ("head", "wrist"),
+        seed: int = 0,
+        joint_noise: float = 0.0,
+    ) -> None:
+        super().__init__(cameras if image_size else [])
+        self.mode = mode
+        self.image_size = image_size
+        self.seed = seed
+        self.joint_noise = joint_noise
+        self.sim: Any = None
+        self._next_tick = 0.0
+        self._target: tuple[list[float], float, int] | None = None
+        self._state: ArmState | None = None
+        self._frames: dict[str, Frame] = {}
+        self._teleop: Target | None = None
+        self._counter = 0
+
+    def start(self) -> None:
+        try:  # full lerobot_fbwm install only; never needed on the robot
+            from lerobot_fbwm.robots.sim_arm import SimArm
+        except ImportError as e:
+            raise ImportError(
+                f"--backend=sim needs the lerobot_fbwm package with mujoco installed ({e})"
+            ) from e
+        self.sim = SimArm(
+            image_size=self.image_size, cameras=self.cameras, seed=self.seed, joint_noise=self.joint_noise
+        )
+        self.rate_hz = 1.0 / self.sim.control_period_s
+        self._sample(time.time())
+        self._next_tick = time.monotonic()
+
+    def stop(self) -> None:
+        if self.sim is not None:
+            self.sim.close()
+
+    def _sample(self, stamp: float) -> None:
+        self._counter += 1
+        cmd_seq = self._target[2] if self._target else -1
+        self._state = ArmState(
+            [float(x) for x in self.sim.joint_positions()],
+            self.sim.gripper_position(),
+            stamp,
+            self._counter,
+            cmd_seq,
+        )
+        for camera, rgb in self.sim.render().items():
+            self._frames[camera] = Frame(ImageData("jpeg", encode_jpeg(rgb), stamp), self._counter)
+
+    def tick(self) -> float:
+        mono = time.monotonic()
+        if mono < self._next_tick:
+            return self._next_tick - mono
+        if self.mode == P.MODE_PASSTHROUGH:
+            action = self.sim.expert_action()
+            self._teleop = Target(action["q"], action["gripper"], time.time(), self._counter)
+            self.sim.apply(action["q"], action["gripper"])
+        elif self._target is not None:
+            self.sim.apply(self._target[0], self._target[1])
+        else:  # nothing commanded yet: hold the current pose
+            self.sim.apply(self.sim.joint_positions(), self.sim.gripper_position())
+        self._sample(time.time())
+        # Fixed-rate schedule; after a stall (e.g. a slow render) restart from now instead of bursting.
+        period = self.sim.control_period_s
+        self._next_tick = max(self._next_tick + period, time.monotonic())
+        return max(0.0, self._next_tick - time.monotonic())
+
+    def latest_state(self) -> ArmState | None:
+        return self._state
+
+    def latest_frame(self, camera: str) -> Frame | None:
+        return self._frames.get(camera)
+
+    def latest_teleop_target(self) -> Target | None:
+        return self._teleop
+
+    def send_targets(self, q: list[float], gripper: float, cmd_seq: int) -> None:
+        self._target = (list(q), float(gripper), cmd_seq)
+
+    def expert_action(self) -> dict[str, Any]:
+        return self.sim.expert_action()
+
+    def reset(self, seed: int | None) -> None:
+        self.sim.reset(seed)
+        self._target = None
+        self._sample(time.time())
+
+
+# ---- the server ------------------------------------------------------------------------------------
+
+
+class BridgeServer:
+    """Serves one backend over ZMQ: publishes state/images, executes commands and requests."""
+
+    def __init__(
+        self,
+        backend: Backend,
+        mode: str = P.MODE_COMMAND,
+        bind: str = "0.0.0.0",
+        state_port: int = DEFAULT_STATE_PORT,
+        cmd_port: int = DEFAULT_CMD_PORT,
+        command_timeout_s: float = 1.0,
+        image_rate_hz: float = 30.0,
+    ) -> None:
+        if mode not in P.MODES:
+            raise ValueError(f"mode must be one of {P.MODES}, got {mode!r}")
+        self.backend = backend
+        self.mode = mode
+        self.command_timeout_s = command_timeout_s
+        self.image_period_s = 1.0 / image_rate_hz if image_rate_hz > 0 else 0.0
+        self._encoder = P.Encoder()
+        self._order = P.OrderChecker()
+        self._ctx = zmq.Context()
+        self._pub = self._ctx.socket(zmq.PUB)
+        self._pub.setsockopt(zmq.SNDHWM, 10)  # a slow subscriber gets dropped frames, not a backlog
+        self._pub.setsockopt(zmq.LINGER, 0)
+        self._router = self._ctx.socket(zmq.ROUTER)
+        self._router.setsockopt(zmq.LINGER, 0)
+        self._pub.bind(f"tcp://{bind}:{state_port}")
+        self._router.bind(f"tcp://{bind}:{cmd_port}")
+        self.endpoint = f"tcp://{bind}:{state_port}/{cmd_port}"
+        self._published_state = 0
+        self._published_frames: dict[str, tuple[int, float]] = {}
+        self._published_teleop = 0
+        self._last_command_time: float | None = None
+        self._held = True  # nothing to hold before the first command
+
+    # ---- replies ----
+    def _reply(self, identity: bytes, msg_type: str, body: dict[str, Any]) -> None:
+        self._router.send_multipart([identity, *self._encoder.encode(msg_type, body)])
+
+    def _error(self, identity: bytes, reply_to: int | None, code: str, message: str) -> None:
+        logger.warning("rejecting request %s: %s", reply_to, message)
+        self._reply(identity, P.ERROR, {"reply_to": reply_to, "code": code, "message": message})
+
+    def _handle(self, identity: bytes, frames: list[bytes]) -> None:
+        try:
+            msg = P.decode(frames)
+            if self._order.check(msg):
+                logger.info("new client session %s (first message: %s)", msg.sid, msg.type)
+        except P.ProtocolError as e:
+            self._error(identity, None, P.ERR_BAD_REQUEST, f"{type(e).__name__}: {e}")
+            return
+        body = msg.body
+        if msg.type == P.HELLO:
+            if body["mode"] != self.mode:
+                self._error(
+                    identity,
+                    msg.seq,
+                    P.ERR_MODE,
+                    f"client wants mode {body['mode']!r} but this bridge runs in mode {self.mode!r} "
+                    f"(restart it with --mode={body['mode']} or change --robot.mode)",
+                )
+                return
+            state = self.backend.latest_state()
+            self._reply(
+                identity,
+                P.WELCOME,
+                {
+                    "reply_to": msg.seq,
+                    "backend": self.backend.name,
+                    "mode": self.mode,
+                    "cameras": list(self.backend.cameras),
+                    "joint_names": list(ARM_JOINT_NAMES),
+                    "rate_hz": float(self.backend.rate_hz),
+                },
+            )
+            logger.info("hello from %s (%s); state available: %s", body["client"], msg.sid, state is not None)
+        elif msg.type in (P.COMMAND, P.HOLD):
+            if self.mode != P.MODE_COMMAND:
+                self._error(
+                    identity,
+                    msg.seq,
+                    P.ERR_MODE,
+                    "this bridge runs in passthrough mode: the robot's own teleoperation owns the arm, "
+                    "commands from LeRobot are refused",
+                )
+                return
+            if msg.type == P.COMMAND:
+                self.backend.send_targets(body["q"], body["gripper"], msg.seq)
+                self._last_command_time = time.monotonic()
+                self._held = False
+            else:
+                self._hold("client asked to hold")
+        elif msg.type == P.EXPERT:
+            try:
+                action = self.backend.expert_action()
+            except UnsupportedRequest as e:
+                self._error(identity, msg.seq, P.ERR_UNSUPPORTED, str(e))
+                return
+            self._reply(identity, P.EXPERT_ACTION, {"reply_to": msg.seq, **action})
+        elif msg.type == P.RESET:
+            try:
+                self.backend.reset(body["seed"])
+            except UnsupportedRequest as e:
+                self._error(identity, msg.seq, P.ERR_UNSUPPORTED, str(e))
+                return
+            self._held = True
+            self._reply(identity, P.ACK, {"reply_to": msg.seq})
+        else:
+            self._error(
+                identity, msg.seq, P.ERR_BAD_REQUEST, f"{msg.type!r} is not a request a bridge serves"
+            )
+
+    def _hold(self, why: str) -> None:
+        if self.backend.hold():
+            logger.info("holding the measured position (%s)", why)
+        self._held = True
+
+    # ---- publishing ----
+    def _publish(self) -> None:
+        state = self.backend.latest_state()
+        if state is not None and state.counter != self._published_state:
+            self._published_state = state.counter
+            body: dict[str, Any] = {
+                "q": state.q,
+                "gripper": state.gripper,
+                "stamp": state.stamp,
+                "cmd_seq": state.cmd_seq,
+                "mode": self.mode,
+            }
+            teleop = self.backend.latest_teleop_target()
+            if teleop is not None:
+                body["teleop"] = {"q": teleop.q, "gripper": teleop.gripper, "stamp": teleop.stamp}
+            self._send(P.STATE, body)
+        now = time.monotonic()
+        for camera in self.backend.cameras:
+            frame = self.backend.latest_frame(camera)
+            if frame is None:
+                continue
+            last_counter, last_time = self._published_frames.get(camera, (0, -1e9))
+            if frame.counter == last_counter or now - last_time < self.image_period_s:
+                continue
+            self._published_frames[camera] = (frame.counter, now)
+            img = frame.image
+            self._send(P.IMAGE, {"camera": camera, "format": img.fmt, "stamp": img.stamp}, (img.data,))
+
+    def _send(self, msg_type: str, body: dict[str, Any], blobs: tuple = ()) -> None:
+        # No room at a slow subscriber: drop, the next sample supersedes it.
+        with contextlib.suppress(zmq.Again):
+            self._pub.send_multipart(self._encoder.encode(msg_type, body, blobs), zmq.NOBLOCK)
+
+    def _check_command_watchdog(self) -> None:
+        # The plugin stopped commanding (crashed, network cut): hold instead of tracking a stale target.
+        if (
+            not self._held
+            and self._last_command_time is not None
+            and time.monotonic() - self._last_command_time > self.command_timeout_s
+        ):
+            self._hold(f"no command for {self.command_timeout_s:.2f} s")
+
+    def serve(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        """Run until ``stop`` is set (or ``duration_s`` has passed)."""
+        poller = zmq.Poller()
+        poller.register(self._router, zmq.POLLIN)
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        logger.info("bridge (%s backend, %s mode) serving on %s", self.backend.name, self.mode, self.endpoint)
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            wait_s = self.backend.tick()
+            self._publish()
+            self._check_command_watchdog()
+            # Sleep until the backend's next tick (ROS: 5 ms, to pick up callbacks' fresh data) or a request.
+            events = dict(poller.poll(timeout=max(0.0, wait_s) * 1000.0))
+            while self._router in events:
+                self._handle(*self._split(self._router.recv_multipart()))
+                events = dict(poller.poll(timeout=0))
+
+    @staticmethod
+    def _split(frames: list[bytes]) -> tuple[bytes, list[bytes]]:
+        return frames[0], frames[1:]
+
+    def close(self) -> None:
+        if self.mode == P.MODE_COMMAND and not self._held:
+            self._hold("bridge shutting down")
+        self._pub.close()
+        self._router.close()
+        self._ctx.term()
+
+
+# ---- connection check client -----------------------------------------------------------------------
+
+
+def check_bridge(
+    host: str, state_port: int, cmd_port: int, mode: str, seconds: float = 2.0
+) -> dict[str, Any]:
+    """Say hello to a bridge, listen for ``seconds`` and report rates; raises TimeoutError if silent."""
+    ctx = zmq.Context()
+    enc = P.Encoder()
+    dealer = ctx.socket(zmq.DEALER)
+    sub = ctx.socket(zmq.SUB)
+    for s in (dealer, sub):
+        s.setsockopt(zmq.LINGER, 0)
+    try:
+        dealer.connect(f"tcp://{host}:{cmd_port}")
+        sub.setsockopt(zmq.SUBSCRIBE, b"")
+        sub.connect(f"tcp://{host}:{state_port}")
+        dealer.send_multipart(enc.encode(P.HELLO, {"client": "check", "mode": mode}))
+        if not dealer.poll(timeout=int(seconds * 1000)):
+            raise TimeoutError(
+                f"no reply from tcp://{host}:{cmd_port} within {seconds} s: is the bridge running, "
+                "are host/ports right, does a firewall block them?"
+            )
+        reply = P.decode(dealer.recv_multipart())
+        if reply.type == P.ERROR:
+            raise RuntimeError(f"bridge refused hello: {reply.body['message']}")
+        counts: dict[str, int] = {}
+        sizes: dict[str, int] = {}
+        last_state: dict[str, Any] = {}
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if not sub.poll(timeout=100):
+                continue
+            msg = P.decode(sub.recv_multipart())
+            key = msg.type if msg.type != P.IMAGE else f"image/{msg.body['camera']}"
+            counts[key] = counts.get(key, 0) + 1
+            if msg.type == P.IMAGE:
+                sizes[msg.body["camera"]] = len(msg.blobs[0])
+            elif msg.type == P.STATE:
+                last_state = msg.body
+        return {
+            "welcome": reply.body,
+            "rates_hz": {k: v / seconds for k, v in counts.items()},
+            "image_bytes": sizes,
+            "last_state": last_state,
+        }
+    finally:
+        dealer.close()
+        sub.close()
+        ctx.term()
+
+
+# ---- CLI ---------------------------------------------------------------------------------------------
+
+
+def _camera_topics(specs: list[str] | None) -> dict[str, str]:
+    if not specs:
+        return dict(DEFAULT_CAMERA_TOPICS)
+    topics: dict[str, str] = {}
+    for spec in specs:
+        name, sep, topic = spec.partition("=")
+        if not sep or not name or not topic:
+            raise SystemExit(f"--camera expects NAME=TOPIC, got {spec!r}")
+        topics[name] = topic
+    return topics
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter
+    )
+    p.add_argument("--backend", choices=["ros2", "ros1", "sim"], default="ros2")
+    p.add_argument("--mode", choices=list(P.MODES), default=P.MODE_COMMAND)
+    p.add_argument("--bind", default="0.0.0.0", help="interface to bind (127.0.0.1 for loopback only)")
+    p.add_argument("--state-port", type=int, default=DEFAULT_STATE_PORT)
+    p.add_argument("--cmd-port", type=int, default=DEFAULT_CMD_PORT)
+    p.add_argument("--command-timeout", type=float, default=1.0, help="hold if no command for this long (s)")
+    p.add_argument(
+        "--image-rate", type=float, default=30.0, help="max images/s forwarded per camera (0: all)"
+    )
+    p.add_argument("--camera", action="append", metavar="NAME=TOPIC", help="camera topics (repeatable)")
+    p.add_argument("--no-cameras", action="store_true", help="forward no images (state-only)")
+    p.add_argument("--arm-indices", default="0,1,2,3,4,5", help="which feedback positions are joints 1-6")
+    p.add_argument("--command-velocity", type=float, default=None, help="fill JointState.velocity (rad/s)")
+    p.add_argument("--sim-image-size", default="96x96", help="sim backend: HxW of rendered images")
+    p.add_argument("--sim-seed", type=int, default=0)
+    p.add_argument(
+        "--sim-joint-noise", type=float, default=0.0, help="sim backend: initial joint noise (rad)"
+    )
+    p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
+    p.add_argument("--check", metavar="HOST", help="do not serve: check the bridge running at HOST")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def make_backend(args: argparse.Namespace) -> Backend:
+    cameras = {} if args.no_cameras else _camera_topics(args.camera)
+    if args.backend == "sim":
+        h, _, w = args.sim_image_size.partition("x")
+        size = None if args.no_cameras else (int(h), int(w or h))
+        return SimBackend(args.mode, size, list(cameras), args.sim_seed, args.sim_joint_noise)
+    adapter: RosAdapter = Ros2Adapter() if args.backend == "ros2" else Ros1Adapter()
+    indices = [int(i) for i in args.arm_indices.split(",")]
+    topics = RosTopics(cameras=cameras)
+    return RosBackend(adapter, args.mode, topics, indices, args.command_velocity, name=args.backend)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if args.check:
+        report = check_bridge(args.check, args.state_port, args.cmd_port, args.mode)
+        for key, value in report.items():
+            print(f"{key}: {value}")
+        return 0
+    backend = make_backend(args)
+    stop = threading.Event()
+    # SIGTERM (systemd, kill) and SIGINT both stop the loop so the arm is held before exiting.
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    backend.start()
+    server = None
+    try:
+        server = BridgeServer(
+            backend,
+            args.mode,
+            args.bind,
+            args.state_port,
+            args.cmd_port,
+            args.command_timeout,
+            args.image_rate,
+        )
+        server.serve(stop, args.duration)
+    finally:
+        if server is not None:
+            server.close()
+        backend.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
