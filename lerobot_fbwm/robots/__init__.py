@@ -1,1 +1,10 @@
-"""Placeholder; filled in by its issue."""
+"""The ``r1lite_follower`` robot (Galaxea R1 Lite right arm + gripper) and its robot-side bridge.
+
+Importing this package only registers the config (no zmq, mujoco or ROS import). LeRobot's
+``make_robot_from_config`` then finds the device class ``R1LiteFollower`` in
+``lerobot_fbwm.robots.r1lite_follower`` (the config module name without ``config_``).
+"""
+
+from lerobot_fbwm.robots.config_r1lite_follower import R1LiteCameraConfig, R1LiteFollowerConfig
+
+__all__ = ["R1LiteCameraConfig", "R1LiteFollowerConfig"]

@@ -1,0 +1,485 @@
+"""Transports between the ``r1lite_follower`` plugin and an arm: ZeroMQ to the bridge, or the in-process sim.
+
+Both speak in the arm's own units (rad, raw gripper stroke); the robot class does the safety checks
+and unit mapping, so every transport gets identical treatment.
+"""
+
+from __future__ import annotations
+
+import abc
+import io
+import logging
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import zmq
+
+from lerobot_fbwm.robots import protocol as P
+
+logger = logging.getLogger(__name__)
+
+
+class LinkError(ConnectionError):
+    """Base class of transport errors (a ``ConnectionError``, as LeRobot's device errors are)."""
+
+
+class BridgeConnectionError(LinkError):
+    """``connect()`` could not reach the bridge, or the bridge serves nothing."""
+
+
+class WatchdogError(LinkError):
+    """State (or a camera) went stale: commanding has been stopped."""
+
+
+class BridgeRejectedError(LinkError):
+    """The bridge answered with an ``error`` message (wrong mode, unsupported request, ...)."""
+
+
+@dataclass
+class TeleopSample:
+    q: np.ndarray
+    gripper: float
+    stamp: float
+
+
+@dataclass
+class StateSample:
+    """One arm state, in the arm's units, with the local monotonic time it arrived."""
+
+    q: np.ndarray
+    gripper: float
+    stamp: float
+    cmd_seq: int
+    received: float
+    teleop: TeleopSample | None = None
+
+
+def decode_image(data: bytes, height: int, width: int) -> np.ndarray:
+    """JPEG/PNG bytes -> HxWx3 uint8 at the requested size."""
+    from PIL import Image
+
+    img = Image.open(io.BytesIO(data))
+    img.draft("RGB", (width, height))  # JPEG: decode at 1/2..1/8 scale directly, much faster for 1280x720
+    img = img.convert("RGB")
+    if img.size != (width, height):
+        img = img.resize((width, height), Image.BILINEAR)
+    return np.asarray(img, dtype=np.uint8)
+
+
+class Link(abc.ABC):
+    """What the robot needs from a transport."""
+
+    @abc.abstractmethod
+    def connect(self) -> None: ...
+
+    @abc.abstractmethod
+    def close(self, hold: bool) -> None:
+        """Release the transport; with ``hold`` first ask the arm to hold its measured position."""
+
+    @abc.abstractmethod
+    def fresh_state(self, max_age_s: float) -> StateSample:
+        """Latest state; raises ``WatchdogError`` if it is older than ``max_age_s``."""
+
+    @abc.abstractmethod
+    def images(self, sizes: dict[str, tuple[int, int]], max_age_s: float) -> dict[str, np.ndarray]:
+        """Latest frame per camera at ``sizes[name] = (height, width)``."""
+
+    @abc.abstractmethod
+    def send_targets(self, q: np.ndarray, gripper: float) -> int:
+        """Send absolute targets; returns the command's sequence number."""
+
+    @abc.abstractmethod
+    def describe(self) -> str: ...
+
+
+# ---- ZeroMQ ------------------------------------------------------------------------------------------
+
+
+def _connect_help(host: str, state_port: int, cmd_port: int) -> str:
+    return (
+        "Check: (1) the bridge is running on the robot (`python3 bridge.py --backend=ros2`, see docs/real_robot.md) "
+        "or locally (`lerobot-fbwm-bridge --backend=sim --bind=127.0.0.1`); (2) --robot.host/--robot.state_port/"
+        f"--robot.cmd_port ({host}:{state_port}/{cmd_port}) match the bridge's --bind/--state-port/--cmd-port; "
+        f"(3) no firewall blocks TCP {state_port} and {cmd_port} (`nc -vz {host} {cmd_port}`); "
+        f"(4) `lerobot-fbwm-bridge --check {host}` from this machine."
+    )
+
+
+class BridgeClient:
+    """Request/reply and one-way messages on the bridge's command channel (DEALER -> ROUTER)."""
+
+    def __init__(self, ctx: zmq.Context, host: str, cmd_port: int, client: str, mode: str) -> None:
+        self.host, self.cmd_port, self.client, self.mode = host, cmd_port, client, mode
+        self.endpoint = f"tcp://{host}:{cmd_port}"
+        self._encoder = P.Encoder()
+        self._order = P.OrderChecker()
+        self._lock = threading.Lock()
+        self._sock = ctx.socket(zmq.DEALER)
+        self._sock.setsockopt(zmq.LINGER, 0)
+        # IMMEDIATE: never queue commands for a bridge that is not connected, so a restarted bridge
+        # cannot receive a burst of stale targets. Small HWM for the same reason.
+        self._sock.setsockopt(zmq.IMMEDIATE, 1)
+        self._sock.setsockopt(zmq.SNDHWM, 4)
+        self._sock.connect(self.endpoint)
+        self.welcome: dict[str, Any] | None = None
+
+    def _send(self, msg_type: str, body: dict[str, Any] | None = None) -> int | None:
+        """Send without blocking; returns the seq, or None when the bridge is not connected."""
+        frames = self._encoder.encode(msg_type, body)
+        try:
+            self._sock.send_multipart(frames, zmq.NOBLOCK)
+        except zmq.Again:
+            return None
+        return self._encoder.last_seq
+
+    def _recv(self) -> P.Message:
+        msg = P.decode(self._sock.recv_multipart())
+        self._order.check(msg)
+        return msg
+
+    def _raise_if_error(self, msg: P.Message) -> None:
+        if msg.type == P.ERROR:
+            raise BridgeRejectedError(
+                f"bridge at {self.endpoint} refused: {msg.body['message']} ({msg.body['code']})"
+            )
+
+    def drain(self) -> None:
+        """Raise for any error the bridge sent about earlier one-way messages."""
+        with self._lock:
+            while self._sock.poll(timeout=0):
+                msg = self._recv()
+                self._raise_if_error(msg)
+                logger.debug("ignoring late %s reply", msg.type)
+
+    def request(self, msg_type: str, body: dict[str, Any] | None = None, timeout_s: float = 2.0) -> P.Message:
+        """Send a request and wait for its reply (retrying the send while the bridge is unreachable)."""
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            seq = None
+            while seq is None:
+                seq = self._send(msg_type, body)
+                if seq is None:
+                    if time.monotonic() > deadline:
+                        raise TimeoutError(f"bridge at {self.endpoint} is not reachable (no connection)")
+                    time.sleep(0.02)
+            while (remaining := deadline - time.monotonic()) > 0:
+                if not self._sock.poll(timeout=remaining * 1000):
+                    break
+                msg = self._recv()
+                self._raise_if_error(msg)  # also a rejection of an earlier one-way message
+                if msg.body.get("reply_to") != seq:
+                    continue  # a late reply to an earlier request that timed out
+                return msg
+        raise TimeoutError(
+            f"no reply to {msg_type!r} from the bridge at {self.endpoint} within {timeout_s:.1f} s"
+        )
+
+    def hello(self, timeout_s: float) -> dict[str, Any]:
+        reply = self.request(P.HELLO, {"client": self.client, "mode": self.mode}, timeout_s)
+        if reply.type != P.WELCOME:
+            raise BridgeRejectedError(f"unexpected reply {reply.type!r} to hello from {self.endpoint}")
+        self.welcome = reply.body
+        return reply.body
+
+    def send_oneway(self, msg_type: str, body: dict[str, Any] | None = None) -> int | None:
+        with self._lock:
+            return self._send(msg_type, body)
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+class StateStream:
+    """Background subscriber to the bridge's state/image stream; keeps only the latest of each."""
+
+    def __init__(self, ctx: zmq.Context, host: str, state_port: int) -> None:
+        self.endpoint = f"tcp://{host}:{state_port}"
+        self._sock = ctx.socket(zmq.SUB)
+        self._sock.setsockopt(zmq.LINGER, 0)
+        self._sock.setsockopt(zmq.RCVHWM, 32)
+        self._sock.setsockopt(zmq.SUBSCRIBE, b"")
+        self._sock.connect(self.endpoint)
+        self._order = P.OrderChecker()
+        self._lock = threading.Lock()
+        self._state: StateSample | None = None
+        self._images: dict[str, tuple[bytes, float, int]] = {}  # camera -> (bytes, received, counter)
+        self._fatal: Exception | None = None
+        self.dropped = 0
+        self.states_received = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="r1lite-state", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        last_warning = 0.0
+        while not self._stop.is_set():
+            if not self._sock.poll(timeout=50):
+                continue
+            try:
+                msg = P.decode(self._sock.recv_multipart())
+                if self._order.check(msg) and self.states_received:
+                    logger.warning("bridge at %s restarted (new session %s)", self.endpoint, msg.sid)
+            except P.VersionMismatchError as e:
+                with self._lock:
+                    self._fatal = e
+                continue
+            except P.ProtocolError as e:  # drop it: stale or broken data must not overwrite good data
+                self.dropped += 1
+                if time.monotonic() - last_warning > 5.0:
+                    last_warning = time.monotonic()
+                    logger.warning("dropped a message from %s: %s", self.endpoint, e)
+                continue
+            self._store(msg)
+
+    def _store(self, msg: P.Message) -> None:
+        now = time.monotonic()
+        body = msg.body
+        if msg.type == P.STATE:
+            teleop = body.get("teleop")
+            sample = StateSample(
+                q=np.asarray(body["q"], dtype=np.float64),
+                gripper=float(body["gripper"]),
+                stamp=float(body["stamp"]),
+                cmd_seq=int(body["cmd_seq"]),
+                received=now,
+                teleop=TeleopSample(np.asarray(teleop["q"]), float(teleop["gripper"]), teleop["stamp"])
+                if teleop
+                else None,
+            )
+            with self._lock:
+                self._state = sample
+                self.states_received += 1
+        elif msg.type == P.IMAGE:
+            with self._lock:
+                counter = self._images.get(body["camera"], (b"", 0.0, 0))[2] + 1
+                self._images[body["camera"]] = (msg.blobs[0], now, counter)
+
+    def _check_fatal(self) -> None:
+        if self._fatal is not None:
+            raise BridgeConnectionError(f"bridge at {self.endpoint}: {self._fatal}")
+
+    def latest_state(self) -> StateSample | None:
+        with self._lock:
+            self._check_fatal()
+            return self._state
+
+    def latest_image(self, camera: str) -> tuple[bytes, float, int] | None:
+        with self._lock:
+            self._check_fatal()
+            return self._images.get(camera)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self._sock.close()
+
+
+class ZmqLink(Link):
+    """The arm behind ``lerobot-fbwm-bridge`` (real robot, or the bridge's sim backend)."""
+
+    def __init__(
+        self,
+        host: str,
+        state_port: int,
+        cmd_port: int,
+        mode: str,
+        cameras: Sequence[str],
+        connect_timeout_s: float,
+        client: str = "r1lite_follower",
+    ) -> None:
+        self.host, self.state_port, self.cmd_port = host, state_port, cmd_port
+        self.mode, self.cameras, self.connect_timeout_s, self.client = (
+            mode,
+            list(cameras),
+            connect_timeout_s,
+            client,
+        )
+        self._ctx: zmq.Context | None = None
+        self._client: BridgeClient | None = None
+        self._stream: StateStream | None = None
+        self._decoded: dict[str, tuple[int, tuple[int, int], np.ndarray]] = {}
+
+    def describe(self) -> str:
+        return (
+            f"the R1 Lite bridge at tcp://{self.host}:{self.state_port} (state) / :{self.cmd_port} (commands)"
+        )
+
+    def connect(self) -> None:
+        self._ctx = zmq.Context()
+        self._client = BridgeClient(self._ctx, self.host, self.cmd_port, self.client, self.mode)
+        self._stream = StateStream(self._ctx, self.host, self.state_port)
+        deadline = time.monotonic() + self.connect_timeout_s
+        try:
+            welcome = self._client.hello(self.connect_timeout_s)
+            missing = [c for c in self.cameras if c not in welcome["cameras"]]
+            if missing:
+                raise BridgeConnectionError(
+                    f"{self.describe()} serves cameras {welcome['cameras']} but the robot config wants {missing}. "
+                    "Start the bridge with those cameras (--camera NAME=TOPIC) or change --robot.cameras."
+                )
+            self._wait_for_first_data(deadline)
+        except TimeoutError as e:
+            self.close(hold=False)
+            raise BridgeConnectionError(
+                f"could not connect to {self.describe()} within {self.connect_timeout_s:.1f} s ({e}). "
+                + _connect_help(self.host, self.state_port, self.cmd_port)
+            ) from e
+        except Exception:
+            self.close(hold=False)
+            raise
+        logger.info("connected to %s (%s)", self.describe(), welcome)
+
+    def _wait_for_first_data(self, deadline: float) -> None:
+        assert self._stream is not None
+        while time.monotonic() < deadline:
+            have_state = self._stream.latest_state() is not None
+            missing = [c for c in self.cameras if self._stream.latest_image(c) is None]
+            if have_state and not missing:
+                return
+            time.sleep(0.01)
+        what = (
+            "no arm state"
+            if self._stream.latest_state() is None
+            else "no images from cameras " + str(missing)
+        )
+        raise TimeoutError(
+            f"the bridge answered but sent {what}: check that HDAS publishes /hdas/feedback_arm_right and "
+            "/hdas/feedback_gripper_right and the camera topics (`ros2 topic hz ...` on the robot)"
+        )
+
+    def _require(self) -> tuple[BridgeClient, StateStream]:
+        if self._client is None or self._stream is None:
+            raise LinkError("the link is not connected")
+        return self._client, self._stream
+
+    def fresh_state(self, max_age_s: float) -> StateSample:
+        _, stream = self._require()
+        state = stream.latest_state()
+        age = float("inf") if state is None else time.monotonic() - state.received
+        if age > max_age_s:
+            raise WatchdogError(
+                f"no fresh arm state from {self.describe()} for {age:.2f} s (watchdog_timeout_s={max_age_s}); "
+                "stopped commanding the arm. Check that the bridge process is still running, the network link "
+                f"to {self.host}, and that HDAS still publishes /hdas/feedback_arm_right on the robot."
+            )
+        return state
+
+    def images(self, sizes: dict[str, tuple[int, int]], max_age_s: float) -> dict[str, np.ndarray]:
+        _, stream = self._require()
+        out: dict[str, np.ndarray] = {}
+        for camera, size in sizes.items():
+            latest = stream.latest_image(camera)
+            age = float("inf") if latest is None else time.monotonic() - latest[1]
+            if latest is None or age > max_age_s:
+                raise WatchdogError(
+                    f"no fresh image from camera {camera!r} via {self.describe()} for {age:.2f} s; check the "
+                    "camera driver on the robot (`ros2 topic hz` on its compressed topic) and --image-rate."
+                )
+            data, _, counter = latest
+            cached = self._decoded.get(camera)
+            if cached is None or cached[0] != counter or cached[1] != size:  # decode each frame once
+                cached = (counter, size, decode_image(data, *size))
+                self._decoded[camera] = cached
+            out[camera] = cached[2]
+        return out
+
+    def send_targets(self, q: np.ndarray, gripper: float) -> int:
+        client, _ = self._require()
+        client.drain()
+        seq = client.send_oneway(P.COMMAND, {"q": [float(x) for x in q], "gripper": float(gripper)})
+        if seq is None:
+            logger.warning("command not sent: %s is not connected", self.describe())
+            return -1
+        return seq
+
+    def request(self, msg_type: str, body: dict[str, Any] | None = None, timeout_s: float = 2.0) -> P.Message:
+        client, _ = self._require()
+        return client.request(msg_type, body, timeout_s)
+
+    def latest_state(self) -> StateSample | None:
+        _, stream = self._require()
+        return stream.latest_state()
+
+    def close(self, hold: bool) -> None:
+        if self._client is not None:
+            if hold:
+                self._client.send_oneway(P.HOLD)  # best effort: a dead bridge holds by its own watchdog
+            self._client.close()
+            self._client = None
+        if self._stream is not None:
+            self._stream.close()
+            self._stream = None
+        if self._ctx is not None:
+            self._ctx.term()
+            self._ctx = None
+
+
+# ---- in-process sim -----------------------------------------------------------------------------------
+
+
+class SimLink(Link):
+    """The simulated arm in this process, stepped once per command (lock-step, deterministic)."""
+
+    def __init__(
+        self,
+        sim_id: str,
+        cameras: Sequence[str],
+        image_size: tuple[int, int] | None,
+        seed: int,
+        joint_noise: float,
+        task: str,
+    ) -> None:
+        self.sim_id = sim_id
+        self._kwargs = {
+            "image_size": image_size,
+            "cameras": list(cameras),
+            "seed": seed,
+            "joint_noise": joint_noise,
+            "task": task,
+        }
+        self.sim: Any = None
+        self._seq = 0
+
+    def describe(self) -> str:
+        return f"the in-process sim arm (sim_id={self.sim_id!r})"
+
+    def connect(self) -> None:
+        from lerobot_fbwm.robots.sim_arm import acquire_sim
+
+        self.sim = acquire_sim(self.sim_id, **self._kwargs)
+
+    def fresh_state(self, max_age_s: float) -> StateSample:
+        sim = self.sim
+        return StateSample(
+            sim.joint_positions(), sim.gripper_position(), time.time(), self._seq, time.monotonic()
+        )
+
+    def images(self, sizes: dict[str, tuple[int, int]], max_age_s: float) -> dict[str, np.ndarray]:
+        frames = self.sim.render()
+        out = {}
+        for camera, (height, width) in sizes.items():
+            frame = frames[camera]
+            if frame.shape[:2] != (height, width):
+                from PIL import Image
+
+                frame = np.asarray(Image.fromarray(frame).resize((width, height), Image.BILINEAR))
+            out[camera] = frame
+        return out
+
+    def send_targets(self, q: np.ndarray, gripper: float) -> int:
+        self.sim.apply(q, gripper)
+        self._seq += 1
+        return self._seq
+
+    def close(self, hold: bool) -> None:
+        from lerobot_fbwm.robots.sim_arm import release_sim
+
+        if self.sim is not None:
+            if hold:
+                self.sim.apply(self.sim.joint_positions(), self.sim.gripper_position())
+            release_sim(self.sim_id)
+            self.sim = None

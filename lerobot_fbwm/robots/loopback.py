@@ -1,0 +1,100 @@
+"""Run the bridge's sim backend in a subprocess on 127.0.0.1: for tests, the latency benchmark and dry runs."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import zmq
+
+from lerobot_fbwm.robots import protocol as P
+from lerobot_fbwm.robots.links import BridgeClient
+
+BRIDGE_SCRIPT = Path(__file__).with_name("bridge.py")
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class SimBridgeProcess:
+    """``bridge.py --backend=sim`` as a child process; a context manager that always reaps it."""
+
+    def __init__(self, *extra_args: str, mode: str = P.MODE_COMMAND, log_path: Path | None = None) -> None:
+        self.state_port, self.cmd_port = free_port(), free_port()
+        self.mode = mode
+        self.args = [
+            sys.executable,
+            str(BRIDGE_SCRIPT),  # run as a plain script, exactly as on the robot
+            "--backend=sim",
+            "--bind=127.0.0.1",
+            f"--state-port={self.state_port}",
+            f"--cmd-port={self.cmd_port}",
+            f"--mode={mode}",
+            *extra_args,
+        ]
+        self.log_path = log_path
+        self.proc: subprocess.Popen | None = None
+
+    def start(self, ready_timeout_s: float = 90.0) -> SimBridgeProcess:
+        env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LP_NUM_THREADS": "1"}
+        log = open(self.log_path, "wb") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
+        self.proc = subprocess.Popen(self.args, env=env, stdout=log, stderr=subprocess.STDOUT)
+        if self.log_path:
+            log.close()
+        self._wait_ready(ready_timeout_s)
+        return self
+
+    def _wait_ready(self, timeout_s: float) -> None:
+        """Block until the bridge answers ``hello`` (its first import of mujoco/lerobot takes seconds)."""
+        ctx = zmq.Context()
+        client = BridgeClient(ctx, "127.0.0.1", self.cmd_port, "loopback-ready-check", self.mode)
+        deadline = time.monotonic() + timeout_s
+        try:
+            while time.monotonic() < deadline:
+                if self.proc.poll() is not None:
+                    raise RuntimeError(
+                        f"the sim bridge exited with code {self.proc.returncode}: {self.log_tail()}"
+                    )
+                try:
+                    client.hello(timeout_s=0.5)
+                    return
+                except TimeoutError:
+                    continue
+            raise TimeoutError(f"the sim bridge did not answer within {timeout_s} s: {self.log_tail()}")
+        finally:
+            client.close()
+            ctx.term()
+
+    def log_tail(self, n: int = 2000) -> str:
+        if self.log_path and self.log_path.exists():
+            return self.log_path.read_text(errors="replace")[-n:]
+        return "(no log)"
+
+    def kill(self) -> None:
+        """SIGKILL: the bridge dies without holding or saying goodbye, like a crashed robot computer."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(timeout=10)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+    def __enter__(self) -> SimBridgeProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -1,0 +1,297 @@
+"""Bridge server <-> robot plugin over loopback ZMQ with a scripted fake backend (no mujoco, no ROS).
+
+Covers: connect timeout message, state/image/command flow, hold on disconnect, the bridge-side
+command watchdog, passthrough enforcement, the plugin's state/camera watchdogs, and protocol errors
+on both ends.
+"""
+
+from __future__ import annotations
+
+import io
+import threading
+import time
+
+import numpy as np
+import pytest
+import zmq
+from PIL import Image
+
+from lerobot_fbwm.robots import R1LiteCameraConfig, R1LiteFollowerConfig
+from lerobot_fbwm.robots import protocol as P
+from lerobot_fbwm.robots.bridge import ArmState, Backend, BridgeServer, Frame, ImageData, Target
+from lerobot_fbwm.robots.links import (
+    BridgeClient,
+    BridgeConnectionError,
+    BridgeRejectedError,
+    StateStream,
+    WatchdogError,
+)
+from lerobot_fbwm.robots.loopback import free_port
+from lerobot_fbwm.robots.r1lite_follower import R1LiteFollower
+from lerobot_fbwm.robots.safety import ACTION_KEYS, target_to_action
+from lerobot_fbwm.teleoperators import R1LitePassthroughConfig
+from lerobot_fbwm.teleoperators.r1lite import R1LitePassthrough
+
+HOME = np.array([0.0, 1.5, -1.5, 0.0, 0.0, 0.0])
+
+
+def _jpeg(color: tuple[int, int, int], size: tuple[int, int] = (64, 48)) -> bytes:
+    buf = io.BytesIO()
+    Image.new("RGB", size, color).save(buf, format="JPEG")
+    return buf.getvalue()
+
+
+class FakeBackend(Backend):
+    """Publishes a fresh state every tick while ``alive``; records every target it is sent."""
+
+    name = "fake"
+    rate_hz = 100.0
+
+    def __init__(self) -> None:
+        super().__init__(["head"])
+        self.alive = True
+        self.cameras_alive = True
+        self.q = HOME.copy()
+        self.counter = 0
+        self.cmd_seq = -1
+        self.targets: list[tuple[list[float], float]] = []
+        self.teleop: Target | None = None
+        self.frame = Frame(ImageData("jpeg", _jpeg((200, 10, 10)), time.time()), 1)
+
+    def start(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+    def tick(self) -> float:
+        if self.alive:
+            self.counter += 1
+        if self.cameras_alive:
+            self.frame = Frame(self.frame.image, self.frame.counter + 1)
+        return 0.01
+
+    def latest_state(self) -> ArmState | None:
+        return ArmState(list(self.q), 40.0, time.time(), self.counter, self.cmd_seq) if self.counter else None
+
+    def latest_frame(self, camera: str) -> Frame | None:
+        return self.frame
+
+    def latest_teleop_target(self) -> Target | None:
+        return self.teleop
+
+    def send_targets(self, q: list[float], gripper: float, cmd_seq: int) -> None:
+        self.targets.append((list(q), gripper))
+        self.q = np.asarray(q)  # a perfect position controller
+        self.cmd_seq = cmd_seq
+
+
+class ServerThread:
+    def __init__(self, backend: Backend, mode: str = P.MODE_COMMAND, command_timeout_s: float = 5.0) -> None:
+        self.backend = backend
+        self.state_port, self.cmd_port = free_port(), free_port()
+        self.server = BridgeServer(
+            backend, mode, "127.0.0.1", self.state_port, self.cmd_port, command_timeout_s=command_timeout_s
+        )
+        self.stop_event = threading.Event()
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        try:
+            self.server.serve(self.stop_event, duration_s=60)
+        finally:
+            self.server.close()
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        self.thread.join(timeout=5)
+
+    def robot_config(self, **kwargs) -> R1LiteFollowerConfig:
+        defaults = {"cameras": {"head": R1LiteCameraConfig(32, 24)}, "connect_timeout_s": 5.0}
+        return R1LiteFollowerConfig(
+            state_port=self.state_port, cmd_port=self.cmd_port, **{**defaults, **kwargs}
+        )
+
+
+@pytest.fixture
+def bridge():
+    server = ServerThread(FakeBackend())
+    yield server
+    server.stop()
+
+
+def test_connect_timeout_says_what_to_check():
+    port = free_port()
+    robot = R1LiteFollower(R1LiteFollowerConfig(state_port=free_port(), cmd_port=port, connect_timeout_s=0.5))
+    start = time.monotonic()
+    with pytest.raises(BridgeConnectionError) as err:
+        robot.connect()
+    assert time.monotonic() - start < 2.0
+    text = str(err.value)
+    for needle in ("within 0.5 s", f"127.0.0.1:{port}", "bridge is running", "firewall", "--robot.host"):
+        assert needle in text, text
+    assert not robot.is_connected
+
+
+def test_observation_command_and_hold_on_disconnect(bridge):
+    robot = R1LiteFollower(bridge.robot_config(max_relative_target=0.1))
+    robot.connect()
+    obs = robot.get_observation()
+    assert obs["head"].shape == (24, 32, 3) and np.abs(obs["head"].astype(int) - (200, 10, 10)).max() < 15
+    np.testing.assert_allclose([obs[k] for k in ACTION_KEYS[:6]], HOME)
+    assert obs["gripper.pos"] == 40.0
+    sent = robot.send_action(target_to_action(HOME + 1.0, 20.0))
+    np.testing.assert_allclose([sent[k] for k in ACTION_KEYS[:6]], HOME + 0.1)
+    deadline = time.monotonic() + 2
+    while not bridge.backend.targets and time.monotonic() < deadline:
+        time.sleep(0.01)
+    q, g = bridge.backend.targets[0]
+    np.testing.assert_allclose(q, [sent[k] for k in ACTION_KEYS[:6]])
+    assert g == 20.0
+    # The next state carries the command's seq: "fresh" = sampled after the command arrived.
+    while robot.link.latest_state().cmd_seq < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert robot.link.latest_state().cmd_seq == 2  # seq 1 was the hello
+    robot.disconnect()
+    while len(bridge.backend.targets) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert len(bridge.backend.targets) == 2  # the hold: measured position re-commanded
+    np.testing.assert_allclose(bridge.backend.targets[1][0], q)
+
+
+def test_bridge_holds_when_the_plugin_stops_commanding():
+    server = ServerThread(FakeBackend(), command_timeout_s=0.2)
+    try:
+        robot = R1LiteFollower(server.robot_config(cameras={}))
+        robot.connect()
+        robot.send_action(target_to_action(HOME + 0.05, 30.0))
+        time.sleep(0.6)  # plugin "crashed": no more commands
+        assert len(server.backend.targets) == 2, server.backend.targets
+        np.testing.assert_allclose(server.backend.targets[1][0], HOME + 0.05)
+        robot.disconnect()
+    finally:
+        server.stop()
+
+
+def test_state_watchdog_stops_commanding_and_names_host_and_port(bridge):
+    robot = R1LiteFollower(bridge.robot_config(cameras={}, watchdog_timeout_s=0.3))
+    robot.connect()
+    robot.get_observation()
+    bridge.backend.alive = False  # the bridge stops publishing state
+    start = time.monotonic()
+    with pytest.raises(WatchdogError) as err:
+        while time.monotonic() - start < 3:
+            robot.get_observation()
+            time.sleep(0.02)
+    assert time.monotonic() - start < 0.3 + 0.2
+    text = str(err.value)
+    assert f"tcp://127.0.0.1:{bridge.state_port}" in text and "stopped commanding" in text
+    assert "bridge process is still running" in text
+    # Latched: even after the data resumes, nothing is sent until reconnecting.
+    bridge.backend.alive = True
+    time.sleep(0.1)
+    n = len(bridge.backend.targets)
+    with pytest.raises(WatchdogError):
+        robot.send_action(target_to_action(HOME, 50.0))
+    assert len(bridge.backend.targets) == n
+    robot.disconnect()
+    robot.connect()  # a fresh connection clears the latch
+    robot.send_action(target_to_action(HOME, 50.0))
+    robot.disconnect()
+
+
+def test_camera_watchdog(bridge):
+    robot = R1LiteFollower(bridge.robot_config(image_timeout_s=0.3))
+    robot.connect()
+    robot.get_observation()
+    bridge.backend.cameras_alive = False
+    time.sleep(0.45)
+    with pytest.raises(WatchdogError, match="no fresh image from camera 'head'"):
+        robot.get_observation()
+    robot.disconnect()
+
+
+def test_passthrough_mode_is_enforced_on_both_sides():
+    backend = FakeBackend()
+    server = ServerThread(backend, mode=P.MODE_PASSTHROUGH)
+    try:
+        commanding = R1LiteFollower(server.robot_config(cameras={}))
+        with pytest.raises(BridgeRejectedError, match="runs in mode 'passthrough'"):
+            commanding.connect()
+        robot = R1LiteFollower(server.robot_config(cameras={}, mode="passthrough"))
+        robot.connect()
+        teleop = R1LitePassthrough(
+            R1LitePassthroughConfig(
+                state_port=server.state_port, cmd_port=server.cmd_port, gripper_invert=True
+            )
+        )
+        teleop.connect()
+        first = teleop.get_action()  # no vendor target yet: the measured pose
+        np.testing.assert_allclose([first[k] for k in ACTION_KEYS[:6]], HOME)
+        assert first["gripper.pos"] == 60.0  # inverted raw 40
+        backend.teleop = Target(list(HOME + 0.2), 25.0, time.time())
+        time.sleep(0.1)
+        action = teleop.get_action()
+        np.testing.assert_allclose([action[k] for k in ACTION_KEYS[:6]], HOME + 0.2)
+        assert action["gripper.pos"] == 75.0
+        assert robot.send_action(action) == action  # recorded as-is, never sent
+        # Even a hand-crafted command is refused by the bridge.
+        with zmq.Context() as ctx:
+            client = BridgeClient(ctx, "127.0.0.1", server.cmd_port, "rogue", P.MODE_PASSTHROUGH)
+            client.hello(timeout_s=2.0)
+            client.send_oneway(P.COMMAND, {"q": list(HOME), "gripper": 0.0})
+            time.sleep(0.2)
+            with pytest.raises(BridgeRejectedError, match="passthrough mode.*refused"):
+                client.drain()
+            client.close()
+        robot.disconnect()
+        teleop.disconnect()
+        assert backend.targets == []
+    finally:
+        server.stop()
+
+
+def test_bridge_rejects_bad_client_messages(bridge):
+    with zmq.Context() as ctx:
+        sock = ctx.socket(zmq.DEALER)
+        sock.connect(f"tcp://127.0.0.1:{bridge.cmd_port}")
+        replies = []
+        old = P.Encoder(sid="old-client")
+        for frames in (
+            [b'{"v": 99, "type": "hello"}'],
+            [b"not json"],
+            old.encode(P.HELLO, {"client": "x", "mode": "command"}),
+            [old.encode(P.HOLD)[0].replace(b'"seq":2', b'"seq":1')],  # a replayed seq
+            old.encode(P.EXPERT),  # the fake backend has no expert
+        ):
+            sock.send_multipart(frames)
+            assert sock.poll(2000)
+            replies.append(P.decode(sock.recv_multipart()).body)
+        sock.close(linger=0)
+    assert "VersionMismatchError" in replies[0]["message"] and "v99" in replies[0]["message"]
+    assert "MalformedMessageError" in replies[1]["message"]
+    assert replies[2]["backend"] == "fake"
+    assert "OutOfOrderError" in replies[3]["message"]
+    assert replies[4]["code"] == P.ERR_UNSUPPORTED and "sim backend only" in replies[4]["message"]
+
+
+def test_plugin_rejects_a_bridge_of_another_protocol_version():
+    port = free_port()
+    with zmq.Context() as ctx:
+        pub = ctx.socket(zmq.PUB)
+        pub.bind(f"tcp://127.0.0.1:{port}")
+        stream = StateStream(ctx, "127.0.0.1", port)
+        try:
+            deadline = time.monotonic() + 3
+            while time.monotonic() < deadline:
+                pub.send_multipart([b'{"v": 2, "type": "state", "t": 1.0, "seq": 1, "sid": "new"}'])
+                time.sleep(0.02)
+                try:
+                    stream.latest_state()
+                except BridgeConnectionError as e:
+                    assert "protocol version mismatch" in str(e)
+                    break
+            else:
+                pytest.fail("version mismatch was not reported")
+        finally:
+            stream.close()
+            pub.close(linger=0)
