@@ -55,7 +55,7 @@ def make_sim_env(gym_id: str, max_episode_steps: int, kwargs: dict[str, Any]) ->
 
 
 @dataclass
-class _SimEnvConfig(EnvConfig):
+class SimEnvConfig(EnvConfig):
     """What both simulated env configs share: OOD noise, observation type, camera size, vector envs."""
 
     obs_type: str = "state"  # "state" | "pixels_agent_pos"
@@ -162,7 +162,7 @@ class _SimEnvConfig(EnvConfig):
 
 @EnvConfig.register_subclass("r1lite_sim")
 @dataclass
-class R1LiteSimEnvConfig(_SimEnvConfig):
+class R1LiteSimEnvConfig(SimEnvConfig):
     """R1-Lite-style arm (``lerobot_fbwm.envs.r1lite``): ``--env.task=pick_place|two_stage``."""
 
     task: str | None = "pick_place"
@@ -199,7 +199,7 @@ class R1LiteSimEnvConfig(_SimEnvConfig):
 
 @EnvConfig.register_subclass("fetch_ood")
 @dataclass
-class FetchOODEnvConfig(_SimEnvConfig):
+class FetchOODEnvConfig(SimEnvConfig):
     """gymnasium-robotics Fetch with OOD starts: ``--env.task=FetchPickAndPlace-v4|FetchPush-v4``
     (or ``pick_and_place`` / ``push``)."""
 

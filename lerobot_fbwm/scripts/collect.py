@@ -1,0 +1,195 @@
+"""``lerobot-fbwm-collect``: scripted-expert demonstrations of a simulated task as a LeRobot v3 dataset.
+
+Example::
+
+    lerobot-fbwm-collect --env.type=r1lite_sim --env.task=pick_place --num_episodes=50 \\
+        --dataset.repo_id=local/r1lite_pick --dataset.root=DIR \\
+        [--env.joint_noise_std=0] [--env.obs_type=pixels_agent_pos] [--keep_failed=true] [--seed=0]
+
+``--env.*`` flags are the ones ``lerobot-eval`` takes (same ``EnvConfig`` registry). Episode ``i`` is
+reset with seed ``seed + i``; only successful episodes are written unless ``--keep_failed=true``, and
+attempts go on until ``num_episodes`` are kept (at most ``max_attempts``). The loop runs as fast as the
+simulator allows (not paced to real time). Python use: :func:`collect_dataset` / :func:`collect`.
+"""
+
+# No `from __future__ import annotations`: lerobot's parser.wrap and draccus read real annotation types.
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from lerobot.configs import parser
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.envs.configs import EnvConfig
+from tqdm import tqdm
+
+from lerobot_fbwm.envs.configs import R1LiteSimEnvConfig, SimEnvConfig
+from lerobot_fbwm.envs.experts import make_expert
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class CollectDatasetConfig:
+    repo_id: str = "local/fbwm_sim_demos"
+    # Local directory of the dataset (must not exist yet); None: $HF_LEROBOT_HOME/<repo_id>.
+    root: str | None = None
+    # Store camera streams as MP4 (True) or as PNG images (False).
+    video: bool = True
+
+
+@dataclass
+class CollectConfig:
+    env: EnvConfig = field(default_factory=R1LiteSimEnvConfig)
+    dataset: CollectDatasetConfig = field(default_factory=CollectDatasetConfig)
+    # Episodes to write into the dataset.
+    num_episodes: int = 50
+    # Also write failed expert episodes (then every attempt is kept).
+    keep_failed: bool = False
+    # Episode i is reset with seed + i.
+    seed: int = 0
+    # Give up after this many attempts; None: 2 * num_episodes + 10.
+    max_attempts: int | None = None
+
+
+@dataclass
+class CollectSummary:
+    dataset: LeRobotDataset
+    episodes_kept: int
+    episodes_attempted: int
+    successes: int
+    elapsed_s: float
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / max(self.episodes_attempted, 1)
+
+    @property
+    def episodes_per_min(self) -> float:
+        return 60.0 * self.episodes_attempted / max(self.elapsed_s, 1e-9)
+
+    def line(self) -> str:
+        return (
+            f"kept {self.episodes_kept}/{self.episodes_attempted} episodes "
+            f"(expert success rate {self.success_rate:.1%}), {self.dataset.num_frames} frames, "
+            f"{self.episodes_per_min:.1f} episodes/min -> {self.dataset.root}"
+        )
+
+
+def _observation_value(observation: dict[str, Any], env_key: str) -> np.ndarray:
+    """Look up an env feature key; ``pixels/<cam>`` addresses ``observation["pixels"][cam]``."""
+    value: Any = observation
+    for part in env_key.split("/"):
+        value = value[part]
+    return value
+
+
+def _rollout(env: Any, expert: Any, seed: int, observation_keys: dict[str, str]) -> tuple[list[dict], bool]:
+    """One expert episode as dataset frames (observation before each action), and whether it succeeded."""
+    observation, _ = env.reset(seed=seed)
+    expert.reset()
+    frames: list[dict[str, Any]] = []
+    success = False
+    while True:
+        action = expert.act(observation)
+        frame = {key: _observation_value(observation, env_key) for env_key, key in observation_keys.items()}
+        frame["action"] = np.asarray(action, dtype=np.float32)
+        frames.append(frame)
+        observation, _, terminated, truncated, info = env.step(action)
+        success = bool(info["is_success"])
+        if terminated or truncated:
+            return frames, success
+
+
+def collect(
+    env_cfg: SimEnvConfig,
+    num_episodes: int,
+    repo_id: str,
+    root: str | Path | None = None,
+    *,
+    keep_failed: bool = False,
+    seed: int = 0,
+    use_videos: bool = True,
+    max_attempts: int | None = None,
+    progress: bool = True,
+) -> CollectSummary:
+    """Roll out the scripted expert of ``env_cfg``'s task and write the kept episodes to a new dataset."""
+    if not isinstance(env_cfg, SimEnvConfig):
+        raise TypeError(f"--env.type={env_cfg.type} has no scripted expert; use r1lite_sim or fetch_ood")
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    max_attempts = max_attempts if max_attempts is not None else 2 * num_episodes + 10
+    env = env_cfg.make_env()
+    try:
+        expert = make_expert(env)
+        dataset = LeRobotDataset.create(
+            repo_id=repo_id,
+            fps=env_cfg.fps,
+            features=env_cfg.dataset_features(use_videos),
+            root=root,
+            robot_type=env_cfg.type,
+            use_videos=use_videos,
+        )
+        observation_keys = {k: v for k, v in env_cfg.features_map.items() if k != "action"}
+        task = env_cfg.task_description
+        kept = attempted = successes = 0
+        start = time.perf_counter()
+        with tqdm(
+            total=num_episodes, desc=f"collecting {env_cfg.type}/{env_cfg.task}", disable=not progress
+        ) as bar:
+            while kept < num_episodes and attempted < max_attempts:
+                frames, success = _rollout(env, expert, seed + attempted, observation_keys)
+                attempted += 1
+                successes += success
+                if success or keep_failed:
+                    for frame in frames:
+                        dataset.add_frame({**frame, "task": task})
+                    dataset.save_episode()
+                    kept += 1
+                    bar.update(1)
+                bar.set_postfix(attempted=attempted, success=f"{successes / attempted:.0%}")
+        dataset.finalize()
+        elapsed = time.perf_counter() - start
+    finally:
+        env.close()
+    if kept < num_episodes:
+        logger.warning("only %d of %d episodes kept after %d attempts", kept, num_episodes, attempted)
+    return CollectSummary(dataset, kept, attempted, successes, elapsed)
+
+
+def collect_dataset(
+    env_cfg: SimEnvConfig,
+    num_episodes: int,
+    repo_id: str,
+    root: str | Path | None = None,
+    **kwargs: Any,
+) -> LeRobotDataset:
+    """Like :func:`collect`, returning just the dataset (for the benchmark pipeline)."""
+    return collect(env_cfg, num_episodes, repo_id, root, **kwargs).dataset
+
+
+@parser.wrap()
+def collect_cli(cfg: CollectConfig) -> CollectSummary:
+    summary = collect(
+        cfg.env,
+        cfg.num_episodes,
+        cfg.dataset.repo_id,
+        cfg.dataset.root,
+        keep_failed=cfg.keep_failed,
+        seed=cfg.seed,
+        use_videos=cfg.dataset.video,
+        max_attempts=cfg.max_attempts,
+    )
+    print(summary.line())
+    return summary
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO)
+    collect_cli()
+
+
+if __name__ == "__main__":
+    main()
