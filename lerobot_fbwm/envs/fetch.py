@@ -82,9 +82,7 @@ class _JointSafeMujocoUtils:
         return getattr(mujoco_utils, name)
 
     def _joint_slice(self, model: Any, name: str, velocity: bool) -> slice:
-        joint_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
-        if joint_id == -1:
-            raise KeyError(f"joint {name!r} is not part of the model")
+        joint_id = model.joint(name).id  # KeyError for an unknown name
         joint_type = int(model.jnt_type[joint_id])  # int() on both sides: the enum/np.int32 fix
         widths, addresses = (
             (self._QVEL_WIDTH, model.jnt_dofadr) if velocity else (self._QPOS_WIDTH, model.jnt_qposadr)

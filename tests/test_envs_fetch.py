@@ -1,0 +1,137 @@
+"""OOD Fetch envs: gymnasium contract, perturbation (persists thanks to the mocap re-sync), the
+int-comparing joint helpers that make gymnasium-robotics work with mujoco >= 3.12, errors."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from gymnasium_robotics.utils import mujoco_utils
+
+import lerobot_fbwm.envs  # noqa: F401  (registers the gym ids)
+from lerobot_fbwm.envs.fetch import ARM_JOINT_NAMES, FetchOODEnv, _JointSafeMujocoUtils
+from lerobot_fbwm.envs.spec import FETCH_TASKS
+
+pytestmark = pytest.mark.filterwarnings("ignore:.*infinity:UserWarning")
+GOAL = slice(12, 15)  # desired goal inside environment_state
+OBJECT = slice(0, 3)
+
+
+@pytest.mark.parametrize("gym_id", [t.gym_id for t in FETCH_TASKS.values()])
+@pytest.mark.parametrize("obs_type", ["state", "pixels_agent_pos"])
+def test_gymnasium_env_checker(gym_id: str, obs_type: str) -> None:
+    env = gym.make(gym_id, obs_type=obs_type, joint_noise_std=0.1)
+    try:
+        check_env(env.unwrapped, skip_render_check=False)
+        obs, info = env.reset(seed=0)
+        assert obs["agent_pos"].shape == (10,)
+        if obs_type == "state":
+            assert obs["environment_state"].shape == (15,)
+        else:
+            assert obs["pixels"]["front"].shape == (96, 96, 3) and obs["pixels"]["front"].dtype == np.uint8
+        assert info["joint_offset"].shape == (7,)
+        assert env.render().shape == (96, 96, 3)
+        assert env.spec.max_episode_steps == 50 and env.metadata["render_fps"] == 25
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("task", ["pick_and_place", "push"])
+def test_same_seed_same_scene_and_perturbation_holds(task: str) -> None:
+    clean, noisy = FetchOODEnv(task=task), FetchOODEnv(task=task, joint_noise_std=0.1)
+    displacement = []
+    for seed in range(8):
+        obs_clean, _ = clean.reset(seed=seed)
+        obs_noisy, info = noisy.reset(seed=seed)
+        state_clean, state_noisy = obs_clean["environment_state"], obs_noisy["environment_state"]
+        np.testing.assert_allclose(state_noisy[OBJECT], state_clean[OBJECT], atol=1e-9)
+        np.testing.assert_allclose(state_noisy[GOAL], state_clean[GOAL], atol=1e-9)
+        gap = np.linalg.norm(obs_noisy["agent_pos"][:3] - obs_clean["agent_pos"][:3])
+        for _ in range(5):  # zero actions: the mocap was moved onto the perturbed gripper, so it stays
+            obs_noisy, *_ = noisy.step(np.zeros(4))
+            obs_clean, *_ = clean.step(np.zeros(4))
+        later_gap = np.linalg.norm(obs_noisy["agent_pos"][:3] - obs_clean["agent_pos"][:3])
+        assert later_gap > 0.5 * gap
+        displacement.append(gap)
+        arm_q = noisy.fetch.data.qpos[noisy.fetch._arm_qadr]
+        assert np.all(arm_q >= noisy.fetch.arm_lower) and np.all(arm_q <= noisy.fetch.arm_upper)
+        assert np.abs(info["joint_offset"]).max() > 1e-3
+    assert np.mean(displacement) > 0.03  # sigma = 0.1 rad moves the gripper by several cm
+    clean.close()
+    noisy.close()
+
+
+def test_offset_std_matches_sigma() -> None:
+    env = FetchOODEnv(joint_noise_std=0.1)
+    offsets = np.stack([env.reset(seed=s)[1]["joint_offset"] for s in range(120)])
+    env.close()
+    unclipped = offsets[:, [2, 4, 6]]  # the three roll joints have no limits
+    # relative standard error of the std of 360 normals: 3.7 %; +-15 % is 4 SE
+    assert abs(unclipped.std() / 0.1 - 1.0) < 0.15
+    assert offsets.std() < 0.1 * 1.15  # clipping only ever shrinks the offsets
+
+
+class _OpaqueJointType:
+    """A joint-type value that compares equal to nothing but converts with int(): what mujoco >= 3.12
+    enums effectively give gymnasium-robotics' ``joint_type in (mjJNT_HINGE, mjJNT_SLIDE)`` check."""
+
+    def __init__(self, value: int) -> None:
+        self._value = int(value)
+
+    def __int__(self) -> int:
+        return self._value
+
+    def __eq__(self, other: object) -> bool:
+        return NotImplemented
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+class _ModelWithOpaqueJointTypes:
+    def __init__(self, model: mujoco.MjModel) -> None:
+        self._model = model
+        self.jnt_type = [_OpaqueJointType(t) for t in model.jnt_type]
+
+    def __getattr__(self, name: str):
+        return getattr(self._model, name)
+
+
+def test_joint_helpers_do_not_rely_on_enum_equality() -> None:
+    env = FetchOODEnv()
+    env.reset(seed=0)
+    model, data = env.fetch.model, env.fetch.data
+    safe, opaque = _JointSafeMujocoUtils(), _ModelWithOpaqueJointTypes(model)
+    for name in ("object0:joint", ARM_JOINT_NAMES[0], "robot0:l_gripper_finger_joint"):
+        expected_qpos = mujoco_utils.get_joint_qpos(model, data, name)
+        expected_qvel = mujoco_utils.get_joint_qvel(model, data, name)
+        np.testing.assert_array_equal(safe.get_joint_qpos(opaque, data, name), expected_qpos)
+        np.testing.assert_array_equal(safe.get_joint_qvel(opaque, data, name), expected_qvel)
+    free_qpos = safe.get_joint_qpos(opaque, data, "object0:joint")
+    assert free_qpos.shape == (7,) and safe.get_joint_qvel(opaque, data, "object0:joint").shape == (6,)
+    safe.set_joint_qpos(opaque, data, ARM_JOINT_NAMES[1], 0.25)
+    safe.set_joint_qvel(opaque, data, ARM_JOINT_NAMES[1], -0.5)
+    assert mujoco_utils.get_joint_qpos(model, data, ARM_JOINT_NAMES[1])[0] == 0.25
+    assert mujoco_utils.get_joint_qvel(model, data, ARM_JOINT_NAMES[1])[0] == -0.5
+    qpos, qvel = safe.robot_get_obs(opaque, data, env.fetch._model_names.joint_names)
+    np.testing.assert_array_equal(
+        qpos, mujoco_utils.robot_get_obs(model, data, env.fetch._model_names.joint_names)[0]
+    )
+    assert qvel.shape == qpos.shape
+    with pytest.raises(KeyError):
+        safe.get_joint_qpos(opaque, data, "no_such_joint")
+    # the env's own helper object is the safe one, and the real module is left untouched
+    assert isinstance(env.fetch._utils, _JointSafeMujocoUtils)
+    assert mujoco_utils.get_joint_qpos.__module__ == "gymnasium_robotics.utils.mujoco_utils"
+    env.close()
+
+
+def test_bad_arguments_raise_clear_errors() -> None:
+    with pytest.raises(ValueError, match="unknown fetch task 'FetchSlide-v4'"):
+        FetchOODEnv(task="FetchSlide-v4")
+    with pytest.raises(ValueError, match="joint_noise_std"):
+        FetchOODEnv(joint_noise_std=-1.0)
+    with pytest.raises(ValueError, match="at least 32x32"):
+        FetchOODEnv(obs_type="pixels_agent_pos", image_height=24, image_width=24)
+    assert FetchOODEnv(task="FetchPush-v4").task_name == FetchOODEnv(task="push").task_name == "push"

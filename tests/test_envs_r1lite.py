@@ -1,0 +1,167 @@
+"""R1-Lite-style env: gymnasium contract, OOD protocol, action modes, low-level API, errors."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import lerobot_fbwm.envs  # noqa: F401  (registers the gym ids)
+from lerobot_fbwm.envs.ood import JointPerturbation
+from lerobot_fbwm.envs.r1lite import JOINT_LOWER, JOINT_UPPER, MAX_DELTA_RAD, R1LiteEnv
+from lerobot_fbwm.envs.spec import R1LITE_TASKS
+
+
+@pytest.mark.parametrize("gym_id", [t.gym_id for t in R1LITE_TASKS.values()])
+@pytest.mark.parametrize("obs_type", ["state", "pixels_agent_pos"])
+def test_gymnasium_env_checker(gym_id: str, obs_type: str) -> None:
+    env = gym.make(gym_id, obs_type=obs_type, joint_noise_std=0.1)
+    try:
+        check_env(env.unwrapped, skip_render_check=False)
+        obs, _ = env.reset(seed=0)
+        if obs_type == "state":
+            assert obs["environment_state"].shape == env.observation_space["environment_state"].shape
+        else:
+            assert {k: v.shape for k, v in obs["pixels"].items()} == {
+                "head": (96, 96, 3),
+                "wrist": (96, 96, 3),
+            }
+            assert obs["pixels"]["head"].dtype == np.uint8
+        frame = env.render()
+        assert frame.shape == (96, 96, 3) and frame.dtype == np.uint8
+        assert env.spec.max_episode_steps == R1LITE_TASKS[env.unwrapped.task].max_episode_steps
+        assert env.metadata["render_fps"] == 10
+        assert env.unwrapped.task_description
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("task", ["pick_place", "two_stage"])
+def test_same_seed_same_scene_with_and_without_noise(task: str) -> None:
+    clean, noisy = R1LiteEnv(task=task), R1LiteEnv(task=task, joint_noise_std=0.1)
+    for seed in range(5):
+        obs_clean, info_clean = clean.reset(seed=seed)
+        obs_noisy, info_noisy = noisy.reset(seed=seed)
+        # objects and pads identical, arm different
+        np.testing.assert_array_equal(obs_clean["environment_state"], obs_noisy["environment_state"])
+        np.testing.assert_array_equal(info_clean["joint_offset"], np.zeros(6))
+        assert np.abs(info_noisy["joint_offset"]).max() > 1e-3
+        np.testing.assert_allclose(
+            noisy.joint_positions() - clean.joint_positions(), info_noisy["joint_offset"], atol=1e-6
+        )
+        assert info_noisy["joint_noise_std"] == 0.1
+    # a seed reproduces its perturbation; another seed gives another one
+    _, again = noisy.reset(seed=4)
+    np.testing.assert_array_equal(again["joint_offset"], info_noisy["joint_offset"])
+    _, other = noisy.reset(seed=5)
+    assert not np.allclose(other["joint_offset"], info_noisy["joint_offset"])
+    clean_scenes = {tuple(clean.reset(seed=s)[0]["environment_state"][:2]) for s in range(5)}
+    assert len(clean_scenes) == 5  # the scene does depend on the seed
+
+
+def test_offset_std_matches_sigma_and_is_unbiased() -> None:
+    sigma, resets = 0.1, 400
+    env = R1LiteEnv(joint_noise_std=sigma)
+    offsets = np.stack([env.reset(seed=s)[1]["joint_offset"] for s in range(resets)])
+    # the home pose is > 0.3 rad from every limit, so at sigma=0.1 clipping almost never happens
+    n = offsets.size
+    # sample std of n normals has relative standard error 1/sqrt(2n) = 1.4 %: +-6 % is > 4 SE
+    assert abs(offsets.std() / sigma - 1.0) < 0.06
+    assert abs(offsets.mean()) < 4 * sigma / np.sqrt(n)
+    # each joint is perturbed independently
+    per_joint = offsets.std(axis=0)
+    assert np.all(np.abs(per_joint / sigma - 1.0) < 0.15)
+    assert np.abs(np.corrcoef(offsets.T) - np.eye(6)).max() < 0.2
+
+
+def test_perturbed_joints_stay_within_limits() -> None:
+    env = R1LiteEnv(joint_noise_std=2.0)  # large enough that clipping is frequent
+    at_limit = 0
+    for seed in range(50):
+        _, info = env.reset(seed=seed)
+        q = env.joint_positions()
+        assert np.all(q >= JOINT_LOWER - 1e-9) and np.all(q <= JOINT_UPPER + 1e-9)
+        np.testing.assert_allclose(q - env.home_q, info["joint_offset"], atol=1e-6)
+        at_limit += int(np.sum(np.isclose(q, JOINT_LOWER) | np.isclose(q, JOINT_UPPER)))
+    assert at_limit > 20  # clipping really happened (and was reported after clipping)
+
+
+def test_joint_perturbation_unit() -> None:
+    with pytest.raises(ValueError, match="joint_noise_std"):
+        JointPerturbation(-0.1)
+    with pytest.raises(ValueError, match="joint_noise_std"):
+        JointPerturbation(float("nan"))
+    small, large = JointPerturbation(0.05), JointPerturbation(0.1)
+    small.reseed(7)
+    large.reseed(7)
+    q = np.zeros(3)
+    bound = np.full(3, np.inf)
+    _, small_offset = small.perturb(q, -bound, bound)
+    _, large_offset = large.perturb(q, -bound, bound)
+    np.testing.assert_allclose(large_offset, 2 * small_offset)  # one direction per seed, scaled by sigma
+    q_tilde, offset = large.perturb(q, np.full(3, -0.01), np.full(3, 0.01))
+    assert np.all(np.abs(q_tilde) <= 0.01) and np.allclose(offset, q_tilde)
+
+
+def test_delta_mode_keeps_the_perturbation_and_absolute_mode_erases_it() -> None:
+    """Why delta is the benchmark default: a zero delta holds the perturbed pose, while replaying the
+    in-distribution absolute home targets pulls the arm back within one step."""
+    delta = R1LiteEnv(action_mode="delta", joint_noise_std=0.1)
+    absolute = R1LiteEnv(action_mode="absolute", joint_noise_std=0.1)
+    _, info = delta.reset(seed=3)
+    absolute.reset(seed=3)
+    for _ in range(5):
+        delta.step(np.append(np.zeros(6), 100.0))
+        absolute.step(np.append(absolute.home_q, 100.0))
+    assert np.abs(delta.joint_positions() - delta.home_q).max() > 0.5 * np.abs(info["joint_offset"]).max()
+    assert np.abs(absolute.joint_positions() - absolute.home_q).max() < 0.02
+    assert delta.action_space.high[0] == pytest.approx(MAX_DELTA_RAD)
+    assert absolute.action_space.low[1] == pytest.approx(JOINT_LOWER[1])
+
+
+def test_low_level_api() -> None:
+    env = R1LiteEnv(render_mode=None)
+    env.reset(seed=0)
+    assert env.joint_positions().shape == (6,)
+    assert env.gripper_position() == pytest.approx(100.0)
+    target = env.home_q + np.array([0.2, 0.1, -0.1, 0.0, 0.1, 0.3])
+    t0 = env.data.time
+    for _ in range(15):
+        env.apply_joint_targets(target, 0.0)
+    assert env.data.time - t0 == pytest.approx(1.5)  # one control period (0.1 s) per call
+    np.testing.assert_allclose(env.joint_positions(), target, atol=0.03)
+    assert env.gripper_position() < 5.0
+    env.apply_joint_targets(JOINT_UPPER + 1.0, 100.0)  # targets are clipped to the limits
+    np.testing.assert_allclose(env.data.ctrl[:6], JOINT_UPPER)
+    frames = env.render_cameras((48, 64))
+    assert {k: v.shape for k, v in frames.items()} == {"head": (48, 64, 3), "wrist": (48, 64, 3)}
+    assert env.render() is None  # render_mode=None
+    env.close()
+
+
+def test_cameras_see_the_objects() -> None:
+    """The head view shows the red cube and the green pad (the prototype's camera hid them)."""
+    env = R1LiteEnv(obs_type="pixels_agent_pos")
+    red_px, green_px = [], []
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed)
+        head = obs["pixels"]["head"].astype(int)
+        red_px.append(np.sum((head[..., 0] > 150) & (head[..., 1] < 80) & (head[..., 2] < 80)))
+        green_px.append(np.sum((head[..., 1] > 120) & (head[..., 0] < 80) & (head[..., 2] < 100)))
+    env.close()
+    assert min(red_px) >= 20  # a 5 cm cube covers > 20 of the 96x96 pixels
+    assert min(green_px) >= 30
+
+
+def test_bad_arguments_raise_clear_errors() -> None:
+    with pytest.raises(ValueError, match="unknown r1lite task 'stack'"):
+        R1LiteEnv(task="stack")
+    with pytest.raises(ValueError, match="joint_noise_std"):
+        R1LiteEnv(joint_noise_std=-0.1)
+    with pytest.raises(ValueError, match="at least 32x32"):
+        R1LiteEnv(obs_type="pixels_agent_pos", image_height=16, image_width=16)
+    with pytest.raises(ValueError, match="action_mode"):
+        R1LiteEnv(action_mode="velocity")
+    with pytest.raises(ValueError, match="obs_type"):
+        R1LiteEnv(obs_type="pixels")
