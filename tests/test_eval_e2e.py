@@ -1,0 +1,88 @@
+"""End to end: expert demos -> lerobot-train -> lerobot-eval on r1lite_sim with sigma = 0.1 starts.
+
+The policy type is a parameter: add an entry to POLICY_TRAIN_FLAGS to run the same pipeline for it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from lerobot_fbwm.envs import R1LiteSimEnvConfig
+from lerobot_fbwm.scripts.collect import collect
+from tests.fbwm_helpers import TINY_POLICY_FLAGS, TINY_TRAIN_FLAGS, pretrained_dir, run_cli, run_lerobot_train
+
+# lerobot-train flags for a tiny CPU policy of each type (lerobot notes §4.6).
+POLICY_TRAIN_FLAGS: dict[str, list[str]] = {
+    "diffusion": [
+        "--policy.type=diffusion",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--policy.pretrained_backbone_weights=null",
+        "--policy.use_group_norm=true",
+        "--policy.down_dims=[32,64]",
+        "--policy.horizon=8",
+        "--policy.n_action_steps=4",
+        "--policy.num_train_timesteps=10",
+    ],
+    "fbwm": ["--policy.type=fbwm", *TINY_POLICY_FLAGS],
+}
+EVAL_EPISODES = 2
+EVAL_EPISODE_LENGTH = 20  # enough to exercise resets, chunking and success bookkeeping, kept short for CI
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory) -> tuple[str, Path]:
+    root = tmp_path_factory.mktemp("e2e") / "demos"
+    summary = collect(R1LiteSimEnvConfig(task="pick_place"), 6, "local/e2e_demos", root, progress=False)
+    assert summary.episodes_kept == 6
+    return "local/e2e_demos", root
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy_type", sorted(POLICY_TRAIN_FLAGS))
+def test_train_then_eval_with_perturbed_starts(policy_type: str, demos, tmp_path) -> None:
+    from lerobot.scripts import lerobot_eval
+
+    repo_id, root = demos
+    train_dir, eval_dir = tmp_path / "train", tmp_path / "eval"
+    run_lerobot_train(
+        [
+            *POLICY_TRAIN_FLAGS[policy_type],
+            f"--dataset.repo_id={repo_id}",
+            f"--dataset.root={root}",
+            *TINY_TRAIN_FLAGS,
+            "--batch_size=4",
+            "--steps=2",
+            f"--output_dir={train_dir}",
+        ]
+    )
+    run_cli(
+        lerobot_eval.main,
+        [
+            "lerobot-eval",
+            f"--policy.path={pretrained_dir(train_dir)}",
+            "--policy.device=cpu",
+            "--env.type=r1lite_sim",
+            "--env.joint_noise_std=0.1",
+            f"--env.episode_length={EVAL_EPISODE_LENGTH}",
+            f"--eval.n_episodes={EVAL_EPISODES}",
+            "--eval.batch_size=2",
+            "--eval.use_async_envs=false",
+            f"--output_dir={eval_dir}",
+        ],
+    )
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    overall = info["overall"]
+    assert overall["n_episodes"] == EVAL_EPISODES
+    assert 0.0 <= overall["pc_success"] <= 100.0
+    (task,) = info["per_task"]
+    assert task["task_group"] == "r1lite_sim"
+    metrics = task["metrics"]
+    assert len(metrics["successes"]) == len(metrics["sum_rewards"]) == EVAL_EPISODES
+    # success is counted by eval from info["is_success"]; rewards are 1 only on success steps
+    assert all(reward <= EVAL_EPISODE_LENGTH for reward in metrics["sum_rewards"])
+    assert len(overall["video_paths"]) == EVAL_EPISODES
+    assert all(Path(p).is_file() and Path(p).stat().st_size > 0 for p in overall["video_paths"])
