@@ -7,21 +7,11 @@ import numpy as np
 import pytest
 
 import lerobot_fbwm.envs  # noqa: F401  (registers the gym ids)
-from lerobot_fbwm.envs.experts import ExpertTeleop, R1LiteExpert, make_expert
+from lerobot_fbwm.envs.experts import ExpertTeleop, R1LiteExpert, make_expert, rollout_expert
 from lerobot_fbwm.envs.spec import FETCH_TASKS, R1LITE_TASKS
 
 GYM_IDS = [t.gym_id for t in R1LITE_TASKS.values()] + [t.gym_id for t in FETCH_TASKS.values()]
 SEEDS = (11, 12, 13)
-
-
-def _run_episode(env: gym.Env, expert, seed: int) -> tuple[bool, int]:
-    obs, _ = env.reset(seed=seed)
-    expert.reset()
-    for step in range(env.spec.max_episode_steps):
-        obs, _, terminated, truncated, info = env.step(expert.act(obs))
-        if terminated or truncated:
-            return bool(info["is_success"]), step + 1
-    raise AssertionError("TimeLimit did not end the episode")
 
 
 @pytest.mark.parametrize("sigma", [0.0, 0.1])
@@ -29,7 +19,7 @@ def _run_episode(env: gym.Env, expert, seed: int) -> tuple[bool, int]:
 def test_expert_succeeds(gym_id: str, sigma: float) -> None:
     env = gym.make(gym_id, joint_noise_std=sigma)
     expert = make_expert(env)
-    results = [_run_episode(env, expert, seed) for seed in SEEDS]
+    results = [rollout_expert(env, expert, seed) for seed in SEEDS]
     env.close()
     assert all(success for success, _ in results), results
     # success ends the episode (terminated) well before the cap

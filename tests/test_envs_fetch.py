@@ -1,41 +1,18 @@
-"""OOD Fetch envs: gymnasium contract, perturbation (persists thanks to the mocap re-sync), the
+"""OOD Fetch envs: perturbation (persists thanks to the mocap re-sync), the
 int-comparing joint helpers that make gymnasium-robotics work with mujoco >= 3.12, errors."""
 
 from __future__ import annotations
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 from gymnasium_robotics.utils import mujoco_utils
 
-import lerobot_fbwm.envs  # noqa: F401  (registers the gym ids)
 from lerobot_fbwm.envs.fetch import ARM_JOINT_NAMES, FetchOODEnv, _JointSafeMujocoUtils
-from lerobot_fbwm.envs.spec import FETCH_TASKS
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*infinity:UserWarning")
 GOAL = slice(12, 15)  # desired goal inside environment_state
 OBJECT = slice(0, 3)
-
-
-@pytest.mark.parametrize("gym_id", [t.gym_id for t in FETCH_TASKS.values()])
-@pytest.mark.parametrize("obs_type", ["state", "pixels_agent_pos"])
-def test_gymnasium_env_checker(gym_id: str, obs_type: str) -> None:
-    env = gym.make(gym_id, obs_type=obs_type, joint_noise_std=0.1)
-    try:
-        check_env(env.unwrapped, skip_render_check=False)
-        obs, info = env.reset(seed=0)
-        assert obs["agent_pos"].shape == (10,)
-        if obs_type == "state":
-            assert obs["environment_state"].shape == (15,)
-        else:
-            assert obs["pixels"]["front"].shape == (96, 96, 3) and obs["pixels"]["front"].dtype == np.uint8
-        assert info["joint_offset"].shape == (7,)
-        assert env.render().shape == (96, 96, 3)
-        assert env.spec.max_episode_steps == 50 and env.metadata["render_fps"] == 25
-    finally:
-        env.close()
 
 
 @pytest.mark.parametrize("task", ["pick_and_place", "push"])
@@ -103,22 +80,25 @@ def test_joint_helpers_do_not_rely_on_enum_equality() -> None:
     env.reset(seed=0)
     model, data = env.fetch.model, env.fetch.data
     safe, opaque = _JointSafeMujocoUtils(), _ModelWithOpaqueJointTypes(model)
-    for name in ("object0:joint", ARM_JOINT_NAMES[0], "robot0:l_gripper_finger_joint"):
-        expected_qpos = mujoco_utils.get_joint_qpos(model, data, name)
-        expected_qvel = mujoco_utils.get_joint_qvel(model, data, name)
-        np.testing.assert_array_equal(safe.get_joint_qpos(opaque, data, name), expected_qpos)
-        np.testing.assert_array_equal(safe.get_joint_qvel(opaque, data, name), expected_qvel)
-    free_qpos = safe.get_joint_qpos(opaque, data, "object0:joint")
-    assert free_qpos.shape == (7,) and safe.get_joint_qvel(opaque, data, "object0:joint").shape == (6,)
+    # (joint, qpos width, qvel width): free joint, hinge, slide
+    for name, nq, nv in (
+        ("object0:joint", 7, 6),
+        (ARM_JOINT_NAMES[0], 1, 1),
+        ("robot0:l_gripper_finger_joint", 1, 1),
+    ):
+        joint = model.joint(name)
+        qadr, dadr = int(model.jnt_qposadr[joint.id]), int(model.jnt_dofadr[joint.id])
+        np.testing.assert_array_equal(safe.get_joint_qpos(opaque, data, name), data.qpos[qadr : qadr + nq])
+        np.testing.assert_array_equal(safe.get_joint_qvel(opaque, data, name), data.qvel[dadr : dadr + nv])
+    lift = model.joint(ARM_JOINT_NAMES[1])
     safe.set_joint_qpos(opaque, data, ARM_JOINT_NAMES[1], 0.25)
     safe.set_joint_qvel(opaque, data, ARM_JOINT_NAMES[1], -0.5)
-    assert mujoco_utils.get_joint_qpos(model, data, ARM_JOINT_NAMES[1])[0] == 0.25
-    assert mujoco_utils.get_joint_qvel(model, data, ARM_JOINT_NAMES[1])[0] == -0.5
-    qpos, qvel = safe.robot_get_obs(opaque, data, env.fetch._model_names.joint_names)
-    np.testing.assert_array_equal(
-        qpos, mujoco_utils.robot_get_obs(model, data, env.fetch._model_names.joint_names)[0]
-    )
-    assert qvel.shape == qpos.shape
+    assert data.qpos[model.jnt_qposadr[lift.id]] == 0.25 and data.qvel[model.jnt_dofadr[lift.id]] == -0.5
+    joint_names = env.fetch._model_names.joint_names
+    robot_joints = [model.joint(n) for n in joint_names if n.startswith("robot")]
+    qpos, qvel = safe.robot_get_obs(opaque, data, joint_names)
+    np.testing.assert_array_equal(qpos, [data.qpos[model.jnt_qposadr[j.id]] for j in robot_joints])
+    np.testing.assert_array_equal(qvel, [data.qvel[model.jnt_dofadr[j.id]] for j in robot_joints])
     with pytest.raises(KeyError):
         safe.get_joint_qpos(opaque, data, "no_such_joint")
     # the env's own helper object is the safe one, and the real module is left untouched

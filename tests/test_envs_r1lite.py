@@ -1,40 +1,12 @@
-"""R1-Lite-style env: gymnasium contract, OOD protocol, action modes, low-level API, errors."""
+"""R1-Lite-style env: OOD protocol, action modes, low-level API, cameras, errors."""
 
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 
-import lerobot_fbwm.envs  # noqa: F401  (registers the gym ids)
 from lerobot_fbwm.envs.ood import JointPerturbation
 from lerobot_fbwm.envs.r1lite import JOINT_LOWER, JOINT_UPPER, MAX_DELTA_RAD, R1LiteEnv
-from lerobot_fbwm.envs.spec import R1LITE_TASKS
-
-
-@pytest.mark.parametrize("gym_id", [t.gym_id for t in R1LITE_TASKS.values()])
-@pytest.mark.parametrize("obs_type", ["state", "pixels_agent_pos"])
-def test_gymnasium_env_checker(gym_id: str, obs_type: str) -> None:
-    env = gym.make(gym_id, obs_type=obs_type, joint_noise_std=0.1)
-    try:
-        check_env(env.unwrapped, skip_render_check=False)
-        obs, _ = env.reset(seed=0)
-        if obs_type == "state":
-            assert obs["environment_state"].shape == env.observation_space["environment_state"].shape
-        else:
-            assert {k: v.shape for k, v in obs["pixels"].items()} == {
-                "head": (96, 96, 3),
-                "wrist": (96, 96, 3),
-            }
-            assert obs["pixels"]["head"].dtype == np.uint8
-        frame = env.render()
-        assert frame.shape == (96, 96, 3) and frame.dtype == np.uint8
-        assert env.spec.max_episode_steps == R1LITE_TASKS[env.unwrapped.task].max_episode_steps
-        assert env.metadata["render_fps"] == 10
-        assert env.unwrapped.task_description
-    finally:
-        env.close()
 
 
 @pytest.mark.parametrize("task", ["pick_place", "two_stage"])

@@ -27,7 +27,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
-from lerobot_fbwm.envs._render import default_gl_backend, validate_image_size
+from lerobot_fbwm.envs._render import default_gl_backend
 from lerobot_fbwm.envs.ood import validate_noise_std
 from lerobot_fbwm.envs.spec import (
     FETCH_ACTION_NAMES,
@@ -36,7 +36,6 @@ from lerobot_fbwm.envs.spec import (
     FETCH_CONTROL_HZ,
     FETCH_ENVIRONMENT_STATE_NAMES,
     FETCH_TASKS,
-    OBS_TYPES,
     R1LITE_CAMERAS,
     R1LITE_CONTROL_HZ,
     R1LITE_STATE_NAMES,
@@ -44,6 +43,7 @@ from lerobot_fbwm.envs.spec import (
     r1lite_action_names,
     r1lite_environment_state_names,
     r1lite_task,
+    validate_env_arguments,
 )
 
 
@@ -65,10 +65,8 @@ class SimEnvConfig(EnvConfig):
 
     def __post_init__(self) -> None:
         self._resolve_task()
-        if self.obs_type not in OBS_TYPES:
-            raise ValueError(f"unknown obs_type {self.obs_type!r}; choose one of {OBS_TYPES}")
+        validate_env_arguments(self.obs_type, "rgb_array", self.image_size, self.image_size)
         self.joint_noise_std = validate_noise_std(self.joint_noise_std)
-        validate_image_size(self.image_size, self.image_size)
         if self.fps != self.control_hz:
             raise ValueError(f"{self.type} runs at a fixed {self.control_hz} Hz; got fps={self.fps}")
         if self.episode_length is not None and self.episode_length < 1:
@@ -102,6 +100,16 @@ class SimEnvConfig(EnvConfig):
     @property
     def task_description(self) -> str:
         return self._task.description
+
+    @property
+    def gym_kwargs(self) -> dict[str, Any]:
+        """Constructor arguments of the env (both env classes take these)."""
+        return {
+            "obs_type": self.obs_type,
+            "joint_noise_std": self.joint_noise_std,
+            "image_height": self.image_size,
+            "image_width": self.image_size,
+        }
 
     @property
     def uses_pixels(self) -> bool:
@@ -181,13 +189,7 @@ class R1LiteSimEnvConfig(SimEnvConfig):
 
     @property
     def gym_kwargs(self) -> dict[str, Any]:
-        return {
-            "obs_type": self.obs_type,
-            "action_mode": self.action_mode,
-            "joint_noise_std": self.joint_noise_std,
-            "image_height": self.image_size,
-            "image_width": self.image_size,
-        }
+        return {**super().gym_kwargs, "action_mode": self.action_mode}
 
     def vector_names(self) -> dict[str, list[str]]:
         return {
@@ -212,15 +214,6 @@ class FetchOODEnvConfig(SimEnvConfig):
     def _resolve_task(self) -> None:
         self._task_name = fetch_task_name(str(self.task))
         self._task = FETCH_TASKS[self._task_name]
-
-    @property
-    def gym_kwargs(self) -> dict[str, Any]:
-        return {
-            "obs_type": self.obs_type,
-            "joint_noise_std": self.joint_noise_std,
-            "image_height": self.image_size,
-            "image_width": self.image_size,
-        }
 
     def vector_names(self) -> dict[str, list[str]]:
         return {

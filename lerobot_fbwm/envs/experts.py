@@ -16,6 +16,7 @@ robot plugin's sim transport.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from enum import IntEnum
 from typing import Any, Protocol
 
@@ -47,6 +48,29 @@ def make_expert(env: gym.Env) -> Expert:
     if isinstance(base, FetchOODEnv):
         return FetchPushExpert(base) if base.task_name == "push" else FetchPickAndPlaceExpert(base)
     raise TypeError(f"no scripted expert for {type(base).__name__}")
+
+
+def rollout_expert(
+    env: gym.Env,
+    expert: Expert,
+    seed: int | None,
+    on_step: Callable[[dict[str, Any], np.ndarray], None] | None = None,
+) -> tuple[bool, int]:
+    """One expert episode until termination or truncation: ``(success, steps)``.
+
+    ``on_step(observation, action)`` sees each observation with the action taken from it.
+    """
+    observation, _ = env.reset(seed=seed)
+    expert.reset()
+    steps = 0
+    while True:
+        action = expert.act(observation)
+        if on_step is not None:
+            on_step(observation, action)
+        observation, _, terminated, truncated, info = env.step(action)
+        steps += 1
+        if terminated or truncated:
+            return bool(info["is_success"]), steps
 
 
 class ExpertTeleop:

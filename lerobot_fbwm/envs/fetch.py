@@ -25,7 +25,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from lerobot_fbwm.envs._render import import_mujoco, rendering_backend_error, validate_image_size
+from lerobot_fbwm.envs._render import import_mujoco, rendering_backend_error
 from lerobot_fbwm.envs.ood import JointPerturbation
 from lerobot_fbwm.envs.spec import (
     FETCH_ACTION_NAMES,
@@ -34,8 +34,8 @@ from lerobot_fbwm.envs.spec import (
     FETCH_CONTROL_HZ,
     FETCH_ENVIRONMENT_STATE_NAMES,
     FETCH_TASKS,
-    OBS_TYPES,
     fetch_task_name,
+    validate_env_arguments,
 )
 
 mujoco = import_mujoco()
@@ -182,11 +182,7 @@ class FetchOODEnv(gym.Env):
         render_mode: str | None = "rgb_array",
     ) -> None:
         self.task_name = fetch_task_name(task)
-        if obs_type not in OBS_TYPES:
-            raise ValueError(f"unknown obs_type {obs_type!r}; choose one of {OBS_TYPES}")
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
-        validate_image_size(image_height, image_width)
+        validate_env_arguments(obs_type, render_mode, image_height, image_width)
         self.obs_type, self.render_mode = obs_type, render_mode
         self.task_description = FETCH_TASKS[self.task_name].description
         self.fetch = _FETCH_CLASSES[self.task_name](

@@ -40,10 +40,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from lerobot_fbwm.envs._render import import_mujoco, rendering_backend_error, validate_image_size
+from lerobot_fbwm.envs._render import import_mujoco, rendering_backend_error
 from lerobot_fbwm.envs.ood import JointPerturbation
 from lerobot_fbwm.envs.spec import (
-    OBS_TYPES,
     R1LITE_ACTION_MODES,
     R1LITE_ACTION_NAMES,
     R1LITE_CAMERAS,
@@ -54,6 +53,7 @@ from lerobot_fbwm.envs.spec import (
     r1lite_action_names,
     r1lite_environment_state_names,
     r1lite_task,
+    validate_env_arguments,
 )
 
 mujoco = import_mujoco()
@@ -288,12 +288,8 @@ class R1LiteEnv(gym.Env):
         render_width: int | None = None,
     ) -> None:
         self.task_spec = r1lite_task(task)
-        if obs_type not in OBS_TYPES:
-            raise ValueError(f"unknown obs_type {obs_type!r}; choose one of {OBS_TYPES}")
         self.action_names = r1lite_action_names(action_mode)
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
-        validate_image_size(image_height, image_width)
+        validate_env_arguments(obs_type, render_mode, image_height, image_width)
         self.task, self.obs_type, self.action_mode, self.render_mode = (
             task,
             obs_type,

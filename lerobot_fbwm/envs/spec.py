@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 
+from lerobot_fbwm.envs._render import validate_image_size
+
 # ---------------------------------------------------------------------------------------- R1-Lite
 R1LITE_CONTROL_HZ = 10
 R1LITE_JOINT_NAMES: tuple[str, ...] = tuple(f"right_arm_joint{i}" for i in range(1, 7))
@@ -127,22 +129,31 @@ def fetch_task_name(task: str) -> str:
     return aliases[task]
 
 
+# ------------------------------------------------------------------------------ shared checks
+def validate_env_arguments(
+    obs_type: str, render_mode: str | None, image_height: int, image_width: int
+) -> None:
+    """Constructor checks every env shares: observation type, render mode, camera size."""
+    if obs_type not in OBS_TYPES:
+        raise ValueError(f"unknown obs_type {obs_type!r}; choose one of {OBS_TYPES}")
+    if render_mode not in (None, "rgb_array"):
+        raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
+    validate_image_size(image_height, image_width)
+
+
 # ---------------------------------------------------------------------------------- registration
 def register_gym_envs() -> None:
     """Register every env with gymnasium by string entry point (mujoco loads on first gym.make)."""
-    for name, task in R1LITE_TASKS.items():
-        if task.gym_id not in gym.registry:
-            gym.register(
-                task.gym_id,
-                entry_point="lerobot_fbwm.envs.r1lite:R1LiteEnv",
-                max_episode_steps=task.max_episode_steps,
-                kwargs={"task": name},
-            )
-    for name, task in FETCH_TASKS.items():
-        if task.gym_id not in gym.registry:
-            gym.register(
-                task.gym_id,
-                entry_point="lerobot_fbwm.envs.fetch:FetchOODEnv",
-                max_episode_steps=task.max_episode_steps,
-                kwargs={"task": name},
-            )
+    entry_points = (
+        (R1LITE_TASKS, "lerobot_fbwm.envs.r1lite:R1LiteEnv"),
+        (FETCH_TASKS, "lerobot_fbwm.envs.fetch:FetchOODEnv"),
+    )
+    for tasks, entry_point in entry_points:
+        for name, task in tasks.items():
+            if task.gym_id not in gym.registry:
+                gym.register(
+                    task.gym_id,
+                    entry_point=entry_point,
+                    max_episode_steps=task.max_episode_steps,
+                    kwargs={"task": name},
+                )

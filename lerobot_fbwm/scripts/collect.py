@@ -26,7 +26,7 @@ from lerobot.envs.configs import EnvConfig
 from tqdm import tqdm
 
 from lerobot_fbwm.envs.configs import R1LiteSimEnvConfig, SimEnvConfig
-from lerobot_fbwm.envs.experts import make_expert
+from lerobot_fbwm.envs.experts import make_expert, rollout_expert
 
 logger = logging.getLogger(__name__)
 
@@ -88,19 +88,14 @@ def _observation_value(observation: dict[str, Any], env_key: str) -> np.ndarray:
 
 def _rollout(env: Any, expert: Any, seed: int, observation_keys: dict[str, str]) -> tuple[list[dict], bool]:
     """One expert episode as dataset frames (observation before each action), and whether it succeeded."""
-    observation, _ = env.reset(seed=seed)
-    expert.reset()
     frames: list[dict[str, Any]] = []
-    success = False
-    while True:
-        action = expert.act(observation)
+
+    def record(observation: dict[str, Any], action: np.ndarray) -> None:
         frame = {key: _observation_value(observation, env_key) for env_key, key in observation_keys.items()}
-        frame["action"] = np.asarray(action, dtype=np.float32)
-        frames.append(frame)
-        observation, _, terminated, truncated, info = env.step(action)
-        success = bool(info["is_success"])
-        if terminated or truncated:
-            return frames, success
+        frames.append({**frame, "action": np.asarray(action, dtype=np.float32)})
+
+    success, _ = rollout_expert(env, expert, seed, on_step=record)
+    return frames, success
 
 
 def collect(

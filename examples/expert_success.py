@@ -1,0 +1,76 @@
+"""Success of the scripted experts over N seeded episodes per task, in-distribution and at sigma = 0.1.
+
+    python examples/expert_success.py [--episodes 100] [--output expert_success.json]
+
+Episode ``i`` uses seed ``seed0 + i`` for both sigmas, so the two rows of a task share their scenes and
+differ only in the initial-joint perturbation. Success = ``info["is_success"]`` when the episode ends
+(the envs terminate on success; gymnasium's TimeLimit truncates at the task's cap).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "1")
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+
+import lerobot_fbwm.envs  # noqa: E402, F401  (registers the gym ids)
+from lerobot_fbwm.envs.experts import make_expert, rollout_expert  # noqa: E402
+from lerobot_fbwm.envs.spec import FETCH_TASKS, R1LITE_TASKS  # noqa: E402
+
+GYM_IDS = [t.gym_id for t in R1LITE_TASKS.values()] + [t.gym_id for t in FETCH_TASKS.values()]
+
+
+def evaluate(gym_id: str, sigma: float, episodes: int, seed0: int) -> dict:
+    env = gym.make(gym_id, joint_noise_std=sigma)
+    expert = make_expert(env)
+    start = time.perf_counter()
+    results = [rollout_expert(env, expert, seed0 + i) for i in range(episodes)]
+    elapsed = time.perf_counter() - start
+    env.close()
+    successes = [ok for ok, _ in results]
+    steps = [n for ok, n in results if ok]
+    return {
+        "env": gym_id,
+        "joint_noise_std": sigma,
+        "episodes": episodes,
+        "success_rate": float(np.mean(successes)),
+        "failed_seeds": [seed0 + i for i, ok in enumerate(successes) if not ok],
+        "mean_steps_to_success": float(np.mean(steps)) if steps else None,
+        "max_episode_steps": env.spec.max_episode_steps,
+        "sec_per_episode": elapsed / episodes,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--seed0", type=int, default=1000)
+    parser.add_argument("--sigmas", type=float, nargs="+", default=[0.0, 0.1])
+    parser.add_argument("--output", default="expert_success.json")
+    args = parser.parse_args()
+    rows = []
+    print(f"{'env':38s} {'sigma':>5s} {'success':>8s} {'steps':>6s} {'s/ep':>6s}")
+    for gym_id in GYM_IDS:
+        for sigma in args.sigmas:
+            row = evaluate(gym_id, sigma, args.episodes, args.seed0)
+            rows.append(row)
+            steps = row["mean_steps_to_success"]
+            print(
+                f"{gym_id:38s} {sigma:5.2f} {row['success_rate']:8.1%} "
+                f"{steps if steps is None else round(steps, 1)!s:>6s} {row['sec_per_episode']:6.3f}",
+                flush=True,
+            )
+    with open(args.output, "w") as f:
+        json.dump(rows, f, indent=1)
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()
