@@ -1,0 +1,171 @@
+"""Latency of ``select_action`` when it generates a chunk, per guidance mode, on CPU.
+
+    python examples/benchmark_latency.py [--repeats 5] [--output outputs/benchmarks/latency.json]
+
+Measures, side by side in one run (ratios are what count on noisy machines):
+- p50/p95 of the chunk-generating ``select_action`` call for off / open_loop / feedback / feedback+beta,
+  for a state-only and a two-camera (96x96) config, with DDPM 100 steps and DDIM 10 steps, guidance on
+  the last 10 denoising steps, and an expert memory of 100k latents;
+- p50/p95 of the exact nearest-neighbour search over 100k expert latents.
+Targets: guided / off <= 1.25 for DDPM 100 steps with guidance_steps=10; NN search <= 2 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
+from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+
+MEMORY_SIZE = 100_000
+MODES = {
+    "off": {"guidance": "off", "action_aware_beta": 0.0},
+    "open_loop": {"guidance": "open_loop", "action_aware_beta": 0.0},
+    "feedback": {"guidance": "feedback", "action_aware_beta": 0.0},
+    "feedback+beta": {"guidance": "feedback", "action_aware_beta": 0.5},
+}
+SCHEDULERS = {"DDPM-100": ("DDPM", 100), "DDIM-10": ("DDIM", 10)}
+
+
+def make_policy(
+    with_cameras: bool, scheduler: str, steps: int, down_dims: tuple[int, ...] = (256, 512, 1024)
+) -> FeedbackGuidedDiffusionPolicy:
+    inputs = {
+        "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+        "observation.environment_state": PolicyFeature(FeatureType.ENV, (10,)),
+    }
+    if with_cameras:
+        inputs = {
+            "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+            "observation.images.head": PolicyFeature(FeatureType.VISUAL, (3, 96, 96)),
+            "observation.images.wrist": PolicyFeature(FeatureType.VISUAL, (3, 96, 96)),
+        }
+    config = FeedbackGuidedDiffusionConfig(
+        input_features=inputs,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+        device="cpu",
+        horizon=16,
+        n_action_steps=8,
+        noise_scheduler_type=scheduler,
+        num_train_timesteps=100,
+        num_inference_steps=steps,
+        guidance_steps=10,
+        down_dims=down_dims,
+    )
+    policy = FeedbackGuidedDiffusionPolicy(config).eval()
+    torch.nn.init.normal_(policy.world_model.delta_out.weight, std=0.1)
+    dim = config.latent_dim
+    policy.expert_memory.set(torch.randn(MEMORY_SIZE, dim), torch.rand(dim) + 0.1)
+    return policy
+
+
+def observation(with_cameras: bool) -> dict[str, torch.Tensor]:
+    obs = {"observation.state": torch.rand(1, 7) * 2 - 1}
+    if with_cameras:
+        obs["observation.images.head"] = torch.rand(1, 3, 96, 96)
+        obs["observation.images.wrist"] = torch.rand(1, 3, 96, 96)
+    else:
+        obs["observation.environment_state"] = torch.rand(1, 10) * 2 - 1
+    return obs
+
+
+def percentiles(samples: list[float]) -> dict[str, float]:
+    values = torch.tensor(samples, dtype=torch.float64)
+    return {
+        "p50_ms": float(values.quantile(0.5)) * 1e3,
+        "p95_ms": float(values.quantile(0.95)) * 1e3,
+        "n": len(samples),
+    }
+
+
+def time_chunk_generation(policy, obs) -> float:
+    policy.reset()  # empty action queue: the next call generates a chunk
+    start = time.perf_counter()
+    with torch.inference_mode():
+        policy.select_action(dict(obs))
+    return time.perf_counter() - start
+
+
+def benchmark_select_action(repeats: int, down_dims: tuple[int, ...]) -> list[dict]:
+    rows = []
+    for obs_name, with_cameras in (("state", False), ("2x96x96 cameras", True)):
+        for sched_name, (scheduler, steps) in SCHEDULERS.items():
+            policy = make_policy(with_cameras, scheduler, steps, down_dims)
+            obs = observation(with_cameras)
+            n = repeats if steps > 10 else 4 * repeats
+            samples: dict[str, list[float]] = {mode: [] for mode in MODES}
+            time_chunk_generation(policy, obs)  # warm-up
+            # Interleave modes round by round so drifting machine load hits every mode alike.
+            for _ in range(n):
+                for mode, overrides in MODES.items():
+                    for key, value in overrides.items():
+                        setattr(policy.config, key, value)
+                    samples[mode].append(time_chunk_generation(policy, obs))
+            off = percentiles(samples["off"])
+            for mode in MODES:
+                stats = percentiles(samples[mode])
+                rows.append(
+                    {
+                        "observations": obs_name,
+                        "scheduler": sched_name,
+                        "guidance_steps": policy.config.guidance_steps,
+                        "mode": mode,
+                        **stats,
+                        "ratio_vs_off_p50": stats["p50_ms"] / off["p50_ms"],
+                    }
+                )
+    return rows
+
+
+def benchmark_nearest_neighbour(repeats: int = 200) -> dict:
+    memory = make_policy(False, "DDIM", 10).expert_memory
+    rows = {}
+    for batch in (1, 8):
+        query = torch.randn(batch, memory.latent_dim)
+        samples = []
+        for _ in range(repeats + 5):
+            start = time.perf_counter()
+            memory.nearest(query)
+            samples.append(time.perf_counter() - start)
+        rows[f"batch_{batch}"] = percentiles(samples[5:])
+    return {"memory_size": MEMORY_SIZE, "latent_dim": memory.latent_dim, **rows}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=5, help="timed chunks per mode (x4 for DDIM-10)")
+    parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/latency.json"))
+    parser.add_argument("--down_dims", type=int, nargs="+", default=[256, 512, 1024], help="U-Net widths")
+    args = parser.parse_args()
+    torch.manual_seed(0)
+    rows = benchmark_select_action(args.repeats, tuple(args.down_dims))
+    nn_stats = benchmark_nearest_neighbour()
+    print(f"{'observations':<17} {'scheduler':<9} {'mode':<14} {'p50 ms':>9} {'p95 ms':>9} {'x off':>6}")
+    for row in rows:
+        print(
+            f"{row['observations']:<17} {row['scheduler']:<9} {row['mode']:<14} {row['p50_ms']:>9.1f} "
+            f"{row['p95_ms']:>9.1f} {row['ratio_vs_off_p50']:>6.2f}"
+        )
+    for key in ("batch_1", "batch_8"):
+        s = nn_stats[key]
+        print(f"nearest neighbour over {MEMORY_SIZE} latents ({key}): p50 {s['p50_ms']:.3f} ms, p95 {s['p95_ms']:.3f} ms")
+    result = {
+        "down_dims": args.down_dims,
+        "machine": {"platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads()},
+        "select_action": rows,
+        "nearest_neighbour": nn_stats,
+    }
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()
