@@ -519,9 +519,11 @@ class SimBackend(Backend):
         cameras: Sequence[str] = ("head", "wrist"),
         seed: int = 0,
         joint_noise: float = 0.0,
+        rate_hz: float | None = None,
     ) -> None:
         super().__init__(cameras if image_size else [])
         self.mode = mode
+        self.requested_rate_hz = rate_hz
         self.image_size = image_size
         self.seed = seed
         self.joint_noise = joint_noise
@@ -532,6 +534,7 @@ class SimBackend(Backend):
         self._frames: dict[str, Frame] = {}
         self._teleop: Target | None = None
         self._counter = 0
+        self._render_pending = False
 
     def start(self) -> None:
         try:  # full lerobot_fbwm install only; never needed on the robot
@@ -543,15 +546,18 @@ class SimBackend(Backend):
         self.sim = SimArm(
             image_size=self.image_size, cameras=self.cameras, seed=self.seed, joint_noise=self.joint_noise
         )
-        self.rate_hz = 1.0 / self.sim.control_period_s
-        self._sample(time.time())
+        # Real-time ticks at the sim's control rate unless told otherwise (e.g. 15 Hz to mimic the robot's
+        # policy rate; each tick still advances one sim control period).
+        self.rate_hz = self.requested_rate_hz or 1.0 / self.sim.control_period_s
+        self._sample_state(time.time())
+        self._render()
         self._next_tick = time.monotonic()
 
     def stop(self) -> None:
         if self.sim is not None:
             self.sim.close()
 
-    def _sample(self, stamp: float) -> None:
+    def _sample_state(self, stamp: float) -> None:
         self._counter += 1
         cmd_seq = self._target[2] if self._target else -1
         self._state = ArmState(
@@ -561,10 +567,16 @@ class SimBackend(Backend):
             self._counter,
             cmd_seq,
         )
+
+    def _render(self) -> None:
+        stamp = self._state.stamp
         for camera, rgb in self.sim.render().items():
             self._frames[camera] = Frame(ImageData("jpeg", encode_jpeg(rgb), stamp), self._counter)
+        self._render_pending = False
 
     def tick(self) -> float:
+        if self._render_pending:  # the state of this tick went out already; now its images
+            self._render()
         mono = time.monotonic()
         if mono < self._next_tick:
             return self._next_tick - mono
@@ -576,11 +588,13 @@ class SimBackend(Backend):
             self.sim.apply(self._target[0], self._target[1])
         else:  # nothing commanded yet: hold the current pose
             self.sim.apply(self.sim.joint_positions(), self.sim.gripper_position())
-        self._sample(time.time())
+        self._sample_state(time.time())
+        # Publish the state first (return 0: the server publishes, then calls tick again to render), so
+        # command -> fresh state latency does not include rendering and JPEG encoding.
+        self._render_pending = True
         # Fixed-rate schedule; after a stall (e.g. a slow render) restart from now instead of bursting.
-        period = self.sim.control_period_s
-        self._next_tick = max(self._next_tick + period, time.monotonic())
-        return max(0.0, self._next_tick - time.monotonic())
+        self._next_tick = max(self._next_tick + 1.0 / self.rate_hz, time.monotonic())
+        return 0.0
 
     def latest_state(self) -> ArmState | None:
         return self._state
@@ -600,7 +614,8 @@ class SimBackend(Backend):
     def reset(self, seed: int | None) -> None:
         self.sim.reset(seed)
         self._target = None
-        self._sample(time.time())
+        self._sample_state(time.time())
+        self._render()
 
 
 # ---- the server ------------------------------------------------------------------------------------
@@ -883,6 +898,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--sim-joint-noise", type=float, default=0.0, help="sim backend: initial joint noise (rad)"
     )
+    p.add_argument(
+        "--sim-rate", type=float, default=None, help="sim backend: ticks/s (default: its control rate)"
+    )
     p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
     p.add_argument("--check", metavar="HOST", help="do not serve: check the bridge running at HOST")
     p.add_argument("--log-level", default="INFO")
@@ -894,7 +912,7 @@ def make_backend(args: argparse.Namespace) -> Backend:
     if args.backend == "sim":
         h, _, w = args.sim_image_size.partition("x")
         size = None if args.no_cameras else (int(h), int(w or h))
-        return SimBackend(args.mode, size, list(cameras), args.sim_seed, args.sim_joint_noise)
+        return SimBackend(args.mode, size, list(cameras), args.sim_seed, args.sim_joint_noise, args.sim_rate)
     adapter: RosAdapter = Ros2Adapter() if args.backend == "ros2" else Ros1Adapter()
     indices = [int(i) for i in args.arm_indices.split(",")]
     topics = RosTopics(cameras=cameras)

@@ -32,7 +32,15 @@ class BridgeConnectionError(LinkError):
 
 
 class WatchdogError(LinkError):
-    """State (or a camera) went stale: commanding has been stopped."""
+    """State (or a camera) went stale: commanding has been stopped.
+
+    ``detected_at`` is the ``time.monotonic()`` at which the staleness was first noticed (by the
+    receiver thread, even while the control loop is busy, e.g. inside a slow policy call).
+    """
+
+    def __init__(self, message: str, detected_at: float | None = None) -> None:
+        super().__init__(message)
+        self.detected_at = time.monotonic() if detected_at is None else detected_at
 
 
 class BridgeRejectedError(LinkError):
@@ -67,7 +75,7 @@ def decode_image(data: bytes, height: int, width: int) -> np.ndarray:
     img = img.convert("RGB")
     if img.size != (width, height):
         img = img.resize((width, height), Image.BILINEAR)
-    return np.asarray(img, dtype=np.uint8)
+    return np.array(img, dtype=np.uint8)  # a writable copy: torch.from_numpy warns on read-only arrays
 
 
 class Link(abc.ABC):
@@ -81,8 +89,8 @@ class Link(abc.ABC):
         """Release the transport; with ``hold`` first ask the arm to hold its measured position."""
 
     @abc.abstractmethod
-    def fresh_state(self, max_age_s: float) -> StateSample:
-        """Latest state; raises ``WatchdogError`` if it is older than ``max_age_s``."""
+    def fresh_state(self) -> StateSample:
+        """Latest state; raises ``WatchdogError`` if it is older than the link's watchdog timeout."""
 
     @abc.abstractmethod
     def images(self, sizes: dict[str, tuple[int, int]], max_age_s: float) -> dict[str, np.ndarray]:
@@ -196,8 +204,15 @@ class BridgeClient:
 class StateStream:
     """Background subscriber to the bridge's state/image stream; keeps only the latest of each."""
 
-    def __init__(self, ctx: zmq.Context, host: str, state_port: int) -> None:
+    def __init__(
+        self, ctx: zmq.Context, host: str, state_port: int, watchdog_timeout_s: float | None = None
+    ) -> None:
         self.endpoint = f"tcp://{host}:{state_port}"
+        self.watchdog_timeout_s = watchdog_timeout_s
+        # Set (latched) by the receiver thread once the state is older than the timeout, so the link
+        # refuses to command from that moment on, even if the control loop only looks much later.
+        self.tripped_at: float | None = None
+        self.tripped_age = 0.0
         self._sock = ctx.socket(zmq.SUB)
         self._sock.setsockopt(zmq.LINGER, 0)
         self._sock.setsockopt(zmq.RCVHWM, 32)
@@ -205,6 +220,7 @@ class StateStream:
         self._sock.connect(self.endpoint)
         self._order = P.OrderChecker()
         self._lock = threading.Lock()
+        self._new_state = threading.Condition(self._lock)
         self._state: StateSample | None = None
         self._images: dict[str, tuple[bytes, float, int]] = {}  # camera -> (bytes, received, counter)
         self._fatal: Exception | None = None
@@ -217,7 +233,8 @@ class StateStream:
     def _run(self) -> None:
         last_warning = 0.0
         while not self._stop.is_set():
-            if not self._sock.poll(timeout=50):
+            self._check_watchdog()
+            if not self._sock.poll(timeout=20):
                 continue
             try:
                 msg = P.decode(self._sock.recv_multipart())
@@ -234,6 +251,18 @@ class StateStream:
                     logger.warning("dropped a message from %s: %s", self.endpoint, e)
                 continue
             self._store(msg)
+
+    def _check_watchdog(self) -> None:
+        if self.watchdog_timeout_s is None or self.tripped_at is not None:
+            return
+        with self._lock:
+            state = self._state
+        if state is None:  # before the first state: connect() reports that case
+            return
+        age = time.monotonic() - state.received
+        if age > self.watchdog_timeout_s:
+            self.tripped_at, self.tripped_age = time.monotonic(), age
+            logger.error("no state from %s for %.2f s: commanding stopped", self.endpoint, age)
 
     def _store(self, msg: P.Message) -> None:
         now = time.monotonic()
@@ -253,6 +282,7 @@ class StateStream:
             with self._lock:
                 self._state = sample
                 self.states_received += 1
+                self._new_state.notify_all()
         elif msg.type == P.IMAGE:
             with self._lock:
                 counter = self._images.get(body["camera"], (b"", 0.0, 0))[2] + 1
@@ -266,6 +296,18 @@ class StateStream:
         with self._lock:
             self._check_fatal()
             return self._state
+
+    def wait_for_command(self, cmd_seq: int, timeout_s: float) -> StateSample | None:
+        """Block until a state sampled after command ``cmd_seq`` arrives (None on timeout)."""
+        with self._lock:
+            self._new_state.wait_for(
+                lambda: (
+                    self._fatal is not None or (self._state is not None and self._state.cmd_seq >= cmd_seq)
+                ),
+                timeout_s,
+            )
+            self._check_fatal()
+            return self._state if self._state is not None and self._state.cmd_seq >= cmd_seq else None
 
     def latest_image(self, camera: str) -> tuple[bytes, float, int] | None:
         with self._lock:
@@ -289,15 +331,12 @@ class ZmqLink(Link):
         mode: str,
         cameras: Sequence[str],
         connect_timeout_s: float,
+        watchdog_timeout_s: float,
         client: str = "r1lite_follower",
     ) -> None:
         self.host, self.state_port, self.cmd_port = host, state_port, cmd_port
-        self.mode, self.cameras, self.connect_timeout_s, self.client = (
-            mode,
-            list(cameras),
-            connect_timeout_s,
-            client,
-        )
+        self.mode, self.cameras, self.client = mode, list(cameras), client
+        self.connect_timeout_s, self.watchdog_timeout_s = connect_timeout_s, watchdog_timeout_s
         self._ctx: zmq.Context | None = None
         self._client: BridgeClient | None = None
         self._stream: StateStream | None = None
@@ -311,7 +350,7 @@ class ZmqLink(Link):
     def connect(self) -> None:
         self._ctx = zmq.Context()
         self._client = BridgeClient(self._ctx, self.host, self.cmd_port, self.client, self.mode)
-        self._stream = StateStream(self._ctx, self.host, self.state_port)
+        self._stream = StateStream(self._ctx, self.host, self.state_port, self.watchdog_timeout_s)
         deadline = time.monotonic() + self.connect_timeout_s
         try:
             welcome = self._client.hello(self.connect_timeout_s)
@@ -356,15 +395,19 @@ class ZmqLink(Link):
             raise LinkError("the link is not connected")
         return self._client, self._stream
 
-    def fresh_state(self, max_age_s: float) -> StateSample:
+    def fresh_state(self) -> StateSample:
         _, stream = self._require()
         state = stream.latest_state()
-        age = float("inf") if state is None else time.monotonic() - state.received
-        if age > max_age_s:
+        now = time.monotonic()
+        age = float("inf") if state is None else now - state.received
+        if stream.tripped_at is not None or age > self.watchdog_timeout_s:
+            detected_at = stream.tripped_at if stream.tripped_at is not None else now
             raise WatchdogError(
-                f"no fresh arm state from {self.describe()} for {age:.2f} s (watchdog_timeout_s={max_age_s}); "
-                "stopped commanding the arm. Check that the bridge process is still running, the network link "
-                f"to {self.host}, and that HDAS still publishes /hdas/feedback_arm_right on the robot."
+                f"no fresh arm state from {self.describe()} for {age:.2f} s "
+                f"(watchdog_timeout_s={self.watchdog_timeout_s}); stopped commanding the arm. Check that the "
+                f"bridge process is still running, the network link to {self.host}, and that HDAS still "
+                "publishes /hdas/feedback_arm_right on the robot.",
+                detected_at=detected_at,
             )
         return state
 
@@ -403,6 +446,11 @@ class ZmqLink(Link):
     def latest_state(self) -> StateSample | None:
         _, stream = self._require()
         return stream.latest_state()
+
+    def wait_for_command(self, cmd_seq: int, timeout_s: float) -> StateSample | None:
+        """The first state that reflects command ``cmd_seq`` (for latency measurements)."""
+        _, stream = self._require()
+        return stream.wait_for_command(cmd_seq, timeout_s)
 
     def close(self, hold: bool) -> None:
         if self._client is not None:
@@ -452,7 +500,7 @@ class SimLink(Link):
 
         self.sim = acquire_sim(self.sim_id, **self._kwargs)
 
-    def fresh_state(self, max_age_s: float) -> StateSample:
+    def fresh_state(self) -> StateSample:
         sim = self.sim
         return StateSample(
             sim.joint_positions(), sim.gripper_position(), time.time(), self._seq, time.monotonic()

@@ -80,7 +80,15 @@ class R1LiteFollower(Robot):
         if cfg.transport == "sim":
             first = next(iter(self._image_sizes.values()), None)
             return SimLink(cfg.sim_id, cameras, first, cfg.sim_seed, cfg.sim_joint_noise, cfg.sim_task)
-        return ZmqLink(cfg.host, cfg.state_port, cfg.cmd_port, cfg.mode, cameras, cfg.connect_timeout_s)
+        return ZmqLink(
+            cfg.host,
+            cfg.state_port,
+            cfg.cmd_port,
+            cfg.mode,
+            cameras,
+            cfg.connect_timeout_s,
+            cfg.watchdog_timeout_s,
+        )
 
     @check_if_already_connected
     def connect(self, calibrate: bool = True) -> None:
@@ -94,7 +102,7 @@ class R1LiteFollower(Robot):
         if self._fault is not None:
             raise self._fault
         try:
-            return self.link.fresh_state(self.config.watchdog_timeout_s)
+            return self.link.fresh_state()
         except LinkError as e:
             self._fault = e  # latch: no command is sent after a watchdog trip, even if data resumes
             raise

@@ -156,14 +156,15 @@ class R1LitePassthrough(_R1LiteTeleop):
             P.MODE_PASSTHROUGH,
             [],
             cfg.connect_timeout_s,
-            "r1lite_passthrough",
+            cfg.watchdog_timeout_s,
+            client="r1lite_passthrough",
         )
         link.connect()
         self._link = link
 
     @check_if_not_connected
     def get_action(self) -> dict[str, float]:
-        state = self._link.fresh_state(self.config.watchdog_timeout_s)
+        state = self._link.fresh_state()
         raw_max, invert = self.config.gripper_raw_max, self.config.gripper_invert
         if state.teleop is None:
             # The operator has not commanded anything yet: the arm holds where it is, so that is the target.
