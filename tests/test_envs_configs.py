@@ -9,6 +9,7 @@ import textwrap
 from dataclasses import dataclass
 
 import draccus
+import gymnasium as gym
 import numpy as np
 import pytest
 from lerobot.configs import FeatureType
@@ -84,6 +85,28 @@ def test_features_match_runtime_observations(cfg) -> None:
         vec.step(np.stack([vec.single_action_space.sample()] * 2))
     finally:
         vec.close()
+
+
+@pytest.mark.slow
+def test_async_vector_env_matches_sync() -> None:
+    """lerobot-eval's default (use_async_envs=true): workers rebuild the env from a picklable factory."""
+    cfg = R1LiteSimEnvConfig(joint_noise_std=0.1)
+    async_vec = cfg.create_envs(2, use_async_envs=True)[cfg.type][0]
+    sync_vec = cfg.create_envs(2, use_async_envs=False)[cfg.type][0]
+    try:
+        assert isinstance(async_vec, gym.vector.AsyncVectorEnv)
+        async_obs, async_info = async_vec.reset(seed=[3, 4])
+        sync_obs, sync_info = sync_vec.reset(seed=[3, 4])
+        np.testing.assert_array_equal(async_obs["agent_pos"], sync_obs["agent_pos"])
+        np.testing.assert_array_equal(async_info["joint_offset"], sync_info["joint_offset"])
+        action = np.zeros((2, 7), dtype=np.float32)
+        action[:, 6] = 100.0
+        np.testing.assert_allclose(
+            async_vec.step(action)[0]["agent_pos"], sync_vec.step(action)[0]["agent_pos"]
+        )
+    finally:
+        async_vec.close()
+        sync_vec.close()
 
 
 def test_state_mode_carries_environment_state_and_pixels_mode_does_not() -> None:

@@ -56,12 +56,13 @@ ARM_JOINT_NAMES: tuple[str, ...] = tuple(
         "wrist_roll",
     )
 )
-# Close-up free camera over the table (the default one is 2.5 m away: the block is ~2 px at 96 px).
+# Close-up free camera facing the robot across the table (the default one is 2.5 m away: the block is
+# ~2 px at 96 px; here ~6 px, and the air goals of PickAndPlace stay in view).
 CLOSEUP_CAMERA = {
-    "distance": 1.0,
+    "distance": 0.8,
     "azimuth": 180.0,
-    "elevation": -50.0,
-    "lookat": np.array([1.3, 0.75, 0.45]),
+    "elevation": -48.0,
+    "lookat": np.array([1.3, 0.75, 0.48]),
 }
 # Slices of gymnasium-robotics' 25-D "observation" vector (fetch_env.py, _get_obs).
 _GRIP_POS, _OBJ_POS, _GRIPPER_STATE = slice(0, 3), slice(3, 6), slice(9, 11)
