@@ -18,7 +18,7 @@ from PIL import Image
 
 from lerobot_fbwm.robots import R1LiteCameraConfig, R1LiteFollowerConfig
 from lerobot_fbwm.robots import protocol as P
-from lerobot_fbwm.robots.bridge import ArmState, Backend, BridgeServer, Frame, ImageData, Target
+from lerobot_fbwm.robots.bridge import ArmState, Backend, BridgeServer, Frame, ImageData, Target, check_bridge
 from lerobot_fbwm.robots.links import (
     BridgeClient,
     BridgeConnectionError,
@@ -148,9 +148,9 @@ def test_observation_command_and_hold_on_disconnect(bridge):
     np.testing.assert_allclose(q, [sent[k] for k in ACTION_KEYS[:6]])
     assert g == 20.0
     # The next state carries the command's seq: "fresh" = sampled after the command arrived.
-    while robot.link.latest_state().cmd_seq < 2 and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert robot.link.latest_state().cmd_seq == 2  # seq 1 was the hello
+    command_seq = robot.link._client._encoder.last_seq
+    state = robot.link.wait_for_command(command_seq, timeout_s=2.0)
+    assert state is not None and state.cmd_seq == command_seq
     robot.disconnect()
     while len(bridge.backend.targets) < 2 and time.monotonic() < deadline:
         time.sleep(0.01)
@@ -295,3 +295,12 @@ def test_plugin_rejects_a_bridge_of_another_protocol_version():
         finally:
             stream.close()
             pub.close(linger=0)
+
+
+def test_check_client_reports_what_the_bridge_serves(bridge):
+    report = check_bridge("127.0.0.1", bridge.state_port, bridge.cmd_port, P.MODE_COMMAND, seconds=0.5)
+    assert report["welcome"]["backend"] == "fake" and report["welcome"]["cameras"] == ["head"]
+    assert report["rates_hz"]["state"] > 10 and report["image_bytes"]["head"] > 100
+    assert report["last_state"]["q"] == pytest.approx(list(HOME))
+    with pytest.raises(TimeoutError, match="is the bridge running"):
+        check_bridge("127.0.0.1", free_port(), free_port(), P.MODE_COMMAND, seconds=0.3)

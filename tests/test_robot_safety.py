@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from lerobot.robots.utils import make_robot_from_config
@@ -158,3 +161,25 @@ def test_scripted_teleop_drives_the_shared_sim_scene(sim_robot):
         other = make_teleoperator_from_config(R1LiteScriptedConfig(transport="sim", sim_id="nowhere"))
         other.connect()
         other.get_action()
+
+
+def test_registration_is_cheap():
+    """Importing the plugin registers the configs without loading zmq, mujoco or the device modules."""
+    code = (
+        "import sys, lerobot_fbwm; "
+        "print(sorted(m for m in sys.modules if m.startswith(('lerobot_fbwm.robots', 'lerobot_fbwm.teleop'))), "
+        "'mujoco' in sys.modules, 'zmq' in sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+    )
+    modules, mujoco_loaded, zmq_loaded = out.stdout.strip().rsplit(" ", 2)
+    assert modules == str(
+        [
+            "lerobot_fbwm.robots",
+            "lerobot_fbwm.robots.config_r1lite_follower",
+            "lerobot_fbwm.teleoperators",
+            "lerobot_fbwm.teleoperators.config_r1lite",
+        ]
+    )
+    assert (mujoco_loaded, zmq_loaded) == ("False", "False")

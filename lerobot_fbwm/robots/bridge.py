@@ -164,26 +164,64 @@ class Backend(abc.ABC):
 
 
 class RosAdapter(abc.ABC):
-    """The few ROS calls the bridge makes, so ROS 1 and ROS 2 (and fakes in tests) are interchangeable."""
+    """The few ROS calls the bridge makes, so ROS 1 and ROS 2 (and fakes in tests) are interchangeable.
+
+    Subclasses bind a ROS client library; message conversion is shared here.
+    """
+
+    def __init__(self, sensor_msgs: Any) -> None:
+        self._msgs = sensor_msgs
 
     @abc.abstractmethod
     def start(self, node_name: str) -> None: ...
 
     @abc.abstractmethod
-    def subscribe_joint_state(self, topic: str, callback: Callable[[JointStateData], None]) -> None: ...
+    def _subscribe(self, msg_type: Any, topic: str, on_message: Callable[[Any], None], image: bool) -> None:
+        """Subscribe keeping only the latest message (``image``: the topic carries large messages)."""
 
     @abc.abstractmethod
-    def subscribe_compressed_image(self, topic: str, callback: Callable[[ImageData], None]) -> None: ...
+    def _create_publisher(self, msg_type: Any, topic: str) -> Any: ...
 
     @abc.abstractmethod
-    def joint_state_publisher(self, topic: str) -> Callable[[list[str], list[float], list[float]], None]:
-        """Return ``publish(names, positions, velocities)`` for a ``sensor_msgs/JointState`` topic."""
+    def _stamp(self, msg: Any) -> float:
+        """Header stamp in seconds."""
+
+    @abc.abstractmethod
+    def _now(self) -> Any:
+        """The library's current time, as a header stamp."""
 
     @abc.abstractmethod
     def spin_in_background(self) -> None: ...
 
     @abc.abstractmethod
     def shutdown(self) -> None: ...
+
+    def subscribe_joint_state(self, topic: str, callback: Callable[[JointStateData], None]) -> None:
+        self._subscribe(
+            self._msgs.JointState,
+            topic,
+            lambda m: callback(_joint_state_data(m, self._stamp(m))),
+            image=False,
+        )
+
+    def subscribe_compressed_image(self, topic: str, callback: Callable[[ImageData], None]) -> None:
+        self._subscribe(
+            self._msgs.CompressedImage, topic, lambda m: callback(_image_data(m, self._stamp(m))), image=True
+        )
+
+    def joint_state_publisher(self, topic: str) -> Callable[[list[str], list[float], list[float]], None]:
+        """Return ``publish(names, positions, velocities)`` for a ``sensor_msgs/JointState`` topic."""
+        pub = self._create_publisher(self._msgs.JointState, topic)
+
+        def publish(names: list[str], positions: list[float], velocities: list[float]) -> None:
+            msg = self._msgs.JointState()
+            msg.header.stamp = self._now()
+            msg.name = list(names)
+            msg.position = [float(x) for x in positions]
+            msg.velocity = [float(x) for x in velocities]
+            pub.publish(msg)
+
+        return publish
 
 
 def _stamp_or_now(stamp: float) -> float:
@@ -215,52 +253,31 @@ class Ros2Adapter(RosAdapter):
     def __init__(
         self, rclpy: Any = None, qos: Any = None, executors: Any = None, sensor_msgs: Any = None
     ) -> None:
+        super().__init__(sensor_msgs or _import_ros("sensor_msgs.msg", self.HINT))
         self._rclpy = rclpy or _import_ros("rclpy", self.HINT)
         self._qos = qos or _import_ros("rclpy.qos", self.HINT)
         self._executors = executors or _import_ros("rclpy.executors", self.HINT)
-        self._msgs = sensor_msgs or _import_ros("sensor_msgs.msg", self.HINT)
         self._node: Any = None
         self._executor: Any = None
         self._thread: threading.Thread | None = None
-
-    @staticmethod
-    def _stamp(msg: Any) -> float:
-        return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
 
     def start(self, node_name: str) -> None:
         self._rclpy.init(args=None)
         self._node = self._rclpy.create_node(node_name)
 
-    def subscribe_joint_state(self, topic: str, callback: Callable[[JointStateData], None]) -> None:
+    def _subscribe(self, msg_type: Any, topic: str, on_message: Callable[[Any], None], image: bool) -> None:
         # Sensor-data QoS (best effort, shallow): also matches reliable publishers, and never queues
-        # stale feedback behind fresh samples.
-        self._node.create_subscription(
-            self._msgs.JointState,
-            topic,
-            lambda m: callback(_joint_state_data(m, self._stamp(m))),
-            self._qos.qos_profile_sensor_data,
-        )
+        # stale samples behind fresh ones.
+        self._node.create_subscription(msg_type, topic, on_message, self._qos.qos_profile_sensor_data)
 
-    def subscribe_compressed_image(self, topic: str, callback: Callable[[ImageData], None]) -> None:
-        self._node.create_subscription(
-            self._msgs.CompressedImage,
-            topic,
-            lambda m: callback(_image_data(m, self._stamp(m))),
-            self._qos.qos_profile_sensor_data,
-        )
+    def _create_publisher(self, msg_type: Any, topic: str) -> Any:
+        return self._node.create_publisher(msg_type, topic, 1)  # reliable, depth 1: matches any subscriber
 
-    def joint_state_publisher(self, topic: str) -> Callable[[list[str], list[float], list[float]], None]:
-        pub = self._node.create_publisher(self._msgs.JointState, topic, 1)  # reliable: matches any subscriber
+    def _stamp(self, msg: Any) -> float:
+        return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
 
-        def publish(names: list[str], positions: list[float], velocities: list[float]) -> None:
-            msg = self._msgs.JointState()
-            msg.header.stamp = self._node.get_clock().now().to_msg()
-            msg.name = list(names)
-            msg.position = [float(x) for x in positions]
-            msg.velocity = [float(x) for x in velocities]
-            pub.publish(msg)
-
-        return publish
+    def _now(self) -> Any:
+        return self._node.get_clock().now().to_msg()
 
     def spin_in_background(self) -> None:
         self._executor = self._executors.SingleThreadedExecutor()
@@ -293,48 +310,27 @@ class Ros1Adapter(RosAdapter):
     HINT = "Source ROS 1 first (`source /opt/ros/noetic/setup.bash`) and check ROS_MASTER_URI."
 
     def __init__(self, rospy: Any = None, sensor_msgs: Any = None) -> None:
+        super().__init__(sensor_msgs or _import_ros("sensor_msgs.msg", self.HINT))
         self._rospy = rospy or _import_ros("rospy", self.HINT)
-        self._msgs = sensor_msgs or _import_ros("sensor_msgs.msg", self.HINT)
         self._subs: list[Any] = []
 
     def start(self, node_name: str) -> None:
         # disable_signals: the bridge installs its own SIGINT/SIGTERM handling and shuts down cleanly.
         self._rospy.init_node(node_name, anonymous=True, disable_signals=True)
 
-    def subscribe_joint_state(self, topic: str, callback: Callable[[JointStateData], None]) -> None:
-        self._subs.append(
-            self._rospy.Subscriber(
-                topic,
-                self._msgs.JointState,
-                lambda m: callback(_joint_state_data(m, m.header.stamp.to_sec())),
-                queue_size=1,
-                tcp_nodelay=True,
-            )
-        )
+    def _subscribe(self, msg_type: Any, topic: str, on_message: Callable[[Any], None], image: bool) -> None:
+        # A whole 1280x720 JPEG must fit in buff_size, or rospy falls behind into a stale backlog.
+        extra = {"buff_size": 2**24} if image else {"tcp_nodelay": True}
+        self._subs.append(self._rospy.Subscriber(topic, msg_type, on_message, queue_size=1, **extra))
 
-    def subscribe_compressed_image(self, topic: str, callback: Callable[[ImageData], None]) -> None:
-        self._subs.append(
-            self._rospy.Subscriber(
-                topic,
-                self._msgs.CompressedImage,
-                lambda m: callback(_image_data(m, m.header.stamp.to_sec())),
-                queue_size=1,
-                buff_size=2**24,  # room for a whole 1280x720 JPEG, or rospy drops into stale backlog
-            )
-        )
+    def _create_publisher(self, msg_type: Any, topic: str) -> Any:
+        return self._rospy.Publisher(topic, msg_type, queue_size=1)
 
-    def joint_state_publisher(self, topic: str) -> Callable[[list[str], list[float], list[float]], None]:
-        pub = self._rospy.Publisher(topic, self._msgs.JointState, queue_size=1)
+    def _stamp(self, msg: Any) -> float:
+        return msg.header.stamp.to_sec()
 
-        def publish(names: list[str], positions: list[float], velocities: list[float]) -> None:
-            msg = self._msgs.JointState()
-            msg.header.stamp = self._rospy.Time.now()
-            msg.name = list(names)
-            msg.position = [float(x) for x in positions]
-            msg.velocity = [float(x) for x in velocities]
-            pub.publish(msg)
-
-        return publish
+    def _now(self) -> Any:
+        return self._rospy.Time.now()
 
     def spin_in_background(self) -> None:
         """Nothing to do: rospy dispatches callbacks on its own threads."""

@@ -120,8 +120,11 @@ def _connect_help(host: str, state_port: int, cmd_port: int) -> str:
 class BridgeClient:
     """Request/reply and one-way messages on the bridge's command channel (DEALER -> ROUTER)."""
 
-    def __init__(self, ctx: zmq.Context, host: str, cmd_port: int, client: str, mode: str) -> None:
+    def __init__(self, ctx: zmq.Context | None, host: str, cmd_port: int, client: str, mode: str) -> None:
+        """``ctx=None``: the client owns a context of its own and terminates it on ``close()``."""
         self.host, self.cmd_port, self.client, self.mode = host, cmd_port, client, mode
+        self._own_ctx = zmq.Context() if ctx is None else None
+        ctx = ctx or self._own_ctx
         self.endpoint = f"tcp://{host}:{cmd_port}"
         self._encoder = P.Encoder()
         self._order = P.OrderChecker()
@@ -199,6 +202,8 @@ class BridgeClient:
 
     def close(self) -> None:
         self._sock.close()
+        if self._own_ctx is not None:
+            self._own_ctx.term()
 
 
 class StateStream:

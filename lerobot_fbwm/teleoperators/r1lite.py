@@ -6,7 +6,6 @@ import logging
 from typing import Any
 
 import numpy as np
-import zmq
 from lerobot.teleoperators.teleoperator import Teleoperator
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
@@ -52,7 +51,6 @@ class R1LiteScripted(_R1LiteTeleop):
     def __init__(self, config: R1LiteScriptedConfig) -> None:
         super().__init__(config)
         self.config = config
-        self._ctx: zmq.Context | None = None
         self._client: BridgeClient | None = None
         self._connected = False
         self._pending_reset = False
@@ -66,8 +64,7 @@ class R1LiteScripted(_R1LiteTeleop):
     def connect(self, calibrate: bool = True) -> None:
         cfg = self.config
         if cfg.transport == "zmq":
-            self._ctx = zmq.Context()
-            self._client = BridgeClient(self._ctx, cfg.host, cfg.cmd_port, "r1lite_scripted", P.MODE_COMMAND)
+            self._client = BridgeClient(None, cfg.host, cfg.cmd_port, "r1lite_scripted", P.MODE_COMMAND)
             try:
                 welcome = self._client.hello(cfg.request_timeout_s)
                 if welcome["backend"] != "sim":
@@ -119,9 +116,6 @@ class R1LiteScripted(_R1LiteTeleop):
         if self._client is not None:
             self._client.close()
             self._client = None
-        if self._ctx is not None:
-            self._ctx.term()
-            self._ctx = None
 
     @check_if_not_connected
     def disconnect(self) -> None:
