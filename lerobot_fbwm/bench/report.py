@@ -1,0 +1,526 @@
+"""Markdown report, plain-text table and target checks of a benchmark run, from its ``results.json``.
+
+Everything here is a pure function of the results dict, so a report can be regenerated (or a test
+can build one) without rerunning the benchmark. Optional parts that are missing (methods not run,
+no trajectory, ...) are left out of the tables and plots, and the report says so.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from lerobot_fbwm.bench.plots import (
+    plot_controllability,
+    plot_latent_mse,
+    plot_latent_trajectories,
+    plot_residual_bound,
+    plot_success,
+)
+from lerobot_fbwm.bench.stats import (
+    complete_summary,
+    entry_reduction,
+    residual_bound,
+    top_count,
+    top_share,
+)
+
+# Canonical method keys in the order of the paper's tables, with labels for entries that lack one.
+METHOD_LABELS = {
+    "base": "Base",
+    "std_guidance": "Std. guidance",
+    "feedback_wm": "+ Feedback WM",
+    "ours": "+ Action-aware (ours)",
+    "rollout_wm": "Rollout-enhanced WM",
+    "rollout_guidance": "Rollout guidance",
+    "mixed_bc": "Mixed BC",
+    "filtered_bc": "Filtered BC",
+}
+VERSION_KEYS = ("python", "torch", "lerobot", "mujoco", "lerobot_fbwm")
+HYPERPARAMETER_LABELS = {
+    "guidance_scale": "λ (guidance_scale)",
+    "guidance_steps": "τ_g (guidance_steps)",
+    "feedback_gain": "L (feedback_gain)",
+    "action_aware_beta": "β (action_aware_beta)",
+    "validation_success": "validation success",
+}
+
+# Targets of issue 5, as fractions (10 points = 0.10).
+MSE_REDUCTION_TARGET = 0.70
+OOD_GAIN_OVER_BASE = 0.10
+ID_DROP_ALLOWED = 0.03
+# Rates are k/n floats: 0.5 >= 0.4 + 0.1 must hold although 0.4 + 0.1 > 0.5 in binary floating point.
+_TOLERANCE = 1e-9
+
+MET, MISSED, NOT_EVALUATED = "MET", "MISSED", "NOT EVALUATED"
+
+PLOT_FILES = {
+    "latent_mse": "latent_mse.png",
+    "latent_trajectories": "latent_trajectories.png",
+    "controllability": "controllability.png",
+    "success": "success.png",
+    "residual_bound": "residual_bound.png",
+}
+REPORT_FILE = "report.md"
+
+
+# --------------------------------------------------------------------------------------------------
+# Normalising the results dict
+
+
+def summarised_methods(results: Mapping[str, Any]) -> dict[str, dict]:
+    """The methods that were run, canonical ones first, each with a label and summarised splits."""
+    methods = results.get("methods") or {}
+    ordered = [k for k in METHOD_LABELS if k in methods] + [k for k in methods if k not in METHOD_LABELS]
+    return {
+        key: {
+            "label": methods[key].get("label") or METHOD_LABELS.get(key, key),
+            "id": complete_summary(methods[key].get("id")),
+            "ood": complete_summary(methods[key].get("ood")),
+        }
+        for key in ordered
+    }
+
+
+def _missing_methods(methods: Mapping[str, Any]) -> list[str]:
+    return [label for key, label in METHOD_LABELS.items() if key not in methods]
+
+
+def _rate(methods: Mapping[str, dict], key: str, split: str) -> float | None:
+    entry = methods.get(key, {}).get(split)
+    return None if not entry or entry.get("rate") is None else float(entry["rate"])
+
+
+# --------------------------------------------------------------------------------------------------
+# Targets
+
+
+@dataclass(frozen=True)
+class TargetCheck:
+    """One target of issue 5: its status (MET / MISSED / NOT EVALUATED), the numbers, and the gap."""
+
+    name: str
+    status: str
+    detail: str
+    gap: str | None = None
+
+
+def _verdict(name: str, detail: str, gaps: list[str]) -> TargetCheck:
+    """MET when no gap was found, else MISSED with the gap sentences."""
+    return TargetCheck(name, MISSED if gaps else MET, detail, " ".join(gaps) or None)
+
+
+def _points(delta: float) -> str:
+    return f"{100 * delta:+.1f} points"
+
+
+def _require(methods: Mapping[str, dict], split: str, keys: tuple[str, ...]) -> str | None:
+    """Why a target cannot be evaluated (methods or splits missing), or None when it can."""
+    absent = [METHOD_LABELS.get(k, k) for k in keys if _rate(methods, k, split) is None]
+    return f"needs {split.upper()} results of {', '.join(absent)} (not run)" if absent else None
+
+
+def _check_mse_reduction(results: Mapping[str, Any], methods: Mapping[str, dict]) -> TargetCheck:
+    name = f"OOD latent-MSE reduction ≥ {100 * MSE_REDUCTION_TARGET:.0f} %"
+    entry = (results.get("latent_mse") or {}).get("ood")
+    reduction = entry_reduction(entry) if entry else None
+    if reduction is None:
+        return TargetCheck(name, NOT_EVALUATED, "no OOD latent-MSE measurement in the results")
+    detail = f"reduction {100 * reduction:.1f} % (open-loop {_fmt(entry.get('open_loop'))}, feedback {_fmt(entry.get('feedback'))})"
+    gaps = []
+    if reduction < MSE_REDUCTION_TARGET - _TOLERANCE:
+        gaps.append(
+            f"The feedback world model reduces the OOD latent prediction MSE by {100 * reduction:.1f} %, "
+            f"{100 * (MSE_REDUCTION_TARGET - reduction):.1f} points short of the {100 * MSE_REDUCTION_TARGET:.0f} % target."
+        )
+    return _verdict(name, detail, gaps)
+
+
+def _check_ood_success(results: Mapping[str, Any], methods: Mapping[str, dict]) -> TargetCheck:
+    name = f"OOD success: Ours ≥ Base + {100 * OOD_GAIN_OVER_BASE:.0f} points and ≥ Std. guidance"
+    missing = _require(methods, "ood", ("base", "std_guidance", "ours"))
+    if missing:
+        return TargetCheck(name, NOT_EVALUATED, missing)
+    ours, base, std = (_rate(methods, k, "ood") for k in ("ours", "base", "std_guidance"))
+    detail = f"Ours {ours:.2f} vs Base {base:.2f} ({_points(ours - base)}) and Std. guidance {std:.2f} ({_points(ours - std)})"
+    gaps = []
+    if ours < base + OOD_GAIN_OVER_BASE - _TOLERANCE:
+        gaps.append(
+            f"OOD success of Ours ({ours:.2f}) is {100 * (base + OOD_GAIN_OVER_BASE - ours):.1f} points short of "
+            f"Base + {100 * OOD_GAIN_OVER_BASE:.0f} points ({base + OOD_GAIN_OVER_BASE:.2f})."
+        )
+    if ours < std - _TOLERANCE:
+        gaps.append(
+            f"OOD success of Ours ({ours:.2f}) is {100 * (std - ours):.1f} points below Std. guidance ({std:.2f})."
+        )
+    return _verdict(name, detail, gaps)
+
+
+def _check_id_success(results: Mapping[str, Any], methods: Mapping[str, dict]) -> TargetCheck:
+    name = f"ID success: Ours ≥ Base − {100 * ID_DROP_ALLOWED:.0f} points"
+    missing = _require(methods, "id", ("base", "ours"))
+    if missing:
+        return TargetCheck(name, NOT_EVALUATED, missing)
+    ours, base = _rate(methods, "ours", "id"), _rate(methods, "base", "id")
+    detail = f"Ours {ours:.2f} vs Base {base:.2f} ({_points(ours - base)})"
+    gaps = []
+    if ours < base - ID_DROP_ALLOWED - _TOLERANCE:
+        gaps.append(
+            f"In-distribution success of Ours ({ours:.2f}) is {100 * (base - ours):.1f} points below Base ({base:.2f}); "
+            f"at most {100 * ID_DROP_ALLOWED:.0f} points are allowed."
+        )
+    return _verdict(name, detail, gaps)
+
+
+def _check_ablation(results: Mapping[str, Any], methods: Mapping[str, dict]) -> TargetCheck:
+    name = "Ablation ordering (OOD): Base ≤ + Feedback WM ≤ + Action-aware"
+    chain = ("base", "feedback_wm", "ours")
+    missing = _require(methods, "ood", chain)
+    if missing:
+        return TargetCheck(name, NOT_EVALUATED, missing)
+    rates = [_rate(methods, k, "ood") for k in chain]
+    labels = [methods[k]["label"] for k in chain]
+    detail = " → ".join(f"{label} {rate:.2f}" for label, rate in zip(labels, rates, strict=True))
+    gaps = [
+        f"{labels[i + 1]} ({rates[i + 1]:.2f}) is {100 * (rates[i] - rates[i + 1]):.1f} points below {labels[i]} ({rates[i]:.2f})."
+        for i in range(len(chain) - 1)
+        if rates[i + 1] < rates[i] - _TOLERANCE
+    ]
+    return _verdict(name, detail, gaps)
+
+
+def _check_seeds(results: Mapping[str, Any], methods: Mapping[str, dict]) -> TargetCheck:
+    name = "Guidance tuned on validation seeds disjoint from the test seeds"
+    seeds = results.get("seeds") or {}
+    validation, test = seeds.get("validation") or [], seeds.get("test") or []
+    if not validation or not test:
+        return TargetCheck(name, NOT_EVALUATED, "the validation or test seed set is not recorded")
+    shared = sorted(set(validation) & set(test))
+    detail = f"{len(validation)} validation seeds, {len(test)} test seeds, {len(shared)} in common"
+    gaps = [f"Seeds {shared} are in both the validation and the test set."] if shared else []
+    return _verdict(name, detail, gaps)
+
+
+TARGET_CHECKS: tuple[Callable[[Mapping[str, Any], Mapping[str, dict]], TargetCheck], ...] = (
+    _check_mse_reduction,
+    _check_ood_success,
+    _check_id_success,
+    _check_ablation,
+    _check_seeds,
+)
+
+
+def check_targets(results: Mapping[str, Any]) -> list[TargetCheck]:
+    """Evaluate every target of issue 5 from the numbers in ``results`` (nothing is hard-coded)."""
+    methods = summarised_methods(results)
+    return [check(results, methods) for check in TARGET_CHECKS]
+
+
+# --------------------------------------------------------------------------------------------------
+# Tables
+
+
+def _fmt(value: Any) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, bool):
+        return str(value)
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_fmt(v) for v in value) + "]"
+    return str(value)
+
+
+def success_cell(summary: Mapping[str, Any] | None) -> str:
+    """``0.70 (7/10) [0.40, 0.89]``: rate, counts and 95 % Wilson interval; ``—`` when not evaluated."""
+    if not summary or summary.get("rate") is None:
+        return "—"
+    text = f"{float(summary['rate']):.2f}"
+    if "successes" in summary and "episodes" in summary:
+        text += f" ({summary['successes']}/{summary['episodes']})"
+    if summary.get("ci95"):
+        low, high = summary["ci95"]
+        text += f" [{low:.2f}, {high:.2f}]"
+    return text
+
+
+SUCCESS_HEADERS = ["Method", "ID success [95% CI]", "OOD success [95% CI]"]
+MSE_HEADERS = ["Split", "Episodes", "Open-loop MSE", "Feedback MSE", "Reduction"]
+MSE_SPLIT_LABELS = {"ood": "OOD", "id": "ID", "ood_rollout_wm": "OOD, rollout-enhanced WM"}
+
+
+def _success_rows(methods: Mapping[str, dict]) -> list[list[str]]:
+    return [[m["label"], success_cell(m["id"]), success_cell(m["ood"])] for m in methods.values()]
+
+
+def _reduction_text(entry: Mapping[str, Any]) -> str:
+    reduction = entry_reduction(entry)
+    return "—" if reduction is None else f"{100 * reduction:.1f} %"
+
+
+def _mse_rows(latent_mse: Mapping[str, Any]) -> list[list[str]]:
+    splits = [s for s in ("ood", "id") if s in latent_mse] + [s for s in latent_mse if s not in ("ood", "id")]
+    return [
+        [
+            MSE_SPLIT_LABELS.get(split, split),
+            _fmt(latent_mse[split].get("episodes")),
+            _fmt(latent_mse[split].get("open_loop")),
+            _fmt(latent_mse[split].get("feedback")),
+            _reduction_text(latent_mse[split]),
+        ]
+        for split in splits
+    ]
+
+
+def _markdown_table(headers: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    lines += ["| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _text_table(headers: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(row[i]) for row in [headers, *rows]) for i in range(len(headers))]
+
+    def render(cells: list[str]) -> str:
+        return " | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)).rstrip()
+
+    return "\n".join([render(headers), "-+-".join("-" * w for w in widths), *map(render, rows)])
+
+
+def _mse_line(results: Mapping[str, Any]) -> str:
+    entry = (results.get("latent_mse") or {}).get("ood")
+    if not entry:
+        return "Latent MSE (OOD): not measured"
+    episodes = f", {entry['episodes']} episodes" if entry.get("episodes") is not None else ""
+    return (
+        f"Latent MSE (OOD{episodes}): open-loop {_fmt(entry.get('open_loop'))}, "
+        f"feedback {_fmt(entry.get('feedback'))}, reduction {_reduction_text(entry)}"
+    )
+
+
+def format_table(results: Mapping[str, Any]) -> str:
+    """The plain-text summary the CLI prints: success table, latent-MSE line and the target tally."""
+    methods = summarised_methods(results)
+    lines = [
+        f"{results.get('task', 'unknown task')} ({results.get('preset', 'unknown')} preset): "
+        "success rate, rate (successes/episodes) [95% Wilson CI]",
+        _text_table(SUCCESS_HEADERS, _success_rows(methods)) if methods else "No method was evaluated.",
+    ]
+    if missing := _missing_methods(methods):
+        lines.append(f"Not run: {', '.join(missing)}")
+    lines.append(_mse_line(results))
+    statuses = [check.status for check in check_targets(results)]
+    lines.append("Targets: " + ", ".join(f"{statuses.count(s)} {s}" for s in (MET, MISSED, NOT_EVALUATED)))
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------
+# Report
+
+
+def _hyperparameter_rows(tuning: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
+    """Tuning grid as a table; the chosen configuration is marked in the first column."""
+    grid = tuning.get("grid") or []
+    chosen = tuning.get("chosen") or {}
+    keys = list(dict.fromkeys(k for row in grid for k in row))
+    # Metrics (validation_*) are results of a configuration, not part of its identity.
+    identity = [k for k in chosen if not k.startswith("validation")]
+    headers = ["chosen", *(HYPERPARAMETER_LABELS.get(k, k) for k in keys)]
+    rows = [
+        [
+            "✓" if chosen and all(row.get(k) == chosen[k] for k in identity) else "",
+            *(_fmt(row.get(k)) for k in keys),
+        ]
+        for row in grid
+    ]
+    return headers, rows
+
+
+def _section_header(results: Mapping[str, Any]) -> list[str]:
+    versions = results.get("versions") or {}
+    version_keys = [*VERSION_KEYS, *(k for k in versions if k not in VERSION_KEYS)]
+    seeds = results.get("seeds") or {}
+    return [
+        f"# FBWM benchmark: {results.get('task', 'unknown task')} ({results.get('preset', 'unknown')} preset)",
+        "",
+        "## Command",
+        "",
+        "```bash",
+        str(results.get("command", "(not recorded)")),
+        "```",
+        "",
+        "## Versions",
+        "",
+        _markdown_table(["Package", "Version"], [[k, str(versions.get(k, "unknown"))] for k in version_keys]),
+        "",
+        "## Config",
+        "",
+        "```json",
+        json.dumps(results.get("config", {}), indent=2, default=str),
+        "```",
+        "",
+        "## Seeds",
+        "",
+        f"- Validation (guidance tuning only), {len(seeds.get('validation') or [])} seeds: "
+        f"`{seeds.get('validation', 'not recorded')}`",
+        f"- Test (every reported number), {len(seeds.get('test') or [])} seeds: `{seeds.get('test', 'not recorded')}`",
+        "",
+    ]
+
+
+def _section_results(
+    results: Mapping[str, Any], methods: Mapping[str, dict], images: Mapping[str, str]
+) -> list[str]:
+    lines = [
+        "## Success rates",
+        "",
+        "Rate (successes/episodes) [95 % Wilson interval] on the test seeds.",
+        "",
+    ]
+    lines += [
+        _markdown_table(SUCCESS_HEADERS, _success_rows(methods)) if methods else "No method was evaluated.",
+        "",
+    ]
+    if missing := _missing_methods(methods):
+        lines += [f"Not run: {', '.join(missing)}.", ""]
+    lines += [images["success"], "", "## Latent prediction MSE (open-loop vs feedback world model)", ""]
+    latent_mse = results.get("latent_mse") or {}
+    lines += [_markdown_table(MSE_HEADERS, _mse_rows(latent_mse)) if latent_mse else "Not measured.", ""]
+    lines += [
+        "Reduction = 1 − MSE_feedback / MSE_open-loop.",
+        "",
+        images["latent_mse"],
+        "",
+        images["latent_trajectories"],
+        "",
+    ]
+    return lines
+
+
+def _section_weights_and_residual(results: Mapping[str, Any], images: Mapping[str, str]) -> list[str]:
+    lines = ["## Controllability weights", ""]
+    weights = (results.get("controllability") or {}).get("weights") or []
+    if _can_plot_weights(weights):
+        lines.append(
+            f"{len(weights)} latent dimensions; the top 5 % ({top_count(len(weights), 0.05)} dims) hold "
+            f"{100 * top_share(weights, 0.05):.1f} % of the total weight."
+        )
+    lines += ["", images["controllability"], "", "## Feedback residual", ""]
+    residual = results.get("residual") or {}
+    bound = _residual_bound_value(residual)
+    norms = [float(n) for n in residual.get("norms") or []]
+    if norms and bound is not None:
+        tail = norms[len(norms) * 3 // 4 :]
+        lines.append(
+            f"γ = {_fmt(residual.get('gamma'))}, L = {_fmt(residual.get('gain'))}, bound γ/λ_min(L) = {bound:.4g}. "
+            f"Over {len(norms)} control steps: max ‖e_t‖ = {max(norms):.4g}, final {norms[-1]:.4g}; "
+            f"last quarter max {max(tail):.4g} ({'within' if max(tail) <= bound else 'above'} the bound)."
+        )
+    lines += ["", images["residual_bound"], ""]
+    return lines
+
+
+def _section_tuning(results: Mapping[str, Any]) -> list[str]:
+    tuning = results.get("tuning") or {}
+    chosen = tuning.get("chosen") or {}
+    lines = ["## Guidance hyper-parameters", ""]
+    if chosen:
+        settings = ", ".join(f"{HYPERPARAMETER_LABELS.get(k, k)} = {_fmt(v)}" for k, v in chosen.items())
+        score = tuning.get("validation_success")
+        suffix = f" (validation success {_fmt(score)})" if score is not None else ""
+        lines.append(f"Chosen on the validation seeds: {settings}{suffix}.")
+    else:
+        lines.append("No chosen configuration recorded.")
+    if tuning.get("grid"):
+        lines += ["", _markdown_table(*_hyperparameter_rows(tuning))]
+    return [*lines, ""]
+
+
+def _section_targets(results: Mapping[str, Any]) -> list[str]:
+    checks = check_targets(results)
+    lines = ["## Targets (issue 5)", ""]
+    lines += [
+        _markdown_table(
+            ["Target", "Status", "Numbers"], [[c.name, f"**{c.status}**", c.detail] for c in checks]
+        ),
+        "",
+    ]
+    missed = [c for c in checks if c.status == MISSED]
+    if missed:
+        lines += ["### Why targets were missed", ""]
+        lines += [f"- {c.gap}" for c in missed]
+        analysis = results.get("analysis")
+        lines += ["", analysis if analysis else "No further analysis was recorded with these results.", ""]
+    return lines
+
+
+def _can_plot_weights(weights: list[float]) -> bool:
+    return bool(weights) and sum(weights) > 0
+
+
+def _residual_bound_value(residual: Mapping[str, Any]) -> float | None:
+    if residual.get("bound") is not None:
+        return float(residual["bound"])
+    if residual.get("gain") is None or residual.get("gamma") is None:
+        return None
+    return residual_bound(residual["gain"], float(residual["gamma"]))
+
+
+def _make_plots(results: Mapping[str, Any], methods: Mapping[str, dict], output_dir: Path) -> dict[str, Path]:
+    """Draw every plot whose data is present; absent ones are simply not drawn."""
+    latent_mse = results.get("latent_mse") or {}
+    trajectory = results.get("trajectory") or {}
+    weights = (results.get("controllability") or {}).get("weights") or []
+    residual = results.get("residual") or {}
+    bound = _residual_bound_value(residual)
+    ood_mse = latent_mse.get("ood") or {}
+    jobs: dict[str, tuple[bool, Callable[[Path], Path]]] = {
+        "latent_mse": (
+            ood_mse.get("open_loop") is not None and ood_mse.get("feedback") is not None,
+            lambda p: plot_latent_mse({str(results.get("task", "task")): latent_mse}, p),
+        ),
+        "latent_trajectories": (
+            any(trajectory.get(k) for k in ("ground_truth", "open_loop", "feedback")),
+            lambda p: plot_latent_trajectories(trajectory, p),
+        ),
+        "controllability": (_can_plot_weights(weights), lambda p: plot_controllability(weights, p)),
+        "success": (bool(methods), lambda p: plot_success(methods, p)),
+        "residual_bound": (
+            bool(residual.get("norms")) and bound is not None,
+            lambda p: plot_residual_bound(residual["norms"], bound, p),
+        ),
+    }
+    return {
+        name: draw(output_dir / PLOT_FILES[name]) for name, (available, draw) in jobs.items() if available
+    }
+
+
+def write_report(results: dict, output_dir: Path) -> dict[str, Path]:
+    """Write every plot whose data is present and ``report.md`` into ``output_dir``.
+
+    Returns name -> path of everything written (``report`` plus the plot names of ``PLOT_FILES``).
+    """
+    output_dir = Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    methods = summarised_methods(results)
+    written = _make_plots(results, methods, output_dir)
+    images = {
+        name: f"![{name.replace('_', ' ')}]({PLOT_FILES[name]})"
+        if name in written
+        else f"_No {name.replace('_', ' ')} plot: data not in the results._"
+        for name in PLOT_FILES
+    }
+    lines = [
+        *_section_header(results),
+        *_section_results(results, methods, images),
+        *_section_weights_and_residual(results, images),
+        *_section_tuning(results),
+        *_section_targets(results),
+    ]
+    report_path = output_dir / REPORT_FILE
+    report_path.write_text("\n".join(lines).rstrip() + "\n", encoding="utf-8")
+    return {"report": report_path, **written}

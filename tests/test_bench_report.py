@@ -1,0 +1,330 @@
+"""Benchmark reporting: statistics by hand, the report's tables and targets, and real PNG plots."""
+
+from __future__ import annotations
+
+import copy
+import math
+import re
+
+import numpy as np
+import pytest
+from matplotlib import image as mpimg
+
+from lerobot_fbwm.bench import plots, report, stats
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _split(successes: int, episodes: int = 10) -> dict:
+    return stats.summary_from_counts(successes, episodes)
+
+
+def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[float, float]) -> dict:
+    """A complete synthetic results.json; ``ood``/``id_`` map method key -> successes out of 10."""
+    rng = np.random.default_rng(0)
+    truth = np.cumsum(rng.normal(size=(20, 6)), axis=0)
+    open_loop_mse, feedback_mse = reduction_mse
+    return {
+        "task": "r1lite_pick_place",
+        "preset": "quick",
+        "command": "lerobot-fbwm-bench --preset=quick --task=r1lite_pick_place --output_dir=out",
+        "versions": {
+            "python": "3.12.1",
+            "torch": "2.7.0",
+            "lerobot": "0.6.1",
+            "mujoco": "3.3.0",
+            "lerobot_fbwm": "0.1.0",
+        },
+        "config": {"demos": 12, "train_steps": 300, "sigma": 0.1},
+        "seeds": {"validation": [100, 101, 102], "test": [0, 1, 2, 3]},
+        "tuning": {
+            "grid": [
+                {
+                    "guidance_scale": 1.0,
+                    "guidance_steps": 5,
+                    "feedback_gain": 0.5,
+                    "action_aware_beta": 0.5,
+                    "validation_success": 0.4,
+                },
+                {
+                    "guidance_scale": 3.0,
+                    "guidance_steps": 10,
+                    "feedback_gain": 1.5,
+                    "action_aware_beta": 0.75,
+                    "validation_success": 0.6,
+                },
+            ],
+            "chosen": {
+                "guidance_scale": 3.0,
+                "guidance_steps": 10,
+                "feedback_gain": 1.5,
+                "action_aware_beta": 0.75,
+            },
+            "validation_success": 0.6,
+        },
+        "methods": {
+            key: {"label": report.METHOD_LABELS[key], "id": _split(id_[key]), "ood": _split(ood[key])}
+            for key in ood
+        },
+        "latent_mse": {
+            "ood": {
+                "open_loop": open_loop_mse,
+                "feedback": feedback_mse,
+                "reduction": stats.mse_reduction(open_loop_mse, feedback_mse),
+                "episodes": 10,
+            },
+            "id": {"open_loop": 0.004, "feedback": 0.002, "reduction": 0.5, "episodes": 10},
+        },
+        "controllability": {"weights": list(np.geomspace(5.0, 0.01, 40))},
+        "trajectory": {
+            "ground_truth": truth.tolist(),
+            "open_loop": (truth + np.linspace(0, 3, 20)[:, None]).tolist(),
+            "feedback": (truth + 0.1).tolist(),
+        },
+        "residual": {
+            "norms": list(0.2 * (1 - np.exp(-np.arange(25) / 4))),
+            "gamma": 0.3,
+            "gain": 1.5,
+            "bound": 0.2,
+        },
+    }
+
+
+@pytest.fixture
+def meeting_results() -> dict:
+    # Ours = Base + 10 points exactly, and 0.2 + 0.1 > 0.3 in floats: the edge case must count as met.
+    ood = {
+        "base": 2,
+        "std_guidance": 3,
+        "feedback_wm": 3,
+        "ours": 3,
+        "rollout_wm": 2,
+        "rollout_guidance": 3,
+        "mixed_bc": 1,
+        "filtered_bc": 2,
+    }
+    id_ = {
+        "base": 9,
+        "std_guidance": 9,
+        "feedback_wm": 9,
+        "ours": 9,
+        "rollout_wm": 8,
+        "rollout_guidance": 9,
+        "mixed_bc": 7,
+        "filtered_bc": 8,
+    }
+    return _results(ood, id_, (0.012, 0.003))
+
+
+@pytest.fixture
+def missing_results() -> dict:
+    ood = {"base": 4, "std_guidance": 6, "feedback_wm": 3, "ours": 5}
+    id_ = {"base": 9, "std_guidance": 9, "feedback_wm": 8, "ours": 5}
+    results = _results(ood, id_, (0.010, 0.005))
+    results["seeds"]["validation"] = [0, 100]  # seed 0 leaks into the test set
+    results["analysis"] = "The world model was trained for too few steps to generalise."
+    return results
+
+
+def _target_statuses(markdown: str) -> dict[str, str]:
+    """Target name -> status, parsed from the report's targets table."""
+    section = markdown.split("## Targets", 1)[1]
+    rows = [line.split("|") for line in section.splitlines() if line.startswith("| ") and "**" in line]
+    return {cells[1].strip(): cells[2].strip().strip("*") for cells in rows}
+
+
+def _table_row(markdown: str, first_cell: str) -> str:
+    return next(line for line in markdown.splitlines() if line.startswith(f"| {first_cell} |"))
+
+
+# ---- statistics ------------------------------------------------------------------------------------
+
+
+def test_wilson_interval_matches_hand_computed_values():
+    assert stats.wilson_interval(7, 10) == pytest.approx((0.3968, 0.8922), abs=1e-3)
+    # z^2/(n + z^2) closed forms at the edges: 3.8416 / 13.8416 = 0.27754.
+    assert stats.wilson_interval(0, 10) == pytest.approx((0.0, 0.27754), abs=1e-4)
+    assert stats.wilson_interval(10, 10) == pytest.approx((0.72246, 1.0), abs=1e-4)
+    assert stats.wilson_interval(0, 0) == (0.0, 1.0)
+    assert stats.wilson_interval(50, 100, z=1.0) == pytest.approx((0.4502, 0.5498), abs=1e-3)
+    with pytest.raises(ValueError):
+        stats.wilson_interval(11, 10)
+
+
+def test_success_summary_counts_and_interval():
+    summary = stats.success_summary([True] * 7 + [False] * 3)
+    assert (summary["successes"], summary["episodes"], summary["rate"]) == (7, 10, 0.7)
+    assert summary["ci95"] == pytest.approx([0.3968, 0.8922], abs=1e-3)
+    assert stats.success_summary([]) == {"successes": 0, "episodes": 0, "rate": 0.0, "ci95": [0.0, 1.0]}
+
+
+def test_mse_reduction_top_share_and_bound_hand_cases():
+    assert stats.mse_reduction(0.012, 0.003) == pytest.approx(0.75)
+    assert stats.mse_reduction(0.01, 0.02) == pytest.approx(-1.0)  # a worse feedback model is negative
+    with pytest.raises(ValueError):
+        stats.mse_reduction(0.0, 0.1)
+    weights = [10.0] + [1.0] * 19
+    assert stats.top_share(weights) == pytest.approx(10 / 29)  # 5 % of 20 dims = 1 dim
+    assert stats.top_share(weights, fraction=0.1) == pytest.approx(11 / 29)  # 2 dims
+    assert stats.top_share([3.0, 1.0]) == pytest.approx(0.75)  # at least one dim
+    assert stats.top_count(60, 0.05) == 3  # 0.05 * 60 is 3.0000000000000004 in floats
+    assert stats.residual_bound(0.5, 0.1) == pytest.approx(0.2)
+    assert stats.residual_bound([0.5, 2.0, 1.0], 0.3) == pytest.approx(0.6)
+    with pytest.raises(ValueError):
+        stats.residual_bound([1.0, 0.0], 0.3)
+
+
+def test_residual_bound_holds_for_the_error_dynamics():
+    # e_{t+1} = (I - dt L) e_t + dt * Delta_t with ||Delta_t|| = gamma (METHOD.md): the tail stays under the bound.
+    rng = np.random.default_rng(1)
+    dt, gain, gamma = 0.5, np.array([0.5, 1.0, 1.5]), 0.3
+    error, norms = np.zeros(3), []
+    for _ in range(400):
+        delta = rng.normal(size=3)
+        error = (1 - dt * gain) * error + dt * gamma * delta / np.linalg.norm(delta)
+        norms.append(np.linalg.norm(error))
+    bound = stats.residual_bound(gain.tolist(), gamma)
+    assert max(norms[100:]) <= bound
+    # A constant residual along the slowest axis reaches the bound: it is tight.
+    error = np.zeros(3)
+    for _ in range(400):
+        error = (1 - dt * gain) * error + dt * gamma * np.array([1.0, 0.0, 0.0])
+    assert np.linalg.norm(error) == pytest.approx(bound, rel=1e-6)
+
+
+def test_pca_2d_uses_one_shared_plane_and_preserves_in_plane_geometry():
+    rng = np.random.default_rng(2)
+    basis, _ = np.linalg.qr(rng.normal(size=(7, 2)))  # orthonormal 2-D plane in R^7
+    offset = rng.normal(size=7)
+    coordinates = [rng.normal(size=(n, 2)) * [3.0, 1.0] for n in (15, 9, 4)]
+    trajectories = [c @ basis.T + offset for c in coordinates]
+    projected = stats.pca_2d(trajectories)
+    assert [p.shape for p in projected] == [(15, 2), (9, 2), (4, 2)]
+
+    def pairwise(points: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(points[:, None] - points[None], axis=-1)
+
+    # Distances across trajectories are kept too: only a shared plane can do that.
+    assert pairwise(np.concatenate(projected)) == pytest.approx(
+        pairwise(np.concatenate(coordinates)), abs=1e-9
+    )
+    # A per-trajectory fit would centre each one separately; the shared fit centres only the union.
+    assert np.concatenate(projected).mean(axis=0) == pytest.approx([0.0, 0.0], abs=1e-9)
+    assert np.abs(projected[2].mean(axis=0)).max() > 1e-3
+    with pytest.raises(ValueError):
+        stats.pca_2d([np.zeros((3, 4)), np.zeros((3, 5))])
+
+
+# ---- report ----------------------------------------------------------------------------------------
+
+
+def test_write_report_writes_real_pngs_and_tables_from_the_numbers(meeting_results, tmp_path):
+    written = report.write_report(meeting_results, tmp_path / "out")
+    assert set(written) == {"report", *report.PLOT_FILES}
+    for name, filename in report.PLOT_FILES.items():
+        path = written[name]
+        assert path == tmp_path / "out" / filename
+        assert path.read_bytes()[:8] == PNG_MAGIC
+        pixels = mpimg.imread(path)
+        assert pixels.shape[:2] == (500, 800)
+        assert pixels[..., :3].std() > 0.01  # something was drawn, not a blank canvas
+
+    markdown = written["report"].read_text()
+    assert "# FBWM benchmark: r1lite_pick_place (quick preset)" in markdown
+    assert meeting_results["command"] in markdown
+    assert "| mujoco | 3.3.0 |" in markdown and '"train_steps": 300' in markdown
+    assert "`[100, 101, 102]`" in markdown and "`[0, 1, 2, 3]`" in markdown
+    assert _table_row(markdown, "Base") == "| Base | 0.90 (9/10) [0.60, 0.98] | 0.20 (2/10) [0.06, 0.51] |"
+    assert "0.30 (3/10) [0.11, 0.60]" in _table_row(markdown, "+ Action-aware (ours)")
+    assert _table_row(markdown, "OOD") == "| OOD | 10 | 0.012 | 0.003 | 75.0 % |"
+    assert "Not run" not in markdown
+    # Tuning: the chosen configuration is the marked row.
+    assert "λ (guidance_scale) = 3" in markdown and "(validation success 0.6)." in markdown
+    chosen_rows = [line for line in markdown.splitlines() if line.startswith("| ✓ |")]
+    assert chosen_rows == ["| ✓ | 3 | 10 | 1.5 | 0.75 | 0.6 |"]
+    assert "top 5 % (2 dims) hold" in markdown
+    for filename in report.PLOT_FILES.values():
+        assert f"]({filename})" in markdown
+
+
+def test_targets_met_case(meeting_results, tmp_path):
+    markdown = report.write_report(meeting_results, tmp_path)["report"].read_text()
+    statuses = _target_statuses(markdown)
+    assert len(statuses) == 5
+    assert set(statuses.values()) == {"MET"}
+    assert "Why targets were missed" not in markdown
+
+
+def test_targets_missed_case_names_the_gaps(missing_results, tmp_path):
+    markdown = report.write_report(missing_results, tmp_path)["report"].read_text()
+    statuses = _target_statuses(markdown)
+    assert statuses == {
+        "OOD latent-MSE reduction ≥ 70 %": "MISSED",
+        "OOD success: Ours ≥ Base + 10 points and ≥ Std. guidance": "MISSED",
+        "ID success: Ours ≥ Base − 3 points": "MISSED",
+        "Ablation ordering (OOD): Base ≤ + Feedback WM ≤ + Action-aware": "MISSED",
+        "Guidance tuned on validation seeds disjoint from the test seeds": "MISSED",
+    }
+    analysis = markdown.split("### Why targets were missed", 1)[1]
+    assert "50.0 %, 20.0 points short of the 70 % target" in analysis
+    assert "(0.50) is 10.0 points below Std. guidance (0.60)" in analysis  # Base + 10 points itself is met
+    assert "40.0 points below Base (0.90)" in analysis
+    assert "+ Feedback WM (0.30) is 10.0 points below Base (0.40)" in analysis
+    assert "Seeds [0]" in analysis
+    assert missing_results["analysis"] in analysis
+    # Only the rollout / BC baselines were not run: the report says so and draws the rest.
+    assert "Not run: Rollout-enhanced WM, Rollout guidance, Mixed BC, Filtered BC." in markdown
+
+
+def test_missing_methods_and_optional_parts_are_left_out(meeting_results, tmp_path):
+    results = copy.deepcopy(meeting_results)
+    results["methods"] = {
+        "base": results["methods"]["base"],
+        "ours": {"ood": {"successes": 7, "episodes": 10}},
+    }
+    for optional in ("trajectory", "controllability", "residual", "tuning", "analysis"):
+        results.pop(optional, None)
+    results["latent_mse"]["ood_rollout_wm"] = {"open_loop": 0.02, "feedback": 0.004}  # reduction computed
+    written = report.write_report(results, tmp_path)
+    assert set(written) == {"report", "latent_mse", "success"}
+    markdown = written["report"].read_text()
+    # Counts alone are enough: rate and interval are computed (7/10 -> [0.40, 0.89]).
+    assert (
+        _table_row(markdown, "+ Action-aware (ours)")
+        == "| + Action-aware (ours) | — | 0.70 (7/10) [0.40, 0.89] |"
+    )
+    assert "Not run: Std. guidance, + Feedback WM," in markdown
+    assert "_No latent trajectories plot: data not in the results._" in markdown
+    assert (
+        _table_row(markdown, "OOD, rollout-enhanced WM")
+        == "| OOD, rollout-enhanced WM | — | 0.02 | 0.004 | 80.0 % |"
+    )
+    statuses = _target_statuses(markdown)
+    assert statuses["OOD latent-MSE reduction ≥ 70 %"] == "MET"
+    assert statuses["OOD success: Ours ≥ Base + 10 points and ≥ Std. guidance"] == "NOT EVALUATED"
+    assert statuses["ID success: Ours ≥ Base − 3 points"] == "NOT EVALUATED"
+    assert "Std. guidance" in _table_row(markdown, "OOD success: Ours ≥ Base + 10 points and ≥ Std. guidance")
+
+
+def test_format_table_prints_the_numbers(missing_results):
+    table = report.format_table(missing_results)
+    lines = table.splitlines()
+    header = next(line for line in lines if line.startswith("Method"))
+    assert re.split(r"\s*\|\s*", header) == report.SUCCESS_HEADERS
+    ours = next(line for line in lines if line.startswith("+ Action-aware (ours)"))
+    assert re.split(r"\s*\|\s*", ours)[1:] == ["0.50 (5/10) [0.24, 0.76]", "0.50 (5/10) [0.24, 0.76]"]
+    assert "Latent MSE (OOD, 10 episodes): open-loop 0.01, feedback 0.005, reduction 50.0 %" in table
+    assert "Targets: 0 MET, 5 MISSED, 0 NOT EVALUATED" in table
+
+
+def test_plot_latent_mse_accepts_several_tasks(tmp_path):
+    path = plots.plot_latent_mse(
+        {
+            "r1lite_pick_place": {"ood": {"open_loop": 0.012, "feedback": 0.003}},
+            "fetch_ood": {"open_loop": 2.0, "feedback": 0.4, "reduction": 0.8},  # an OOD entry directly
+        },
+        tmp_path / "mse.png",
+    )
+    assert path.read_bytes()[:8] == PNG_MAGIC
+    assert mpimg.imread(path).shape[:2] == (500, 800)
+    assert math.isclose(stats.entry_reduction({"open_loop": 0.012, "feedback": 0.003}), 0.75)
