@@ -18,7 +18,7 @@ from lerobot.robots.robot import Robot
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
 from lerobot_fbwm.robots.config_r1lite_follower import R1LiteFollowerConfig
-from lerobot_fbwm.robots.links import Link, LinkError, SimLink, ZmqLink
+from lerobot_fbwm.robots.links import Link, LinkError, SimLink, StateSample, ZmqLink
 from lerobot_fbwm.robots.safety import (
     ACTION_KEYS,
     GRIPPER_KEY,
@@ -98,7 +98,7 @@ class R1LiteFollower(Robot):
         self._fault = None
         logger.info("%s connected through %s (mode %s)", self, link.describe(), self.config.mode)
 
-    def _fresh_state(self):
+    def _fresh_state(self) -> StateSample:
         if self._fault is not None:
             raise self._fault
         try:
