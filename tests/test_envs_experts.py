@@ -65,3 +65,18 @@ def test_expert_teleop_returns_named_actions() -> None:
     fetch.close()
     with pytest.raises(TypeError, match="no scripted expert"):
         make_expert(gym.make("CartPole-v1"))
+
+
+def test_rollout_ends_at_the_task_cap_without_a_time_limit_wrapper() -> None:
+    from lerobot_fbwm.envs.fetch import FetchOODEnv
+
+    env = FetchOODEnv(task="push")  # built directly: no gymnasium TimeLimit
+    expert = make_expert(env)
+    frames = []
+    success, steps = rollout_expert(
+        env, expert, seed=0, on_step=lambda obs, action: frames.append(action), max_steps=3
+    )
+    assert (success, steps, len(frames)) == (False, 3, 3)
+    success, steps = rollout_expert(env, expert, seed=0)
+    assert success and steps < env.task_max_episode_steps == 50
+    env.close()

@@ -186,6 +186,7 @@ class FetchOODEnv(gym.Env):
         validate_env_arguments(obs_type, render_mode, image_height, image_width)
         self.obs_type, self.render_mode = obs_type, render_mode
         self.task_description = FETCH_TASKS[self.task_name].description
+        self.task_max_episode_steps = FETCH_TASKS[self.task_name].max_episode_steps
         self.fetch = _FETCH_CLASSES[self.task_name](
             joint_noise_std=joint_noise_std,
             render_mode="rgb_array",

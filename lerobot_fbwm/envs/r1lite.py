@@ -297,6 +297,7 @@ class R1LiteEnv(gym.Env):
             render_mode,
         )
         self.task_description = self.task_spec.description
+        self.task_max_episode_steps = self.task_spec.max_episode_steps
         self.image_size = (int(image_height), int(image_width))
         self.render_size = (render_height or image_height, render_width or image_width)
         self._perturbation = JointPerturbation(joint_noise_std)
