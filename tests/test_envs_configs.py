@@ -166,10 +166,13 @@ def test_missing_rendering_backend_says_what_to_install() -> None:
     assert "MUJOCO_GL=osmesa" in message and "libosmesa6" in message
 
 
-def test_pixels_default_to_egl_when_mujoco_gl_is_unset() -> None:
+def test_import_is_light_and_pixels_default_to_egl_when_mujoco_gl_is_unset() -> None:
     out = _run_python(
         """
-        import os
+        import os, sys
+        import lerobot_fbwm
+        # registration must stay cheap: mujoco / gymnasium-robotics load when an env is built
+        assert "mujoco" not in sys.modules and "gymnasium_robotics" not in sys.modules
         from lerobot_fbwm.envs import R1LiteSimEnvConfig
         cfg = R1LiteSimEnvConfig(obs_type="pixels_agent_pos", image_size=32)
         env = cfg.make_env()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lerobot_fbwm.envs.ood import JointPerturbation
-from lerobot_fbwm.envs.r1lite import JOINT_LOWER, JOINT_UPPER, MAX_DELTA_RAD, R1LiteEnv
+from lerobot_fbwm.envs.r1lite import CUBE_HALF, JOINT_LOWER, JOINT_UPPER, MAX_DELTA_RAD, R1LiteEnv
 
 
 @pytest.mark.parametrize("task", ["pick_place", "two_stage"])
@@ -124,6 +124,50 @@ def test_cameras_see_the_objects() -> None:
     env.close()
     assert min(red_px) >= 20  # a 5 cm cube covers > 20 of the 96x96 pixels
     assert min(green_px) >= 30
+
+
+def _place_cube(env: R1LiteEnv, index: int, xy: np.ndarray) -> None:
+    adr = env._cube_qadr[index]
+    env.data.qpos[adr : adr + 3] = [*xy, CUBE_HALF]
+    env.data.qvel[:] = 0.0
+
+
+def _hold_open(env: R1LiteEnv) -> dict:
+    return env.step(np.append(np.zeros(6), 100.0))[4]
+
+
+def test_two_stage_counts_only_in_order_and_released() -> None:
+    env = R1LiteEnv(task="two_stage")
+    env.reset(seed=0)
+    _place_cube(env, 1, env.pad_position(1)[:2])  # blue cube on its pad first: out of order
+    assert _hold_open(env) == {"is_success": False, "stage": 0}
+    _place_cube(env, 0, env.pad_position(0)[:2])
+    info = _hold_open(env)
+    assert info["stage"] == 2 and not info["is_success"]  # both placed, but not in order
+    env.reset(seed=0)
+    _place_cube(env, 0, env.pad_position(0)[:2])
+    assert _hold_open(env) == {"is_success": False, "stage": 1}
+    _, reward, terminated, _, info = env.step(np.append(np.zeros(6), 100.0))
+    assert not info["is_success"] and env._environment_state()[-1] == 1.0  # stage flag in the state
+    _place_cube(env, 1, env.pad_position(1)[:2])
+    _, reward, terminated, _, info = env.step(np.append(np.zeros(6), 100.0))
+    assert info == {"is_success": True, "stage": 2} and terminated and reward == 1.0
+
+
+def test_pick_place_needs_the_gripper_open() -> None:
+    env = R1LiteEnv()
+    env.reset(seed=1)
+    _place_cube(env, 0, env.pad_position(0)[:2] + np.array([0.02, 0.0]))  # within the 3 cm tolerance
+    _, reward, terminated, _, info = env.step(np.append(np.zeros(6), 0.0))  # closing the gripper
+    for _ in range(3):
+        _, reward, terminated, _, info = env.step(np.append(np.zeros(6), 0.0))
+    assert not info["is_success"] and env.gripper_position() < 75
+    _, reward, terminated, _, info = env.step(np.append(np.zeros(6), 100.0))
+    _, reward, terminated, _, info = env.step(np.append(np.zeros(6), 100.0))
+    assert info["is_success"] and terminated
+    env.reset(seed=1)
+    _place_cube(env, 0, env.pad_position(0)[:2] + np.array([0.04, 0.0]))  # outside the tolerance
+    assert not _hold_open(env)["is_success"]
 
 
 def test_bad_arguments_raise_clear_errors() -> None:
