@@ -9,6 +9,7 @@ from pathlib import Path
 from huggingface_hub import hf_hub_download
 from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
 from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
+from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
 CONFIG_NAME = "config.json"
@@ -38,18 +39,23 @@ def resolve_checkpoint_file(
         return None
 
 
+# Checkpoints whose `diffusion.*` weights can be wrapped: plain diffusion, or another fbwm checkpoint
+# (to retrain only its world model, e.g. on extra data).
+WRAPPABLE_POLICY_TYPES = ("diffusion", "fbwm")
+
+
 def load_base_diffusion_config(path_or_repo_id: str, required: bool = True) -> DiffusionConfig | None:
-    """The DiffusionConfig of a plain ``diffusion`` checkpoint, refusing other policy types."""
+    """The (Diffusion)Config of a wrappable checkpoint, refusing other policy types."""
     config_file = resolve_checkpoint_file(path_or_repo_id, CONFIG_NAME, required=required)
     if config_file is None:
         return None
     policy_type = json.loads(config_file.read_text()).get("type")
-    if policy_type != "diffusion":
+    if policy_type not in WRAPPABLE_POLICY_TYPES:
         raise ValueError(
-            f"`base_policy_path` must point to a LeRobot `diffusion` checkpoint; {path_or_repo_id} holds "
-            f"a `{policy_type}` policy."
+            f"`base_policy_path` must point to a LeRobot `diffusion` (or `fbwm`) checkpoint; "
+            f"{path_or_repo_id} holds a `{policy_type}` policy."
         )
-    return DiffusionConfig.from_pretrained(str(config_file.parent))
+    return PreTrainedConfig.from_pretrained(str(config_file.parent))
 
 
 def base_policy_weights_file(path_or_repo_id: str) -> Path:

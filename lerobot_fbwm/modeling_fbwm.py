@@ -9,6 +9,7 @@ energy of the (feedback-corrected) predicted latent against the nearest expert l
 from __future__ import annotations
 
 import contextvars
+import dataclasses
 import logging
 import os
 from pathlib import Path
@@ -71,7 +72,12 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         return self.config.base_policy_path is not None
 
     def _load_base_policy(self, path: str) -> None:
-        state = load_file(str(base_policy_weights_file(path)))
+        # Only the diffusion policy is taken over; the world model trains from scratch.
+        state = {
+            k: v
+            for k, v in load_file(str(base_policy_weights_file(path))).items()
+            if k.startswith("diffusion.")
+        }
         missing, unexpected = self.load_state_dict(state, strict=False)
         missing_diffusion = [k for k in missing if k.startswith("diffusion.")]
         if missing_diffusion or unexpected:
@@ -159,6 +165,24 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         self.train_step += 1
 
     # ------------------------------------------------------------------ inference
+    def configure_guidance(self, **fields: Any) -> None:
+        """Switch method at run time (``guidance``, ``guidance_scale``, ``feedback_gain``, ...).
+
+        Validates like the config does and rebuilds the observer when the gain changes.
+        """
+        unknown = set(fields) - set(self.config.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"Unknown fbwm config fields: {sorted(unknown)}")
+        candidate = dataclasses.replace(self.config, **fields)  # runs __post_init__ validation
+        candidate.validate_features()
+        for name, value in fields.items():
+            setattr(self.config, name, value)
+        self.observer = FeedbackObserver(
+            self.config.feedback_gain, self.config.feedback_dt, self.config.latent_dim
+        )
+        self.guide.observer = self.observer
+        self.reset()
+
     def reset(self) -> None:
         """Clear the observation/action queues and the feedback state (call at every episode start)."""
         super().reset()

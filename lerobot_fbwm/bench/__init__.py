@@ -1,1 +1,1 @@
-"""Placeholder; filled in by its issue."""
+"""``lerobot-fbwm-bench``: the paper's evidence in simulation (OOD success, latent-MSE, ablations)."""

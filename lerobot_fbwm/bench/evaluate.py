@@ -1,0 +1,108 @@
+"""Seeded closed-loop evaluation of an fbwm checkpoint under one method, with latent-MSE tracking.
+
+Episodes run through LeRobot's own ``lerobot_eval.rollout`` (same preprocessing, inference mode and
+``policy.reset()`` per batch as ``lerobot-eval``); after each batch the feedback observer's history
+gives the open-loop and feedback-corrected one-step latent errors along the executed chunks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+
+# Method -> guidance overrides (METHOD.md "Baselines and ablations"); the tuned lambda / tau_g / L / beta
+# are merged in by the pipeline.
+METHOD_GUIDANCE = {
+    "base": {"guidance": "off"},
+    "std_guidance": {"guidance": "open_loop", "action_aware_beta": 0.0},
+    "feedback_wm": {"guidance": "feedback", "action_aware_beta": 0.0},
+    "ours": {"guidance": "feedback"},
+}
+
+
+@dataclass
+class EpisodeBatchResult:
+    successes: list[bool] = field(default_factory=list)
+    # Per episode: per-chunk one-step latent MSE (open loop, feedback), valid steps only.
+    open_loop_mse: list[np.ndarray] = field(default_factory=list)
+    feedback_mse: list[np.ndarray] = field(default_factory=list)
+    # First episode of the run: latents / predictions / residual norms per chunk (for the plots).
+    trajectory: dict[str, list] | None = None
+
+
+class PolicyEvaluator:
+    """Holds one checkpoint, its processors and the ID / OOD vector envs; evaluates methods on seeds."""
+
+    def __init__(self, checkpoint: Path, env_configs: dict[str, Any], batch_size: int):
+        from lerobot.envs import make_env_pre_post_processors
+        from lerobot.policies import make_pre_post_processors
+
+        self.policy = FeedbackGuidedDiffusionPolicy.from_pretrained(checkpoint)
+        self.policy.eval()
+        self.preprocessor, self.postprocessor = make_pre_post_processors(
+            policy_cfg=self.policy.config,
+            pretrained_path=str(checkpoint),
+            preprocessor_overrides={"device_processor": {"device": str(self.policy.config.device)}},
+        )
+        self.batch_size = batch_size
+        self.env_configs = env_configs
+        self.envs = {
+            name: cfg.create_envs(n_envs=batch_size)[cfg.type][0] for name, cfg in env_configs.items()
+        }
+        self.env_processors = {
+            name: make_env_pre_post_processors(env_cfg=cfg, policy_cfg=self.policy.config)
+            for name, cfg in env_configs.items()
+        }
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+
+    def evaluate(
+        self, setting: str, seeds: list[int], guidance: dict[str, Any], keep_trajectory: bool = False
+    ) -> EpisodeBatchResult:
+        from lerobot.scripts.lerobot_eval import rollout
+
+        self.policy.configure_guidance(**guidance)
+        env = self.envs[setting]
+        env_pre, env_post = self.env_processors[setting]
+        result = EpisodeBatchResult()
+        chunk = self.policy.config.n_action_steps
+        for start in range(0, len(seeds), self.batch_size):
+            batch_seeds = seeds[start : start + self.batch_size]
+            padded = batch_seeds + [batch_seeds[-1]] * (self.batch_size - len(batch_seeds))
+            with torch.no_grad():
+                data = rollout(
+                    env, self.policy, env_pre, env_post, self.preprocessor, self.postprocessor, seeds=padded
+                )
+            done = data["done"].numpy()
+            last_step = done.argmax(axis=1)  # step whose action ended the episode
+            last_step[~done.any(axis=1)] = done.shape[1] - 1
+            history = self.policy.observer.history
+            errors = self.policy.observer.prediction_errors()
+            for b in range(len(batch_seeds)):
+                result.successes.append(bool(data["success"][b, : last_step[b] + 1].any()))
+                # Error k compares the prediction of chunk k with the latent observed at env step
+                # (k + 1) * T_a; it is valid while that observation belongs to the same episode.
+                valid = [(k + 1) * chunk <= last_step[b] for k in range(errors["open_loop_mse"].shape[0])]
+                result.open_loop_mse.append(
+                    errors["open_loop_mse"][:, b].numpy()[valid] if any(valid) else np.empty(0)
+                )
+                result.feedback_mse.append(
+                    errors["feedback_mse"][:, b].numpy()[valid] if any(valid) else np.empty(0)
+                )
+                if keep_trajectory and result.trajectory is None:
+                    steps = 1 + sum(valid)
+                    result.trajectory = {
+                        "ground_truth": [z[b].tolist() for z in history["latent"][:steps]],
+                        "open_loop": [z[b].tolist() for z in history["open_loop_prediction"][: steps - 1]],
+                        "feedback": [z[b].tolist() for z in history["feedback_prediction"][: steps - 1]],
+                        "residual_norms": [float(e[b]) for e in history["residual_norm"][:steps]],
+                    }
+        return result

@@ -1,0 +1,117 @@
+"""Tasks and presets of ``lerobot-fbwm-bench``."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+# Seed ranges are disjoint: demos, rollout data, hyper-parameter validation, reported test episodes.
+DEMO_SEED = 0
+ROLLOUT_SEED = 30_000
+VALIDATION_SEED = 10_000
+TEST_SEED = 20_000
+OOD_JOINT_NOISE_STD = 0.1  # rad, the paper's protocol
+
+TASKS: dict[str, dict[str, Any]] = {
+    "r1lite_pick_place": {
+        "type": "r1lite_sim",
+        "task": "pick_place",
+        "obs_type": "state",
+        "action_mode": "delta",
+    },
+    "r1lite_two_stage": {
+        "type": "r1lite_sim",
+        "task": "two_stage",
+        "obs_type": "state",
+        "action_mode": "delta",
+    },
+    "fetch_pick_place": {"type": "fetch_ood", "task": "FetchPickAndPlace-v4", "obs_type": "state"},
+    # Image preset: two 96x96 cameras + proprioception (CPU with --preset=quick, fully on a GPU).
+    "r1lite_pick_place_images": {
+        "type": "r1lite_sim",
+        "task": "pick_place",
+        "obs_type": "pixels_agent_pos",
+        "action_mode": "delta",
+        "image_size": 96,
+    },
+}
+
+
+@dataclass
+class BenchPreset:
+    num_demos: int
+    train_steps: int
+    batch_size: int
+    eval_episodes: int  # per method and setting (ID, OOD), on the test seeds
+    validation_episodes: int  # per grid point, OOD, on the validation seeds
+    eval_batch_size: int
+    # Guidance hyper-parameter grid searched on the validation seeds (product of the lists).
+    guidance_scales: list[float]
+    guidance_steps: list[int]
+    feedback_gains: list[float]
+    betas: list[float]
+    # Rollout-data baselines (paper appendix): intermediate checkpoints, rollouts per checkpoint,
+    # steps to retrain the policy (Mixed / Filtered BC) and the world model (Rollout-enhanced WM).
+    rollout_baselines: bool = True
+    rollout_checkpoints: int = 3
+    rollout_episodes: int = 10
+    retrain_steps: int | None = None
+    policy_flags: list[str] = field(default_factory=list)
+
+    def with_overrides(self, **overrides: Any) -> BenchPreset:
+        return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})
+
+
+# A CPU-sized diffusion policy: 10 DDIM steps at inference, a small U-Net.
+CPU_POLICY_FLAGS = [
+    "--policy.horizon=16",
+    "--policy.n_obs_steps=2",
+    "--policy.n_action_steps=8",
+    "--policy.drop_n_last_frames=7",
+    "--policy.down_dims=[32,64,128]",
+    "--policy.kernel_size=3",
+    "--policy.diffusion_step_embed_dim=64",
+    "--policy.noise_scheduler_type=DDIM",
+    "--policy.num_train_timesteps=100",
+    "--policy.num_inference_steps=10",
+    "--policy.optimizer_lr=3e-4",
+    "--policy.scheduler_warmup_steps=100",
+    "--policy.wm_dim=64",
+    "--policy.wm_heads=4",
+    "--policy.wm_depth=2",
+]
+
+PRESETS: dict[str, BenchPreset] = {
+    "quick": BenchPreset(
+        num_demos=40,
+        train_steps=2000,
+        batch_size=32,
+        eval_episodes=20,
+        validation_episodes=10,
+        eval_batch_size=10,
+        guidance_scales=[0.5, 2.0],
+        guidance_steps=[5],
+        feedback_gains=[0.5],
+        betas=[0.5],
+        rollout_baselines=False,
+        policy_flags=CPU_POLICY_FLAGS,
+    ),
+    "full": BenchPreset(
+        num_demos=100,
+        train_steps=8000,
+        batch_size=64,
+        eval_episodes=100,
+        validation_episodes=20,
+        eval_batch_size=20,
+        guidance_scales=[0.5, 1.0, 2.0, 4.0],
+        guidance_steps=[3, 6, 10],
+        feedback_gains=[0.3, 0.6],
+        betas=[0.25, 0.75],
+        rollout_baselines=True,
+        rollout_checkpoints=3,
+        rollout_episodes=20,
+        retrain_steps=4000,
+        policy_flags=CPU_POLICY_FLAGS,
+    ),
+}

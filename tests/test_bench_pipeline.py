@@ -1,0 +1,96 @@
+"""`lerobot-fbwm-bench --preset=quick` end to end in a seconds-scale form (every stage and plot)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from lerobot_fbwm.bench.cli import run_bench
+
+pytestmark = pytest.mark.slow
+
+TINY = [
+    "--preset=quick",
+    "--task=r1lite_pick_place",
+    "--num_demos=2",
+    "--train_steps=2",
+    "--batch_size=8",
+    "--eval_episodes=2",
+    "--validation_episodes=2",
+    "--eval_batch_size=2",
+    "--guidance_scales",
+    "0.5",
+    "2.0",
+    "--rollout_baselines=true",
+    "--rollout_checkpoints=2",
+    "--rollout_episodes=2",
+    "--retrain_steps=2",
+]
+PLOTS = (
+    "latent_mse.png",
+    "latent_trajectories.png",
+    "controllability.png",
+    "success.png",
+    "residual_bound.png",
+)
+
+
+@pytest.fixture(scope="module")
+def bench_run(tmp_path_factory):
+    output_dir = tmp_path_factory.mktemp("bench") / "quick"
+    results = run_bench([*TINY, f"--output_dir={output_dir}"])
+    return output_dir, results
+
+
+def test_results_json_has_every_method_with_intervals(bench_run):
+    output_dir, results = bench_run
+    saved = json.loads((output_dir / "results.json").read_text())
+    assert saved["methods"].keys() == results["methods"].keys()
+    expected = {"base", "std_guidance", "feedback_wm", "ours", "rollout_guidance", "mixed_bc", "filtered_bc"}
+    assert set(saved["methods"]) == expected
+    for method in saved["methods"].values():
+        for setting in ("id", "ood"):
+            entry = method[setting]
+            assert entry["episodes"] == 2
+            assert entry["rate"] == entry["successes"] / 2
+            low, high = entry["ci95"]
+            assert 0.0 <= low <= entry["rate"] <= high <= 1.0
+    assert set(saved["seeds"]["validation"]).isdisjoint(saved["seeds"]["test"])
+    assert len(saved["tuning"]["grid"]) == 2  # two guidance scales, one value for everything else
+    assert saved["tuning"]["chosen"]["guidance_scale"] in (0.5, 2.0)
+
+
+def test_latent_mse_and_residual_are_consistent(bench_run):
+    _, results = bench_run
+    for setting in ("id", "ood"):
+        mse = results["latent_mse"][setting]
+        assert mse["steps"] > 0 and mse["open_loop"] > 0
+        assert mse["reduction"] == pytest.approx(1 - mse["feedback"] / mse["open_loop"])
+    residual = results["residual"]
+    assert residual["norms"][0] == 0.0  # e_0 = 0 at the episode start
+    assert residual["bound"] == pytest.approx(residual["gamma"] / residual["gain"])
+    trajectory = results["trajectory"]
+    assert len(trajectory["ground_truth"]) == len(trajectory["open_loop"]) + 1 == len(residual["norms"])
+    latent_dim = len(results["controllability"]["weights"])
+    assert all(len(z) == latent_dim for z in trajectory["ground_truth"])
+
+
+def test_report_and_plots_written(bench_run):
+    output_dir, results = bench_run
+    for name in PLOTS:
+        data = (output_dir / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5_000, name
+    report = (output_dir / "report.md").read_text()
+    assert results["command"] in report
+    assert "Filtered BC" in report and "Rollout guidance" in report
+    for name in PLOTS:
+        assert f"]({name})" in report
+
+
+def test_rerun_skips_finished_stages(bench_run, capsys):
+    output_dir, results = bench_run
+    again = run_bench([*TINY, f"--output_dir={output_dir}"])
+    out = capsys.readouterr().out
+    assert "running" not in out and out.count("done earlier, skipped") == 23
+    assert again["methods"] == results["methods"]
