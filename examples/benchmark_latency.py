@@ -139,7 +139,9 @@ def benchmark_nearest_neighbour(repeats: int = 200) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--repeats", type=int, default=5, help="timed chunks per mode (x4 for DDIM-10)")
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/latency.json"))
     parser.add_argument("--down_dims", type=int, nargs="+", default=[256, 512, 1024], help="U-Net widths")
@@ -155,10 +157,16 @@ def main() -> None:
         )
     for key in ("batch_1", "batch_8"):
         s = nn_stats[key]
-        print(f"nearest neighbour over {MEMORY_SIZE} latents ({key}): p50 {s['p50_ms']:.3f} ms, p95 {s['p95_ms']:.3f} ms")
+        print(
+            f"nearest neighbour over {MEMORY_SIZE} latents ({key}): p50 {s['p50_ms']:.3f} ms, p95 {s['p95_ms']:.3f} ms"
+        )
     result = {
         "down_dims": args.down_dims,
-        "machine": {"platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads()},
+        "machine": {
+            "platform": platform.platform(),
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+        },
         "select_action": rows,
         "nearest_neighbour": nn_stats,
     }
