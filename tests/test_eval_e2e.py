@@ -86,3 +86,61 @@ def test_train_then_eval_with_perturbed_starts(policy_type: str, demos, tmp_path
     assert all(reward <= EVAL_EPISODE_LENGTH for reward in metrics["sum_rewards"])
     assert len(overall["video_paths"]) == EVAL_EPISODES
     assert all(Path(p).is_file() and Path(p).stat().st_size > 0 for p in overall["video_paths"])
+
+
+@pytest.mark.slow
+def test_lerobot_eval_resets_fbwm_observer_for_every_batch(demos, tmp_path, monkeypatch) -> None:
+    """4 episodes in batches of 2: lerobot-eval's rollout() must clear the feedback state twice."""
+    import inspect
+
+    from lerobot.scripts import lerobot_eval
+
+    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+
+    repo_id, root = demos
+    train_dir, eval_dir = tmp_path / "train", tmp_path / "eval"
+    run_lerobot_train(
+        [
+            *POLICY_TRAIN_FLAGS["fbwm"],
+            f"--dataset.repo_id={repo_id}",
+            f"--dataset.root={root}",
+            *TINY_TRAIN_FLAGS,
+            "--batch_size=4",
+            "--steps=2",
+            f"--output_dir={train_dir}",
+        ]
+    )
+    resets: list[dict] = []
+    original_reset = FeedbackGuidedDiffusionPolicy.reset
+
+    def spying_reset(self) -> None:
+        live_before = hasattr(self, "observer") and self.observer.initialized
+        steps_before = len(self.observer.history["latent"]) if hasattr(self, "observer") else 0
+        original_reset(self)
+        if inspect.stack()[1].function == "rollout":
+            resets.append(
+                {"live_before": live_before, "steps_before": steps_before, "after": self.observer.initialized}
+            )
+
+    monkeypatch.setattr(FeedbackGuidedDiffusionPolicy, "reset", spying_reset)
+    run_cli(
+        lerobot_eval.main,
+        [
+            "lerobot-eval",
+            f"--policy.path={pretrained_dir(train_dir)}",
+            "--policy.device=cpu",
+            "--env.type=r1lite_sim",
+            "--env.joint_noise_std=0.1",
+            f"--env.episode_length={EVAL_EPISODE_LENGTH}",
+            "--eval.n_episodes=4",
+            "--eval.batch_size=2",
+            "--eval.use_async_envs=false",
+            f"--output_dir={eval_dir}",
+        ],
+    )
+    assert len(resets) == 2
+    assert all(not r["after"] for r in resets)  # the observer starts every batch uninitialised
+    # The second batch's reset cleared the belief built during the first batch (one latent per chunk).
+    assert resets[1]["live_before"] and resets[1]["steps_before"] == EVAL_EPISODE_LENGTH // 4
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 4
