@@ -147,3 +147,12 @@ def test_config_refuses_features_the_policy_cannot_use():
     depth.input_features["observation.images.depth"] = PolicyFeature(FeatureType.VISUAL, (1, 32, 32))
     with pytest.raises(ValueError, match="RGB"):
         FeedbackGuidedDiffusionPolicy(depth)
+
+
+def test_non_finite_actions_never_leave_the_policy():
+    policy = tiny_policy(guidance="off")
+    with torch.no_grad():
+        next(policy.diffusion.unet.parameters()).fill_(float("nan"))  # a broken denoiser
+    with pytest.raises(RuntimeError, match="non-finite actions"), torch.inference_mode():
+        policy.select_action(observation())
+    assert len(policy._queues["action"]) == 0  # nothing was queued for later calls either
