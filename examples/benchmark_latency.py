@@ -124,18 +124,27 @@ def benchmark_select_action(repeats: int, down_dims: tuple[int, ...]) -> list[di
     return rows
 
 
-def benchmark_nearest_neighbour(repeats: int = 200) -> dict:
-    memory = make_policy(False, "DDIM", 10).expert_memory
-    rows = {}
-    for batch in (1, 8):
-        query = torch.randn(batch, memory.latent_dim)
-        samples = []
-        for _ in range(repeats + 5):
-            start = time.perf_counter()
-            memory.nearest(query)
-            samples.append(time.perf_counter() - start)
-        rows[f"batch_{batch}"] = percentiles(samples[5:])
-    return {"memory_size": MEMORY_SIZE, "latent_dim": memory.latent_dim, **rows}
+def benchmark_nearest_neighbour(repeats: int = 200) -> list[dict]:
+    rows = []
+    for obs_name, with_cameras in (("state", False), ("2x96x96 cameras", True)):
+        memory = make_policy(with_cameras, "DDIM", 10, down_dims=(32, 64, 128)).expert_memory
+        for batch in (1, 8):
+            query = torch.randn(batch, memory.latent_dim)
+            samples = []
+            for _ in range(repeats + 5):
+                start = time.perf_counter()
+                memory.nearest(query)
+                samples.append(time.perf_counter() - start)
+            rows.append(
+                {
+                    "observations": obs_name,
+                    "memory_size": MEMORY_SIZE,
+                    "latent_dim": memory.latent_dim,
+                    "batch": batch,
+                    **percentiles(samples[5:]),
+                }
+            )
+    return rows
 
 
 def main() -> None:
