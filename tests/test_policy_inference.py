@@ -156,3 +156,26 @@ def test_non_finite_actions_never_leave_the_policy():
     with pytest.raises(RuntimeError, match="non-finite actions"), torch.inference_mode():
         policy.select_action(observation())
     assert len(policy._queues["action"]) == 0  # nothing was queued for later calls either
+
+
+def test_constant_training_dimension_does_not_explode_out_of_distribution():
+    import numpy as np
+
+    from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
+    from tests.fbwm_helpers import tiny_config
+
+    config = tiny_config()
+    stats = {
+        "observation.state": {"min": np.array([0.0, -1.0, -1.0, 0.0]), "max": np.array([0.0, 1.0, 1.0, 2.0])},
+        "observation.environment_state": {"min": np.array([-1.0, -1.0]), "max": np.array([1.0, 1.0])},
+        "action": {"min": np.full(4, -1.0), "max": np.full(4, 1.0)},
+    }
+    preprocessor, _ = make_fbwm_pre_post_processors(config, stats)
+    batch = {
+        "observation.state": torch.tensor([[0.1, 0.5, 0.0, 1.0]]),
+        "observation.environment_state": torch.zeros(1, 2),
+    }
+    normalized = preprocessor(batch)["observation.state"][0]
+    # dim 0 was constant (0) in the demos: 0.1 maps to 0.1 / 1.0 (unit half-range), not 0.1 / 1e-8.
+    assert normalized[0].item() == pytest.approx(0.1)
+    assert normalized[1:].tolist() == pytest.approx([0.5, 0.0, 0.0])  # ordinary dims: LeRobot's MIN_MAX

@@ -97,7 +97,8 @@ def train_policy(
 
     if output_dir.exists():  # a run interrupted before its stage finished: lerobot-train refuses to reuse it
         shutil.rmtree(output_dir)
-    save_freq = max(1, steps // max(1, preset.rollout_checkpoints)) if preset.rollout_baselines else steps
+    # Intermediate checkpoints feed the rollout-data baselines (also when those run in a later resume).
+    save_freq = max(1, steps // max(1, preset.rollout_checkpoints))
     argv = [
         "lerobot-train",
         "--policy.type=fbwm",
@@ -111,7 +112,8 @@ def train_policy(
         f"--batch_size={preset.batch_size}",
         f"--save_freq={save_freq}",
         f"--log_freq={max(1, steps // 10)}",
-        "--num_workers=0",
+        # One loader worker overlaps data loading with compute on a 2-core machine; tiny runs skip its start-up.
+        f"--num_workers={1 if steps >= 500 else 0}",
         "--env_eval_freq=0",
         "--wandb.enable=false",
         f"--output_dir={output_dir}",
