@@ -41,13 +41,10 @@ def demos(tmp_path_factory) -> tuple[str, Path]:
     return "local/e2e_demos", root
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("policy_type", sorted(POLICY_TRAIN_FLAGS))
-def test_train_then_eval_with_perturbed_starts(policy_type: str, demos, tmp_path) -> None:
-    from lerobot.scripts import lerobot_eval
-
+def _train_tiny(policy_type: str, demos: tuple[str, Path], tmp_path: Path) -> Path:
+    """Two lerobot-train steps of a tiny policy on the collected demos; returns the run directory."""
     repo_id, root = demos
-    train_dir, eval_dir = tmp_path / "train", tmp_path / "eval"
+    train_dir = tmp_path / "train"
     run_lerobot_train(
         [
             *POLICY_TRAIN_FLAGS[policy_type],
@@ -59,6 +56,15 @@ def test_train_then_eval_with_perturbed_starts(policy_type: str, demos, tmp_path
             f"--output_dir={train_dir}",
         ]
     )
+    return train_dir
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy_type", sorted(POLICY_TRAIN_FLAGS))
+def test_train_then_eval_with_perturbed_starts(policy_type: str, demos, tmp_path) -> None:
+    from lerobot.scripts import lerobot_eval
+
+    train_dir, eval_dir = _train_tiny(policy_type, demos, tmp_path), tmp_path / "eval"
     run_cli(
         lerobot_eval.main,
         [
@@ -97,19 +103,7 @@ def test_lerobot_eval_resets_fbwm_observer_for_every_batch(demos, tmp_path, monk
 
     from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
-    repo_id, root = demos
-    train_dir, eval_dir = tmp_path / "train", tmp_path / "eval"
-    run_lerobot_train(
-        [
-            *POLICY_TRAIN_FLAGS["fbwm"],
-            f"--dataset.repo_id={repo_id}",
-            f"--dataset.root={root}",
-            *TINY_TRAIN_FLAGS,
-            "--batch_size=4",
-            "--steps=2",
-            f"--output_dir={train_dir}",
-        ]
-    )
+    train_dir, eval_dir = _train_tiny("fbwm", demos, tmp_path), tmp_path / "eval"
     resets: list[dict] = []
     original_reset = FeedbackGuidedDiffusionPolicy.reset
 

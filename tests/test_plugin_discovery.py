@@ -38,6 +38,11 @@ def _probe(python: str, cwd: Path) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _pip(*args: str) -> None:
+    done = subprocess.run([sys.executable, "-m", "pip", *args], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+
+
 def test_editable_or_installed_package_is_discovered(tmp_path):
     result = _probe(sys.executable, tmp_path)  # run outside the repo so only the installed copy is seen
     assert result["before"] is False
@@ -48,23 +53,7 @@ def test_editable_or_installed_package_is_discovered(tmp_path):
 @pytest.mark.slow
 def test_wheel_install_is_discovered(tmp_path):
     wheel_dir = tmp_path / "wheels"
-    build = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "wheel",
-            "--no-deps",
-            "--no-build-isolation",
-            "-w",
-            str(wheel_dir),
-            str(REPO),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert build.returncode == 0, build.stderr[-3000:]
+    _pip("wheel", "--no-deps", "--no-build-isolation", "-w", str(wheel_dir), str(REPO))
     (wheel,) = wheel_dir.glob("lerobot_policy_fbwm-*.whl")
     import zipfile
 
@@ -86,23 +75,7 @@ def test_wheel_install_is_discovered(tmp_path):
         ).stdout.strip()
     )
     (site / "parent_env.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
-    install = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "install",
-            "--no-deps",
-            "--no-index",
-            "--target",
-            str(site),
-            str(wheel),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert install.returncode == 0, install.stderr[-3000:]
+    _pip("install", "--no-deps", "--no-index", "--target", str(site), str(wheel))
     result = _probe(str(python), tmp_path)
     assert result["policy"] is True and result["envs"] == ["fetch_ood", "r1lite_sim"]
     assert result["file"].startswith(str(site)), result["file"]
