@@ -59,27 +59,29 @@ def _train_tiny(policy_type: str, demos: tuple[str, Path], tmp_path: Path) -> Pa
     return train_dir
 
 
+def _eval_argv(train_dir: Path, eval_dir: Path, episodes: int) -> list[str]:
+    """lerobot-eval on r1lite_sim with sigma = 0.1 starts, two envs per batch, short episodes."""
+    return [
+        "lerobot-eval",
+        f"--policy.path={pretrained_dir(train_dir)}",
+        "--policy.device=cpu",
+        "--env.type=r1lite_sim",
+        "--env.joint_noise_std=0.1",
+        f"--env.episode_length={EVAL_EPISODE_LENGTH}",
+        f"--eval.n_episodes={episodes}",
+        "--eval.batch_size=2",
+        "--eval.use_async_envs=false",
+        f"--output_dir={eval_dir}",
+    ]
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("policy_type", sorted(POLICY_TRAIN_FLAGS))
 def test_train_then_eval_with_perturbed_starts(policy_type: str, demos, tmp_path) -> None:
     from lerobot.scripts import lerobot_eval
 
     train_dir, eval_dir = _train_tiny(policy_type, demos, tmp_path), tmp_path / "eval"
-    run_cli(
-        lerobot_eval.main,
-        [
-            "lerobot-eval",
-            f"--policy.path={pretrained_dir(train_dir)}",
-            "--policy.device=cpu",
-            "--env.type=r1lite_sim",
-            "--env.joint_noise_std=0.1",
-            f"--env.episode_length={EVAL_EPISODE_LENGTH}",
-            f"--eval.n_episodes={EVAL_EPISODES}",
-            "--eval.batch_size=2",
-            "--eval.use_async_envs=false",
-            f"--output_dir={eval_dir}",
-        ],
-    )
+    run_cli(lerobot_eval.main, _eval_argv(train_dir, eval_dir, EVAL_EPISODES))
     info = json.loads((eval_dir / "eval_info.json").read_text())
     overall = info["overall"]
     assert overall["n_episodes"] == EVAL_EPISODES
@@ -117,21 +119,7 @@ def test_lerobot_eval_resets_fbwm_observer_for_every_batch(demos, tmp_path, monk
             )
 
     monkeypatch.setattr(FeedbackGuidedDiffusionPolicy, "reset", spying_reset)
-    run_cli(
-        lerobot_eval.main,
-        [
-            "lerobot-eval",
-            f"--policy.path={pretrained_dir(train_dir)}",
-            "--policy.device=cpu",
-            "--env.type=r1lite_sim",
-            "--env.joint_noise_std=0.1",
-            f"--env.episode_length={EVAL_EPISODE_LENGTH}",
-            "--eval.n_episodes=4",
-            "--eval.batch_size=2",
-            "--eval.use_async_envs=false",
-            f"--output_dir={eval_dir}",
-        ],
-    )
+    run_cli(lerobot_eval.main, _eval_argv(train_dir, eval_dir, 4))
     assert len(resets) == 2
     assert all(not r["after"] for r in resets)  # the observer starts every batch uninitialised
     # The second batch's reset cleared the belief built during the first batch (one latent per chunk).
