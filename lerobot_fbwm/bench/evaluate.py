@@ -23,6 +23,11 @@ METHOD_GUIDANCE = {
     "std_guidance": {"guidance": "open_loop", "action_aware_beta": 0.0},
     "feedback_wm": {"guidance": "feedback", "action_aware_beta": 0.0},
     "ours": {"guidance": "feedback"},
+    # Rollout-data baselines (paper appendix): standard guidance with the rollout-enhanced world model,
+    # and the retrained policies without guidance.
+    "rollout_guidance": {"guidance": "open_loop", "action_aware_beta": 0.0},
+    "mixed_bc": {"guidance": "off"},
+    "filtered_bc": {"guidance": "off"},
 }
 
 
@@ -64,26 +69,42 @@ class PolicyEvaluator:
         for env in self.envs.values():
             env.close()
 
-    def evaluate(
-        self, setting: str, seeds: list[int], guidance: dict[str, Any], keep_trajectory: bool = False
-    ) -> EpisodeBatchResult:
+    def rollout_batches(self, setting: str, seeds: list[int], return_observations: bool = False):
+        """Run ``seeds`` through LeRobot's ``rollout`` in env batches.
+
+        Yields (batch seeds, rollout data, last step per episode); the final partial batch is padded
+        with its last seed and the padding is not reported.
+        """
         from lerobot.scripts.lerobot_eval import rollout
 
-        self.policy.configure_guidance(**guidance)
         env = self.envs[setting]
         env_pre, env_post = self.env_processors[setting]
-        result = EpisodeBatchResult()
-        chunk = self.policy.config.n_action_steps
         for start in range(0, len(seeds), self.batch_size):
             batch_seeds = seeds[start : start + self.batch_size]
             padded = batch_seeds + [batch_seeds[-1]] * (self.batch_size - len(batch_seeds))
             with torch.no_grad():
                 data = rollout(
-                    env, self.policy, env_pre, env_post, self.preprocessor, self.postprocessor, seeds=padded
+                    env,
+                    self.policy,
+                    env_pre,
+                    env_post,
+                    self.preprocessor,
+                    self.postprocessor,
+                    seeds=padded,
+                    return_observations=return_observations,
                 )
             done = data["done"].numpy()
-            last_step = done.argmax(axis=1)  # step whose action ended the episode
-            last_step[~done.any(axis=1)] = done.shape[1] - 1
+            # Step whose action ended the episode (the last step if it never ended).
+            last_step = np.where(done.any(axis=1), done.argmax(axis=1), done.shape[1] - 1)
+            yield batch_seeds, data, last_step
+
+    def evaluate(
+        self, setting: str, seeds: list[int], guidance: dict[str, Any], keep_trajectory: bool = False
+    ) -> EpisodeBatchResult:
+        self.policy.configure_guidance(**guidance)
+        result = EpisodeBatchResult()
+        chunk = self.policy.config.n_action_steps
+        for batch_seeds, data, last_step in self.rollout_batches(setting, seeds):
             history = self.policy.observer.history
             errors = self.policy.observer.prediction_errors()
             for b in range(len(batch_seeds)):

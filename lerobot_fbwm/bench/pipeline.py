@@ -32,6 +32,7 @@ from lerobot_fbwm.bench.presets import (
     BenchPreset,
 )
 from lerobot_fbwm.bench.report import METHOD_LABELS
+from lerobot_fbwm.bench.stats import mse_reduction, residual_bound, success_summary
 
 logger = logging.getLogger(__name__)
 
@@ -130,12 +131,6 @@ def checkpoint_dirs(train_dir: Path) -> list[Path]:
     return [p / "pretrained_model" for p in dirs]
 
 
-def summarize(successes: list[bool]) -> dict[str, Any]:
-    from lerobot_fbwm.bench.stats import success_summary
-
-    return success_summary(successes)
-
-
 def mean_mse(result: EpisodeBatchResult) -> dict[str, float]:
     open_loop = (
         np.concatenate([e for e in result.open_loop_mse if e.size]) if result.open_loop_mse else np.empty(0)
@@ -146,7 +141,7 @@ def mean_mse(result: EpisodeBatchResult) -> dict[str, float]:
     if not open_loop.size:
         return {"open_loop": float("nan"), "feedback": float("nan"), "reduction": float("nan"), "steps": 0}
     ol, fb = float(open_loop.mean()), float(feedback.mean())
-    return {"open_loop": ol, "feedback": fb, "reduction": 1.0 - fb / ol, "steps": int(open_loop.size)}
+    return {"open_loop": ol, "feedback": fb, "reduction": mse_reduction(ol, fb), "steps": int(open_loop.size)}
 
 
 class Benchmark:
@@ -285,9 +280,7 @@ class Benchmark:
         return {"grid": grid, "chosen": best, "validation_success": best_score}
 
     def evaluate_method(self, checkpoint: str, method: str, chosen: dict, setting: str) -> dict[str, Any]:
-        guidance = {**chosen, **METHOD_GUIDANCE.get(method, {"guidance": "off"})}
-        if method == "rollout_guidance":
-            guidance = {**chosen, "guidance": "open_loop", "action_aware_beta": 0.0}
+        guidance = {**chosen, **METHOD_GUIDANCE[method]}
         evaluator = PolicyEvaluator(
             Path(checkpoint), {setting: self.envs[setting]}, self.preset.eval_batch_size
         )
@@ -298,7 +291,7 @@ class Benchmark:
         finally:
             evaluator.close()
         return {
-            "summary": summarize(result.successes),
+            "summary": success_summary(result.successes),
             "latent_mse": mean_mse(result),
             "trajectory": result.trajectory,
             "controllability": controllability,
@@ -355,8 +348,6 @@ class Benchmark:
         return results
 
     def assemble(self, demos: dict, tuning: dict, evaluations: dict) -> dict[str, Any]:
-        from lerobot_fbwm.bench.stats import residual_bound
-
         methods = {}
         for (method, setting), evaluation in evaluations.items():
             methods.setdefault(method, {"label": METHOD_LABELS[method]})[setting] = evaluation["summary"]
@@ -414,27 +405,9 @@ class RolloutRecorder(PolicyEvaluator):
         self.env_cfg = env_cfg
 
     def record(self, seeds: list[int]):
-        from lerobot.scripts.lerobot_eval import rollout
-
         self.policy.configure_guidance(guidance="off")
-        env = self.envs["id"]
-        env_pre, env_post = self.env_processors["id"]
         features = self.env_cfg.dataset_features(False)
-        for start in range(0, len(seeds), self.batch_size):
-            batch = seeds[start : start + self.batch_size]
-            padded = batch + [batch[-1]] * (self.batch_size - len(batch))
-            data = rollout(
-                env,
-                self.policy,
-                env_pre,
-                env_post,
-                self.preprocessor,
-                self.postprocessor,
-                seeds=padded,
-                return_observations=True,
-            )
-            done = data["done"].numpy()
-            last = np.where(done.any(axis=1), done.argmax(axis=1), done.shape[1] - 1)
+        for batch, data, last in self.rollout_batches("id", seeds, return_observations=True):
             for b in range(len(batch)):
                 frames = []
                 for t in range(last[b] + 1):
