@@ -52,6 +52,12 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
         controllability_num_actions: demo action chunks per state (paper: 32).
         calibration_batch_size: batch size when encoding the dataset.
 
+    Normalisation:
+        normalization_min_range_ratio: an observation dim whose demo range (std) is below this
+            fraction of the median over its feature's dims is treated as constant and normalised with
+            that median scale (0 keeps only exactly constant dims), so a joint the demos never move
+            does not blow up when a perturbed start moves it.
+
     Wrapping a trained plain ``diffusion`` checkpoint:
         base_policy_path: local dir or Hub repo id of a LeRobot ``diffusion`` policy. Its architecture
             fields and weights are taken over, the diffusion policy is frozen and only the world model
@@ -90,6 +96,9 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     controllability_num_actions: int = 32
     calibration_batch_size: int = 256
 
+    # Near-constant demo dims get their feature's typical scale (processor_fbwm.widen_degenerate_stats).
+    normalization_min_range_ratio: float = 0.01
+
     # Wrap an already trained LeRobot diffusion checkpoint (frozen) and train only the world model.
     base_policy_path: str | None = None
 
@@ -120,6 +129,11 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
         for name in ("controllability_num_states", "controllability_num_actions", "calibration_batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
+        if not 0.0 <= self.normalization_min_range_ratio < 1.0:
+            raise ValueError(
+                "`normalization_min_range_ratio` must lie in [0, 1), got "
+                f"{self.normalization_min_range_ratio}."
+            )
         if self.wm_dim % self.wm_heads != 0:
             raise ValueError(f"`wm_dim` ({self.wm_dim}) must be divisible by `wm_heads` ({self.wm_heads}).")
         # Imported here: the observer module owns the stability check (METHOD.md error dynamics).

@@ -2,9 +2,11 @@
 
 The world model, the expert memory and the guidance all work in the policy's normalised spaces, so
 they use exactly the normalisation the diffusion policy uses, with one robustness fix: a feature
-dimension that is constant in the demonstrations (e.g. a joint the expert never moves) gets a unit
-half-range instead of LeRobot's 1e-8 denominator, so an out-of-distribution value there (a perturbed
-start) stays on the scale of the other inputs instead of becoming ~1e7.
+dimension that is (nearly) constant in the demonstrations, e.g. a joint the expert never moves and
+that only jitters by 1e-3 rad, gets the typical scale of its feature instead of its own tiny range.
+Otherwise an out-of-distribution value there (a perturbed start) becomes ~100 (or ~1e7 for an exactly
+constant dim, LeRobot's 1e-8 denominator) in the policy input and the latent, while every other
+input is in [-1, 1].
 """
 
 from __future__ import annotations
@@ -18,31 +20,51 @@ from lerobot.processor import PolicyAction, PolicyProcessorPipeline
 
 from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
 
-# Half-width given to constant dimensions (in the feature's own units, e.g. rad for joints).
+# Half-width given to constant dimensions of a feature whose dims are all constant (feature units).
 DEGENERATE_HALF_RANGE = 1.0
+
+
+def _widened_scale(scale: torch.Tensor, min_ratio: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(degenerate mask, replacement scale): dims below ``min_ratio`` x the median scale, or ~0."""
+    typical = scale.median()
+    degenerate = (scale <= 1e-6) | (scale < min_ratio * typical)
+    replacement = typical if typical > 1e-6 else torch.tensor(2.0 * DEGENERATE_HALF_RANGE)
+    return degenerate, torch.full_like(scale, float(replacement))
 
 
 def widen_degenerate_stats(
     config: FeedbackGuidedDiffusionConfig, dataset_stats: dict[str, dict[str, Any]] | None
 ) -> dict[str, dict[str, Any]] | None:
-    """Copy of ``dataset_stats`` where zero-range (MIN_MAX) / zero-std (MEAN_STD) dims get a unit scale."""
+    """Copy of ``dataset_stats`` where (nearly) constant input dims get their feature's median scale.
+
+    A dim is degenerate when its range (MIN_MAX) or std (MEAN_STD) is <= 1e-6 or below
+    ``config.normalization_min_range_ratio`` times the median over the feature's dims; it keeps its
+    centre and takes the median range / std (a unit half-range if the whole feature is constant).
+    """
     if dataset_stats is None:
         return None
-    features = {**config.input_features, **config.output_features}
+    # Inputs only: a tiny action range cannot blow up (the postprocessor multiplies by it), and
+    # widening it would turn the policy's small output errors into motion the demos never had.
+    features = config.input_features
     widened = {key: dict(stats) for key, stats in dataset_stats.items()}
+    ratio = config.normalization_min_range_ratio
     for key, feature in features.items():
         mode = config.normalization_mapping.get(feature.type.value)
         stats = widened.get(key)
         if stats is None:
             continue
         if mode is NormalizationMode.MIN_MAX and "min" in stats and "max" in stats:
-            low, high = torch.as_tensor(stats["min"]).clone(), torch.as_tensor(stats["max"]).clone()
-            constant = (high - low) <= 1e-6
-            stats["min"] = torch.where(constant, low - DEGENERATE_HALF_RANGE, low)
-            stats["max"] = torch.where(constant, high + DEGENERATE_HALF_RANGE, high)
+            low = torch.as_tensor(stats["min"], dtype=torch.float64).clone()
+            high = torch.as_tensor(stats["max"], dtype=torch.float64).clone()
+            degenerate, span = _widened_scale((high - low).flatten(), ratio)
+            degenerate, span = degenerate.view_as(low), span.view_as(low)
+            centre = (high + low) / 2
+            stats["min"] = torch.where(degenerate, centre - span / 2, low).float()
+            stats["max"] = torch.where(degenerate, centre + span / 2, high).float()
         elif mode is NormalizationMode.MEAN_STD and "std" in stats:
-            std = torch.as_tensor(stats["std"]).clone()
-            stats["std"] = torch.where(std <= 1e-6, torch.full_like(std, DEGENERATE_HALF_RANGE), std)
+            std = torch.as_tensor(stats["std"], dtype=torch.float64).clone()
+            degenerate, typical = _widened_scale(std.flatten(), ratio)
+            stats["std"] = torch.where(degenerate.view_as(std), typical.view_as(std), std).float()
     return widened
 
 

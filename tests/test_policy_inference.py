@@ -176,6 +176,41 @@ def test_constant_training_dimension_does_not_explode_out_of_distribution():
         "observation.environment_state": torch.zeros(1, 2),
     }
     normalized = preprocessor(batch)["observation.state"][0]
-    # dim 0 was constant (0) in the demos: 0.1 maps to 0.1 / 1.0 (unit half-range), not 0.1 / 1e-8.
+    # dim 0 was constant (0) in the demos: it takes the median range 2, so 0.1 maps to 0.1, not 0.1 / 1e-8.
     assert normalized[0].item() == pytest.approx(0.1)
     assert normalized[1:].tolist() == pytest.approx([0.5, 0.0, 0.0])  # ordinary dims: LeRobot's MIN_MAX
+
+
+def test_nearly_constant_training_dimension_gets_its_feature_scale():
+    """A joint the expert never moves but that jitters by 1e-3 (r1lite joint 5) must not become ~100."""
+    import numpy as np
+
+    from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
+    from tests.fbwm_helpers import tiny_config
+
+    config = tiny_config()
+    stats = {
+        # ranges 1.6e-3, 2, 2, 1 -> median 1 (torch's lower middle): dim 0 is 1.6e-3 / 1 < 1 %.
+        "observation.state": {
+            "min": np.array([-8e-4, -1.0, -1.0, 0.0]),
+            "max": np.array([8e-4, 1.0, 1.0, 1.0]),
+        },
+        "observation.environment_state": {"min": np.array([-1.0, -1.0]), "max": np.array([1.0, 1.0])},
+        "action": {"min": np.array([-8e-4, -1.0, -1.0, -1.0]), "max": np.array([8e-4, 1.0, 1.0, 1.0])},
+    }
+    preprocessor, postprocessor = make_fbwm_pre_post_processors(config, stats)
+    batch = {
+        "observation.state": torch.tensor([[0.1, 0.5, 0.0, 0.5]]),
+        "observation.environment_state": torch.zeros(1, 2),
+    }
+    normalized = preprocessor(batch)["observation.state"][0]
+    # dim 0: centre 0, new range 1 -> 0.1 rad maps to 0.2 instead of 0.1 / 8e-4 = 125.
+    assert normalized[0].item() == pytest.approx(0.2, abs=1e-6)
+    assert normalized[1:].tolist() == pytest.approx([0.5, 0.0, 0.0])
+    # Actions keep the demo range: the policy cannot move that joint more than the demos did.
+    action = postprocessor(torch.tensor([[0.5, 0.5, 0.5, 0.5]]))
+    assert action[0].tolist() == pytest.approx([4e-4, 0.5, 0.5, 0.5], abs=1e-6)
+
+    config.normalization_min_range_ratio = 0.0  # only exactly constant dims are widened then
+    preprocessor, _ = make_fbwm_pre_post_processors(config, stats)
+    assert preprocessor(batch)["observation.state"][0, 0].item() == pytest.approx(0.1 / 8e-4, rel=1e-4)
