@@ -11,6 +11,11 @@ Equations (one control step t = one generated chunk):
 
 Error dynamics: e_{t+1} = (I - dt L) e_t + d_t with d_t = z_{t+1} - f(z_t, A_t); stable iff the
 spectral radius of I - dt L is < 1, which ``check_feedback_gain`` enforces.
+
+For evaluation the observer also carries the open-loop belief (the same update with L = 0,
+z_ol_{t+1} = z_ol_t + dt * v_t(A_exec)), whose error z - z_ol = sum of past d_t is what "prediction
+errors accumulate" means in the paper; its error against the feedback belief error e_t is the
+rollout latent MSE. The one-step errors of f(z_t, A) and z_fb(A) against z_{t+1} are kept too.
 """
 
 from __future__ import annotations
@@ -76,6 +81,7 @@ class FeedbackObserver:
     def reset(self) -> None:
         self.belief: Tensor | None = None  # z_bar_t, (B, D)
         self.residual: Tensor | None = None  # e_t, (B, D)
+        self.open_loop_belief: Tensor | None = None  # z_ol_t: the belief with L = 0 (evaluation only)
         self._pending_open_loop: Tensor | None = None  # f(z_t, A_exec), compared with z_{t+1}
         self._pending_feedback: Tensor | None = None  # z_fb(A_exec)
         self.history: dict[str, list[Tensor]] = {
@@ -84,6 +90,10 @@ class FeedbackObserver:
             "feedback_prediction": [],
             "open_loop_mse": [],
             "feedback_mse": [],
+            "open_loop_belief": [],
+            "feedback_belief": [],
+            "open_loop_rollout_mse": [],
+            "feedback_rollout_mse": [],
             "residual_norm": [],
         }
 
@@ -102,12 +112,17 @@ class FeedbackObserver:
         latent = latent.detach()
         if self.belief is None or self.belief.shape != latent.shape:
             self.belief = latent.clone()
+            self.open_loop_belief = latent.clone()
             self.residual = torch.zeros_like(latent)
         else:
             self.residual = latent - self.belief
             if self.record and self._pending_open_loop is not None:
                 self.history["open_loop_mse"].append(((self._pending_open_loop - latent) ** 2).mean(-1).cpu())
                 self.history["feedback_mse"].append(((self._pending_feedback - latent) ** 2).mean(-1).cpu())
+                self.history["open_loop_rollout_mse"].append(
+                    ((self.open_loop_belief - latent) ** 2).mean(-1).cpu()
+                )
+                self.history["feedback_rollout_mse"].append((self.residual**2).mean(-1).cpu())
         if self.record:
             self.history["latent"].append(latent.cpu())
             self.history["residual_norm"].append(self.residual.norm(dim=-1).cpu())
@@ -125,15 +140,23 @@ class FeedbackObserver:
         velocity = (open_loop_prediction.detach() - latent.detach()) / self.dt
         corrected_velocity = velocity + self.gain.to(latent) * self.residual
         self.belief = self.belief + self.dt * corrected_velocity
+        self.open_loop_belief = self.open_loop_belief + self.dt * velocity
         self._pending_open_loop = open_loop_prediction.detach()
         self._pending_feedback = self.corrected_prediction(open_loop_prediction.detach())
         if self.record:
             self.history["open_loop_prediction"].append(self._pending_open_loop.cpu())
             self.history["feedback_prediction"].append(self._pending_feedback.cpu())
+            self.history["open_loop_belief"].append(self.open_loop_belief.cpu())
+            self.history["feedback_belief"].append(self.belief.cpu())
 
     def prediction_errors(self) -> dict[str, Tensor]:
-        """Per-step one-step latent MSE of the open-loop and the corrected prediction, shape (T, B)."""
+        """Per-step latent MSEs, each of shape (T, B).
+
+        ``open_loop_mse`` / ``feedback_mse``: one-step, f(z_t, A_exec) and z_fb(A_exec) against z_{t+1}.
+        ``open_loop_rollout_mse`` / ``feedback_rollout_mse``: the beliefs z_ol_{t+1} (L = 0) and
+        z_bar_{t+1} against z_{t+1}, i.e. the errors accumulated since the episode start.
+        """
         return {
             key: torch.stack(self.history[key]) if self.history[key] else torch.empty(0)
-            for key in ("open_loop_mse", "feedback_mse")
+            for key in ("open_loop_mse", "feedback_mse", "open_loop_rollout_mse", "feedback_rollout_mse")
         }

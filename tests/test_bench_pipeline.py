@@ -63,15 +63,23 @@ def test_results_json_has_every_method_with_intervals(bench_run):
 
 def test_latent_mse_and_residual_are_consistent(bench_run):
     _, results = bench_run
-    for setting in ("id", "ood"):
-        mse = results["latent_mse"][setting]
-        assert mse["steps"] > 0 and mse["open_loop"] > 0
-        assert mse["reduction"] == pytest.approx(1 - mse["feedback"] / mse["open_loop"])
+    for kind in ("latent_mse", "latent_mse_one_step"):
+        for setting in ("id", "ood"):
+            mse = results[kind][setting]
+            assert mse["steps"] > 0 and mse["open_loop"] > 0
+            assert mse["reduction"] == pytest.approx(1 - mse["feedback"] / mse["open_loop"])
+    # Same chunks for both kinds of error.
+    assert results["latent_mse"]["ood"]["steps"] == results["latent_mse_one_step"]["ood"]["steps"]
     residual = results["residual"]
     assert residual["norms"][0] == 0.0  # e_0 = 0 at the episode start
     assert residual["bound"] == pytest.approx(residual["gamma"] / residual["gain"])
     trajectory = results["trajectory"]
     assert len(trajectory["ground_truth"]) == len(trajectory["open_loop"]) + 1 == len(residual["norms"])
+    assert (
+        len(trajectory["open_loop_rollout"])
+        == len(trajectory["feedback_rollout"])
+        == len(trajectory["open_loop"])
+    )
     latent_dim = len(results["controllability"]["weights"])
     assert all(len(z) == latent_dim for z in trajectory["ground_truth"])
 

@@ -75,11 +75,16 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
             },
             "id": {"open_loop": 0.004, "feedback": 0.002, "reduction": 0.5, "episodes": 10},
         },
+        "latent_mse_one_step": {
+            "ood": {"open_loop": 0.002, "feedback": 0.0025, "reduction": -0.25, "episodes": 10},
+        },
         "controllability": {"weights": list(np.geomspace(5.0, 0.01, 40))},
         "trajectory": {
             "ground_truth": truth.tolist(),
             "open_loop": (truth + np.linspace(0, 3, 20)[:, None]).tolist(),
             "feedback": (truth + 0.1).tolist(),
+            "open_loop_rollout": (truth[1:] + np.linspace(0, 3, 19)[:, None]).tolist(),
+            "feedback_rollout": (truth[1:] + 0.1).tolist(),
         },
         "residual": {
             "norms": list(0.2 * (1 - np.exp(-np.arange(25) / 4))),
@@ -328,3 +333,35 @@ def test_plot_latent_mse_accepts_several_tasks(tmp_path):
     assert path.read_bytes()[:8] == PNG_MAGIC
     assert mpimg.imread(path).shape[:2] == (500, 800)
     assert math.isclose(stats.entry_reduction({"open_loop": 0.012, "feedback": 0.003}), 0.75)
+
+
+def test_report_gives_rollout_and_one_step_latent_mse(meeting_results, tmp_path):
+    markdown = report.write_report(meeting_results, tmp_path)["report"].read_text()
+    rollout, one_step = markdown.split("**One-step**", 1)
+    assert "**Rollout**" in rollout and _table_row(rollout, "OOD") == "| OOD | 10 | 0.012 | 0.003 | 75.0 % |"
+    assert _table_row(one_step, "OOD") == "| OOD | 10 | 0.002 | 0.0025 | -25.0 % |"
+    # The target is checked on the rollout numbers; the one-step reduction is named beside it.
+    target = _table_row(markdown, "OOD latent-MSE reduction ≥ 70 %")
+    assert "rollout reduction 75.0 %" in target and "one-step reduction -25.0 %" in target
+    table = report.format_table(meeting_results)
+    assert (
+        "Latent MSE, one-step (OOD, 10 episodes): open-loop 0.002, feedback 0.0025, reduction -25.0 %"
+        in table
+    )
+
+
+def test_trajectory_plot_prefers_the_rollouts_and_starts_them_at_z0(meeting_results, tmp_path, monkeypatch):
+    drawn = {}
+    original = plots.fit_pca_plane
+
+    def spy(arrays):
+        drawn["lengths"] = [len(a) for a in arrays]
+        drawn["starts"] = [np.asarray(a[0]) for a in arrays]
+        return original(arrays)
+
+    monkeypatch.setattr(plots, "fit_pca_plane", spy)
+    plots.plot_latent_trajectories(meeting_results["trajectory"], tmp_path / "t.png")
+    truth = np.asarray(meeting_results["trajectory"]["ground_truth"])
+    assert drawn["lengths"] == [len(truth)] * 3  # ground truth + two beliefs, each from z_0
+    for start in drawn["starts"]:
+        np.testing.assert_allclose(start, truth[0])

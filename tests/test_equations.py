@@ -75,6 +75,23 @@ def test_constant_residual_corrected_error_vanishes_open_loop_error_stays():
     assert torch.allclose(observer.residual[0], d / 0.6, atol=1e-5)
 
 
+def test_rollout_errors_open_loop_belief_accumulates_feedback_belief_stays_bounded():
+    """Open-loop belief (L = 0) error after k steps is k * d; the feedback belief error is e_k."""
+    d = torch.tensor([0.3, -0.2, 0.05])
+    observer = _run_constant_residual(gain=0.6, dt=1.0, residual=d, steps=40)
+    errors = observer.prediction_errors()
+    rollout_open, rollout_fb = errors["open_loop_rollout_mse"][:, 0], errors["feedback_rollout_mse"][:, 0]
+    steps = torch.arange(1, 41, dtype=torch.float32)
+    assert torch.allclose(rollout_open, steps**2 * (d**2).mean(), rtol=1e-4)  # ||k d||^2 / D
+    assert rollout_fb[0].item() == pytest.approx(rollout_open[0].item())  # e_0 = 0: same first step
+    # e_k -> (dt L)^-1 d, so the feedback belief error converges to ||d / 0.6||^2 / D.
+    assert rollout_fb[-1].item() == pytest.approx(((d / 0.6) ** 2).mean().item(), rel=1e-4)
+    assert torch.allclose(observer.history["feedback_belief"][-1], observer.belief)
+    assert torch.allclose(observer.history["open_loop_belief"][-1], observer.open_loop_belief)
+    # The rollout error of the belief equals the residual the observer carries.
+    assert rollout_fb[-1].item() == pytest.approx((observer.residual**2).mean().item())
+
+
 @pytest.mark.parametrize("gain", [0.2, 0.5, 1.0])
 def test_residual_bound_gamma_over_lambda_min(gain):
     """With ||Delta|| <= gamma (velocity residual, d = dt*Delta), lim ||e|| <= gamma / lambda_min(L)."""

@@ -34,9 +34,9 @@ METHOD_GUIDANCE = {
 @dataclass
 class EpisodeBatchResult:
     successes: list[bool] = field(default_factory=list)
-    # Per episode: per-chunk one-step latent MSE (open loop, feedback), valid steps only.
-    open_loop_mse: list[np.ndarray] = field(default_factory=list)
-    feedback_mse: list[np.ndarray] = field(default_factory=list)
+    # Per episode, per chunk, valid steps only: the observer's latent MSEs (FeedbackObserver.
+    # prediction_errors keys: one-step open_loop_mse / feedback_mse, accumulated *_rollout_mse).
+    latent_mse: dict[str, list[np.ndarray]] = field(default_factory=dict)
     # First episode of the run: latents / predictions / residual norms per chunk (for the plots).
     trajectory: dict[str, list] | None = None
 
@@ -112,18 +112,24 @@ class PolicyEvaluator:
                 # Error k compares the prediction of chunk k with the latent observed at env step
                 # (k + 1) * T_a; it is valid while that observation belongs to the same episode.
                 valid = [(k + 1) * chunk <= last_step[b] for k in range(errors["open_loop_mse"].shape[0])]
-                result.open_loop_mse.append(
-                    errors["open_loop_mse"][:, b].numpy()[valid] if any(valid) else np.empty(0)
-                )
-                result.feedback_mse.append(
-                    errors["feedback_mse"][:, b].numpy()[valid] if any(valid) else np.empty(0)
-                )
+                for key, per_step in errors.items():
+                    result.latent_mse.setdefault(key, []).append(
+                        per_step[:, b].numpy()[valid] if any(valid) else np.empty(0)
+                    )
                 if keep_trajectory and result.trajectory is None:
                     steps = 1 + sum(valid)
+                    predicted = {
+                        "open_loop": "open_loop_prediction",  # one-step f(z_t, A_exec)
+                        "feedback": "feedback_prediction",  # one-step z_fb(A_exec)
+                        "open_loop_rollout": "open_loop_belief",  # z_ol_{t+1}, L = 0
+                        "feedback_rollout": "feedback_belief",  # z_bar_{t+1}
+                    }
                     result.trajectory = {
                         "ground_truth": [z[b].tolist() for z in history["latent"][:steps]],
-                        "open_loop": [z[b].tolist() for z in history["open_loop_prediction"][: steps - 1]],
-                        "feedback": [z[b].tolist() for z in history["feedback_prediction"][: steps - 1]],
+                        **{
+                            name: [z[b].tolist() for z in history[key][: steps - 1]]
+                            for name, key in predicted.items()
+                        },
                         "residual_norms": [float(e[b]) for e in history["residual_norm"][:steps]],
                     }
         return result

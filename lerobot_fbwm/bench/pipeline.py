@@ -131,13 +131,19 @@ def checkpoint_dirs(train_dir: Path) -> list[Path]:
     return [p / "pretrained_model" for p in dirs]
 
 
-def mean_mse(result: EpisodeBatchResult) -> dict[str, float]:
-    open_loop = (
-        np.concatenate([e for e in result.open_loop_mse if e.size]) if result.open_loop_mse else np.empty(0)
-    )
-    feedback = (
-        np.concatenate([e for e in result.feedback_mse if e.size]) if result.feedback_mse else np.empty(0)
-    )
+def mean_mse(result: EpisodeBatchResult, kind: str = "rollout") -> dict[str, float]:
+    """Mean latent MSE of the open-loop and feedback world model over all valid chunks.
+
+    ``kind="rollout"``: the beliefs accumulated since the episode start (the paper's Base WM vs
+    Feedback WM); ``kind="one_step"``: f(z_t, A) and z_fb(A) against z_{t+1}.
+    """
+    suffix = "_rollout_mse" if kind == "rollout" else "_mse"
+
+    def pooled(name: str) -> np.ndarray:
+        episodes = [e for e in result.latent_mse.get(name + suffix, []) if e.size]
+        return np.concatenate(episodes) if episodes else np.empty(0)
+
+    open_loop, feedback = pooled("open_loop"), pooled("feedback")
     if not open_loop.size:
         return {"open_loop": float("nan"), "feedback": float("nan"), "reduction": float("nan"), "steps": 0}
     ol, fb = float(open_loop.mean()), float(feedback.mean())
@@ -292,7 +298,8 @@ class Benchmark:
             evaluator.close()
         return {
             "summary": success_summary(result.successes),
-            "latent_mse": mean_mse(result),
+            "latent_mse": mean_mse(result, "rollout"),
+            "latent_mse_one_step": mean_mse(result, "one_step"),
             "trajectory": result.trajectory,
             "controllability": controllability,
             "guidance": guidance,
@@ -366,11 +373,14 @@ class Benchmark:
                 "gain": chosen["feedback_gain"],
                 "bound": residual_bound(chosen["feedback_gain"], gamma),
             }
-        latent_mse = {setting: evaluations[("base", setting)]["latent_mse"] for setting in ("id", "ood")}
-        if ("rollout_guidance", "ood") in evaluations:
-            latent_mse["ood_rollout_wm"] = evaluations[("rollout_guidance", "ood")]["latent_mse"]
-        for setting in ("id", "ood"):
-            latent_mse[setting]["episodes"] = len(self.test_seeds)
+        mse_tables = {}
+        for kind in ("latent_mse", "latent_mse_one_step"):
+            table = {setting: evaluations[("base", setting)][kind] for setting in ("id", "ood")}
+            if ("rollout_guidance", "ood") in evaluations:
+                table["ood_rollout_wm"] = evaluations[("rollout_guidance", "ood")][kind]
+            for entry in table.values():
+                entry["episodes"] = len(self.test_seeds)
+            mse_tables[kind] = table
         return {
             "task": self.task,
             "preset": self.preset_name,
@@ -387,10 +397,12 @@ class Benchmark:
             "seeds": {"validation": self.validation_seeds, "test": self.test_seeds},
             "tuning": tuning,
             "methods": methods,
-            "latent_mse": latent_mse,
+            **mse_tables,
             "controllability": {"weights": base_ood["controllability"]},
             "trajectory": {
-                k: trajectory[k] for k in ("ground_truth", "open_loop", "feedback") if k in trajectory
+                k: trajectory[k]
+                for k in ("ground_truth", "open_loop", "feedback", "open_loop_rollout", "feedback_rollout")
+                if k in trajectory
             },
             "residual": residual,
             "stage_seconds": self.stages.durations,

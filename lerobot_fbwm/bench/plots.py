@@ -24,15 +24,21 @@ COLORS = {
     "ground_truth": "#333333",
     "open_loop": "#d95f02",
     "feedback": "#1b9e77",
+    "open_loop_rollout": "#d95f02",
+    "feedback_rollout": "#1b9e77",
     "id": "#7570b3",
     "ood": "#e7298a",
     "bound": "#e6302b",
 }
 TRAJECTORY_LABELS = {
     "ground_truth": "ground truth (encoder)",
-    "open_loop": "base WM (open-loop)",
-    "feedback": "feedback WM",
+    "open_loop_rollout": "base WM rollout (open-loop belief, L = 0)",
+    "feedback_rollout": "feedback WM belief",
+    # One-step predictions, plotted only when a trajectory has no rollout (beliefs).
+    "open_loop": "base WM one-step f(z_t, A)",
+    "feedback": "feedback WM one-step z_fb(A)",
 }
+ROLLOUT_KEYS = ("open_loop_rollout", "feedback_rollout")
 # Above this max/min ratio linear bars make the small ones invisible, so switch to a log axis.
 LOG_SCALE_SPREAD = 50.0
 
@@ -55,18 +61,27 @@ def _ood_mse_entry(task_entry: Mapping[str, Any]) -> Mapping[str, Any]:
     return task_entry if "open_loop" in task_entry else task_entry["ood"]
 
 
-def plot_latent_mse(results_by_task: dict[str, dict], path: str | Path) -> Path:
+def plot_latent_mse(
+    results_by_task: dict[str, dict], path: str | Path, one_step_by_task: dict[str, dict] | None = None
+) -> Path:
     """Grouped bars per task: open-loop vs feedback WM latent MSE along the OOD rollouts.
 
-    ``results_by_task[task]`` is that task's ``results["latent_mse"]`` (or its ``"ood"`` entry).
-    Each pair is annotated with the reduction ``1 - MSE_fb / MSE_open``.
+    ``results_by_task[task]`` is that task's ``results["latent_mse"]`` (or its ``"ood"`` entry), the
+    rollout (accumulated) errors; ``one_step_by_task`` adds a second group per task with the one-step
+    errors. Each pair is annotated with the reduction ``1 - MSE_fb / MSE_open``.
     """
-    tasks = list(results_by_task)
-    entries = [_ood_mse_entry(results_by_task[t]) for t in tasks]
+    groups: list[tuple[str, Mapping[str, Any]]] = []
+    for task, entry in results_by_task.items():
+        if one_step_by_task and task in one_step_by_task:
+            groups.append((f"{task}\nrollout", _ood_mse_entry(entry)))
+            groups.append((f"{task}\none-step", _ood_mse_entry(one_step_by_task[task])))
+        else:
+            groups.append((task, _ood_mse_entry(entry)))
+    entries = [entry for _, entry in groups]
     open_loop = np.array([float(e["open_loop"]) for e in entries])
     feedback = np.array([float(e["feedback"]) for e in entries])
     figure, axes = _new_figure()
-    x = np.arange(len(tasks))
+    x = np.arange(len(groups))
     width = 0.38
     for offset, heights, label, color in (
         (-width / 2, open_loop, "base WM (open-loop)", COLORS["open_loop"]),
@@ -91,8 +106,8 @@ def plot_latent_mse(results_by_task: dict[str, dict], path: str | Path) -> Path:
                 va="bottom",
                 fontweight="bold",
             )
-    axes.set_xticks(x, tasks)
-    axes.set_xlim(-0.9, len(tasks) - 0.1)  # keeps a single task's bars from filling the whole width
+    axes.set_xticks(x, [name for name, _ in groups])
+    axes.set_xlim(-0.9, len(groups) - 0.1)  # keeps a single task's bars from filling the whole width
     axes.set_ylabel("latent prediction MSE" + (" (log scale)" if log_scale else ""))
     axes.set_title("Latent prediction MSE along OOD rollouts: open-loop vs feedback world model")
     axes.margins(y=0.15)
@@ -103,13 +118,21 @@ def plot_latent_mse(results_by_task: dict[str, dict], path: str | Path) -> Path:
 def plot_latent_trajectories(trajectory: dict, path: str | Path) -> Path:
     """Ground-truth / open-loop WM / feedback WM latents of one episode in one shared PCA plane.
 
-    ``trajectory`` maps ``ground_truth`` / ``open_loop`` / ``feedback`` to ``(T, D)`` arrays;
-    missing keys are skipped.
+    ``trajectory`` maps ``ground_truth`` (T + 1 latents) and the predictions (T each) to arrays:
+    the rollouts ``open_loop_rollout`` / ``feedback_rollout`` when present (drawn from z_0, where
+    both beliefs start), else the one-step ``open_loop`` / ``feedback``; missing keys are skipped.
     """
-    names = [name for name in TRAJECTORY_LABELS if trajectory.get(name) is not None]
+    predicted = ROLLOUT_KEYS if any(trajectory.get(k) for k in ROLLOUT_KEYS) else ("open_loop", "feedback")
+    names = [name for name in ("ground_truth", *predicted) if trajectory.get(name) is not None]
     if not names:
         raise ValueError(f"No trajectory to plot; expected some of {list(TRAJECTORY_LABELS)}.")
     arrays = [np.asarray(trajectory[name], dtype=np.float64) for name in names]
+    if trajectory.get("ground_truth") and predicted == ROLLOUT_KEYS:
+        start = np.asarray(trajectory["ground_truth"][:1], dtype=np.float64)
+        arrays = [
+            a if n == "ground_truth" else np.concatenate([start, a])
+            for n, a in zip(names, arrays, strict=True)
+        ]
     plane = fit_pca_plane(arrays)
     figure, axes = _new_figure()
     for name, array in zip(names, arrays, strict=True):

@@ -99,10 +99,10 @@ PRESETS: dict[str, BenchPreset] = {
     ),
     "full": BenchPreset(
         num_demos=100,
-        train_steps=12000,
+        train_steps=8000,
         batch_size=64,
         eval_episodes=100,
-        validation_episodes=20,
+        validation_episodes=50,
         eval_batch_size=20,
         guidance_scales=[0.5, 1.0, 2.0, 4.0],
         guidance_steps=[3, 6],

@@ -129,7 +129,10 @@ def _check_mse_reduction(results: Mapping[str, Any], methods: Mapping[str, dict]
     reduction = entry_reduction(entry) if entry else None
     if reduction is None:
         return TargetCheck(name, NOT_EVALUATED, "no OOD latent-MSE measurement in the results")
-    detail = f"reduction {100 * reduction:.1f} % (open-loop {_fmt(entry.get('open_loop'))}, feedback {_fmt(entry.get('feedback'))})"
+    detail = f"rollout reduction {100 * reduction:.1f} % (open-loop {_fmt(entry.get('open_loop'))}, feedback {_fmt(entry.get('feedback'))})"
+    one_step = (results.get("latent_mse_one_step") or {}).get("ood")
+    if one_step and entry_reduction(one_step) is not None:
+        detail += f"; one-step reduction {100 * entry_reduction(one_step):.1f} %"
     gaps = []
     if reduction < MSE_REDUCTION_TARGET - _TOLERANCE:
         gaps.append(
@@ -291,13 +294,13 @@ def _text_table(headers: list[str], rows: list[list[str]]) -> str:
     return "\n".join([render(headers), "-+-".join("-" * w for w in widths), *map(render, rows)])
 
 
-def _mse_line(results: Mapping[str, Any]) -> str:
-    entry = (results.get("latent_mse") or {}).get("ood")
+def _mse_line(results: Mapping[str, Any], key: str = "latent_mse", kind: str = "") -> str:
+    entry = (results.get(key) or {}).get("ood")
     if not entry:
-        return "Latent MSE (OOD): not measured"
+        return f"Latent MSE{kind} (OOD): not measured"
     episodes = f", {entry['episodes']} episodes" if entry.get("episodes") is not None else ""
     return (
-        f"Latent MSE (OOD{episodes}): open-loop {_fmt(entry.get('open_loop'))}, "
+        f"Latent MSE{kind} (OOD{episodes}): open-loop {_fmt(entry.get('open_loop'))}, "
         f"feedback {_fmt(entry.get('feedback'))}, reduction {_reduction_text(entry)}"
     )
 
@@ -313,6 +316,8 @@ def format_table(results: Mapping[str, Any]) -> str:
     if missing := _missing_methods(methods):
         lines.append(f"Not run: {', '.join(missing)}")
     lines.append(_mse_line(results))
+    if results.get("latent_mse_one_step"):
+        lines.append(_mse_line(results, "latent_mse_one_step", ", one-step"))
     statuses = [check.status for check in check_targets(results)]
     lines.append("Targets: " + ", ".join(f"{statuses.count(s)} {s}" for s in (MET, MISSED, NOT_EVALUATED)))
     return "\n".join(lines)
@@ -389,7 +394,25 @@ def _section_results(
         lines += [f"Not run: {', '.join(missing)}.", ""]
     lines += [images["success"], "", "## Latent prediction MSE (open-loop vs feedback world model)", ""]
     latent_mse = results.get("latent_mse") or {}
-    lines += [_markdown_table(MSE_HEADERS, _mse_rows(latent_mse)) if latent_mse else "Not measured.", ""]
+    one_step = results.get("latent_mse_one_step") or {}
+    lines += [
+        "Along the base policy's rollouts, per executed chunk. **Rollout** (the paper's Base WM vs "
+        "Feedback WM): the open-loop belief z_ol, propagated with the world model's velocity and no "
+        "feedback (L = 0), against the feedback belief z̄; both start at z_0 and their errors are "
+        "accumulated since the episode start (z − z_ol = Σ d_k, z − z̄ = e_t).",
+        "",
+        _markdown_table(MSE_HEADERS, _mse_rows(latent_mse)) if latent_mse else "Not measured.",
+        "",
+    ]
+    if one_step:
+        lines += [
+            "**One-step**: f(z_t, A) against the corrected z_fb(A) = f(z_t, A) + δt·L·e_t, both from the "
+            "observed z_t (what the guidance energy sees at each step); feedback helps here only as far "
+            "as the one-step residual d_t persists from one chunk to the next.",
+            "",
+            _markdown_table(MSE_HEADERS, _mse_rows(one_step)),
+            "",
+        ]
     lines += [
         "Reduction = 1 − MSE_feedback / MSE_open-loop.",
         "",
@@ -473,6 +496,8 @@ def _residual_bound_value(residual: Mapping[str, Any]) -> float | None:
 def _make_plots(results: Mapping[str, Any], methods: Mapping[str, dict], output_dir: Path) -> dict[str, Path]:
     """Draw every plot whose data is present; absent ones are simply not drawn."""
     latent_mse = results.get("latent_mse") or {}
+    one_step = results.get("latent_mse_one_step") or {}
+    task = str(results.get("task", "task"))
     trajectory = results.get("trajectory") or {}
     weights = (results.get("controllability") or {}).get("weights") or []
     residual = results.get("residual") or {}
@@ -481,7 +506,9 @@ def _make_plots(results: Mapping[str, Any], methods: Mapping[str, dict], output_
     jobs: dict[str, tuple[bool, Callable[[Path], Path]]] = {
         "latent_mse": (
             ood_mse.get("open_loop") is not None and ood_mse.get("feedback") is not None,
-            lambda p: plot_latent_mse({str(results.get("task", "task")): latent_mse}, p),
+            lambda p: plot_latent_mse(
+                {task: latent_mse}, p, {task: one_step} if one_step.get("ood") else None
+            ),
         ),
         "latent_trajectories": (
             any(trajectory.get(k) for k in ("ground_truth", "open_loop", "feedback")),
