@@ -181,3 +181,27 @@ def test_bad_arguments_raise_clear_errors() -> None:
         R1LiteEnv(action_mode="velocity")
     with pytest.raises(ValueError, match="obs_type"):
         R1LiteEnv(obs_type="pixels")
+
+
+class _CentreFirstRng:
+    """Puts the first point at the centre of the box, then draws like a normal generator."""
+
+    def __init__(self, seed: int):
+        self.rng, self.calls = np.random.default_rng(seed), 0
+
+    def uniform(self, low: float, high: float) -> float:
+        self.calls += 1
+        return (low + high) / 2 if self.calls <= 2 else self.rng.uniform(low, high)
+
+
+def test_object_sampling_redraws_when_the_first_pad_leaves_no_room() -> None:
+    from lerobot_fbwm.envs.r1lite import _sample_separated
+
+    # Two-stage pads: from the centre of this box every point is < 0.11 away, so the second pad can
+    # only be placed by drawing the first one again (this used to loop forever in an autoreset).
+    rng = _CentreFirstRng(0)
+    pads = _sample_separated(rng, 2, (0.20, 0.36), (0.08, 0.22), min_distance=0.11)
+    assert len(pads) == 2 and np.linalg.norm(pads[0] - pads[1]) >= 0.11
+    assert not np.allclose(pads[0], [0.28, 0.15])  # the centre was given up
+    with pytest.raises(ValueError, match="Could not place 2 points 0.5 apart"):
+        _sample_separated(np.random.default_rng(0), 2, (0.0, 0.1), (0.0, 0.1), min_distance=0.5)

@@ -518,10 +518,27 @@ def _sample_separated(
     y_range: tuple[float, float],
     min_distance: float,
 ) -> list[np.ndarray]:
-    """``count`` xy points in the box, pairwise at least ``min_distance`` apart (rejection sampling)."""
-    points: list[np.ndarray] = []
-    while len(points) < count:
-        candidate = np.array([rng.uniform(*x_range), rng.uniform(*y_range)])
-        if all(np.linalg.norm(candidate - p) >= min_distance for p in points):
-            points.append(candidate)
-    return points
+    """``count`` xy points in the box, pairwise at least ``min_distance`` apart (rejection sampling).
+
+    Early points can leave no room for the later ones (a first pad near the centre of the pad box),
+    so after ``_MAX_CANDIDATES`` rejected candidates the whole set is drawn again.
+    """
+    for _ in range(_MAX_RESTARTS):
+        points: list[np.ndarray] = []
+        rejected = 0
+        while len(points) < count and rejected < _MAX_CANDIDATES:
+            candidate = np.array([rng.uniform(*x_range), rng.uniform(*y_range)])
+            if all(np.linalg.norm(candidate - p) >= min_distance for p in points):
+                points.append(candidate)
+            else:
+                rejected += 1
+        if len(points) == count:
+            return points
+    raise ValueError(
+        f"Could not place {count} points {min_distance} apart in x {x_range}, y {y_range} "
+        f"after {_MAX_RESTARTS} attempts."
+    )
+
+
+_MAX_CANDIDATES = 1000
+_MAX_RESTARTS = 100
