@@ -39,7 +39,9 @@ PLOTS = (
 @pytest.fixture(scope="module")
 def bench_run(tmp_path_factory):
     output_dir = tmp_path_factory.mktemp("bench") / "quick"
-    results = run_bench([*TINY, f"--output_dir={output_dir}"])
+    analysis = output_dir.parent / "analysis.md"
+    analysis.write_text("Two demos and two training steps cannot make a policy.\n")
+    results = run_bench([*TINY, f"--output_dir={output_dir}", f"--analysis={analysis}"])
     return output_dir, results
 
 
@@ -91,6 +93,8 @@ def test_report_and_plots_written(bench_run):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5_000, name
     report = (output_dir / "report.md").read_text()
     assert results["command"] in report
+    saved = json.loads((output_dir / "results.json").read_text())
+    assert saved["analysis"] == "Two demos and two training steps cannot make a policy."
     assert "Filtered BC" in report and "Rollout guidance" in report
     for name in PLOTS:
         assert f"]({name})" in report

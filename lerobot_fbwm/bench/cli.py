@@ -46,6 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
     for name in ("guidance_scales", "feedback_gains", "betas"):
         parser.add_argument(f"--{name}", type=float, nargs="+")
     parser.add_argument("--guidance_steps", type=int, nargs="+")
+    parser.add_argument(
+        "--analysis",
+        type=Path,
+        help="Markdown file with the analysis of missed targets; stored in results.json and quoted in the report",
+    )
     return parser
 
 
@@ -67,7 +72,10 @@ def run_bench(argv: list[str] | None = None) -> dict:
     from lerobot_fbwm.bench.pipeline import Benchmark
     from lerobot_fbwm.bench.report import format_table, write_report
 
+    analysis = args.analysis.read_text().strip() if args.analysis else None
     results = Benchmark(args.task, args.preset, preset, args.output_dir, command).run()
+    if analysis:
+        results["analysis"] = analysis
     (args.output_dir / "results.json").write_text(json.dumps(results, indent=2))
     written = write_report(results, args.output_dir)
     print(format_table(results))
