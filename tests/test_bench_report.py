@@ -33,7 +33,7 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
             "torch": "2.7.0",
             "lerobot": "0.6.1",
             "mujoco": "3.3.0",
-            "lerobot_fbwm": "0.1.0",
+            "lerobot_policy_fbwm": "0.1.0",
         },
         "config": {"demos": 12, "train_steps": 300, "sigma": 0.1},
         "seeds": {"validation": [100, 101, 102], "test": [0, 1, 2, 3]},

@@ -39,7 +39,7 @@ METHOD_LABELS = {
     "mixed_bc": "Mixed BC",
     "filtered_bc": "Filtered BC",
 }
-VERSION_KEYS = ("python", "torch", "lerobot", "mujoco", "lerobot_fbwm")
+VERSION_KEYS = ("python", "torch", "lerobot", "mujoco", "lerobot_policy_fbwm")
 HYPERPARAMETER_LABELS = {
     "guidance_scale": "λ (guidance_scale)",
     "guidance_steps": "τ_g (guidance_steps)",
