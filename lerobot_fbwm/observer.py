@@ -13,9 +13,10 @@ Error dynamics: e_{t+1} = (I - dt L) e_t + d_t with d_t = z_{t+1} - f(z_t, A_t);
 spectral radius of I - dt L is < 1, which ``check_feedback_gain`` enforces.
 
 For evaluation the observer also carries the open-loop belief (the same update with L = 0,
-z_ol_{t+1} = z_ol_t + dt * v_t(A_exec)), whose error z - z_ol = sum of past d_t is what "prediction
-errors accumulate" means in the paper; its error against the feedback belief error e_t is the
-rollout latent MSE. The one-step errors of f(z_t, A) and z_fb(A) against z_{t+1} are kept too.
+z_ol_{t+1} = z_ol_t + dt * v_t(A_exec)). Its error z - z_ol is the sum of past d_t, which is what
+"prediction errors accumulate" means in the paper; compared with the feedback belief's error e_t it
+gives the rollout latent MSE. The one-step errors of f(z_t, A) and z_fb(A) against z_{t+1} are kept
+too.
 """
 
 from __future__ import annotations

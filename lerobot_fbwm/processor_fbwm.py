@@ -24,12 +24,11 @@ from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
 DEGENERATE_HALF_RANGE = 1.0
 
 
-def _widened_scale(scale: torch.Tensor, min_ratio: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """(degenerate mask, replacement scale): dims below ``min_ratio`` x the median scale, or ~0."""
-    typical = scale.median()
+def _degenerate_dims(scale: torch.Tensor, min_ratio: float) -> tuple[torch.Tensor, float]:
+    """(mask of dims below ``min_ratio`` x the feature's median scale or ~0, the scale they take)."""
+    typical = float(scale.median())
     degenerate = (scale <= 1e-6) | (scale < min_ratio * typical)
-    replacement = typical if typical > 1e-6 else torch.tensor(2.0 * DEGENERATE_HALF_RANGE)
-    return degenerate, torch.full_like(scale, float(replacement))
+    return degenerate, typical if typical > 1e-6 else 2.0 * DEGENERATE_HALF_RANGE
 
 
 def widen_degenerate_stats(
@@ -54,17 +53,16 @@ def widen_degenerate_stats(
         if stats is None:
             continue
         if mode is NormalizationMode.MIN_MAX and "min" in stats and "max" in stats:
-            low = torch.as_tensor(stats["min"], dtype=torch.float64).clone()
-            high = torch.as_tensor(stats["max"], dtype=torch.float64).clone()
-            degenerate, span = _widened_scale((high - low).flatten(), ratio)
-            degenerate, span = degenerate.view_as(low), span.view_as(low)
+            low = torch.as_tensor(stats["min"], dtype=torch.float64)
+            high = torch.as_tensor(stats["max"], dtype=torch.float64)
+            degenerate, span = _degenerate_dims(high - low, ratio)
             centre = (high + low) / 2
             stats["min"] = torch.where(degenerate, centre - span / 2, low).float()
             stats["max"] = torch.where(degenerate, centre + span / 2, high).float()
         elif mode is NormalizationMode.MEAN_STD and "std" in stats:
-            std = torch.as_tensor(stats["std"], dtype=torch.float64).clone()
-            degenerate, typical = _widened_scale(std.flatten(), ratio)
-            stats["std"] = torch.where(degenerate.view_as(std), typical.view_as(std), std).float()
+            std = torch.as_tensor(stats["std"], dtype=torch.float64)
+            degenerate, typical = _degenerate_dims(std, ratio)
+            stats["std"] = torch.where(degenerate, torch.full_like(std, typical), std).float()
     return widened
 
 

@@ -30,6 +30,14 @@ METHOD_GUIDANCE = {
     "filtered_bc": {"guidance": "off"},
 }
 
+# Trajectory entry -> observer history key of the predictions of z_{t+1}, one per executed chunk.
+TRAJECTORY_PREDICTIONS = {
+    "open_loop": "open_loop_prediction",  # one-step f(z_t, A_exec)
+    "feedback": "feedback_prediction",  # one-step z_fb(A_exec)
+    "open_loop_rollout": "open_loop_belief",  # z_ol_{t+1}, L = 0
+    "feedback_rollout": "feedback_belief",  # z_bar_{t+1}
+}
+
 
 @dataclass
 class EpisodeBatchResult:
@@ -118,17 +126,11 @@ class PolicyEvaluator:
                     )
                 if keep_trajectory and result.trajectory is None:
                     steps = 1 + sum(valid)
-                    predicted = {
-                        "open_loop": "open_loop_prediction",  # one-step f(z_t, A_exec)
-                        "feedback": "feedback_prediction",  # one-step z_fb(A_exec)
-                        "open_loop_rollout": "open_loop_belief",  # z_ol_{t+1}, L = 0
-                        "feedback_rollout": "feedback_belief",  # z_bar_{t+1}
-                    }
                     result.trajectory = {
                         "ground_truth": [z[b].tolist() for z in history["latent"][:steps]],
                         **{
                             name: [z[b].tolist() for z in history[key][: steps - 1]]
-                            for name, key in predicted.items()
+                            for name, key in TRAJECTORY_PREDICTIONS.items()
                         },
                         "residual_norms": [float(e[b]) for e in history["residual_norm"][:steps]],
                     }

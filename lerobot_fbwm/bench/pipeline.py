@@ -21,7 +21,12 @@ from unittest.mock import patch
 import numpy as np
 import torch
 
-from lerobot_fbwm.bench.evaluate import METHOD_GUIDANCE, EpisodeBatchResult, PolicyEvaluator
+from lerobot_fbwm.bench.evaluate import (
+    METHOD_GUIDANCE,
+    TRAJECTORY_PREDICTIONS,
+    EpisodeBatchResult,
+    PolicyEvaluator,
+)
 from lerobot_fbwm.bench.presets import (
     DEMO_SEED,
     OOD_JOINT_NOISE_STD,
@@ -400,9 +405,7 @@ class Benchmark:
             **mse_tables,
             "controllability": {"weights": base_ood["controllability"]},
             "trajectory": {
-                k: trajectory[k]
-                for k in ("ground_truth", "open_loop", "feedback", "open_loop_rollout", "feedback_rollout")
-                if k in trajectory
+                k: trajectory[k] for k in ("ground_truth", *TRAJECTORY_PREDICTIONS) if k in trajectory
             },
             "residual": residual,
             "stage_seconds": self.stages.durations,
