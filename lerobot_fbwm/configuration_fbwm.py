@@ -62,6 +62,12 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
         base_policy_path: local dir or Hub repo id of a LeRobot ``diffusion`` policy. Its architecture
             fields and weights are taken over, the diffusion policy is frozen and only the world model
             is trained (``--policy.type=fbwm --policy.base_policy_path=...``).
+        freeze_base_policy: False fine-tunes the wrapped diffusion weights together with the world
+            model instead of freezing them (e.g. on demos plus rollouts, the Mixed / Filtered BC
+            baselines). Unlike ``--policy.path`` fine-tuning, the processors are built afresh from the new
+            dataset's stats, so the near-constant-dim widening above still applies.
+        load_base_world_model: also start the world model from the wrapped checkpoint's (which must
+            then be an ``fbwm`` checkpoint) instead of from scratch.
     """
 
     # Offline-safe defaults: no ImageNet download at construction; group norm is then allowed.
@@ -101,8 +107,15 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
 
     # Wrap an already trained LeRobot diffusion checkpoint (frozen) and train only the world model.
     base_policy_path: str | None = None
+    freeze_base_policy: bool = True
+    load_base_world_model: bool = False
 
     def __post_init__(self) -> None:
+        if self.base_policy_path is None and (self.load_base_world_model or not self.freeze_base_policy):
+            raise ValueError(
+                "`load_base_world_model` and `freeze_base_policy=false` act on the checkpoint named by "
+                "`base_policy_path`, which is not set."
+            )
         if self.base_policy_path is not None:
             self._adopt_base_policy_architecture()
         super().__post_init__()

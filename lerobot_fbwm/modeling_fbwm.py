@@ -69,25 +69,33 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
     # ------------------------------------------------------------------ wrapping a diffusion checkpoint
     @property
     def policy_frozen(self) -> bool:
-        return self.config.base_policy_path is not None
+        return self.config.base_policy_path is not None and self.config.freeze_base_policy
 
     def _load_base_policy(self, path: str) -> None:
-        # Only the diffusion policy is taken over; the world model trains from scratch.
+        # The diffusion policy is taken over; the world model too only when asked (else from scratch).
+        prefixes = ("diffusion.", "world_model.") if self.config.load_base_world_model else ("diffusion.",)
         state = {
-            k: v
-            for k, v in load_file(str(base_policy_weights_file(path))).items()
-            if k.startswith("diffusion.")
+            k: v for k, v in load_file(str(base_policy_weights_file(path))).items() if k.startswith(prefixes)
         }
         missing, unexpected = self.load_state_dict(state, strict=False)
-        missing_diffusion = [k for k in missing if k.startswith("diffusion.")]
-        if missing_diffusion or unexpected:
-            raise ValueError(
-                f"The diffusion checkpoint {path} does not fit this fbwm config: missing {missing_diffusion[:5]}, "
-                f"unexpected {unexpected[:5]}."
+        missing_loaded = [k for k in missing if k.startswith(prefixes)]
+        if missing_loaded or unexpected:
+            hint = (
+                " `load_base_world_model` needs an fbwm checkpoint, with a world model of the same size."
+                if any(k.startswith("world_model.") for k in missing_loaded)
+                else ""
             )
-        self.diffusion.requires_grad_(False)
+            raise ValueError(
+                f"The checkpoint {path} does not fit this fbwm config: missing {missing_loaded[:5]}, "
+                f"unexpected {unexpected[:5]}.{hint}"
+            )
+        if self.policy_frozen:
+            self.diffusion.requires_grad_(False)
         logging.info(
-            "fbwm: wrapped the frozen diffusion policy from %s; training the world model only.", path
+            "fbwm: %s the diffusion policy of %s; world model %s.",
+            "wrapped the frozen" if self.policy_frozen else "fine-tuning",
+            path,
+            "fine-tuned from it" if self.config.load_base_world_model else "trained from scratch",
         )
 
     def get_optim_params(self) -> list[dict]:

@@ -100,9 +100,26 @@ def test_report_and_plots_written(bench_run):
         assert f"]({name})" in report
 
 
+def test_rollout_baselines_warm_start_from_base_and_guide_towards_demos(bench_run):
+    from safetensors import safe_open
+
+    output_dir, _ = bench_run
+    base = output_dir / "train" / "fbwm" / "checkpoints" / "last" / "pretrained_model"
+    for name, frozen in (("mixed_bc", False), ("filtered_bc", False), ("rollout_guidance", True)):
+        checkpoint = output_dir / "train" / name / "checkpoints" / "last" / "pretrained_model"
+        config = json.loads((checkpoint / "config.json").read_text())
+        assert config["base_policy_path"] == str(base) and config["load_base_world_model"] is True
+        assert config["freeze_base_policy"] is frozen
+    demos = json.loads((output_dir / "stages" / "collect_demos.json").read_text())["result"]
+    memory = output_dir / "train" / "rollout_guidance" / "checkpoints" / "last" / "pretrained_model"
+    with safe_open(str(memory / "expert_memory.safetensors"), framework="pt") as handle:
+        assert handle.metadata()["dataset_repo_id"] == demos["repo_id"]
+        assert int(handle.metadata()["num_episodes"]) == demos["kept"]
+
+
 def test_rerun_skips_finished_stages(bench_run, capsys):
     output_dir, results = bench_run
     again = run_bench([*TINY, f"--output_dir={output_dir}"])
     out = capsys.readouterr().out
-    assert "running" not in out and out.count("done earlier, skipped") == 23
+    assert "running" not in out and out.count("done earlier, skipped") == 24
     assert again["methods"] == results["methods"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import shutil
 from pathlib import Path
@@ -123,6 +124,38 @@ def test_wrap_trained_diffusion_checkpoint_trains_only_world_model(state_dataset
     )
     policy = FeedbackGuidedDiffusionPolicy.from_pretrained(wrapped)
     assert torch.isfinite(_select_chunk(policy, observation())).all()
+    # A plain diffusion checkpoint has no world model to start from.
+    with pytest.raises(ValueError, match="needs an fbwm checkpoint"):
+        FeedbackGuidedDiffusionPolicy(
+            dataclasses.replace(policy.config, base_policy_path=str(base), load_base_world_model=True)
+        )
+
+
+@pytest.mark.parametrize("freeze", [True, False])
+def test_warm_start_from_fbwm_checkpoint_loads_policy_and_world_model(state_checkpoint, freeze):
+    base = FeedbackGuidedDiffusionPolicy.from_pretrained(state_checkpoint)
+    config = dataclasses.replace(
+        base.config,
+        base_policy_path=str(state_checkpoint),
+        freeze_base_policy=freeze,
+        load_base_world_model=True,
+    )
+    policy = FeedbackGuidedDiffusionPolicy(config)
+    base_state, state = base.state_dict(), policy.state_dict()
+    loaded = [k for k in base_state if k.startswith(("diffusion.", "world_model."))]
+    assert any(k.startswith("world_model.") for k in loaded)
+    assert all(torch.equal(base_state[k], state[k]) for k in loaded)
+    assert int(policy.train_step) == 0 and int(base.train_step) == STEPS  # a new run, not a resume
+    assert policy.policy_frozen is freeze
+    assert all(p.requires_grad is not freeze for p in policy.diffusion.parameters())
+    assert len(policy.get_optim_params()) == (1 if freeze else 2)
+
+
+def test_warm_start_flags_need_a_base_policy_path(state_checkpoint):
+    config = FeedbackGuidedDiffusionPolicy.from_pretrained(state_checkpoint).config
+    for flags in ({"load_base_world_model": True}, {"freeze_base_policy": False}):
+        with pytest.raises(ValueError, match="base_policy_path"):
+            dataclasses.replace(config, base_policy_path=None, **flags)
 
 
 def test_save_load_same_actions(state_checkpoint, tmp_path):

@@ -130,6 +130,21 @@ def train_policy(
     return output_dir / "checkpoints" / "last" / "pretrained_model"
 
 
+def calibrate_on_demos(checkpoint: str, demos: dict[str, Any]) -> str:
+    """``lerobot-fbwm-calibrate`` in process: the checkpoint's expert memory from the demo set."""
+    from lerobot_fbwm.scripts import calibrate
+
+    argv = [
+        "lerobot-fbwm-calibrate",
+        f"--policy.path={checkpoint}",
+        f"--dataset.repo_id={demos['repo_id']}",
+        f"--dataset.root={demos['root']}",
+        "--dataset.video_backend=pyav",
+    ]
+    with patch.object(sys, "argv", argv):
+        return str(calibrate.calibrate())
+
+
 def checkpoint_dirs(train_dir: Path) -> list[Path]:
     """Saved checkpoints in training order (the last one is the final policy)."""
     dirs = sorted(p for p in (train_dir / "checkpoints").iterdir() if p.is_dir() and not p.is_symlink())
@@ -167,9 +182,10 @@ class Benchmark:
         self.test_seeds = list(range(TEST_SEED, TEST_SEED + preset.eval_episodes))
         self.envs = {"id": make_env_config(task, 0.0), "ood": make_env_config(task, OOD_JOINT_NOISE_STD)}
         methods = 4 + (3 if preset.rollout_baselines else 0)
-        # collect + train + tune, one eval per method and setting, rollouts + 2 merges + 3 retrainings.
+        # collect + train + tune, one eval per method and setting; rollouts + 2 merges + 3 retrainings
+        # + 1 calibration.
         self.stages = StageRunner(
-            self.output_dir, total=3 + 2 * methods + (6 if preset.rollout_baselines else 0)
+            self.output_dir, total=3 + 2 * methods + (7 if preset.rollout_baselines else 0)
         )
 
     # ---------------------------------------------------------------- stages
@@ -331,11 +347,14 @@ class Benchmark:
             rollouts = run("record_rollouts", lambda: self.record_rollouts(intermediate))
             mixed = run("merge_mixed", lambda: self.merge(demos, rollouts, "all"))
             filtered = run("merge_filtered", lambda: self.merge(demos, rollouts, "success"))
+            # Each baseline starts from the final base checkpoint (policy and world model) and trains
+            # `retrain_steps` more on its augmented set, so it never gets less training than Base.
             steps = p.retrain_steps or p.train_steps
+            warm_start = [f"--policy.base_policy_path={final}", "--policy.load_base_world_model=true"]
             for name, data, extra in (
-                ("mixed_bc", mixed, []),
-                ("filtered_bc", filtered, []),
-                ("rollout_guidance", mixed, [f"--policy.base_policy_path={final}"]),
+                ("mixed_bc", mixed, [*warm_start, "--policy.freeze_base_policy=false"]),
+                ("filtered_bc", filtered, [*warm_start, "--policy.freeze_base_policy=false"]),
+                ("rollout_guidance", mixed, warm_start),  # same policy, rollout-enhanced world model
             ):
                 out = self.output_dir / "train" / name
                 checkpoints[name] = str(
@@ -346,6 +365,8 @@ class Benchmark:
                         ),
                     )
                 )
+            # Guidance pulls towards *expert* latents: rebuild the memory from the demos alone.
+            run("calibrate_rollout_guidance", lambda: calibrate_on_demos(checkpoints["rollout_guidance"], demos))
 
         tuning = run("tune_guidance", lambda: self.tune(final))
         chosen = tuning["chosen"]

@@ -52,7 +52,8 @@ class BenchPreset:
     feedback_gains: list[float]
     betas: list[float]
     # Rollout-data baselines (paper appendix): intermediate checkpoints, rollouts per checkpoint,
-    # steps to retrain the policy (Mixed / Filtered BC) and the world model (Rollout-enhanced WM).
+    # extra steps to fine-tune the final checkpoint on the augmented data: policy and world model
+    # (Mixed / Filtered BC), world model only (Rollout-enhanced WM). None: train_steps.
     rollout_baselines: bool = True
     rollout_checkpoints: int = 3
     rollout_episodes: int = 10
@@ -111,7 +112,7 @@ PRESETS: dict[str, BenchPreset] = {
         rollout_baselines=True,
         rollout_checkpoints=3,
         rollout_episodes=20,
-        retrain_steps=3000,
+        retrain_steps=2000,
         policy_flags=CPU_POLICY_FLAGS,
     ),
 }
