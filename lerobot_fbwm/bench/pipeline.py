@@ -366,7 +366,10 @@ class Benchmark:
                     )
                 )
             # Guidance pulls towards *expert* latents: rebuild the memory from the demos alone.
-            run("calibrate_rollout_guidance", lambda: calibrate_on_demos(checkpoints["rollout_guidance"], demos))
+            run(
+                "calibrate_rollout_guidance",
+                lambda: calibrate_on_demos(checkpoints["rollout_guidance"], demos),
+            )
 
         tuning = run("tune_guidance", lambda: self.tune(final))
         chosen = tuning["chosen"]
