@@ -59,8 +59,21 @@ def test_results_json_has_every_method_with_intervals(bench_run):
             low, high = entry["ci95"]
             assert 0.0 <= low <= entry["rate"] <= high <= 1.0
     assert set(saved["seeds"]["validation"]).isdisjoint(saved["seeds"]["test"])
-    assert len(saved["tuning"]["grid"]) == 2  # two guidance scales, one value for everything else
-    assert saved["tuning"]["chosen"]["guidance_scale"] in (0.5, 2.0)
+    tuned = saved["tuning"]["methods"]
+    assert set(tuned) == {"std_guidance", "feedback_wm", "ours"}
+    for tuning in tuned.values():
+        assert len(tuning["grid"]) == 2  # two guidance scales, one value for everything else
+        assert tuning["chosen"]["guidance_scale"] in (0.5, 2.0)
+    assert set(tuned["std_guidance"]["grid"][0]) == {"guidance_scale", "guidance_steps", "validation_success"}
+    assert tuned["std_guidance"]["chosen"]["action_aware_beta"] == 0.0
+    # Each method is evaluated with its own settings; Rollout guidance with those of Std. guidance.
+    for method, source in (
+        ("std_guidance", "std_guidance"),
+        ("rollout_guidance", "std_guidance"),
+        ("ours", "ours"),
+    ):
+        stage = json.loads((output_dir / "stages" / f"eval_{method}_ood.json").read_text())["result"]
+        assert stage["guidance"]["guidance_scale"] == tuned[source]["chosen"]["guidance_scale"]
 
 
 def test_latent_mse_and_residual_are_consistent(bench_run):

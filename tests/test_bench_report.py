@@ -38,29 +38,46 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
         "config": {"demos": 12, "train_steps": 300, "sigma": 0.1},
         "seeds": {"validation": [100, 101, 102], "test": [0, 1, 2, 3]},
         "tuning": {
-            "grid": [
-                {
-                    "guidance_scale": 1.0,
-                    "guidance_steps": 5,
-                    "feedback_gain": 0.5,
-                    "action_aware_beta": 0.5,
-                    "validation_success": 0.4,
+            "methods": {
+                "std_guidance": {
+                    "grid": [
+                        {"guidance_scale": 1.0, "guidance_steps": 5, "validation_success": 0.3},
+                        {"guidance_scale": 3.0, "guidance_steps": 5, "validation_success": 0.2},
+                    ],
+                    "chosen": {
+                        "guidance_scale": 1.0,
+                        "guidance_steps": 5,
+                        "feedback_gain": 0.5,
+                        "action_aware_beta": 0.0,
+                    },
+                    "validation_success": 0.3,
                 },
-                {
-                    "guidance_scale": 3.0,
-                    "guidance_steps": 10,
-                    "feedback_gain": 1.5,
-                    "action_aware_beta": 0.75,
+                "ours": {
+                    "grid": [
+                        {
+                            "guidance_scale": 1.0,
+                            "guidance_steps": 5,
+                            "feedback_gain": 0.5,
+                            "action_aware_beta": 0.5,
+                            "validation_success": 0.4,
+                        },
+                        {
+                            "guidance_scale": 3.0,
+                            "guidance_steps": 10,
+                            "feedback_gain": 1.5,
+                            "action_aware_beta": 0.75,
+                            "validation_success": 0.6,
+                        },
+                    ],
+                    "chosen": {
+                        "guidance_scale": 3.0,
+                        "guidance_steps": 10,
+                        "feedback_gain": 1.5,
+                        "action_aware_beta": 0.75,
+                    },
                     "validation_success": 0.6,
                 },
-            ],
-            "chosen": {
-                "guidance_scale": 3.0,
-                "guidance_steps": 10,
-                "feedback_gain": 1.5,
-                "action_aware_beta": 0.75,
             },
-            "validation_success": 0.6,
         },
         "methods": {
             key: {"label": report.METHOD_LABELS[key], "id": _split(id_[key]), "ood": _split(ood[key])}
@@ -244,9 +261,11 @@ def test_write_report_writes_real_pngs_and_tables_from_the_numbers(meeting_resul
     assert _table_row(markdown, "OOD") == "| OOD | 10 | 0.012 | 0.003 | 75.0 % |"
     assert "Not run" not in markdown
     # Tuning: the chosen configuration is the marked row.
+    # Tuning: one section per guided method; its chosen configuration is the marked row.
+    assert "### Std. guidance" in markdown and "### + Action-aware (ours)" in markdown
     assert "λ (guidance_scale) = 3" in markdown and "(validation success 0.6)." in markdown
     chosen_rows = [line for line in markdown.splitlines() if line.startswith("| ✓ |")]
-    assert chosen_rows == ["| ✓ | 3 | 10 | 1.5 | 0.75 | 0.6 |"]
+    assert chosen_rows == ["| ✓ | 1 | 5 | 0.3 |", "| ✓ | 3 | 10 | 1.5 | 0.75 | 0.6 |"]
     assert "top 5 % (2 dims) hold" in markdown
     for filename in report.PLOT_FILES.values():
         assert f"]({filename})" in markdown

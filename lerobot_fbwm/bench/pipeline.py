@@ -41,6 +41,21 @@ from lerobot_fbwm.bench.stats import mse_reduction, residual_bound, success_summ
 
 logger = logging.getLogger(__name__)
 
+# Guided method -> the guidance fields tuned for it; (lambda, tau_g) first, searched as a grid.
+TUNED_FIELDS = {
+    "std_guidance": ("guidance_scale", "guidance_steps"),
+    "feedback_wm": ("guidance_scale", "guidance_steps", "feedback_gain"),
+    "ours": ("guidance_scale", "guidance_steps", "feedback_gain", "action_aware_beta"),
+}
+# Methods run with another method's tuned settings: Rollout guidance is Std. guidance on another world
+# model; unguided methods only use L, for the observer that measures the latent MSE along their rollouts.
+TUNING_SOURCE = {
+    "base": "ours",
+    "mixed_bc": "ours",
+    "filtered_bc": "ours",
+    "rollout_guidance": "std_guidance",
+}
+
 
 def make_env_config(task: str, joint_noise_std: float):
     from lerobot.envs.configs import EnvConfig
@@ -271,40 +286,44 @@ class Benchmark:
         return {"repo_id": f"local/bench_demos_plus_{which}", "root": str(root)}
 
     def tune(self, checkpoint: str) -> dict[str, Any]:
-        """Coordinate search of (lambda, tau_g), then L, then beta for ``ours`` on OOD validation seeds."""
-        p = self.preset
-        evaluator = PolicyEvaluator(Path(checkpoint), {"ood": self.envs["ood"]}, p.eval_batch_size)
-        grid: list[dict[str, Any]] = []
+        """Tune every guided method on its own (TUNED_FIELDS), on the OOD validation seeds.
 
-        def score(candidate: dict[str, Any]) -> float:
-            result = evaluator.evaluate("ood", self.validation_seeds, {"guidance": "feedback", **candidate})
-            rate = float(np.mean(result.successes))
-            grid.append({**candidate, "validation_success": rate})
-            return rate
-
+        An ablation is thus not handicapped by settings chosen for another method.
+        """
+        evaluator = PolicyEvaluator(Path(checkpoint), {"ood": self.envs["ood"]}, self.preset.eval_batch_size)
         try:
-            best = {
-                "guidance_scale": p.guidance_scales[0],
-                "guidance_steps": p.guidance_steps[0],
-                "feedback_gain": p.feedback_gains[0],
-                "action_aware_beta": p.betas[0],
-            }
-            best_score = -1.0
-            for scale in p.guidance_scales:
-                for steps in p.guidance_steps:
-                    candidate = {**best, "guidance_scale": scale, "guidance_steps": steps}
-                    if (s := score(candidate)) > best_score:
-                        best, best_score = candidate, s
-            for field_name, values in (("feedback_gain", p.feedback_gains), ("action_aware_beta", p.betas)):
-                for value in values:
-                    if value == best[field_name]:
-                        continue
-                    candidate = {**best, field_name: value}
-                    if (s := score(candidate)) > best_score:
-                        best, best_score = candidate, s
+            return {"methods": {m: self._search(evaluator, m, f) for m, f in TUNED_FIELDS.items()}}
         finally:
             evaluator.close()
-        return {"grid": grid, "chosen": best, "validation_success": best_score}
+
+    def _search(self, evaluator: PolicyEvaluator, method: str, fields: tuple[str, ...]) -> dict[str, Any]:
+        """Coordinate search: the grid of (lambda, tau_g), then each other field in turn."""
+        p = self.preset
+        values = {"feedback_gain": p.feedback_gains, "action_aware_beta": p.betas}
+        grid: list[dict[str, Any]] = []
+        best = {
+            "guidance_scale": p.guidance_scales[0],
+            "guidance_steps": p.guidance_steps[0],
+            "feedback_gain": p.feedback_gains[0],
+            "action_aware_beta": p.betas[0],
+        }
+        candidates = [
+            {"guidance_scale": s, "guidance_steps": n} for s in p.guidance_scales for n in p.guidance_steps
+        ]
+        best_score = -1.0
+        stages = [candidates] + [[{name: v} for v in values[name]] for name in fields[2:]]
+        for stage in stages:
+            for change in stage:
+                candidate = {**best, **change}
+                if grid and candidate == best:
+                    continue  # already scored
+                guidance = {**candidate, **METHOD_GUIDANCE[method]}
+                rate = float(np.mean(evaluator.evaluate("ood", self.validation_seeds, guidance).successes))
+                grid.append({**{k: candidate[k] for k in fields}, "validation_success": rate})
+                if rate > best_score:
+                    best, best_score = candidate, rate
+        chosen = {**best, **{k: v for k, v in METHOD_GUIDANCE[method].items() if k in best}}
+        return {"grid": grid, "chosen": chosen, "validation_success": best_score}
 
     def evaluate_method(self, checkpoint: str, method: str, chosen: dict, setting: str) -> dict[str, Any]:
         guidance = {**chosen, **METHOD_GUIDANCE[method]}
@@ -372,13 +391,13 @@ class Benchmark:
             )
 
         tuning = run("tune_guidance", lambda: self.tune(final))
-        chosen = tuning["chosen"]
         evaluations: dict[str, dict[str, Any]] = {}
         for method, checkpoint in checkpoints.items():
+            chosen = tuning["methods"][TUNING_SOURCE.get(method, method)]["chosen"]
             for setting in ("id", "ood"):
                 evaluations[(method, setting)] = run(
                     f"eval_{method}_{setting}",
-                    lambda m=method, c=checkpoint, s=setting: self.evaluate_method(c, m, chosen, s),
+                    lambda m=method, c=checkpoint, s=setting, g=chosen: self.evaluate_method(c, m, g, s),
                 )
         results = self.assemble(demos, tuning, evaluations)
         return results
@@ -388,7 +407,7 @@ class Benchmark:
         for (method, setting), evaluation in evaluations.items():
             methods.setdefault(method, {"label": METHOD_LABELS[method]})[setting] = evaluation["summary"]
         base_ood = evaluations[("base", "ood")]
-        chosen = tuning["chosen"]
+        gain = base_ood["guidance"]["feedback_gain"]  # the observer's L along the base rollouts
         trajectory = base_ood["trajectory"] or {}
         residual = {}
         if trajectory.get("open_loop"):
@@ -399,8 +418,8 @@ class Benchmark:
             residual = {
                 "norms": trajectory["residual_norms"],
                 "gamma": gamma,
-                "gain": chosen["feedback_gain"],
-                "bound": residual_bound(chosen["feedback_gain"], gamma),
+                "gain": gain,
+                "bound": residual_bound(gain, gamma),
             }
         mse_tables = {}
         for kind in ("latent_mse", "latent_mse_one_step"):

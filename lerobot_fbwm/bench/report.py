@@ -333,11 +333,11 @@ def _hyperparameter_rows(tuning: Mapping[str, Any]) -> tuple[list[str], list[lis
     chosen = tuning.get("chosen") or {}
     keys = list(dict.fromkeys(k for row in grid for k in row))
     # Metrics (validation_*) are results of a configuration, not part of its identity.
-    identity = [k for k in chosen if not k.startswith("validation")]
+    identity = [k for k in keys if not k.startswith("validation")]
     headers = ["chosen", *(HYPERPARAMETER_LABELS.get(k, k) for k in keys)]
     rows = [
         [
-            "✓" if chosen and all(row.get(k) == chosen[k] for k in identity) else "",
+            "✓" if chosen and all(row.get(k) == chosen.get(k) for k in identity) else "",
             *(_fmt(row.get(k)) for k in keys),
         ]
         for row in grid
@@ -448,19 +448,26 @@ def _section_weights_and_residual(results: Mapping[str, Any], images: Mapping[st
 
 
 def _section_tuning(results: Mapping[str, Any]) -> list[str]:
-    tuning = results.get("tuning") or {}
-    chosen = tuning.get("chosen") or {}
+    tuned = (results.get("tuning") or {}).get("methods") or {}
     lines = ["## Guidance hyper-parameters", ""]
-    if chosen:
+    if not tuned:
+        return [*lines, "No tuning recorded.", ""]
+    lines += [
+        "Each guided method is tuned on its own on the OOD validation seeds (a coordinate search: the "
+        "(λ, τ_g) grid, then L, then β, over the fields the method uses). Rollout guidance uses the "
+        "Std. guidance settings; unguided methods use the L of Ours for the observer that measures "
+        "their latent MSE.",
+        "",
+    ]
+    for method, tuning in tuned.items():
+        chosen = tuning.get("chosen") or {}
         settings = ", ".join(f"{HYPERPARAMETER_LABELS.get(k, k)} = {_fmt(v)}" for k, v in chosen.items())
         score = tuning.get("validation_success")
         suffix = f" (validation success {_fmt(score)})" if score is not None else ""
-        lines.append(f"Chosen on the validation seeds: {settings}{suffix}.")
-    else:
-        lines.append("No chosen configuration recorded.")
-    if tuning.get("grid"):
-        lines += ["", _markdown_table(*_hyperparameter_rows(tuning))]
-    return [*lines, ""]
+        lines += [f"### {METHOD_LABELS.get(method, method)}", "", f"Chosen: {settings}{suffix}.", ""]
+        if tuning.get("grid"):
+            lines += [_markdown_table(*_hyperparameter_rows(tuning)), ""]
+    return lines
 
 
 def _section_targets(results: Mapping[str, Any]) -> list[str]:
