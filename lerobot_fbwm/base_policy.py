@@ -11,8 +11,12 @@ from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
 from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+from safetensors.torch import load_file
+from torch import Tensor
 
 CONFIG_NAME = "config.json"
+PREPROCESSOR_CONFIG = "policy_preprocessor.json"
+NORMALIZER_STEP = "normalizer_processor"
 
 
 def resolve_checkpoint_file(
@@ -60,3 +64,24 @@ def load_base_diffusion_config(path_or_repo_id: str, required: bool = True) -> D
 
 def base_policy_weights_file(path_or_repo_id: str) -> Path:
     return resolve_checkpoint_file(path_or_repo_id, SAFETENSORS_SINGLE_FILE, required=True)
+
+
+def base_policy_stats(path_or_repo_id: str) -> dict[str, dict[str, Tensor]]:
+    """The normalisation stats the wrapped policy was trained with (its saved normalizer step).
+
+    A wrapped policy must see its inputs scaled exactly as in its own training, whatever dataset the
+    world model is now trained on.
+    """
+    config_file = resolve_checkpoint_file(path_or_repo_id, PREPROCESSOR_CONFIG)
+    steps = json.loads(config_file.read_text()).get("steps", [])
+    state_files = [s.get("state_file") for s in steps if s.get("registry_name") == NORMALIZER_STEP]
+    if not state_files or not state_files[0]:
+        raise ValueError(
+            f"{path_or_repo_id}/{PREPROCESSOR_CONFIG} has no `{NORMALIZER_STEP}` step with saved stats; "
+            "cannot reproduce the wrapped policy's normalisation."
+        )
+    stats: dict[str, dict[str, Tensor]] = {}
+    for flat_key, tensor in load_file(str(resolve_checkpoint_file(path_or_repo_id, state_files[0]))).items():
+        key, stat_name = flat_key.rsplit(".", 1)
+        stats.setdefault(key, {})[stat_name] = tensor
+    return stats

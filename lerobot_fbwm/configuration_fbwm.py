@@ -61,11 +61,11 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     Wrapping a trained plain ``diffusion`` checkpoint:
         base_policy_path: local dir or Hub repo id of a LeRobot ``diffusion`` policy. Its architecture
             fields and weights are taken over, the diffusion policy is frozen and only the world model
-            is trained (``--policy.type=fbwm --policy.base_policy_path=...``).
+            is trained (``--policy.type=fbwm --policy.base_policy_path=...``). The normalisation stats
+            are the wrapped checkpoint's own, whatever the training dataset: its weights expect them.
         freeze_base_policy: False fine-tunes the wrapped diffusion weights together with the world
             model instead of freezing them (e.g. on demos plus rollouts, the Mixed / Filtered BC
-            baselines). Unlike ``--policy.path`` fine-tuning, the processors are built afresh from the new
-            dataset's stats, so the near-constant-dim widening above still applies.
+            baselines).
         load_base_world_model: also start the world model from the wrapped checkpoint's (which must
             then be an ``fbwm`` checkpoint) instead of from scratch.
     """

@@ -18,6 +18,7 @@ from lerobot.configs import NormalizationMode
 from lerobot.policies.diffusion.processor_diffusion import make_diffusion_pre_post_processors
 from lerobot.processor import PolicyAction, PolicyProcessorPipeline
 
+from lerobot_fbwm.base_policy import base_policy_stats
 from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
 
 # Half-width given to constant dimensions of a feature whose dims are all constant (feature units).
@@ -73,5 +74,11 @@ def make_fbwm_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """Diffusion's steps (same registry names, so CLI overrides keep working), widened stats."""
+    """Diffusion's steps (same registry names, so CLI overrides keep working), widened stats.
+
+    When a trained policy is wrapped (``base_policy_path``), its own saved stats are used as they are,
+    since its weights were trained with them (and were widened then if it is an fbwm checkpoint).
+    """
+    if config.base_policy_path is not None:
+        return make_diffusion_pre_post_processors(config, base_policy_stats(config.base_policy_path))
     return make_diffusion_pre_post_processors(config, widen_degenerate_stats(config, dataset_stats))

@@ -14,6 +14,7 @@ from safetensors.torch import load_file, save_file
 
 from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
 from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
 from tests.fbwm_helpers import (
     TINY_POLICY_FLAGS,
     TINY_TRAIN_FLAGS,
@@ -63,6 +64,18 @@ def _diffusion_flags() -> list[str]:
 @pytest.fixture(scope="module")
 def state_checkpoint(state_dataset, tmp_path_factory) -> Path:
     return _train(state_dataset, tmp_path_factory.mktemp("train") / "state")
+
+
+def _normalizer_state(checkpoint: Path) -> dict[str, torch.Tensor]:
+    return load_file(next(checkpoint.glob("policy_preprocessor_step_*_normalizer_processor.safetensors")))
+
+
+def _stats_of(checkpoint: Path) -> dict[str, dict[str, torch.Tensor]]:
+    stats: dict[str, dict[str, torch.Tensor]] = {}
+    for flat_key, tensor in _normalizer_state(checkpoint).items():
+        key, name = flat_key.rsplit(".", 1)
+        stats.setdefault(key, {})[name] = tensor
+    return stats
 
 
 def _select_chunk(policy, obs, seed: int = 0) -> torch.Tensor:
@@ -124,6 +137,9 @@ def test_wrap_trained_diffusion_checkpoint_trains_only_world_model(state_dataset
     )
     policy = FeedbackGuidedDiffusionPolicy.from_pretrained(wrapped)
     assert torch.isfinite(_select_chunk(policy, observation())).all()
+    # The frozen policy keeps the normalisation it was trained with.
+    assert _normalizer_state(wrapped).keys() == _normalizer_state(base).keys()
+    assert all(torch.equal(v, _normalizer_state(base)[k]) for k, v in _normalizer_state(wrapped).items())
     # A plain diffusion checkpoint has no world model to start from.
     with pytest.raises(ValueError, match="needs an fbwm checkpoint"):
         FeedbackGuidedDiffusionPolicy(
@@ -149,6 +165,16 @@ def test_warm_start_from_fbwm_checkpoint_loads_policy_and_world_model(state_chec
     assert policy.policy_frozen is freeze
     assert all(p.requires_grad is not freeze for p in policy.diffusion.parameters())
     assert len(policy.get_optim_params()) == (1 if freeze else 2)
+    # Processors for a new dataset: the wrapped checkpoint's stats, not the new dataset's.
+    other = {
+        key: {k: v + 5.0 for k, v in stats.items()} for key, stats in _stats_of(state_checkpoint).items()
+    }
+    preprocessor, postprocessor = make_fbwm_pre_post_processors(config, other)
+    for step in (preprocessor.steps[3], postprocessor.steps[0]):
+        assert step.state_dict().keys() == _normalizer_state(state_checkpoint).keys()
+        assert all(
+            torch.equal(v, _normalizer_state(state_checkpoint)[k]) for k, v in step.state_dict().items()
+        )
 
 
 def test_warm_start_flags_need_a_base_policy_path(state_checkpoint):
