@@ -120,7 +120,6 @@ def meeting_results() -> dict:
         "std_guidance": 3,
         "feedback_wm": 3,
         "ours": 3,
-        "rollout_wm": 2,
         "rollout_guidance": 3,
         "mixed_bc": 1,
         "filtered_bc": 2,
@@ -130,7 +129,6 @@ def meeting_results() -> dict:
         "std_guidance": 9,
         "feedback_wm": 9,
         "ours": 9,
-        "rollout_wm": 8,
         "rollout_guidance": 9,
         "mixed_bc": 7,
         "filtered_bc": 8,
@@ -297,7 +295,7 @@ def test_targets_missed_case_names_the_gaps(missing_results, tmp_path):
     assert "Seeds [0]" in analysis
     assert missing_results["analysis"] in analysis
     # Only the rollout / BC baselines were not run: the report says so and draws the rest.
-    assert "Not run: Rollout-enhanced WM, Rollout guidance, Mixed BC, Filtered BC." in markdown
+    assert "Not run: Rollout guidance, Mixed BC, Filtered BC." in markdown
 
 
 def test_missing_methods_and_optional_parts_are_left_out(meeting_results, tmp_path):

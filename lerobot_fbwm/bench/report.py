@@ -29,12 +29,12 @@ from lerobot_fbwm.bench.stats import (
 )
 
 # Canonical method keys in the order of the paper's tables, with labels for entries that lack one.
+# (The rollout-enhanced world model itself is a latent-MSE row, "ood_rollout_wm", not a policy.)
 METHOD_LABELS = {
     "base": "Base",
     "std_guidance": "Std. guidance",
     "feedback_wm": "+ Feedback WM",
     "ours": "+ Action-aware (ours)",
-    "rollout_wm": "Rollout-enhanced WM",
     "rollout_guidance": "Rollout guidance",
     "mixed_bc": "Mixed BC",
     "filtered_bc": "Filtered BC",
