@@ -130,6 +130,30 @@ def test_rollout_baselines_warm_start_from_base_and_guide_towards_demos(bench_ru
         assert int(handle.metadata()["num_episodes"]) == demos["kept"]
 
 
+def test_methods_share_the_diffusion_noise_on_the_same_starts(bench_run):
+    """Common random numbers: lambda = 0 guidance reproduces the unguided rollouts exactly."""
+    import numpy as np
+
+    from lerobot_fbwm.bench.evaluate import PolicyEvaluator
+    from lerobot_fbwm.bench.pipeline import make_env_config
+
+    output_dir, _ = bench_run
+    checkpoint = output_dir / "train" / "fbwm" / "checkpoints" / "last" / "pretrained_model"
+    evaluator = PolicyEvaluator(checkpoint, {"ood": make_env_config("r1lite_pick_place", 0.1)}, 2)
+    try:
+        seeds = [20_000, 20_001]
+        off = evaluator.evaluate("ood", seeds, {"guidance": "off"})
+        zero = evaluator.evaluate("ood", seeds, {"guidance": "feedback", "guidance_scale": 0.0})
+        guided = evaluator.evaluate("ood", seeds, {"guidance": "feedback", "guidance_scale": 50.0})
+    finally:
+        evaluator.close()
+    key = "open_loop_rollout_mse"
+    assert all(np.array_equal(a, b) for a, b in zip(off.latent_mse[key], zero.latent_mse[key], strict=True))
+    assert not all(
+        np.array_equal(a, b) for a, b in zip(off.latent_mse[key], guided.latent_mse[key], strict=True)
+    )
+
+
 def test_rerun_skips_finished_stages(bench_run, capsys):
     output_dir, results = bench_run
     again = run_bench([*TINY, f"--output_dir={output_dir}"])

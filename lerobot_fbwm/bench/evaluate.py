@@ -90,6 +90,9 @@ class PolicyEvaluator:
         for start in range(0, len(seeds), self.batch_size):
             batch_seeds = seeds[start : start + self.batch_size]
             padded = batch_seeds + [batch_seeds[-1]] * (self.batch_size - len(batch_seeds))
+            # Common random numbers: every method draws the same diffusion noise on the same starts, so
+            # differences between methods come from the method, not from the sampler's RNG state.
+            torch.manual_seed(batch_seeds[0])
             with torch.no_grad():
                 data = rollout(
                     env,
