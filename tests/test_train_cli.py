@@ -12,6 +12,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
+from lerobot_fbwm.base_policy import base_policy_stats
 from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
 from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
@@ -68,14 +69,6 @@ def state_checkpoint(state_dataset, tmp_path_factory) -> Path:
 
 def _normalizer_state(checkpoint: Path) -> dict[str, torch.Tensor]:
     return load_file(next(checkpoint.glob("policy_preprocessor_step_*_normalizer_processor.safetensors")))
-
-
-def _stats_of(checkpoint: Path) -> dict[str, dict[str, torch.Tensor]]:
-    stats: dict[str, dict[str, torch.Tensor]] = {}
-    for flat_key, tensor in _normalizer_state(checkpoint).items():
-        key, name = flat_key.rsplit(".", 1)
-        stats.setdefault(key, {})[name] = tensor
-    return stats
 
 
 def _select_chunk(policy, obs, seed: int = 0) -> torch.Tensor:
@@ -167,7 +160,8 @@ def test_warm_start_from_fbwm_checkpoint_loads_policy_and_world_model(state_chec
     assert len(policy.get_optim_params()) == (1 if freeze else 2)
     # Processors for a new dataset: the wrapped checkpoint's stats, not the new dataset's.
     other = {
-        key: {k: v + 5.0 for k, v in stats.items()} for key, stats in _stats_of(state_checkpoint).items()
+        key: {k: v + 5.0 for k, v in stats.items()}
+        for key, stats in base_policy_stats(str(state_checkpoint)).items()
     }
     preprocessor, postprocessor = make_fbwm_pre_post_processors(config, other)
     for step in (preprocessor.steps[3], postprocessor.steps[0]):

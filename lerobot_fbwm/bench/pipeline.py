@@ -299,19 +299,18 @@ class Benchmark:
     def _search(self, evaluator: PolicyEvaluator, method: str, fields: tuple[str, ...]) -> dict[str, Any]:
         """Coordinate search: the grid of (lambda, tau_g), then each other field in turn."""
         p = self.preset
-        values = {"feedback_gain": p.feedback_gains, "action_aware_beta": p.betas}
-        grid: list[dict[str, Any]] = []
-        best = {
-            "guidance_scale": p.guidance_scales[0],
-            "guidance_steps": p.guidance_steps[0],
-            "feedback_gain": p.feedback_gains[0],
-            "action_aware_beta": p.betas[0],
+        values = {
+            "guidance_scale": p.guidance_scales,
+            "guidance_steps": p.guidance_steps,
+            "feedback_gain": p.feedback_gains,
+            "action_aware_beta": p.betas,
         }
-        candidates = [
+        best = {name: options[0] for name, options in values.items()}
+        best_score, grid = -1.0, []
+        first = [
             {"guidance_scale": s, "guidance_steps": n} for s in p.guidance_scales for n in p.guidance_steps
         ]
-        best_score = -1.0
-        stages = [candidates] + [[{name: v} for v in values[name]] for name in fields[2:]]
+        stages = [first] + [[{name: v} for v in values[name]] for name in fields[2:]]
         for stage in stages:
             for change in stage:
                 candidate = {**best, **change}
@@ -373,7 +372,8 @@ class Benchmark:
             for name, data, extra in (
                 ("mixed_bc", mixed, [*warm_start, "--policy.freeze_base_policy=false"]),
                 ("filtered_bc", filtered, [*warm_start, "--policy.freeze_base_policy=false"]),
-                ("rollout_guidance", mixed, warm_start),  # same policy, rollout-enhanced world model
+                # Same policy, rollout-enhanced world model; its memory is built from the demos below.
+                ("rollout_guidance", mixed, [*warm_start, "--policy.memory_on_save=false"]),
             ):
                 out = self.output_dir / "train" / name
                 checkpoints[name] = str(
