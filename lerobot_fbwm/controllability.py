@@ -1,4 +1,4 @@
-"""Action-aware (controllability) weights (METHOD.md, Eqs. weight_calcu and weight_normalize).
+"""Action-aware (controllability) weights (docs/method.md, Eqs. weight_calcu and weight_normalize).
 
     w_j       = (1/M) sum_i Var_{a ~ A_demo}( [f(z_i, a)]_j )   M demo states, K demo action chunks
     w_bar_j   = w_j / (mean_k w_k + 1e-8)

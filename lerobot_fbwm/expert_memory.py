@@ -1,4 +1,4 @@
-"""Expert latent memory Z^E and its exact nearest-neighbour search (METHOD.md "Equations").
+"""Expert latent memory Z^E and its exact nearest-neighbour search (docs/method.md "Equations").
 
     i* = argmin_i || z_fb(A) - z^E_i ||^2
 
@@ -8,7 +8,6 @@ controllability weights w_j; both are saved next to the policy as ``expert_memor
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import torch
@@ -116,6 +115,3 @@ class ExpertLatentMemory(nn.Module):
                 f"{CALIBRATE_HINT}"
             )
         self.set(tensors["latents"], tensors["controllability"], metadata)
-
-    def describe(self) -> str:
-        return json.dumps({"size": len(self), "latent_dim": self.latent_dim, **self.metadata})

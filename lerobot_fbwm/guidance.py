@@ -1,4 +1,4 @@
-"""World-model guidance of the diffusion sampler (METHOD.md "Equations").
+"""World-model guidance of the diffusion sampler (docs/method.md "Equations").
 
     E_ctrl(A) = sum_j w_j^(beta) ( z_pred_j(A) - z^E_{i*, j} )^2      energy of a candidate chunk
     eps~      = eps + lambda * sqrt(1 - alpha_bar_tau) * grad_A E_ctrl(A)   (epsilon prediction)

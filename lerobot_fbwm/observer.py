@@ -1,4 +1,4 @@
-"""Feedback observer: the belief z_bar, the residual e and the corrected prediction (METHOD.md).
+"""Feedback observer: the belief z_bar, the residual e and the corrected prediction (docs/method.md).
 
 Equations (one control step t = one generated chunk):
 

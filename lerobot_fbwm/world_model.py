@@ -1,7 +1,9 @@
-"""Latent world model f_theta(z_t, A_t) -> z_{t+1} (METHOD.md "Objects").
+"""Latent world model f_theta(z_t, A_t) -> z_{t+1} (docs/method.md "Objects").
 
 z_t is the policy encoder's per-frame latent psi(o_t) and A_t the executed action chunk (normalised
-action space). The model predicts the latent after the chunk; it never reconstructs pixels.
+action space). The model predicts the latent after the chunk; it never reconstructs pixels. Its
+velocity form v_t(A) = (f(z_t, A) - z_t) / dt is formed by the feedback observer
+(``observer.FeedbackObserver.advance``).
 """
 
 from __future__ import annotations
@@ -76,7 +78,3 @@ class LatentWorldModel(nn.Module):
         hidden = self.norm(self.encoder(tokens + self.position))
         prediction = flat_latent + self.delta_out(hidden[:, 0])
         return prediction.reshape(*lead, self.latent_dim)
-
-    def velocity(self, latent: Tensor, actions: Tensor, dt: float) -> Tensor:
-        """v_t(A) = (f(z_t, A) - z_t) / dt, the velocity form used by the feedback observer."""
-        return (self(latent, actions) - latent) / dt

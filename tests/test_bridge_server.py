@@ -8,6 +8,7 @@ on both ends.
 from __future__ import annotations
 
 import io
+import re
 import threading
 import time
 
@@ -33,6 +34,34 @@ from lerobot_fbwm.teleoperators import R1LitePassthroughConfig
 from lerobot_fbwm.teleoperators.r1lite import R1LitePassthrough
 
 HOME = np.array([0.0, 1.5, -1.5, 0.0, 0.0, 0.0])
+# Conditions are polled, never slept for: a slow (or busy) machine only makes a test take longer.
+DEADLINE_S = 5.0
+POLL_S = 0.01
+
+
+def _wait_until(condition, timeout_s: float = DEADLINE_S) -> bool:
+    """Poll ``condition()`` every POLL_S until it is true (True) or ``timeout_s`` has passed (False)."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(POLL_S)
+    return True
+
+
+def _poll_until_raises(call, timeout_s: float = DEADLINE_S) -> None:
+    """Call ``call()`` every POLL_S until it raises (the exception propagates) or ``timeout_s`` passes."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        call()
+        time.sleep(POLL_S)
+
+
+def _reported_age(error: BaseException) -> float:
+    """The staleness a WatchdogError reports ("... for 0.31 s ...")."""
+    match = re.search(r" for (\d+\.\d+) s", str(error))
+    assert match, str(error)
+    return float(match.group(1))
 
 
 def _jpeg(color: tuple[int, int, int], size: tuple[int, int] = (64, 48)) -> bytes:
@@ -125,7 +154,8 @@ def test_connect_timeout_says_what_to_check():
     start = time.monotonic()
     with pytest.raises(BridgeConnectionError) as err:
         robot.connect()
-    assert time.monotonic() - start < 2.0
+    # It gives up on its own (the bound only rules out a hang or the 10 s default connect_timeout_s).
+    assert time.monotonic() - start < DEADLINE_S
     text = str(err.value)
     for needle in ("within 0.5 s", f"127.0.0.1:{port}", "bridge is running", "firewall", "--robot.host"):
         assert needle in text, text
@@ -141,9 +171,7 @@ def test_observation_command_and_hold_on_disconnect(bridge):
     assert obs["gripper.pos"] == 40.0
     sent = robot.send_action(target_to_action(HOME + 1.0, 20.0))
     np.testing.assert_allclose([sent[k] for k in ACTION_KEYS[:6]], HOME + 0.1)
-    deadline = time.monotonic() + 2
-    while not bridge.backend.targets and time.monotonic() < deadline:
-        time.sleep(0.01)
+    assert _wait_until(lambda: bridge.backend.targets)
     q, g = bridge.backend.targets[0]
     np.testing.assert_allclose(q, [sent[k] for k in ACTION_KEYS[:6]])
     assert g == 20.0
@@ -152,8 +180,7 @@ def test_observation_command_and_hold_on_disconnect(bridge):
     state = robot.link.wait_for_command(command_seq, timeout_s=2.0)
     assert state is not None and state.cmd_seq == command_seq
     robot.disconnect()
-    while len(bridge.backend.targets) < 2 and time.monotonic() < deadline:
-        time.sleep(0.01)
+    assert _wait_until(lambda: len(bridge.backend.targets) >= 2)
     assert len(bridge.backend.targets) == 2  # the hold: measured position re-commanded
     np.testing.assert_allclose(bridge.backend.targets[1][0], q)
 
@@ -164,9 +191,14 @@ def test_bridge_holds_when_the_plugin_stops_commanding():
         robot = R1LiteFollower(server.robot_config(cameras={}))
         robot.connect()
         robot.send_action(target_to_action(HOME + 0.05, 30.0))
-        time.sleep(0.6)  # plugin "crashed": no more commands
-        assert len(server.backend.targets) == 2, server.backend.targets
+        # The plugin "crashed": no more commands. After command_timeout_s the bridge holds.
+        assert _wait_until(lambda: len(server.backend.targets) >= 2), server.backend.targets
         np.testing.assert_allclose(server.backend.targets[1][0], HOME + 0.05)
+        # Once, not every command_timeout_s: over three more timeouts nothing else is sent. (A slow
+        # machine runs fewer server loops in this window, so it can only see fewer targets, never more.)
+        quiet_until = time.monotonic() + 3 * server.server.command_timeout_s
+        _wait_until(lambda: len(server.backend.targets) > 2 or time.monotonic() > quiet_until)
+        assert len(server.backend.targets) == 2, server.backend.targets
         robot.disconnect()
     finally:
         server.stop()
@@ -177,18 +209,17 @@ def test_state_watchdog_stops_commanding_and_names_host_and_port(bridge):
     robot.connect()
     robot.get_observation()
     bridge.backend.alive = False  # the bridge stops publishing state
-    start = time.monotonic()
     with pytest.raises(WatchdogError) as err:
-        while time.monotonic() - start < 3:
-            robot.get_observation()
-            time.sleep(0.02)
-    assert time.monotonic() - start < 0.3 + 0.2
+        _poll_until_raises(robot.get_observation)
+    # Tripped because the state went stale for longer than watchdog_timeout_s, not spuriously.
+    assert _reported_age(err.value) >= 0.3
     text = str(err.value)
     assert f"tcp://127.0.0.1:{bridge.state_port}" in text and "stopped commanding" in text
     assert "bridge process is still running" in text
     # Latched: even after the data resumes, nothing is sent until reconnecting.
     bridge.backend.alive = True
-    time.sleep(0.1)
+    resumed_at = time.monotonic()
+    assert _wait_until(lambda: robot.link.latest_state().received > resumed_at)  # fresh data again
     n = len(bridge.backend.targets)
     with pytest.raises(WatchdogError):
         robot.send_action(target_to_action(HOME, 50.0))
@@ -204,9 +235,9 @@ def test_camera_watchdog(bridge):
     robot.connect()
     robot.get_observation()
     bridge.backend.cameras_alive = False
-    time.sleep(0.45)
-    with pytest.raises(WatchdogError, match="no fresh image from camera 'head'"):
-        robot.get_observation()
+    with pytest.raises(WatchdogError, match="no fresh image from camera 'head'") as err:
+        _poll_until_raises(robot.get_observation)
+    assert _reported_age(err.value) >= 0.3  # stale for longer than image_timeout_s
     robot.disconnect()
 
 
@@ -229,8 +260,14 @@ def test_passthrough_mode_is_enforced_on_both_sides():
         np.testing.assert_allclose([first[k] for k in ACTION_KEYS[:6]], HOME)
         assert first["gripper.pos"] == 60.0  # inverted raw 40
         backend.teleop = Target(list(HOME + 0.2), 25.0, time.time())
-        time.sleep(0.1)
-        action = teleop.get_action()
+        latest: dict = {}
+
+        def teleop_target_arrived() -> bool:
+            latest["action"] = teleop.get_action()
+            return np.allclose([latest["action"][k] for k in ACTION_KEYS[:6]], HOME + 0.2)
+
+        assert _wait_until(teleop_target_arrived), latest
+        action = latest["action"]
         np.testing.assert_allclose([action[k] for k in ACTION_KEYS[:6]], HOME + 0.2)
         assert action["gripper.pos"] == 75.0
         assert robot.send_action(action) == action  # recorded as-is, never sent
@@ -239,9 +276,8 @@ def test_passthrough_mode_is_enforced_on_both_sides():
             client = BridgeClient(ctx, "127.0.0.1", server.cmd_port, "rogue", P.MODE_PASSTHROUGH)
             client.hello(timeout_s=2.0)
             client.send_oneway(P.COMMAND, {"q": list(HOME), "gripper": 0.0})
-            time.sleep(0.2)
             with pytest.raises(BridgeRejectedError, match="passthrough mode.*refused"):
-                client.drain()
+                _poll_until_raises(client.drain)  # the bridge's error reply arrives
             client.close()
         robot.disconnect()
         teleop.disconnect()
@@ -281,7 +317,7 @@ def test_plugin_rejects_a_bridge_of_another_protocol_version():
         pub.bind(f"tcp://127.0.0.1:{port}")
         stream = StateStream(ctx, "127.0.0.1", port)
         try:
-            deadline = time.monotonic() + 3
+            deadline = time.monotonic() + DEADLINE_S
             while time.monotonic() < deadline:
                 pub.send_multipart([b'{"v": 2, "type": "state", "t": 1.0, "seq": 1, "sid": "new"}'])
                 time.sleep(0.02)

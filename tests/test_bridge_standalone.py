@@ -81,3 +81,32 @@ def test_bridge_script_help_runs_standalone(robot_copy, tmp_path_factory):
     )
     assert result.returncode == 0, result.stderr
     assert "--backend {ros2,ros1,sim}" in result.stdout and "--mode {command,passthrough}" in result.stdout
+
+
+def test_sim_backend_lives_outside_the_robot_files(robot_copy):
+    # bridge.py on the robot has no sim backend; asking for it names what to install.
+    assert "class SimBackend" not in Path(bridge.__file__).read_text()
+    code = f"""
+sys.path.insert(0, {str(robot_copy)!r})
+import bridge
+try:
+    bridge.make_backend(bridge.build_parser().parse_args(["--backend=sim"]))
+except ImportError as e:
+    print(e)
+"""
+    result = _run(code, robot_copy)
+    assert result.returncode == 0, result.stderr
+    assert "--backend=sim needs the lerobot_fbwm package" in result.stdout
+
+
+def test_plain_script_bridge_serves_the_sim_backend(tmp_path):
+    # `python bridge.py --backend=sim` (as lerobot_fbwm.robots.loopback runs it) finds sim_backend.py.
+    from lerobot_fbwm.robots import protocol as P
+    from lerobot_fbwm.robots.loopback import SimBridgeProcess
+
+    with SimBridgeProcess("--no-cameras", log_path=tmp_path / "bridge.log") as sim_bridge:
+        report = bridge.check_bridge(
+            "127.0.0.1", sim_bridge.state_port, sim_bridge.cmd_port, P.MODE_COMMAND, seconds=0.5
+        )
+    assert report["welcome"]["backend"] == "sim" and report["welcome"]["cameras"] == []
+    assert len(report["last_state"]["q"]) == P.N_ARM_JOINTS

@@ -1,4 +1,4 @@
-"""Every equation of METHOD.md, pinned against hand computations."""
+"""Every equation of docs/method.md, pinned against hand computations."""
 
 from __future__ import annotations
 
@@ -189,10 +189,7 @@ def test_control_energy_is_weighted_distance_to_nearest():
     assert torch.allclose(gradient, torch.tensor([[6.0, 2.0], [-6.0, 2.0]]))
 
 
-def test_velocity_form_of_world_model():
+def test_world_model_rejects_a_chunk_of_the_wrong_length():
     model = LatentWorldModel(latent_dim=3, action_dim=2, chunk_length=4, width=16, heads=2, depth=1)
-    torch.nn.init.normal_(model.delta_out.weight)
-    z, actions = torch.randn(5, 3), torch.randn(5, 4, 2)
-    assert torch.allclose(model.velocity(z, actions, dt=0.5), (model(z, actions) - z) / 0.5)
     with pytest.raises(ValueError, match="action chunks of shape"):
-        model(z, torch.randn(5, 3, 2))
+        model(torch.randn(5, 3), torch.randn(5, 3, 2))

@@ -178,6 +178,7 @@ def test_registration_is_cheap():
         [
             "lerobot_fbwm.robots",
             "lerobot_fbwm.robots.config_r1lite_follower",
+            "lerobot_fbwm.robots.protocol",  # standard library only: the default ports live there
             "lerobot_fbwm.teleoperators",
             "lerobot_fbwm.teleoperators.config_r1lite",
         ]

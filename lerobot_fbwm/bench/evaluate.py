@@ -16,7 +16,7 @@ import torch
 
 from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
-# Method -> guidance overrides (METHOD.md "Baselines and ablations"); the tuned lambda / tau_g / L / beta
+# Method -> guidance overrides (docs/method.md, "Baselines and ablations"); the tuned lambda / tau_g / L / beta
 # are merged in by the pipeline.
 METHOD_GUIDANCE = {
     "base": {"guidance": "off"},

@@ -58,7 +58,7 @@ def success_summary(successes: list[bool]) -> dict:
 
 
 def mse_reduction(open_loop_mse: float, feedback_mse: float) -> float:
-    """Relative reduction ``1 - MSE_fb / MSE_open`` of the latent prediction error (METHOD.md)."""
+    """Relative reduction ``1 - MSE_fb / MSE_open`` of the latent prediction error (docs/method.md)."""
     if not (math.isfinite(open_loop_mse) and math.isfinite(feedback_mse)):
         raise ValueError(f"MSEs must be finite, got open-loop {open_loop_mse}, feedback {feedback_mse}.")
     if open_loop_mse <= 0 or feedback_mse < 0:

@@ -43,7 +43,6 @@ import numpy as np
 from lerobot_fbwm.envs._render import import_mujoco, rendering_backend_error
 from lerobot_fbwm.envs.ood import JointPerturbation
 from lerobot_fbwm.envs.spec import (
-    R1LITE_ACTION_MODES,
     R1LITE_ACTION_NAMES,
     R1LITE_CAMERAS,
     R1LITE_CONTROL_HZ,
@@ -66,7 +65,6 @@ FINGER_TRAVEL_M = 0.05  # one finger's travel at stroke 100
 ACTION_NAMES = R1LITE_ACTION_NAMES
 STATE_NAMES = R1LITE_STATE_NAMES
 CAMERA_NAMES = R1LITE_CAMERAS
-ACTION_MODES = R1LITE_ACTION_MODES
 CONTROL_HZ = R1LITE_CONTROL_HZ
 TASKS = R1LITE_TASKS
 # Largest joint step a delta action may request per control period (rad); the scripted expert's
@@ -205,12 +203,6 @@ class R1LiteKinematics:
         self._qadr, self._dadr, self._site = arm_qpos_adr, arm_dof_adr, grip_site
         self._jacp = np.zeros((3, model.nv))
         self._jacr = np.zeros((3, model.nv))
-
-    def grip_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Forward kinematics: grip-site position and rotation matrix for joint vector ``q``."""
-        self._data.qpos[self._qadr] = q
-        mujoco.mj_kinematics(self.model, self._data)
-        return self._data.site_xpos[self._site].copy(), self._data.site_xmat[self._site].reshape(3, 3).copy()
 
     def solve(
         self,

@@ -19,7 +19,8 @@ Backends (``--backend``):
 * ``sim``: the project's simulated R1-Lite-style arm (needs the full lerobot_fbwm install + mujoco),
   ticking in real time, so plugin <-> ZMQ <-> bridge runs on loopback without ROS. It also answers
   ``expert`` (the scripted expert's action) and ``reset`` requests for the ``r1lite_scripted``
-  teleoperator.
+  teleoperator. It lives in ``sim_backend.py`` (imported only for ``--backend=sim``), so this file
+  stays standard library + pyzmq.
 
 ``--check HOST`` instead runs a small client that prints what a bridge at HOST serves.
 The wire protocol is documented in ``protocol.py``.
@@ -31,7 +32,6 @@ import abc
 import argparse
 import contextlib
 import importlib
-import io
 import logging
 import signal
 import threading
@@ -59,8 +59,6 @@ DEFAULT_CAMERA_TOPICS = {
     # Some SDK versions publish image_rect_raw instead of image_raw: verify with `ros2 topic list`.
     "wrist": "/hdas/camera_wrist_right/color/image_raw/compressed",
 }
-DEFAULT_STATE_PORT = 5555
-DEFAULT_CMD_PORT = 5556
 
 
 # ---- data passed from a backend to the server ---------------------------------------------------
@@ -487,133 +485,6 @@ class RosBackend(Backend):
             self._cmd_seq = cmd_seq
 
 
-# ---- simulated backend ----------------------------------------------------------------------------
-
-
-def encode_jpeg(rgb: Any, quality: int = 90) -> bytes:
-    """HxWx3 uint8 -> JPEG bytes (sim backend only; the robot's cameras publish JPEG already)."""
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(rgb).save(buf, format="JPEG", quality=quality)
-    return buf.getvalue()
-
-
-class SimBackend(Backend):
-    """The simulated arm in real time: one control period per tick, like a robot that never waits.
-
-    In passthrough mode the scripted expert plays the role of the vendor's teleoperation: it drives
-    the arm itself and its targets are forwarded as the ``teleop`` field.
-    """
-
-    name = "sim"
-
-    def __init__(
-        self,
-        mode: str = P.MODE_COMMAND,
-        image_size: tuple[int, int] | None = (96, 96),
-        cameras: Sequence[str] = ("head", "wrist"),
-        seed: int = 0,
-        joint_noise: float = 0.0,
-        rate_hz: float | None = None,
-    ) -> None:
-        super().__init__(cameras if image_size else [])
-        self.mode = mode
-        self.requested_rate_hz = rate_hz
-        self.image_size = image_size
-        self.seed = seed
-        self.joint_noise = joint_noise
-        self.sim: Any = None
-        self._next_tick = 0.0
-        self._target: tuple[list[float], float, int] | None = None
-        self._state: ArmState | None = None
-        self._frames: dict[str, Frame] = {}
-        self._teleop: Target | None = None
-        self._counter = 0
-        self._render_pending = False
-
-    def start(self) -> None:
-        try:  # full lerobot_fbwm install only; never needed on the robot
-            from lerobot_fbwm.robots.sim_arm import SimArm
-        except ImportError as e:
-            raise ImportError(
-                f"--backend=sim needs the lerobot_fbwm package with mujoco installed ({e})"
-            ) from e
-        self.sim = SimArm(
-            image_size=self.image_size, cameras=self.cameras, seed=self.seed, joint_noise=self.joint_noise
-        )
-        # Real-time ticks at the sim's control rate unless told otherwise (e.g. 15 Hz to mimic the robot's
-        # policy rate; each tick still advances one sim control period).
-        self.rate_hz = self.requested_rate_hz or 1.0 / self.sim.control_period_s
-        self._sample_state(time.time())
-        self._render()
-        self._next_tick = time.monotonic()
-
-    def stop(self) -> None:
-        if self.sim is not None:
-            self.sim.close()
-
-    def _sample_state(self, stamp: float) -> None:
-        self._counter += 1
-        cmd_seq = self._target[2] if self._target else -1
-        self._state = ArmState(
-            [float(x) for x in self.sim.joint_positions()],
-            self.sim.gripper_position(),
-            stamp,
-            self._counter,
-            cmd_seq,
-        )
-
-    def _render(self) -> None:
-        stamp = self._state.stamp
-        for camera, rgb in self.sim.render().items():
-            self._frames[camera] = Frame(ImageData("jpeg", encode_jpeg(rgb), stamp), self._counter)
-        self._render_pending = False
-
-    def tick(self) -> float:
-        if self._render_pending:  # the state of this tick went out already; now its images
-            self._render()
-        mono = time.monotonic()
-        if mono < self._next_tick:
-            return self._next_tick - mono
-        if self.mode == P.MODE_PASSTHROUGH:
-            action = self.sim.expert_action()
-            self._teleop = Target(action["q"], action["gripper"], time.time(), self._counter)
-            self.sim.apply(action["q"], action["gripper"])
-        elif self._target is not None:
-            self.sim.apply(self._target[0], self._target[1])
-        else:  # nothing commanded yet: hold the current pose
-            self.sim.apply(self.sim.joint_positions(), self.sim.gripper_position())
-        self._sample_state(time.time())
-        # Publish the state first (return 0: the server publishes, then calls tick again to render), so
-        # command -> fresh state latency does not include rendering and JPEG encoding.
-        self._render_pending = True
-        # Fixed-rate schedule; after a stall (e.g. a slow render) restart from now instead of bursting.
-        self._next_tick = max(self._next_tick + 1.0 / self.rate_hz, time.monotonic())
-        return 0.0
-
-    def latest_state(self) -> ArmState | None:
-        return self._state
-
-    def latest_frame(self, camera: str) -> Frame | None:
-        return self._frames.get(camera)
-
-    def latest_teleop_target(self) -> Target | None:
-        return self._teleop
-
-    def send_targets(self, q: list[float], gripper: float, cmd_seq: int) -> None:
-        self._target = (list(q), float(gripper), cmd_seq)
-
-    def expert_action(self) -> dict[str, Any]:
-        return self.sim.expert_action()
-
-    def reset(self, seed: int | None) -> None:
-        self.sim.reset(seed)
-        self._target = None
-        self._sample_state(time.time())
-        self._render()
-
-
 # ---- the server ------------------------------------------------------------------------------------
 
 
@@ -625,8 +496,8 @@ class BridgeServer:
         backend: Backend,
         mode: str = P.MODE_COMMAND,
         bind: str = "0.0.0.0",
-        state_port: int = DEFAULT_STATE_PORT,
-        cmd_port: int = DEFAULT_CMD_PORT,
+        state_port: int = P.DEFAULT_STATE_PORT,
+        cmd_port: int = P.DEFAULT_CMD_PORT,
         command_timeout_s: float = 1.0,
         image_rate_hz: float = 30.0,
     ) -> None:
@@ -879,8 +750,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=["ros2", "ros1", "sim"], default="ros2")
     p.add_argument("--mode", choices=list(P.MODES), default=P.MODE_COMMAND)
     p.add_argument("--bind", default="0.0.0.0", help="interface to bind (127.0.0.1 for loopback only)")
-    p.add_argument("--state-port", type=int, default=DEFAULT_STATE_PORT)
-    p.add_argument("--cmd-port", type=int, default=DEFAULT_CMD_PORT)
+    p.add_argument("--state-port", type=int, default=P.DEFAULT_STATE_PORT)
+    p.add_argument("--cmd-port", type=int, default=P.DEFAULT_CMD_PORT)
     p.add_argument("--command-timeout", type=float, default=1.0, help="hold if no command for this long (s)")
     p.add_argument(
         "--image-rate", type=float, default=30.0, help="max images/s forwarded per camera (0: all)"
@@ -906,6 +777,12 @@ def build_parser() -> argparse.ArgumentParser:
 def make_backend(args: argparse.Namespace) -> Backend:
     cameras = {} if args.no_cameras else _camera_topics(args.camera)
     if args.backend == "sim":
+        try:  # full lerobot_fbwm install only; never needed on the robot
+            from lerobot_fbwm.robots.sim_backend import SimBackend
+        except ImportError as e:
+            raise ImportError(
+                f"--backend=sim needs the lerobot_fbwm package with mujoco installed ({e})"
+            ) from e
         h, _, w = args.sim_image_size.partition("x")
         size = None if args.no_cameras else (int(h), int(w or h))
         return SimBackend(args.mode, size, list(cameras), args.sim_seed, args.sim_joint_noise, args.sim_rate)

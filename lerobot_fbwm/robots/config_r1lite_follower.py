@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 from lerobot.robots.config import RobotConfig
 
+from lerobot_fbwm.robots.protocol import DEFAULT_CMD_PORT, DEFAULT_STATE_PORT
+
 TRANSPORTS = ("zmq", "sim")
 MODES = ("command", "passthrough")  # same strings as protocol.MODES
 
@@ -38,8 +40,8 @@ class R1LiteFollowerConfig(RobotConfig):
     # "zmq": talk to lerobot-fbwm-bridge (on the robot, or --backend=sim); "sim": in-process sim arm.
     transport: str = "zmq"
     host: str = "127.0.0.1"
-    state_port: int = 5555
-    cmd_port: int = 5556
+    state_port: int = DEFAULT_STATE_PORT
+    cmd_port: int = DEFAULT_CMD_PORT
     # "passthrough": record what the robot's own teleoperation commands; this plugin sends nothing.
     mode: str = "command"
     cameras: dict[str, R1LiteCameraConfig] = field(default_factory=_default_cameras)

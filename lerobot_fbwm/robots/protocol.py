@@ -5,11 +5,12 @@ copied to the robot next to ``bridge.py`` and runs under the robot's own ROS Pyt
 
 Transport (ZeroMQ, two sockets, both bound by the bridge):
 
-* ``state`` stream: bridge ``PUB`` -> plugin ``SUB`` (default port 5555). Carries ``state`` and
-  ``image`` messages as fast as the bridge gets them.
-* ``command`` channel: plugin ``DEALER`` -> bridge ``ROUTER`` (default port 5556). Carries requests
-  (``hello``, ``expert``, ``reset``), which get exactly one reply each, and the one-way messages
-  ``command`` and ``hold``, which get a reply only when the bridge rejects them (an ``error``).
+* ``state`` stream: bridge ``PUB`` -> plugin ``SUB`` (default port ``DEFAULT_STATE_PORT``, 5555).
+  Carries ``state`` and ``image`` messages as fast as the bridge gets them.
+* ``command`` channel: plugin ``DEALER`` -> bridge ``ROUTER`` (default port ``DEFAULT_CMD_PORT``,
+  5556). Carries requests (``hello``, ``expert``, ``reset``), which get exactly one reply each, and
+  the one-way messages ``command`` and ``hold``, which get a reply only when the bridge rejects them
+  (an ``error``).
   DEALER/ROUTER rather than REQ/REP, because a REQ socket wedges when the peer dies mid-request.
 
 Every message is one ZeroMQ multipart message: frame 0 is a UTF-8 JSON object (the header and body),
@@ -58,6 +59,10 @@ from typing import Any
 
 PROTOCOL_VERSION = 1
 N_ARM_JOINTS = 6
+
+# Default TCP ports of the two sockets; the bridge, the robot plugin and the teleoperators all use these.
+DEFAULT_STATE_PORT = 5555
+DEFAULT_CMD_PORT = 5556
 
 STATE = "state"
 IMAGE = "image"

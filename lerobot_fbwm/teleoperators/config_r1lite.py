@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 from lerobot.teleoperators.config import TeleoperatorConfig
 
+from lerobot_fbwm.robots.protocol import DEFAULT_CMD_PORT, DEFAULT_STATE_PORT
+
 SCRIPTED_TRANSPORTS = ("zmq", "sim")
 
 
@@ -22,7 +24,7 @@ class R1LiteScriptedConfig(TeleoperatorConfig):
 
     transport: str = "zmq"
     host: str = "127.0.0.1"
-    cmd_port: int = 5556
+    cmd_port: int = DEFAULT_CMD_PORT
     sim_id: str = "default"
     request_timeout_s: float = 2.0
     # Start recording on a fresh scene (seed: the bridge's / robot's sim_seed sequence).
@@ -46,8 +48,8 @@ class R1LitePassthroughConfig(TeleoperatorConfig):
     """
 
     host: str = "127.0.0.1"
-    state_port: int = 5555
-    cmd_port: int = 5556
+    state_port: int = DEFAULT_STATE_PORT
+    cmd_port: int = DEFAULT_CMD_PORT
     connect_timeout_s: float = 10.0
     watchdog_timeout_s: float = 0.5
     gripper_raw_max: float = 100.0
