@@ -3,6 +3,8 @@ int-comparing joint helpers that make gymnasium-robotics work with mujoco >= 3.1
 
 from __future__ import annotations
 
+import warnings
+
 import mujoco
 import numpy as np
 import pytest
@@ -115,3 +117,28 @@ def test_bad_arguments_raise_clear_errors() -> None:
     with pytest.raises(ValueError, match="at least 32x32"):
         FetchOODEnv(obs_type="pixels_agent_pos", image_height=24, image_width=24)
     assert FetchOODEnv(task="FetchPush-v4").task_name == FetchOODEnv(task="push").task_name == "push"
+
+
+def test_async_vector_env_passes_lerobots_attribute_check_and_steps() -> None:
+    """lerobot-eval's default vector env: LeRobot probes every sub-env for ``task`` and
+    ``task_description``; a missing one kills the AsyncVectorEnv worker and the next step crashes."""
+    import gymnasium as gym
+    from lerobot.envs.utils import check_env_attributes_and_types
+
+    from lerobot_fbwm.envs.configs import FetchOODEnvConfig
+
+    cfg = FetchOODEnvConfig(task="FetchPush-v4", joint_noise_std=0.1)
+    vec = cfg.create_envs(n_envs=2, use_async_envs=True)[cfg.type][0]
+    try:
+        assert isinstance(vec, gym.vector.AsyncVectorEnv)
+        vec.reset(seed=[0, 1])
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            check_env_attributes_and_types(vec)  # it only warns (and sets its own filter)
+        assert not [w for w in caught if "task_description' and 'task'" in str(w.message)]
+        assert list(vec.get_attr("task")) == ["push", "push"]
+        assert list(vec.call("task_description")) == [cfg.task_description] * 2
+        obs, reward, terminated, truncated, _ = vec.step(np.zeros((2, 4), dtype=np.float32))
+        assert obs["agent_pos"].shape == (2, 10) and reward.shape == terminated.shape == (2,)
+    finally:
+        vec.close()

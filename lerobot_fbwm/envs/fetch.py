@@ -185,6 +185,9 @@ class FetchOODEnv(gym.Env):
         self.task_name = fetch_task_name(task)
         validate_env_arguments(obs_type, render_mode, image_height, image_width)
         self.obs_type, self.render_mode = obs_type, render_mode
+        # LeRobot's rollout probes every sub-env for both ``task`` and ``task_description``
+        # (envs.utils.check_env_attributes_and_types); a missing attribute kills an AsyncVectorEnv worker.
+        self.task = self.task_name
         self.task_description = FETCH_TASKS[self.task_name].description
         self.task_max_episode_steps = FETCH_TASKS[self.task_name].max_episode_steps
         self.fetch = _FETCH_CLASSES[self.task_name](
