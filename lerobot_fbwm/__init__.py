@@ -3,10 +3,11 @@
 Importing this package registers, with LeRobot's registries:
 - the policy type ``fbwm`` (``--policy.type=fbwm``),
 - the simulated envs ``r1lite_sim`` and ``fetch_ood`` (``--env.type=...``),
-- the robot ``r1lite_follower`` and the teleoperators ``r1lite_scripted`` / ``r1lite_passthrough``.
+- the robot ``r1lite_follower`` and the teleoperators ``r1lite_scripted`` / ``r1lite_passthrough``,
+- the processor step ``fbwm_clamp_normalized_inputs`` that saved fbwm pipelines name.
 """
 
-from lerobot_fbwm import envs, robots, teleoperators  # noqa: F401  (registration side effects)
+from lerobot_fbwm import envs, processor_fbwm, robots, teleoperators  # noqa: F401  (registration side effects)
 from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
 
 __all__ = ["FeedbackGuidedDiffusionConfig", "FeedbackGuidedDiffusionPolicy"]

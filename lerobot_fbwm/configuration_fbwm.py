@@ -6,9 +6,9 @@ them (``--policy.guidance``, ``--policy.action_aware_beta``, ``--policy.feedback
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-from lerobot.configs import FeatureType, PreTrainedConfig
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
@@ -22,7 +22,7 @@ MIN_IMAGE_SIDE = 32
 @PreTrainedConfig.register_subclass("fbwm")
 @dataclass
 class FeedbackGuidedDiffusionConfig(DiffusionConfig):
-    """Diffusion policy guided by a latent world model with a feedback observer (METHOD.md).
+    """Diffusion policy guided by a latent world model with a feedback observer (docs/method.md).
 
     Guidance:
         guidance: ``off`` (base diffusion policy), ``open_loop`` (standard world-model guidance, LPB
@@ -53,10 +53,17 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
         calibration_batch_size: batch size when encoding the dataset.
 
     Normalisation:
+        normalization_mapping: LeRobot's diffusion mapping plus ``ENV: MIN_MAX``. LeRobot's own has no
+            ``ENV`` entry, so ``observation.environment_state`` (object and goal positions) would enter
+            the policy, the latent and the expert memory in raw metres, at a scale 5-10x below the
+            normalised joints, and the nearest-neighbour search and the energy would all but ignore it.
         normalization_min_range_ratio: an observation dim whose demo range (std) is below this
             fraction of the median over its feature's dims is treated as constant and normalised with
             that median scale (0 keeps only exactly constant dims), so a joint the demos never move
             does not blow up when a perturbed start moves it.
+        input_clip_margin: normalised MIN_MAX state / environment-state inputs are clamped to
+            [-1 - m, 1 + m] (a gripper closed on nothing reads -2.5 against demos that only close on a
+            cube); None disables the clamp.
 
     Wrapping a trained plain ``diffusion`` checkpoint:
         base_policy_path: local dir or Hub repo id of a LeRobot ``diffusion`` policy. Its architecture
@@ -76,7 +83,7 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     # LeRobot defaults this to True, which makes every local training run require a Hub repo id.
     push_to_hub: bool = False
 
-    # Guidance (METHOD.md "Equations").
+    # Guidance (docs/method.md, "Equations").
     guidance: str = "feedback"
     guidance_scale: float = 1.0
     guidance_steps: int = 10
@@ -102,8 +109,17 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     controllability_num_actions: int = 32
     calibration_batch_size: int = 256
 
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MIN_MAX,
+            "ENV": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
     # Near-constant demo dims get their feature's typical scale (processor_fbwm.widen_degenerate_stats).
     normalization_min_range_ratio: float = 0.01
+    input_clip_margin: float | None = 0.5
 
     # Wrap an already trained LeRobot diffusion checkpoint (frozen) and train only the world model.
     base_policy_path: str | None = None
@@ -147,9 +163,11 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
                 "`normalization_min_range_ratio` must lie in [0, 1), got "
                 f"{self.normalization_min_range_ratio}."
             )
+        if self.input_clip_margin is not None and not self.input_clip_margin >= 0:
+            raise ValueError(f"`input_clip_margin` must be >= 0 or None, got {self.input_clip_margin}.")
         if self.wm_dim % self.wm_heads != 0:
             raise ValueError(f"`wm_dim` ({self.wm_dim}) must be divisible by `wm_heads` ({self.wm_heads}).")
-        # Imported here: the observer module owns the stability check (METHOD.md error dynamics).
+        # Imported here: the observer module owns the stability check (docs/method.md, error dynamics).
         from lerobot_fbwm.observer import check_feedback_gain
 
         check_feedback_gain(self.feedback_gain, self.feedback_dt)
