@@ -51,7 +51,7 @@ def test_cli_writes_a_video_dataset_with_the_env_features(pixel_dataset, capsys)
     item = dataset[0]
     assert tuple(item["observation.images.head"].shape) == (3, 64, 64)
     assert item["task"] == R1LiteSimEnvConfig().task_description
-    # episodes end at success, so every demo is shorter than the 80-step cap
+    # episodes end 16 frames (the post-success tail) after their success step, well under the 80-step cap
     lengths = [dataset.meta.episodes[i]["length"] for i in range(2)]
     assert all(10 < n < 80 for n in lengths)
 
@@ -119,3 +119,72 @@ def test_collected_pixel_dataset_trains(policy_type: str, pixel_dataset, tmp_pat
     config = json.loads((checkpoint / "config.json").read_text())
     assert config["type"] == policy_type
     assert {"observation.images.head", "observation.images.wrist"} <= set(config["input_features"])
+
+
+class _PhaseRecorder:
+    """Wraps the R1-Lite expert and notes its phase at every action it takes."""
+
+    def __init__(self, expert) -> None:
+        self.expert, self.phases = expert, []
+        self.action_names = expert.action_names
+
+    def reset(self) -> None:
+        self.expert.reset()
+
+    def act(self, observation=None):
+        self.phases.append(int(self.expert.phase))
+        return self.expert.act(observation)
+
+
+def test_post_success_tail_length_content_and_flag(tmp_path) -> None:
+    cfg = R1LiteSimEnvConfig()
+    with_tail = collect(
+        cfg, 1, "local/tail", tmp_path / "tail", seed=2, post_success_steps=16, progress=False
+    )
+    without = collect(
+        cfg, 1, "local/no_tail", tmp_path / "no_tail", seed=2, post_success_steps=0, progress=False
+    )
+    n_tail, n_plain = with_tail.dataset.num_frames, without.dataset.num_frames
+    assert n_tail == n_plain + 16  # the episode ends at its success step without the tail
+    tail = with_tail.dataset.hf_dataset
+    plain = without.dataset.hf_dataset
+    # Same seed: the frames up to the success step are identical.
+    np.testing.assert_array_equal(
+        np.stack(tail["observation.state"][:n_plain]), np.stack(plain["observation.state"][:n_plain])
+    )
+    # Tail content: the cube stays on its pad, the gripper stays open and the arm comes to rest.
+    env_state = np.stack(tail["observation.environment_state"][n_plain:])
+    pad_xy = env_state[:, 5:7]
+    assert np.all(np.linalg.norm(env_state[:, :2] - pad_xy, axis=1) < 0.03)
+    actions = np.stack(tail["action"][n_plain:])
+    assert np.all(actions[:, 6] == 100.0)
+    assert np.abs(actions[-4:, :6]).max() < 0.01
+    with pytest.raises(ValueError, match="post_success_steps"):
+        collect(cfg, 1, "local/bad", tmp_path / "bad", post_success_steps=-1, progress=False)
+
+
+@pytest.mark.parametrize(("post_success_steps", "all_reachable"), [(16, True), (0, False)])
+def test_every_expert_phase_is_a_training_sample_with_the_tail(post_success_steps, all_reachable) -> None:
+    """LeRobot's sampler drops the last drop_n_last_frames frames as sample starts (bench: 7)."""
+    from lerobot.datasets.sampler import EpisodeAwareSampler
+
+    from lerobot_fbwm.envs.experts import make_expert, rollout_expert
+
+    env = R1LiteSimEnvConfig().make_env()
+    recorder = _PhaseRecorder(make_expert(env))
+    frames: list[int] = []
+    success, steps = rollout_expert(
+        env,
+        recorder,
+        4,
+        on_step=lambda o, a: frames.append(len(frames)),
+        post_success_steps=post_success_steps,
+    )
+    env.close()
+    assert success and len(frames) == steps + post_success_steps
+    sampler = EpisodeAwareSampler([0], [len(frames)], drop_n_last_frames=7)
+    starts = set(iter(sampler))
+    task_phases = set(recorder.phases[:steps])  # the phases of the task itself (up to its success)
+    sampled_phases = {recorder.phases[i] for i in starts if i < steps}
+    assert task_phases >= {0, 1, 2, 3, 4, 5, 6}  # hover ... release all occur before success
+    assert (sampled_phases == task_phases) is all_reachable

@@ -56,17 +56,23 @@ def rollout_expert(
     seed: int | None,
     on_step: Callable[[dict[str, Any], np.ndarray], None] | None = None,
     max_steps: int | None = None,
+    post_success_steps: int = 0,
 ) -> tuple[bool, int]:
     """One expert episode until termination, truncation or ``max_steps``: ``(success, steps)``.
 
     ``max_steps`` defaults to the registered cap (``env.spec``) or else the task's own cap, so an env
     built without gymnasium's TimeLimit still ends. ``on_step(observation, action)`` sees each observation with
-    the action taken from it.
+    the action taken from it. After a success the expert keeps acting for ``post_success_steps`` more
+    steps (it finishes its retreat, then holds still), ignoring the env's termination and time limit,
+    so that the final phase of the task can be the *current* frame of a training sample; ``steps``
+    counts the episode up to its success only.
     """
     if max_steps is None and env.spec is not None:
         max_steps = env.spec.max_episode_steps
     if max_steps is None:
         max_steps = env.unwrapped.task_max_episode_steps
+    if post_success_steps < 0:
+        raise ValueError(f"post_success_steps must be >= 0, got {post_success_steps}")
     observation, _ = env.reset(seed=seed)
     expert.reset()
     success, steps = False, 0
@@ -78,6 +84,13 @@ def rollout_expert(
         success, steps = bool(info["is_success"]), steps + 1
         if terminated or truncated:
             break
+    if success and on_step is not None:
+        # The unwrapped env: gymnasium's TimeLimit would truncate the tail of a late success.
+        base = env.unwrapped
+        for _ in range(post_success_steps):
+            action = expert.act(observation)
+            on_step(observation, action)
+            observation, *_ = base.step(action)
     return success, steps
 
 

@@ -4,11 +4,17 @@ Example::
 
     lerobot-fbwm-collect --env.type=r1lite_sim --env.task=pick_place --num_episodes=50 \\
         --dataset.repo_id=local/r1lite_pick --dataset.root=DIR \\
-        [--env.joint_noise_std=0] [--env.obs_type=pixels_agent_pos] [--keep_failed=true] [--seed=0]
+        [--env.joint_noise_std=0] [--env.obs_type=pixels_agent_pos] [--keep_failed=true] [--seed=0] \\
+        [--post_success_steps=16]
 
 ``--env.*`` flags are the ones ``lerobot-eval`` takes (same ``EnvConfig`` registry). Episode ``i`` is
 reset with seed ``seed + i``; only successful episodes are written unless ``--keep_failed=true``, and
-attempts go on until ``num_episodes`` are kept (at most ``max_attempts``). The loop runs as fast as the
+attempts go on until ``num_episodes`` are kept (at most ``max_attempts``). A successful episode goes on
+for ``post_success_steps`` more frames after its success step (the expert finishes its retreat and then
+holds still; the env's termination is ignored there): LeRobot's diffusion sampler drops the last
+``drop_n_last_frames`` frames of every episode as sample starts, so without that tail the final phase of
+the task (lower, release) would never be the current frame of a training sample. Keep it at least the
+policy's ``horizon``; 0 ends episodes at the success step. The loop runs as fast as the
 simulator allows (not paced to real time). Python use: :func:`collect_dataset` / :func:`collect`.
 """
 
@@ -29,6 +35,9 @@ from lerobot_fbwm.envs.configs import R1LiteSimEnvConfig, SimEnvConfig
 from lerobot_fbwm.envs.experts import make_expert, rollout_expert
 
 logger = logging.getLogger(__name__)
+
+# The bench policies' horizon (16 actions): every frame up to the success step can start a sample.
+DEFAULT_POST_SUCCESS_STEPS = 16
 
 
 @dataclass
@@ -52,6 +61,8 @@ class CollectConfig:
     seed: int = 0
     # Give up after this many attempts; None: 2 * num_episodes + 10.
     max_attempts: int | None = None
+    # Frames recorded after the success step (expert retreats / holds); >= the policy's horizon.
+    post_success_steps: int = DEFAULT_POST_SUCCESS_STEPS
 
 
 @dataclass
@@ -86,7 +97,9 @@ def _observation_value(observation: dict[str, Any], env_key: str) -> np.ndarray:
     return value
 
 
-def _rollout(env: Any, expert: Any, seed: int, observation_keys: dict[str, str]) -> tuple[list[dict], bool]:
+def _rollout(
+    env: Any, expert: Any, seed: int, observation_keys: dict[str, str], post_success_steps: int
+) -> tuple[list[dict], bool]:
     """One expert episode as dataset frames (observation before each action), and whether it succeeded."""
     frames: list[dict[str, Any]] = []
 
@@ -94,7 +107,7 @@ def _rollout(env: Any, expert: Any, seed: int, observation_keys: dict[str, str])
         frame = {key: _observation_value(observation, env_key) for env_key, key in observation_keys.items()}
         frames.append({**frame, "action": np.asarray(action, dtype=np.float32)})
 
-    success, _ = rollout_expert(env, expert, seed, on_step=record)
+    success, _ = rollout_expert(env, expert, seed, on_step=record, post_success_steps=post_success_steps)
     return frames, success
 
 
@@ -109,6 +122,7 @@ def collect(
     use_videos: bool = True,
     max_attempts: int | None = None,
     progress: bool = True,
+    post_success_steps: int = DEFAULT_POST_SUCCESS_STEPS,
 ) -> CollectSummary:
     """Roll out the scripted expert of ``env_cfg``'s task and write the kept episodes to a new dataset."""
     if not isinstance(env_cfg, SimEnvConfig):
@@ -135,7 +149,9 @@ def collect(
             total=num_episodes, desc=f"collecting {env_cfg.type}/{env_cfg.task}", disable=not progress
         ) as bar:
             while kept < num_episodes and attempted < max_attempts:
-                frames, success = _rollout(env, expert, seed + attempted, observation_keys)
+                frames, success = _rollout(
+                    env, expert, seed + attempted, observation_keys, post_success_steps
+                )
                 attempted += 1
                 successes += success
                 if success or keep_failed:
@@ -176,6 +192,7 @@ def collect_cli(cfg: CollectConfig) -> CollectSummary:
         seed=cfg.seed,
         use_videos=cfg.dataset.video,
         max_attempts=cfg.max_attempts,
+        post_success_steps=cfg.post_success_steps,
     )
     print(summary.line())
     return summary
