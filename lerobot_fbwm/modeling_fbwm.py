@@ -143,14 +143,13 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         policy_batch = dict(batch)
         policy_batch.update({k: batch[k][:, :n_obs] for k in observation_keys})
 
-        if self.policy_frozen:
-            with torch.no_grad():
-                dp_loss, _ = super().forward(policy_batch)
-        else:
-            dp_loss, _ = super().forward(policy_batch)
-
         wm_loss = self._world_model_loss(batch)
-        loss = (0.0 if self.policy_frozen else dp_loss) + self.config.wm_loss_weight * wm_loss
+        if self.policy_frozen:
+            # A frozen policy gets no gradient: running its U-Net only to log dp_loss cost a quarter of
+            # every world-model-only step.
+            return self.config.wm_loss_weight * wm_loss, {"wm_loss": float(wm_loss.detach())}
+        dp_loss, _ = super().forward(policy_batch)
+        loss = dp_loss + self.config.wm_loss_weight * wm_loss
         return loss, {"dp_loss": float(dp_loss.detach()), "wm_loss": float(wm_loss.detach())}
 
     def _world_model_loss(self, batch: dict[str, Tensor]) -> Tensor:

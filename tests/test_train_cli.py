@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import re
 import shutil
 from pathlib import Path
@@ -113,9 +114,11 @@ def test_train_with_camera(camera_dataset, tmp_path, capfd):
 
 def test_wrap_trained_diffusion_checkpoint_trains_only_world_model(state_dataset, tmp_path, capfd):
     base = _train(state_dataset, tmp_path / "base", policy_type="diffusion")
+    capfd.readouterr()
     wrapped = _train(state_dataset, tmp_path / "wrapped", extra=[f"--policy.base_policy_path={base}"])
     logs = "".join(capfd.readouterr())
-    assert "wm_loss:" in logs
+    # Only the world model trains: the frozen U-Net is not run at all (no dp_loss to log).
+    assert "wm_loss:" in logs and "dp_loss:" not in logs
     base_weights, wrapped_weights = (
         load_file(base / "model.safetensors"),
         load_file(wrapped / "model.safetensors"),
@@ -130,7 +133,16 @@ def test_wrap_trained_diffusion_checkpoint_trains_only_world_model(state_dataset
     )
     policy = FeedbackGuidedDiffusionPolicy.from_pretrained(wrapped)
     assert torch.isfinite(_select_chunk(policy, observation())).all()
-    # The frozen policy keeps the normalisation it was trained with.
+    # The frozen policy keeps the normalisation it was trained with: its mapping (LeRobot's diffusion
+    # default has no ENV entry, fbwm's normalises ENV MIN_MAX) and its stats.
+    base_mapping = json.loads((base / "config.json").read_text())["normalization_mapping"]
+    assert "ENV" not in base_mapping
+    assert {k: v.value for k, v in policy.config.normalization_mapping.items()} == base_mapping
+    saved_steps = json.loads((wrapped / "policy_preprocessor.json").read_text())["steps"]
+    saved_map = next(s for s in saved_steps if s["registry_name"] == "normalizer_processor")["config"][
+        "norm_map"
+    ]
+    assert "ENV" not in saved_map
     assert _normalizer_state(wrapped).keys() == _normalizer_state(base).keys()
     assert all(torch.equal(v, _normalizer_state(base)[k]) for k, v in _normalizer_state(wrapped).items())
     # A plain diffusion checkpoint has no world model to start from.
@@ -164,7 +176,8 @@ def test_warm_start_from_fbwm_checkpoint_loads_policy_and_world_model(state_chec
         for key, stats in base_policy_stats(str(state_checkpoint)).items()
     }
     preprocessor, postprocessor = make_fbwm_pre_post_processors(config, other)
-    for step in (preprocessor.steps[3], postprocessor.steps[0]):
+    normalizer = next(s for s in preprocessor.steps if type(s).__name__ == "NormalizerProcessorStep")
+    for step in (normalizer, postprocessor.steps[0]):
         assert step.state_dict().keys() == _normalizer_state(state_checkpoint).keys()
         assert all(
             torch.equal(v, _normalizer_state(state_checkpoint)[k]) for k, v in step.state_dict().items()
