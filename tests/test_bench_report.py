@@ -195,7 +195,7 @@ def test_mse_reduction_top_share_and_bound_hand_cases():
 
 
 def test_residual_bound_holds_for_the_error_dynamics():
-    # e_{t+1} = (I - dt L) e_t + dt * Delta_t with ||Delta_t|| = gamma (METHOD.md): the tail stays under the bound.
+    # e_{t+1} = (I - dt L) e_t + dt * Delta_t with ||Delta_t|| = gamma (docs/method.md): the tail stays under the bound.
     rng = np.random.default_rng(1)
     dt, gain, gamma = 0.5, np.array([0.5, 1.0, 1.5]), 0.3
     error, norms = np.zeros(3), []
@@ -336,7 +336,31 @@ def test_format_table_prints_the_numbers(missing_results):
     ours = next(line for line in lines if line.startswith("+ Action-aware (ours)"))
     assert re.split(r"\s*\|\s*", ours)[1:] == ["0.50 (5/10) [0.24, 0.76]", "0.50 (5/10) [0.24, 0.76]"]
     assert "Latent MSE (OOD, 10 episodes): open-loop 0.01, feedback 0.005, reduction 50.0 %" in table
-    assert "Targets: 0 MET, 5 MISSED, 0 NOT EVALUATED" in table
+    assert "Targets: 0 MET, 5 MISSED, 0 INCONCLUSIVE, 0 NOT EVALUATED" in table
+
+
+def test_success_targets_are_inconclusive_without_a_working_base_policy(meeting_results):
+    zero = copy.deepcopy(meeting_results)
+    for method in zero["methods"].values():
+        for split in ("id", "ood"):
+            if split in method:
+                method[split] = {"successes": 0, "episodes": 20}
+    statuses = {c.name: c for c in report.check_targets(zero)}
+    success_targets = [n for n in statuses if "success" in n or "Ablation" in n]
+    assert len(success_targets) == 3
+    for name in success_targets:
+        assert statuses[name].status == "INCONCLUSIVE"
+        assert "every compared success rate is 0" in statuses[name].detail
+    assert "3 INCONCLUSIVE" in report.format_table(zero).splitlines()[-1]
+
+    weak = copy.deepcopy(meeting_results)
+    weak["methods"]["base"]["id"] = {"successes": 9, "episodes": 20}  # 0.45 < 0.5
+    weak["methods"]["ours"]["id"] = {"successes": 9, "episodes": 20}
+    checks = {c.name: c for c in report.check_targets(weak)}
+    assert checks["ID success: Ours ≥ Base − 3 points"].status == "INCONCLUSIVE"
+    assert "Base ID success 0.45 < 0.50" in checks["ID success: Ours ≥ Base − 3 points"].detail
+    # Targets that do not compare success rates keep their verdict.
+    assert checks["OOD latent-MSE reduction ≥ 70 %"].status == "MET"
 
 
 def test_plot_latent_mse_accepts_several_tasks(tmp_path):

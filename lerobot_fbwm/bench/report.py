@@ -48,14 +48,17 @@ HYPERPARAMETER_LABELS = {
     "validation_success": "validation success",
 }
 
-# Targets of issue 5, as fractions (10 points = 0.10).
+# The paper's targets, as fractions (10 points = 0.10).
 MSE_REDUCTION_TARGET = 0.70
 OOD_GAIN_OVER_BASE = 0.10
 ID_DROP_ALLOWED = 0.03
 # Rates are k/n floats: 0.5 >= 0.4 + 0.1 must hold although 0.4 + 0.1 > 0.5 in binary floating point.
 _TOLERANCE = 1e-9
 
-MET, MISSED, NOT_EVALUATED = "MET", "MISSED", "NOT EVALUATED"
+MET, MISSED, NOT_EVALUATED, INCONCLUSIVE = "MET", "MISSED", "NOT EVALUATED", "INCONCLUSIVE"
+STATUSES = (MET, MISSED, INCONCLUSIVE, NOT_EVALUATED)
+# A success comparison says nothing about guidance when the base policy fails in distribution.
+MIN_BASE_ID_SUCCESS = 0.5
 
 PLOT_FILES = {
     "latent_mse": "latent_mse.png",
@@ -100,7 +103,7 @@ def _rate(methods: Mapping[str, dict], key: str, split: str) -> float | None:
 
 @dataclass(frozen=True)
 class TargetCheck:
-    """One target of issue 5: its status (MET / MISSED / NOT EVALUATED), the numbers, and the gap."""
+    """One target: its status (MET / MISSED / INCONCLUSIVE / NOT EVALUATED), the numbers, the gap."""
 
     name: str
     status: str
@@ -115,6 +118,26 @@ def _verdict(name: str, detail: str, gaps: list[str]) -> TargetCheck:
 
 def _points(delta: float) -> str:
     return f"{100 * delta:+.1f} points"
+
+
+def _inconclusive(methods: Mapping[str, dict], rates: list[float]) -> str | None:
+    """Why a success comparison carries no evidence (all rates 0, or Base fails ID), or None."""
+    base_id = _rate(methods, "base", "id")
+    if all(rate == 0 for rate in rates):
+        return "every compared success rate is 0"
+    if base_id is not None and base_id < MIN_BASE_ID_SUCCESS:
+        return f"Base ID success {base_id:.2f} < {MIN_BASE_ID_SUCCESS:.2f}: no policy worth guiding"
+    return None
+
+
+def _success_verdict(
+    name: str, detail: str, gaps: list[str], methods: Mapping[str, dict], rates: list[float]
+) -> TargetCheck:
+    """Like _verdict, but INCONCLUSIVE (with the reason) where the rates carry no evidence."""
+    reason = _inconclusive(methods, rates)
+    if reason:
+        return TargetCheck(name, INCONCLUSIVE, f"{detail}; {reason}", " ".join(gaps) or None)
+    return _verdict(name, detail, gaps)
 
 
 def _require(methods: Mapping[str, dict], split: str, keys: tuple[str, ...]) -> str | None:
@@ -159,7 +182,7 @@ def _check_ood_success(results: Mapping[str, Any], methods: Mapping[str, dict]) 
         gaps.append(
             f"OOD success of Ours ({ours:.2f}) is {100 * (std - ours):.1f} points below Std. guidance ({std:.2f})."
         )
-    return _verdict(name, detail, gaps)
+    return _success_verdict(name, detail, gaps, methods, [ours, base, std])
 
 
 def _check_id_success(results: Mapping[str, Any], methods: Mapping[str, dict]) -> TargetCheck:
@@ -175,7 +198,7 @@ def _check_id_success(results: Mapping[str, Any], methods: Mapping[str, dict]) -
             f"In-distribution success of Ours ({ours:.2f}) is {100 * (base - ours):.1f} points below Base ({base:.2f}); "
             f"at most {100 * ID_DROP_ALLOWED:.0f} points are allowed."
         )
-    return _verdict(name, detail, gaps)
+    return _success_verdict(name, detail, gaps, methods, [ours, base])
 
 
 def _check_ablation(results: Mapping[str, Any], methods: Mapping[str, dict]) -> TargetCheck:
@@ -192,7 +215,7 @@ def _check_ablation(results: Mapping[str, Any], methods: Mapping[str, dict]) -> 
         for i in range(len(chain) - 1)
         if rates[i + 1] < rates[i] - _TOLERANCE
     ]
-    return _verdict(name, detail, gaps)
+    return _success_verdict(name, detail, gaps, methods, rates)
 
 
 def _check_seeds(results: Mapping[str, Any], methods: Mapping[str, dict]) -> TargetCheck:
@@ -217,7 +240,7 @@ TARGET_CHECKS: tuple[Callable[[Mapping[str, Any], Mapping[str, dict]], TargetChe
 
 
 def check_targets(results: Mapping[str, Any]) -> list[TargetCheck]:
-    """Evaluate every target of issue 5 from the numbers in ``results`` (nothing is hard-coded)."""
+    """Evaluate every target from the numbers in ``results`` (nothing is hard-coded)."""
     methods = summarised_methods(results)
     return [check(results, methods) for check in TARGET_CHECKS]
 
@@ -319,7 +342,7 @@ def format_table(results: Mapping[str, Any]) -> str:
     if results.get("latent_mse_one_step"):
         lines.append(_mse_line(results, "latent_mse_one_step", ", one-step"))
     statuses = [check.status for check in check_targets(results)]
-    lines.append("Targets: " + ", ".join(f"{statuses.count(s)} {s}" for s in (MET, MISSED, NOT_EVALUATED)))
+    lines.append("Targets: " + ", ".join(f"{statuses.count(s)} {s}" for s in STATUSES))
     return "\n".join(lines)
 
 
@@ -472,14 +495,14 @@ def _section_tuning(results: Mapping[str, Any]) -> list[str]:
 
 def _section_targets(results: Mapping[str, Any]) -> list[str]:
     checks = check_targets(results)
-    lines = ["## Targets (issue 5)", ""]
+    lines = ["## Targets", ""]
     lines += [
         _markdown_table(
             ["Target", "Status", "Numbers"], [[c.name, f"**{c.status}**", c.detail] for c in checks]
         ),
         "",
     ]
-    missed = [c for c in checks if c.status == MISSED]
+    missed = [c for c in checks if c.status in (MISSED, INCONCLUSIVE) and c.gap]
     if missed:
         lines += ["### Why targets were missed", ""]
         lines += [f"- {c.gap}" for c in missed]
