@@ -119,7 +119,7 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     )
     # Near-constant demo dims get their feature's typical scale (processor_fbwm.widen_degenerate_stats).
     normalization_min_range_ratio: float = 0.01
-    input_clip_margin: float | None = 0.5
+    input_clip_margin: float | None = 1.0
 
     # Wrap an already trained LeRobot diffusion checkpoint (frozen) and train only the world model.
     base_policy_path: str | None = None

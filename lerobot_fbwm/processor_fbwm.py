@@ -14,8 +14,9 @@ input is in [-1, 1].
 After normalisation, MIN_MAX observation vectors (state, environment state) are clamped to the demo
 range plus a margin, ``[-1 - m, 1 + m]`` with ``m = input_clip_margin``: a state the demos never reach,
 such as a gripper that closed on nothing (stroke 0 against a demo minimum of 43.6, -2.5 normalised),
-reaches the policy at the edge of what it was trained on instead of far outside it. Perturbed starts
-(sigma = 0.1 rad) stay inside the margin, so the OOD protocol is seen unchanged.
+reaches the policy near the edge of what it was trained on instead of far outside it. The default
+margin of 1 leaves the OOD protocol unchanged: none of 200 r1lite starts at sigma = 0.1 rad is clamped
+(joint 2 reaches 1.62 normalised; with a margin of 0.5, 1.5 % of its values were), 0.9 % at 0.3 rad.
 """
 
 from __future__ import annotations
@@ -136,7 +137,7 @@ class ClampNormalizedInputsStep(ObservationProcessorStep):
     """Clamp normalised observation vectors ``keys`` to ``[-1 - margin, 1 + margin]`` (MIN_MAX units)."""
 
     keys: list[str] = field(default_factory=list)
-    margin: float = 0.5
+    margin: float = 1.0
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
         bound = 1.0 + self.margin

@@ -88,7 +88,7 @@ def test_saved_processor_keeps_env_normalisation_and_the_clamp(tmp_path):
     stats = load_file(tmp_path / normalizer["state_file"])
     assert torch.allclose(stats["observation.environment_state.min"], torch.tensor([0.2, -0.2]))
     clamp = saved["steps"][-1]["config"]
-    assert clamp == {"keys": ["observation.state", "observation.environment_state"], "margin": 0.5}
+    assert clamp == {"keys": ["observation.state", "observation.environment_state"], "margin": 1.0}
     reloaded = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_preprocessor.json")
     batch = {
         "observation.state": torch.tensor([[0.0, 0.0, 1.0, 0.0]]),
@@ -96,4 +96,4 @@ def test_saved_processor_keeps_env_normalisation_and_the_clamp(tmp_path):
     }
     out = reloaded(batch)
     assert out["observation.environment_state"][0].tolist() == pytest.approx([0.5, -0.5], abs=1e-6)
-    assert out["observation.state"][0, 3].item() == pytest.approx(-1.5)
+    assert out["observation.state"][0, 3].item() == pytest.approx(-2.0)

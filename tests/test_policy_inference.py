@@ -212,6 +212,6 @@ def test_nearly_constant_training_dimension_gets_its_feature_scale():
     assert action[0].tolist() == pytest.approx([4e-4, 0.5, 0.5, 0.5], abs=1e-6)
 
     config.normalization_min_range_ratio = 0.0  # only exactly constant dims are widened then
-    config.input_clip_margin = None  # (the clamp would hold it at 1.5, see test_normalisation.py)
+    config.input_clip_margin = None  # (the clamp would hold it at 2, see test_normalisation.py)
     preprocessor, _ = make_fbwm_pre_post_processors(config, stats)
     assert preprocessor(batch)["observation.state"][0, 0].item() == pytest.approx(0.1 / 8e-4, rel=1e-4)
