@@ -13,18 +13,22 @@ VALIDATION_SEED = 10_000
 TEST_SEED = 20_000
 OOD_JOINT_NOISE_STD = 0.1  # rad, the paper's protocol
 
+# r1lite tasks use absolute joint targets: with delta targets the wrist's cube-yaw alignment is one
+# action per episode and errors integrate (r1lite pick_place, guidance off, 20 validation episodes:
+# delta 0.00 / absolute 0.05 ID at 40 demos x 2000 steps; absolute 0.05 -> 0.15 -> 0.45 ID at 2000 /
+# 4000 / 6000 steps with 100 demos, batch 32).
 TASKS: dict[str, dict[str, Any]] = {
     "r1lite_pick_place": {
         "type": "r1lite_sim",
         "task": "pick_place",
         "obs_type": "state",
-        "action_mode": "delta",
+        "action_mode": "absolute",
     },
     "r1lite_two_stage": {
         "type": "r1lite_sim",
         "task": "two_stage",
         "obs_type": "state",
-        "action_mode": "delta",
+        "action_mode": "absolute",
     },
     "fetch_pick_place": {"type": "fetch_ood", "task": "FetchPickAndPlace-v4", "obs_type": "state"},
     # Image preset: two 96x96 cameras + proprioception (CPU with --preset=quick, fully on a GPU).
@@ -32,7 +36,7 @@ TASKS: dict[str, dict[str, Any]] = {
         "type": "r1lite_sim",
         "task": "pick_place",
         "obs_type": "pixels_agent_pos",
-        "action_mode": "delta",
+        "action_mode": "absolute",
         "image_size": 96,
     },
 }
