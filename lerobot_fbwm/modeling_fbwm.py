@@ -27,6 +27,7 @@ from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
 from lerobot_fbwm.expert_memory import CALIBRATE_HINT, EXPERT_MEMORY_FILE, ExpertLatentMemory
 from lerobot_fbwm.guidance import FeedbackGuide, GuidedDiffusionModel
 from lerobot_fbwm.observer import FeedbackObserver
+from lerobot_fbwm.processor_fbwm import check_inputs
 from lerobot_fbwm.world_model import LatentWorldModel
 
 # Set while ``from_pretrained`` builds the instance: its weights come from the checkpoint, so the
@@ -198,25 +199,8 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
             self.observer.reset()
 
     def _check_observation(self, batch: dict[str, Tensor]) -> None:
-        for key, feature in self.config.input_features.items():
-            if key not in batch:
-                raise KeyError(
-                    f"Observation is missing `{key}` (expected inputs: {sorted(self.config.input_features)})."
-                )
-            value = batch[key]
-            if (
-                tuple(value.shape[-len(feature.shape) :]) != tuple(feature.shape)
-                or value.ndim > len(feature.shape) + 2
-            ):
-                raise ValueError(
-                    f"Observation `{key}` has shape {tuple(value.shape)}, but the policy was configured for "
-                    f"{tuple(feature.shape)} per sample (check the env/robot features and camera sizes)."
-                )
-            if not torch.isfinite(value).all():
-                raise ValueError(
-                    f"Observation `{key}` contains NaN or inf values; refusing to act on it (check the sensor "
-                    "or the normalisation stats)."
-                )
+        # The same checks as the preprocessor's fbwm_check_inputs step, for callers that skip it.
+        check_inputs(batch, {key: feature.shape for key, feature in self.config.input_features.items()})
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:

@@ -83,6 +83,36 @@ def widen_degenerate_stats(
     return widened
 
 
+def check_inputs(
+    observation: dict[str, Any], shapes: dict[str, list[int]] | dict[str, tuple[int, ...]]
+) -> None:
+    """Raise a named error for a missing, mis-shaped, non-numeric or non-finite input in ``observation``."""
+    for key, shape in shapes.items():
+        if key not in observation:
+            raise KeyError(
+                f"Observation is missing `{key}`; the policy expects {sorted(shapes)} "
+                f"(got {sorted(k for k in observation if k.startswith('observation'))})."
+            )
+        value = observation[key]
+        if not isinstance(value, torch.Tensor):
+            raise TypeError(f"Observation `{key}` must be a tensor, got {type(value).__name__}.")
+        received = tuple(value.shape)
+        if received[len(received) - len(shape) :] != tuple(shape) or len(received) > len(shape) + 2:
+            raise ValueError(
+                f"Observation `{key}` has shape {received}; the policy expects {tuple(shape)} per "
+                "frame (with optional batch and time dims). Check the env / robot features and "
+                "camera sizes against the checkpoint's input_features."
+            )
+        if not (value.is_floating_point() or value.dtype == torch.uint8):
+            raise TypeError(
+                f"Observation `{key}` has dtype {value.dtype}; expected floats (or uint8 images)."
+            )
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            raise ValueError(
+                f"Observation `{key}` contains NaN or inf values; refusing to act on it (check the sensor)."
+            )
+
+
 @ProcessorStepRegistry.register(name="fbwm_check_inputs")
 @dataclass
 class CheckInputsStep(ObservationProcessorStep):
@@ -96,30 +126,7 @@ class CheckInputsStep(ObservationProcessorStep):
     shapes: dict[str, list[int]] = field(default_factory=dict)
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
-        for key, shape in self.shapes.items():
-            if key not in observation:
-                raise KeyError(
-                    f"Observation is missing `{key}`; the policy expects {sorted(self.shapes)} "
-                    f"(got {sorted(k for k in observation if k.startswith('observation'))})."
-                )
-            value = observation[key]
-            if not isinstance(value, torch.Tensor):
-                raise TypeError(f"Observation `{key}` must be a tensor, got {type(value).__name__}.")
-            received = tuple(value.shape)
-            if received[len(received) - len(shape) :] != tuple(shape) or len(received) > len(shape) + 2:
-                raise ValueError(
-                    f"Observation `{key}` has shape {received}; the policy expects {tuple(shape)} per "
-                    "frame (with optional batch and time dims). Check the env / robot features and "
-                    "camera sizes against the checkpoint's input_features."
-                )
-            if not (value.is_floating_point() or value.dtype == torch.uint8):
-                raise TypeError(
-                    f"Observation `{key}` has dtype {value.dtype}; expected floats (or uint8 images)."
-                )
-            if value.is_floating_point() and not torch.isfinite(value).all():
-                raise ValueError(
-                    f"Observation `{key}` contains NaN or inf values; refusing to act on it (check the sensor)."
-                )
+        check_inputs(observation, self.shapes)
         return observation
 
     def get_config(self) -> dict[str, Any]:
