@@ -2,6 +2,8 @@
 
 Used when ``lerobot-train`` saves a checkpoint (so it is ready for guided inference) and by
 ``lerobot-fbwm-calibrate``. Every frame is encoded with the policy's final encoder, in eval mode.
+The same pass stores the calibrated feedback gain (``feedback_gain.py``, from the one-step residuals
+of the world model on the demos) and the held-out nearest-expert distances of the OOD gate.
 """
 
 from __future__ import annotations
@@ -17,11 +19,14 @@ from lerobot.utils.constants import ACTION
 from torch import Tensor
 
 from lerobot_fbwm.controllability import controllability_weights, uniformly_spaced_indices
+from lerobot_fbwm.feedback_gain import calibrate_gain, residual_chains
 
 if TYPE_CHECKING:
     from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
 CONTROLLABILITY_SEED = 0
+# Demo frames whose held-out nearest-expert distance is measured for the OOD gate's threshold.
+GATE_QUERY_FRAMES = 2000
 
 
 def open_demo_dataset(
@@ -36,18 +41,63 @@ def open_demo_dataset(
 @torch.no_grad()
 def encode_demonstrations(
     policy: FeedbackGuidedDiffusionPolicy, dataset: LeRobotDataset, preprocessor: Any, batch_size: int
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Latents z = psi(o) of every frame, its executed chunk and whether that chunk is unpadded."""
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Latents z = psi(o) of every frame, its executed chunk, whether that chunk is unpadded, and
+    the frame's episode index."""
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
-    latents, chunks, valid = [], [], []
+    latents, chunks, valid, episodes = [], [], [], []
     for batch in loader:
+        episodes.append(torch.as_tensor(batch["episode_index"]).reshape(-1).cpu())
         batch = preprocessor(batch)
         frames = {k: v[:, None] for k, v in batch.items() if k in policy.config.input_features}
         latents.append(policy.encode_frames(frames)[:, 0])
         chunks.append(batch[ACTION])
         pad = batch.get(f"{ACTION}_is_pad")
         valid.append(torch.ones(len(batch[ACTION]), dtype=torch.bool) if pad is None else ~pad.any(-1).cpu())
-    return torch.cat(latents), torch.cat(chunks), torch.cat(valid)
+    return torch.cat(latents), torch.cat(chunks), torch.cat(valid), torch.cat(episodes)
+
+
+@torch.no_grad()
+def demo_residual_chains(
+    policy: FeedbackGuidedDiffusionPolicy, latents: Tensor, chunks: Tensor, valid: Tensor, episodes: Tensor
+) -> list[Tensor]:
+    """d_t = z_{t+1} - f(z_t, A_t) along the demos, one executed chunk apart, as per-episode chains."""
+    stride = policy.config.n_action_steps
+    following = torch.arange(len(latents)) + stride
+    inside = following < len(latents)
+    following = following.clamp(max=len(latents) - 1)
+    available = valid.cpu() & inside & (episodes[following] == episodes)
+    residuals = torch.zeros_like(latents)
+    for start in range(0, len(latents), policy.config.calibration_batch_size):
+        rows = slice(start, start + policy.config.calibration_batch_size)
+        prediction = policy.world_model(latents[rows], chunks[rows])
+        residuals[rows] = latents[following[rows].to(latents.device)] - prediction
+    return residual_chains(residuals.cpu(), available, episodes, stride)
+
+
+def held_out_distances(
+    latents: Tensor,
+    episodes: Tensor,
+    memory_latents: Tensor,
+    memory_episodes: Tensor,
+    max_queries: int = GATE_QUERY_FRAMES,
+) -> Tensor:
+    """Nearest-expert distance of demo frames with their own episode left out of the memory.
+
+    These are the distances a new in-distribution state has to the memory, which sets the OOD gate's
+    threshold. Empty for a single-episode dataset.
+    """
+    if memory_episodes.unique().numel() < 2:
+        return torch.empty(0)
+    queries = uniformly_spaced_indices(len(latents), max_queries)
+    memory = memory_latents.double()
+    distances = []
+    for block in queries.split(256):
+        squared = torch.cdist(latents[block.to(latents.device)].double(), memory).pow(2)
+        same_episode = episodes[block][:, None] == memory_episodes[None, :]
+        squared[same_episode.to(squared.device)] = float("inf")
+        distances.append(squared.min(dim=1).values.sqrt().float().cpu())
+    return torch.cat(distances)
 
 
 def calibrate_policy(
@@ -58,14 +108,14 @@ def calibrate_policy(
     was_training = policy.training
     policy.eval()
     try:
-        latents, chunks, valid = encode_demonstrations(
+        latents, chunks, valid, episodes = encode_demonstrations(
             policy, dataset, preprocessor, cfg.calibration_batch_size
         )
         if cfg.memory_max_frames is not None:
             keep = uniformly_spaced_indices(len(latents), cfg.memory_max_frames).to(latents.device)
-            memory_latents = latents[keep]
+            memory_latents, memory_episodes = latents[keep], episodes[keep.cpu()]
         else:
-            memory_latents = latents
+            memory_latents, memory_episodes = latents, episodes
         state_index = uniformly_spaced_indices(len(latents), cfg.controllability_num_states).to(
             latents.device
         )
@@ -83,6 +133,9 @@ def calibrate_policy(
                 for i, p in zip(state_index.tolist(), picks, strict=True)
             ]
         ).mean(0)
+        chains = demo_residual_chains(policy, latents, chunks, valid, episodes)
+        gain = calibrate_gain(chains) if chains else None
+        gate_distances = held_out_distances(latents, episodes, memory_latents, memory_episodes)
     finally:
         policy.train(was_training)
     metadata = {
@@ -96,6 +149,16 @@ def calibrate_policy(
         "memory_size": float(len(memory_latents)),
         "controllability_max_over_mean": float(raw.max() / raw.mean()),
     }
+    if gain is not None:
+        policy.expert_memory.set_calibration(
+            feedback_gain_dt=gain["scaled_gain"], residual_autocorrelation=gain["rho"]
+        )
+        summary["calibrated_gain_mean"] = float(gain["scaled_gain"].mean() / cfg.feedback_dt)
+        summary["calibrated_one_step_reduction"] = gain["measured_reduction"]
+    else:
+        logging.warning("fbwm: demos too short for two control steps; no calibrated feedback gain stored.")
+    if gate_distances.numel():
+        policy.expert_memory.set_calibration(gate_distances=gate_distances)
     logging.info(
         "fbwm expert memory: %d latents from %s; weights max/mean %.2f",
         len(memory_latents),

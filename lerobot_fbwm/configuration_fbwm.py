@@ -14,6 +14,10 @@ from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
 GUIDANCE_MODES = ("off", "open_loop", "feedback")
 GUIDANCE_GRADIENTS = ("noisy_action", "x0")
+GUIDANCE_FORMS = ("score", "step")
+FEEDBACK_SOURCES = ("observation", "belief")
+# `feedback_gain` value that selects the gain stored by calibration (feedback_gain.py).
+CALIBRATED_GAIN = "calibrated"
 # The diffusion RGB encoder (ResNet, stride 32, then spatial softmax) needs a feature map of at least
 # 1x1; below 32 px per side the backbone output is empty.
 MIN_IMAGE_SIDE = 32
@@ -28,11 +32,24 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
         guidance: ``off`` (base diffusion policy), ``open_loop`` (standard world-model guidance, LPB
             style: the energy uses the raw prediction f(z, A)) or ``feedback`` (the paper's corrected
             prediction f(z, A) + dt * L * e).
-        guidance_scale: lambda, the weight of the energy gradient in the guided score.
+        guidance_form: ``score`` (the paper: lambda * sigma * grad E added to the predicted noise) or
+            ``step`` (project choice: the x0 estimate takes a line-searched step of RMS size
+            ``guidance_step`` down the energy, re-noised by the sampler; see guidance.py).
+        guidance_scale: lambda, the weight of the energy gradient in the guided score (``score`` form).
+        guidance_step: eta, the step of the ``step`` form in normalised action units.
         guidance_steps: tau_g, how many of the last (low-noise) denoising steps are guided.
         action_aware_beta: beta in [0, 1]; 0 gives uniform weights, 1 the full controllability weights.
-        feedback_gain: L, a positive scalar or one value per latent dimension (diagonal gain).
+        feedback_gain: L, a positive scalar, one value per latent dimension (diagonal gain, zeros
+            allowed on single dimensions), or ``calibrated``: the per-dimension gain that calibration
+            derived from the demos' residual autocorrelation and stored in the expert memory.
         feedback_dt: dt, the duration of one control step (one executed chunk). Only L * dt matters.
+        feedback_source: ``observation`` (the paper's main-text equation: f(z_t, A) + dt L e_t) or
+            ``belief`` (its appendix: the prediction starts from the belief z_bar_t,
+            f(z_t, A) - (I - dt L) e_t).
+        num_candidates: N > 1 samples N chunks per observation in one batch and executes the one with
+            the lowest energy (sample-and-rank; combines with gradient guidance, whose strength may be 0).
+        guidance_gate_quantile: guide only observations whose latent is farther from the expert memory
+            than this quantile of held-out demo distances (e.g. 0.95); None guides always.
         guidance_grad: ``noisy_action`` (gradient w.r.t. the noisy sample, as in the paper; costs world
             model backward passes only) or ``x0`` (gradient of the energy of the Tweedie estimate
             x0(A_tau), back-propagated through the U-Net: one extra U-Net backward per guided step).
@@ -85,12 +102,17 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
 
     # Guidance (docs/method.md, "Equations").
     guidance: str = "feedback"
+    guidance_form: str = "score"
     guidance_scale: float = 1.0
+    guidance_step: float = 0.1
     guidance_steps: int = 10
     action_aware_beta: float = 0.5
-    feedback_gain: float | list[float] = 0.5
+    feedback_gain: float | list[float] | str = 0.5
     feedback_dt: float = 1.0
+    feedback_source: str = "observation"
     guidance_grad: str = "noisy_action"
+    num_candidates: int = 1
+    guidance_gate_quantile: float | None = None
 
     # Latent world model.
     wm_dim: int = 128
@@ -141,6 +163,20 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
             raise ValueError(
                 f"`guidance_grad` must be one of {GUIDANCE_GRADIENTS}, got {self.guidance_grad!r}."
             )
+        if self.guidance_form not in GUIDANCE_FORMS:
+            raise ValueError(f"`guidance_form` must be one of {GUIDANCE_FORMS}, got {self.guidance_form!r}.")
+        if self.feedback_source not in FEEDBACK_SOURCES:
+            raise ValueError(
+                f"`feedback_source` must be one of {FEEDBACK_SOURCES}, got {self.feedback_source!r}."
+            )
+        if self.guidance_step < 0:
+            raise ValueError(f"`guidance_step` (eta) must be >= 0, got {self.guidance_step}.")
+        if self.num_candidates < 1:
+            raise ValueError(f"`num_candidates` must be >= 1, got {self.num_candidates}.")
+        if self.guidance_gate_quantile is not None and not 0.0 < self.guidance_gate_quantile < 1.0:
+            raise ValueError(
+                f"`guidance_gate_quantile` must lie in (0, 1) or be None, got {self.guidance_gate_quantile}."
+            )
         if not 0.0 <= self.action_aware_beta <= 1.0:
             raise ValueError(f"`action_aware_beta` (beta) must lie in [0, 1], got {self.action_aware_beta}.")
         if self.guidance_scale < 0:
@@ -167,10 +203,7 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
             raise ValueError(f"`input_clip_margin` must be >= 0 or None, got {self.input_clip_margin}.")
         if self.wm_dim % self.wm_heads != 0:
             raise ValueError(f"`wm_dim` ({self.wm_dim}) must be divisible by `wm_heads` ({self.wm_heads}).")
-        # Imported here: the observer module owns the stability check (docs/method.md, error dynamics).
-        from lerobot_fbwm.observer import check_feedback_gain
-
-        check_feedback_gain(self.feedback_gain, self.feedback_dt)
+        self._check_gain()
 
     def _adopt_base_policy_architecture(self) -> None:
         """Copy the architecture fields of the wrapped diffusion checkpoint, so its weights fit.
@@ -236,9 +269,22 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
         if env_state_keys and env_state_keys != [OBS_ENV_STATE]:
             raise ValueError(f"Environment state must be called `{OBS_ENV_STATE}`, got {env_state_keys}.")
         super().validate_features()
+        self._check_gain(self.latent_dim)
+
+    def _check_gain(self, latent_dim: int | None = None) -> None:
+        # Imported here: the observer module owns the stability check (docs/method.md, error dynamics).
         from lerobot_fbwm.observer import check_feedback_gain
 
-        check_feedback_gain(self.feedback_gain, self.feedback_dt, latent_dim=self.latent_dim)
+        if isinstance(self.feedback_gain, str):
+            if self.feedback_gain != CALIBRATED_GAIN:
+                raise ValueError(
+                    f"`feedback_gain` must be a number, a list of numbers or {CALIBRATED_GAIN!r}, got "
+                    f"{self.feedback_gain!r}."
+                )
+            if self.feedback_dt <= 0:
+                raise ValueError(f"`feedback_dt` must be > 0, got {self.feedback_dt}.")
+            return
+        check_feedback_gain(self.feedback_gain, self.feedback_dt, latent_dim=latent_dim)
 
 
 # DiffusionConfig fields that define the network and the noise schedule of a diffusion checkpoint.

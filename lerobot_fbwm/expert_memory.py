@@ -4,6 +4,9 @@
 
 The memory holds psi(o) of every training frame (computed with the final encoder) and the raw
 controllability weights w_j; both are saved next to the policy as ``expert_memory.safetensors``.
+Calibration also stores there, when it can compute them, the calibrated feedback gain
+(``feedback_gain.py``) and the held-out nearest-expert distances of demo frames that set the OOD gate's
+threshold (``gate_threshold``).
 """
 
 from __future__ import annotations
@@ -16,7 +19,13 @@ from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
 EXPERT_MEMORY_FILE = "expert_memory.safetensors"
-MEMORY_FORMAT_VERSION = "1"
+MEMORY_FORMAT_VERSION = "2"
+# Optional tensors of the memory file (format 2): name -> what it holds.
+CALIBRATION_TENSORS = {
+    "feedback_gain_dt": "calibrated dt * L per latent dimension",
+    "residual_autocorrelation": "lag-1 autocorrelation of the one-step residual per latent dimension",
+    "gate_distances": "sorted nearest-expert distances of demo frames, their own episode left out",
+}
 CALIBRATE_HINT = (
     "Build it with `lerobot-fbwm-calibrate --policy.path=<checkpoint> --dataset.repo_id=<demos> "
     "[--dataset.root=<dir>]` (lerobot-train writes it automatically when it saves a checkpoint)."
@@ -37,6 +46,8 @@ class ExpertLatentMemory(nn.Module):
         self.register_buffer("latents", torch.empty(0, latent_dim), persistent=False)
         self.register_buffer("squared_norms", torch.empty(0), persistent=False)
         self.register_buffer("controllability", torch.ones(latent_dim), persistent=False)
+        for name in CALIBRATION_TENSORS:
+            self.register_buffer(name, torch.empty(0), persistent=False)
 
     @property
     def is_empty(self) -> bool:
@@ -62,6 +73,44 @@ class ExpertLatentMemory(nn.Module):
         self.squared_norms = (self.latents**2).sum(-1)
         self.controllability = controllability.detach().to(device=device, dtype=torch.float32)
         self.metadata = dict(metadata or {})
+        for name in CALIBRATION_TENSORS:
+            setattr(self, name, torch.empty(0, device=device))
+
+    def set_calibration(self, **tensors: Tensor) -> None:
+        """Store calibrated gain / residual autocorrelation / gate distances (see CALIBRATION_TENSORS)."""
+        unknown = set(tensors) - set(CALIBRATION_TENSORS)
+        if unknown:
+            raise ValueError(f"Unknown expert-memory calibration tensors {sorted(unknown)}.")
+        for name, value in tensors.items():
+            value = value.detach().to(device=self.latents.device, dtype=torch.float32).reshape(-1)
+            if not torch.isfinite(value).all():
+                raise ValueError(f"Expert-memory calibration tensor `{name}` contains NaN or inf values.")
+            if name != "gate_distances" and value.numel() != self.latent_dim:
+                raise ValueError(f"`{name}` must have {self.latent_dim} values, got {value.numel()}.")
+            setattr(self, name, value.sort().values if name == "gate_distances" else value)
+
+    def calibrated_gain(self, feedback_dt: float) -> Tensor:
+        """The calibrated diagonal L (= stored dt * L / dt)."""
+        if self.feedback_gain_dt.numel() == 0:
+            raise ValueError(
+                "feedback_gain=calibrated, but this policy's expert memory holds no calibrated gain "
+                f"(memory written before format 2, or demos too short). {CALIBRATE_HINT}"
+            )
+        return self.feedback_gain_dt / feedback_dt
+
+    def gate_threshold(self, quantile: float) -> float:
+        """The OOD gate's distance threshold: this quantile of held-out demo distances."""
+        if self.gate_distances.numel() == 0:
+            raise ValueError(
+                "guidance_gate_quantile is set, but this policy's expert memory holds no held-out demo "
+                f"distances (memory written before format 2, or a single demo episode). {CALIBRATE_HINT}"
+            )
+        return float(torch.quantile(self.gate_distances, quantile))
+
+    def nearest_distance(self, query: Tensor) -> Tensor:
+        """Euclidean distance of each query row (..., D) to its nearest expert latent."""
+        _, nearest = self.nearest(query)
+        return (query.to(nearest.dtype) - nearest).norm(dim=-1)
 
     def nearest(self, query: Tensor) -> tuple[Tensor, Tensor]:
         """Exact nearest expert latent for each query row.
@@ -88,8 +137,11 @@ class ExpertLatentMemory(nn.Module):
             "format_version": MEMORY_FORMAT_VERSION,
             "latent_dim": str(self.latent_dim),
         }
+        extras = {
+            name: getattr(self, name).cpu() for name in CALIBRATION_TENSORS if getattr(self, name).numel()
+        }
         save_file(
-            {"latents": self.latents.cpu(), "controllability": self.controllability.cpu()},
+            {"latents": self.latents.cpu(), "controllability": self.controllability.cpu(), **extras},
             str(path),
             metadata={k: str(v) for k, v in metadata.items()},
         )
@@ -115,3 +167,8 @@ class ExpertLatentMemory(nn.Module):
                 f"{CALIBRATE_HINT}"
             )
         self.set(tensors["latents"], tensors["controllability"], metadata)
+        extras = {name: tensors[name] for name in CALIBRATION_TENSORS if name in tensors}
+        try:
+            self.set_calibration(**extras)
+        except ValueError as err:
+            raise ValueError(f"Expert memory file {path}: {err} {CALIBRATE_HINT}") from err

@@ -1,17 +1,40 @@
-"""World-model guidance of the diffusion sampler (docs/method.md "Equations").
+"""World-model guidance of the diffusion sampler (docs/method.md "Equations" and "Guidance forms").
 
     E_ctrl(A) = sum_j w_j^(beta) ( z_pred_j(A) - z^E_{i*, j} )^2      energy of a candidate chunk
-    eps~      = eps + lambda * sqrt(1 - alpha_bar_tau) * grad_A E_ctrl(A)   (epsilon prediction)
 
-z_pred is the corrected prediction z_fb(A) = f(z_t, A) + dt L e_t for ``guidance=feedback`` and the
-open-loop f(z_t, A) for ``guidance=open_loop``. Only the last ``guidance_steps`` denoising steps are
-guided. The gradient goes through the world model only, w.r.t. the noisy sample A^(tau)
-(``guidance_grad=noisy_action``), or through the U-Net's Tweedie estimate x0(A^(tau)) (``x0``).
+z_pred is the corrected prediction (``guidance=feedback``, see ``observer.FeedbackObserver.correction``)
+or the open-loop f(z_t, A) (``guidance=open_loop``). Only the last ``guidance_steps`` denoising steps
+are guided, in one of two forms:
+
+``guidance_form=score`` (the paper): lambda = ``guidance_scale``,
+
+    eps~ = eps + lambda * sqrt(1 - alpha_bar_tau) * grad_A E_ctrl(A)
+
+with the gradient w.r.t. the noisy sample A^(tau) (``guidance_grad=noisy_action``) or through the
+U-Net's Tweedie estimate x0(A^(tau)) (``x0``).
+
+``guidance_form=step`` (project choice): eta = ``guidance_step``, in normalised action units,
+
+    x0    = Tweedie estimate of the clean chunk at level tau (the scheduler's pred_original_sample)
+    d     = -grad_x0 E_ctrl(x0) / rms(grad_x0 E_ctrl(x0))     over the executed chunk
+    s     = the largest of eta, eta/2, ..., eta/2^K with E_ctrl(x0 + s d) < E_ctrl(x0), else 0
+    A^(tau-1)~ = A^(tau-1) + c_tau * s d                      c_tau: the scheduler's weight on x0
+
+i.e. the x0 estimate moves by a step of RMS size s (independent of sigma_tau and of the energy's scale)
+that lowers the energy, and is re-noised to the next level by the sampler's own update.
+
+Sample-and-rank (``num_candidates`` = N > 1, project choice after Generative Predictive Control): N
+chunks are denoised in one batch per observation and the one with the lowest E_ctrl of its executed
+chunk is returned. The OOD gate (``guidance_gate_quantile``): guidance acts only on observations whose
+latent lies farther from the expert memory than that quantile of held-out demo distances.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
+from diffusers import DDIMScheduler, DDPMScheduler
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionModel
 from torch import Tensor
 
@@ -21,6 +44,9 @@ from lerobot_fbwm.expert_memory import CALIBRATE_HINT, ExpertLatentMemory
 from lerobot_fbwm.observer import FeedbackObserver
 from lerobot_fbwm.world_model import LatentWorldModel
 
+# Halvings tried by the step form's backtracking line search before the step is dropped.
+STEP_BACKTRACKS = 6
+
 
 def control_energy(prediction: Tensor, memory: ExpertLatentMemory, weights: Tensor) -> Tensor:
     """E_ctrl: weighted squared distance of the predicted latent to its nearest expert latent."""
@@ -28,12 +54,38 @@ def control_energy(prediction: Tensor, memory: ExpertLatentMemory, weights: Tens
     return (weights * (prediction - nearest) ** 2).sum(-1)
 
 
+class GuidanceDiagnostics:
+    """Running sums of what guidance did, over every guided chunk since the last ``pop()``.
+
+    Constant memory, so a long deployment does not grow it. ``pop()`` returns the means.
+    """
+
+    KEYS = ("guidance_to_eps_ratio", "clip_fraction", "gate_active", "nearest_distance", "step_size")
+
+    def __init__(self) -> None:
+        self.clear()
+
+    def clear(self) -> None:
+        self.sums = dict.fromkeys(self.KEYS, 0.0)
+        self.counts = dict.fromkeys(self.KEYS, 0)
+
+    def add(self, key: str, values: Tensor) -> None:
+        values = values.detach().float().reshape(-1)
+        self.sums[key] += float(values.sum())
+        self.counts[key] += values.numel()
+
+    def pop(self) -> dict[str, float | None]:
+        means = {k: (self.sums[k] / self.counts[k] if self.counts[k] else None) for k in self.KEYS}
+        self.clear()
+        return means
+
+
 class FeedbackGuide:
     """Per-chunk glue between the sampler, the world model, the observer and the expert memory.
 
     The sampler calls ``begin_chunk`` with the observation conditioning (one control step t: the
-    observer takes z_t and forms e_t), ``energy_gradient`` on the guided steps, and ``end_chunk`` with
-    the clean chunk (the observer's belief update with the executed actions).
+    observer takes z_t and forms e_t), the gradient / step functions on the guided steps, and
+    ``end_chunk`` with the clean chunk (the observer's belief update with the executed actions).
     """
 
     def __init__(
@@ -50,12 +102,24 @@ class FeedbackGuide:
         self.chunk_start = config.n_obs_steps - 1
         self.chunk_end = self.chunk_start + config.n_action_steps
         self.latent: Tensor | None = None
+        self.gate: Tensor | None = None  # (B,) 1.0 where guidance acts, None = everywhere
         self.last_chunk_energy: Tensor | None = None
+        self.last_candidate_energies: Tensor | None = None  # (B, N) with sample-and-rank
+        self.diagnostics = GuidanceDiagnostics()
+
+    @property
+    def strength(self) -> float:
+        cfg = self.config
+        return cfg.guidance_scale if cfg.guidance_form == "score" else cfg.guidance_step
 
     @property
     def active(self) -> bool:
-        cfg = self.config
-        return cfg.guidance != "off" and cfg.guidance_scale > 0 and cfg.guidance_steps > 0
+        """Gradient guidance runs (sample-and-rank alone does not need it)."""
+        return self.config.guidance != "off" and self.strength > 0 and self.config.guidance_steps > 0
+
+    @property
+    def num_candidates(self) -> int:
+        return self.config.num_candidates if self.config.guidance != "off" else 1
 
     def weights(self) -> Tensor:
         return action_aware_weights(self.memory.controllability, self.config.action_aware_beta)
@@ -68,25 +132,55 @@ class FeedbackGuide:
         return global_cond.reshape(global_cond.shape[0], self.config.n_obs_steps, -1)[:, -1]
 
     def begin_chunk(self, global_cond: Tensor) -> None:
-        if self.active and self.memory.is_empty:
+        cfg = self.config
+        needs_memory = self.active or self.num_candidates > 1 or cfg.guidance_gate_quantile is not None
+        if cfg.guidance != "off" and needs_memory and self.memory.is_empty:
             raise RuntimeError(
-                f"guidance={self.config.guidance!r} needs the expert latent memory, but this policy has none. "
+                f"guidance={cfg.guidance!r} needs the expert latent memory, but this policy has none. "
                 f"{CALIBRATE_HINT} Or run with --policy.guidance=off."
             )
         self.latent = self.current_latent(global_cond)
         self.observer.observe(self.latent)
+        self.gate = None
+        if cfg.guidance != "off" and not self.memory.is_empty:
+            distance = self.memory.nearest_distance(self.latent)
+            self.diagnostics.add("nearest_distance", distance)
+            if cfg.guidance_gate_quantile is not None:
+                threshold = self.memory.gate_threshold(cfg.guidance_gate_quantile)
+                self.gate = (distance > threshold).to(self.latent.dtype)
+                self.diagnostics.add("gate_active", self.gate)
 
-    def predict(self, latent: Tensor, correction: Tensor, actions: Tensor) -> Tensor:
-        """z_pred(A) for full sampled sequences ``actions`` (B, horizon, A)."""
-        return self.world_model(latent, self.executed_chunk(actions)) + correction
+    def rows(self, tensor: Tensor, num_rows: int) -> Tensor:
+        """Per-observation tensor (B, ...) repeated for B * N candidate rows (candidate-major per row)."""
+        if tensor.shape[0] == num_rows:
+            return tensor
+        return tensor.repeat_interleave(num_rows // tensor.shape[0], dim=0)
+
+    def gate_rows(self, num_rows: int) -> Tensor | None:
+        return None if self.gate is None else self.rows(self.gate, num_rows)
 
     def guidance_correction(self) -> Tensor:
         if self.config.guidance == "feedback":
-            return self.observer.correction()
+            return self.observer.correction(self.config.feedback_source)
         return torch.zeros_like(self.latent)
 
-    def energy_gradient(self, sample: Tensor, x0_fn=None) -> tuple[Tensor, Tensor | None]:
-        """grad of E_ctrl w.r.t. the noisy sample; also returns the U-Net output in ``x0`` mode.
+    def predict(self, latent: Tensor, correction: Tensor, actions: Tensor) -> Tensor:
+        """z_pred(A) for full sampled sequences ``actions`` (R, horizon, A), R = B or B * N."""
+        rows = actions.shape[0]
+        return self.world_model(self.rows(latent, rows), self.executed_chunk(actions)) + self.rows(
+            correction, rows
+        )
+
+    def energy(self, actions: Tensor) -> Tensor:
+        """E_ctrl of every row's executed chunk, with this step's prediction."""
+        return control_energy(
+            self.predict(self.latent, self.guidance_correction(), actions), self.memory, self.weights()
+        )
+
+    def energy_gradient(
+        self, sample: Tensor, x0_fn: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None
+    ) -> tuple[Tensor, Tensor | None]:
+        """grad of E_ctrl w.r.t. ``sample``; also returns the U-Net output when ``x0_fn`` is given.
 
         Runs with autograd re-enabled even under ``torch.inference_mode()`` (how lerobot-eval and
         lerobot-rollout call the policy); inference tensors are cloned into normal ones first.
@@ -103,23 +197,80 @@ class FeedbackGuide:
                 model_output, actions = x0_fn(noisy)
             energy = control_energy(self.predict(latent, correction, actions), self.memory, weights.clone())
             (gradient,) = torch.autograd.grad(energy.sum(), noisy)
+        gate = self.gate_rows(sample.shape[0])
+        if gate is not None:
+            gradient = gradient * gate[:, None, None]
         return gradient.detach(), None if model_output is None else model_output.detach()
+
+    @torch.no_grad()
+    def descent_step(self, x0: Tensor) -> Tensor:
+        """The step form's shift of the x0 estimate: an RMS-``guidance_step`` move that lowers E_ctrl."""
+        cfg = self.config
+        gradient, _ = self.energy_gradient(x0)
+        executed = self.executed_chunk(gradient)
+        rms = executed.pow(2).mean(dim=(1, 2)).sqrt()
+        direction = -gradient / rms.clamp(min=1e-12)[:, None, None]
+        direction = torch.where((rms > 0)[:, None, None], direction, torch.zeros_like(direction))
+        base_energy = self.energy(x0)
+        shift = torch.zeros_like(x0)
+        pending = rms > 0
+        size = torch.full_like(rms, float(cfg.guidance_step))
+        accepted_size = torch.zeros_like(rms)
+        for _ in range(STEP_BACKTRACKS + 1):
+            if not pending.any():
+                break
+            trial = x0 + size[:, None, None] * direction
+            if cfg.clip_sample:
+                trial = trial.clamp(-cfg.clip_sample_range, cfg.clip_sample_range)
+            better = pending & (self.energy(trial) < base_energy)
+            shift[better] = (trial - x0)[better]
+            accepted_size[better] = size[better]
+            pending = pending & ~better
+            size = size / 2
+        self.diagnostics.add("step_size", accepted_size)
+        return shift
+
+    @torch.no_grad()
+    def pick_candidates(self, samples: Tensor) -> Tensor:
+        """Sample-and-rank: (B * N, horizon, A) candidates -> (B, horizon, A), the lowest E_ctrl each."""
+        num = self.num_candidates
+        energies = self.energy(samples).reshape(-1, num)
+        self.last_candidate_energies = energies
+        best = energies.argmin(dim=1)
+        return samples.reshape(-1, num, *samples.shape[1:])[torch.arange(len(best)), best]
 
     @torch.no_grad()
     def end_chunk(self, actions: Tensor) -> None:
         executed = self.executed_chunk(actions)
         open_loop = self.world_model(self.latent, executed)
         if not self.memory.is_empty:
-            corrected = self.observer.corrected_prediction(open_loop)
-            self.last_chunk_energy = control_energy(corrected, self.memory, self.weights())
+            prediction = open_loop + self.guidance_correction()
+            self.last_chunk_energy = control_energy(prediction, self.memory, self.weights())
         self.observer.advance(self.latent, open_loop)
+
+
+def x0_weight(scheduler: DDIMScheduler | DDPMScheduler, timestep: int) -> float:
+    """c_tau: d A^(tau-1) / d x0 in the scheduler's update (deterministic DDIM or the DDPM posterior mean)."""
+    alphas_cumprod = scheduler.alphas_cumprod
+    if isinstance(scheduler, DDIMScheduler):
+        previous = timestep - scheduler.config.num_train_timesteps // scheduler.num_inference_steps
+        alpha_bar_prev = alphas_cumprod[previous] if previous >= 0 else scheduler.final_alpha_cumprod
+        return float(alpha_bar_prev.sqrt())
+    if isinstance(scheduler, DDPMScheduler):
+        previous = scheduler.previous_timestep(timestep)
+        alpha_bar = alphas_cumprod[timestep]
+        alpha_bar_prev = alphas_cumprod[previous] if previous >= 0 else scheduler.one
+        beta = 1 - alpha_bar / alpha_bar_prev
+        return float(alpha_bar_prev.sqrt() * beta / (1 - alpha_bar))
+    raise TypeError(f"guidance_form=step supports DDIM and DDPM schedulers, got {type(scheduler).__name__}.")
 
 
 class GuidedDiffusionModel(DiffusionModel):
     """LeRobot's DiffusionModel with world-model guidance on the last ``guidance_steps`` steps.
 
-    Only ``conditional_sample`` is overridden. With guidance inactive it defers to LeRobot's own loop,
-    so ``guidance=off`` reproduces DiffusionPolicy exactly. ``guide`` is set by the policy.
+    Only ``conditional_sample`` is overridden. With guidance inactive and one candidate it defers to
+    LeRobot's own loop, so ``guidance=off`` (or strength 0) reproduces DiffusionPolicy exactly.
+    ``guide`` is set by the policy.
     """
 
     guide: FeedbackGuide | None = None
@@ -135,17 +286,28 @@ class GuidedDiffusionModel(DiffusionModel):
         if guide is None:
             return super().conditional_sample(batch_size, global_cond, generator, noise)
         guide.begin_chunk(global_cond)
+        num = guide.num_candidates
+        rows = batch_size * num
+        if num > 1:
+            global_cond = global_cond.repeat_interleave(num, dim=0)
+            if noise is not None and noise.shape[0] != rows:
+                raise ValueError(
+                    f"With num_candidates={num} the noise must hold batch_size * num_candidates = {rows} "
+                    f"rows, got {noise.shape[0]}."
+                )
         if guide.active:
-            sample = self._guided_sample(batch_size, global_cond, generator, noise)
+            sample = self._guided_sample(rows, global_cond, generator, noise)
         else:
-            sample = super().conditional_sample(batch_size, global_cond, generator, noise)
+            sample = super().conditional_sample(rows, global_cond, generator, noise)
+        if num > 1:
+            sample = guide.pick_candidates(sample)
         guide.end_chunk(sample)
         return sample
 
     def _guided_sample(
         self, batch_size: int, global_cond: Tensor, generator: torch.Generator | None, noise: Tensor | None
     ) -> Tensor:
-        cfg, scheduler = self.config, self.noise_scheduler
+        cfg, scheduler, guide = self.config, self.noise_scheduler, self.guide
         if noise is None:
             param = next(self.parameters())
             shape = (batch_size, cfg.horizon, cfg.action_feature.shape[0])
@@ -157,13 +319,33 @@ class GuidedDiffusionModel(DiffusionModel):
         alphas_cumprod = scheduler.alphas_cumprod.to(sample.device)
         for step_index, t in enumerate(timesteps):
             t_batch = torch.full(sample.shape[:1], t, dtype=torch.long, device=sample.device)
+            alpha_bar = alphas_cumprod[t]
             if step_index < first_guided:
                 model_output = self.unet(sample, t_batch, global_cond=global_cond)
-            else:
-                alpha_bar = alphas_cumprod[t]
+            elif cfg.guidance_form == "score":
                 model_output = self._guided_model_output(sample, t_batch, global_cond, alpha_bar)
+            else:
+                model_output = self.unet(sample, t_batch, global_cond=global_cond)
+                self._record_clipping(sample, model_output, alpha_bar)
+                out = scheduler.step(model_output, t, sample, generator=generator)
+                shift = guide.descent_step(out.pred_original_sample)
+                gate = guide.gate_rows(sample.shape[0])
+                if gate is not None:
+                    shift = shift * gate[:, None, None]
+                sample = out.prev_sample + x0_weight(scheduler, int(t)) * shift
+                continue
             sample = scheduler.step(model_output, t, sample, generator=generator).prev_sample
         return sample
+
+    def _record_clipping(self, sample: Tensor, model_output: Tensor, alpha_bar: Tensor) -> None:
+        cfg = self.config
+        if not cfg.clip_sample:
+            return
+        if cfg.prediction_type == "epsilon":
+            x0 = (sample - (1 - alpha_bar).sqrt() * model_output) / alpha_bar.sqrt()
+        else:
+            x0 = model_output
+        self.guide.diagnostics.add("clip_fraction", (x0.abs() > cfg.clip_sample_range).float().mean())
 
     def _guided_model_output(
         self, sample: Tensor, t_batch: Tensor, global_cond: Tensor, alpha_bar: Tensor
@@ -187,6 +369,13 @@ class GuidedDiffusionModel(DiffusionModel):
         scale = cfg.guidance_scale
         if cfg.prediction_type == "epsilon":
             # s~ = s - lambda grad E with s = -eps / sigma  =>  eps~ = eps + lambda sigma grad E.
-            return model_output + scale * sigma * gradient
-        # Same shift expressed on the x0 prediction: x0~ = x0 - lambda (1 - alpha_bar) / sqrt(alpha_bar) grad E.
-        return model_output - scale * (1 - alpha_bar) / alpha_bar.sqrt() * gradient
+            guided = model_output + scale * sigma * gradient
+        else:
+            # Same shift on the x0 prediction: x0~ = x0 - lambda (1 - alpha_bar) / sqrt(alpha_bar) grad E.
+            guided = model_output - scale * (1 - alpha_bar) / alpha_bar.sqrt() * gradient
+        ratio = (guided - model_output).flatten(1).norm(dim=1) / model_output.flatten(1).norm(dim=1).clamp(
+            min=1e-12
+        )
+        guide.diagnostics.add("guidance_to_eps_ratio", ratio)
+        self._record_clipping(sample, guided, alpha_bar)
+        return guided

@@ -23,7 +23,7 @@ from safetensors.torch import load_file
 from torch import Tensor
 
 from lerobot_fbwm.base_policy import base_policy_weights_file, resolve_checkpoint_file
-from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
+from lerobot_fbwm.configuration_fbwm import CALIBRATED_GAIN, FeedbackGuidedDiffusionConfig
 from lerobot_fbwm.expert_memory import CALIBRATE_HINT, EXPERT_MEMORY_FILE, ExpertLatentMemory
 from lerobot_fbwm.guidance import FeedbackGuide, GuidedDiffusionModel
 from lerobot_fbwm.observer import FeedbackObserver
@@ -58,8 +58,8 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         self.expert_memory = ExpertLatentMemory(latent_dim)
         # Saved with the weights: gates `wm_start_step` and survives resume.
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
-        self.observer = FeedbackObserver(config.feedback_gain, config.feedback_dt, latent_dim)
-        self.guide = FeedbackGuide(config, self.world_model, self.expert_memory, self.observer)
+        self.guide = FeedbackGuide(config, self.world_model, self.expert_memory, None)
+        self._rebuild_observer()
         self.diffusion.guide = self.guide
         self._dataset_meta = kwargs.get("dataset_meta")
         self._dataset_stats = kwargs.get("dataset_stats")
@@ -185,9 +185,16 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         candidate.validate_features()
         for name, value in fields.items():
             setattr(self.config, name, value)
-        self.observer = FeedbackObserver(
-            self.config.feedback_gain, self.config.feedback_dt, self.config.latent_dim
-        )
+        self._rebuild_observer()
+
+    def _rebuild_observer(self) -> None:
+        """A fresh observer with the configured gain (``calibrated``: the one the expert memory holds)."""
+        cfg = self.config
+        gain, calibrated = cfg.feedback_gain, cfg.feedback_gain == CALIBRATED_GAIN
+        if calibrated:
+            stored = self.expert_memory.feedback_gain_dt.numel() > 0
+            gain = self.expert_memory.calibrated_gain(cfg.feedback_dt) if stored else None
+        self.observer = FeedbackObserver(gain, cfg.feedback_dt, cfg.latent_dim, allow_all_zero=calibrated)
         self.guide.observer = self.observer
         self.reset()
 
@@ -222,6 +229,7 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
 
         summary = calibrate_policy(self, dataset, preprocessor)
         self._memory_train_step = int(self.train_step)
+        self._rebuild_observer()
         return summary
 
     def _calibrate_from_training_dataset(self) -> None:
@@ -262,6 +270,7 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         if memory_file is not None:
             policy.expert_memory.load(memory_file)
             policy._memory_train_step = int(policy.train_step)
+            policy._rebuild_observer()
         elif policy.config.guidance != "off":
             logging.warning(
                 "fbwm checkpoint %s has no %s. %s",

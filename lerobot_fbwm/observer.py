@@ -5,12 +5,15 @@ Equations (one control step t = one generated chunk):
     v_t(A)      = (f(z_t, A) - z_t) / dt                     velocity form of the world model
     v_hat_t(A)  = v_t(A) + L e_t                              corrected velocity
     z_fb(A)     = z_t + dt * v_hat_t(A) = f(z_t, A) + dt L e_t   corrected prediction (guidance)
+    z_fb,b(A)   = z_bar_t + dt * v_hat_t(A) = f(z_t, A) - (I - dt L) e_t   belief variant
     z_bar_{t+1} = z_bar_t + dt * v_hat_t(A_exec)              belief update with the executed chunk
     e_{t+1}     = z_{t+1} - z_bar_{t+1}                       residual when the next latent arrives
     z_bar_0     = z_0  (so e_0 = 0)                           at every episode start
 
 Error dynamics: e_{t+1} = (I - dt L) e_t + d_t with d_t = z_{t+1} - f(z_t, A_t); stable iff the
-spectral radius of I - dt L is < 1, which ``check_feedback_gain`` enforces.
+spectral radius of I - dt L is < 1, which ``check_feedback_gain`` enforces. A diagonal gain may be 0 on
+some dimensions (the calibrated gain, ``feedback_gain.py``, gives no feedback where the residual does
+not persist); an all-zero gain is refused (that is ``guidance=open_loop``).
 
 For evaluation the observer also carries the open-loop belief (the same update with L = 0,
 z_ol_{t+1} = z_ol_t + dt * v_t(A_exec)). Its error z - z_ol is the sum of past d_t, which is what
@@ -26,9 +29,13 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from lerobot_fbwm.expert_memory import CALIBRATE_HINT
+
 
 def gain_vector(feedback_gain: float | Sequence[float], latent_dim: int | None = None) -> Tensor:
     """The diagonal of L as a float32 tensor (a scalar gain is broadcast over ``latent_dim``)."""
+    if isinstance(feedback_gain, Tensor):
+        feedback_gain = feedback_gain.tolist()
     if isinstance(feedback_gain, int | float):
         values = torch.tensor([float(feedback_gain)])
         return values if latent_dim is None else values.expand(latent_dim).clone()
@@ -44,22 +51,32 @@ def gain_vector(feedback_gain: float | Sequence[float], latent_dim: int | None =
 
 
 def check_feedback_gain(
-    feedback_gain: float | Sequence[float], feedback_dt: float, latent_dim: int | None = None
+    feedback_gain: float | Sequence[float] | Tensor,
+    feedback_dt: float,
+    latent_dim: int | None = None,
+    allow_all_zero: bool = False,
 ) -> Tensor:
-    """Refuse gains whose error dynamics I - dt L are unstable (spectral radius >= 1)."""
+    """Refuse gains whose error dynamics I - dt L are unstable (spectral radius >= 1).
+
+    ``allow_all_zero``: a calibrated gain may be 0 everywhere (no dimension's residual persists).
+    """
     if feedback_dt <= 0:
         raise ValueError(f"`feedback_dt` must be > 0, got {feedback_dt}.")
     gains = gain_vector(feedback_gain, latent_dim)
     if not torch.isfinite(gains).all():
         raise ValueError(f"`feedback_gain` must be finite, got {gains.tolist()}.")
-    # L is diagonal, so the eigenvalues of I - dt L are 1 - dt * l_j.
-    radius = (1.0 - feedback_dt * gains).abs().max().item()
-    if radius >= 1.0:
+    # L is diagonal, so the eigenvalues of I - dt L are 1 - dt * l_j. Per-dimension zeros switch the
+    # feedback off on those dimensions only (radius exactly 1 there, nothing is corrected).
+    scaled = feedback_dt * gains
+    radius = (1.0 - scaled).abs().max().item()
+    all_zero = not (scaled > 0).any() and not allow_all_zero
+    if (scaled < 0).any() or (scaled >= 2).any() or all_zero:
         worst = gains[(1.0 - feedback_dt * gains).abs().argmax()].item()
         raise ValueError(
             f"Unstable feedback gain: the spectral radius of I - dt*L is {radius:.3f} >= 1 "
             f"(dt={feedback_dt}, gain {worst}). The residual e_t would not converge; every gain must "
-            f"satisfy 0 < dt*l < 2 (e.g. l in (0, {2.0 / feedback_dt:g}))."
+            f"satisfy 0 < dt*l < 2 (e.g. l in (0, {2.0 / feedback_dt:g})); single dimensions may be 0, "
+            "an all-zero gain is open-loop guidance (--policy.guidance=open_loop)."
         )
     return gains
 
@@ -68,12 +85,24 @@ class FeedbackObserver:
     """Batched feedback state: one belief z_bar and residual e per environment of the batch.
 
     Lazily initialised from the first latent after ``reset()`` (the batch size is unknown before).
+    ``feedback_gain=None`` is a gain not known yet (``calibrated`` before a calibrated memory is loaded):
+    such an observer refuses to run.
     With ``record=True`` it keeps, per control step, the open-loop and corrected one-step prediction
     errors and the latents, for evaluation (see ``history``).
     """
 
-    def __init__(self, feedback_gain: float | Sequence[float], feedback_dt: float, latent_dim: int):
-        self.gain = check_feedback_gain(feedback_gain, feedback_dt, latent_dim)
+    def __init__(
+        self,
+        feedback_gain: float | Sequence[float] | Tensor | None,
+        feedback_dt: float,
+        latent_dim: int,
+        allow_all_zero: bool = False,
+    ):
+        self.gain = (
+            None
+            if feedback_gain is None
+            else check_feedback_gain(feedback_gain, feedback_dt, latent_dim, allow_all_zero)
+        )
         self.dt = float(feedback_dt)
         self.latent_dim = latent_dim
         self.record = True
@@ -102,14 +131,28 @@ class FeedbackObserver:
     def initialized(self) -> bool:
         return self.belief is not None
 
-    def correction(self) -> Tensor:
-        """dt * L * e_t, the shift of the prediction; constant over the denoising loop of step t."""
+    def correction(self, source: str = "observation") -> Tensor:
+        """The shift of f(z_t, A) in the guided prediction; constant over the denoising loop of step t.
+
+        ``observation`` (the paper's main-text equation, from the observed z_t): dt L e_t.
+        ``belief`` (the appendix's reading, from the belief z_bar_t = z_t - e_t): dt L e_t - e_t.
+        """
         if self.residual is None:
             raise RuntimeError("FeedbackObserver.correction() called before the first observe().")
-        return self.dt * self.gain.to(self.residual) * self.residual
+        shift = self.dt * self.gain.to(self.residual) * self.residual
+        if source == "belief":
+            return shift - self.residual
+        if source != "observation":
+            raise ValueError(f"Unknown feedback source {source!r}; expected 'observation' or 'belief'.")
+        return shift
 
     def observe(self, latent: Tensor) -> Tensor:
         """Take z_t = psi(o_t); set e_t = z_t - z_bar_t (e_0 = 0 at episode start). Returns e_t."""
+        if self.gain is None:
+            raise ValueError(
+                "feedback_gain=calibrated, but this policy's expert memory holds no calibrated gain. "
+                f"{CALIBRATE_HINT}"
+            )
         latent = latent.detach()
         if self.belief is None or self.belief.shape != latent.shape:
             self.belief = latent.clone()

@@ -285,3 +285,45 @@ def test_missing_memory_file_then_calibrate_command(state_checkpoint, state_data
         recalibrated.expert_memory.controllability, original.expert_memory.controllability, rtol=1e-4
     )
     assert read_json(stripped / "config.json")["type"] == "fbwm"
+
+
+def test_checkpoint_memory_holds_calibrated_gain_and_gate_distances(state_checkpoint, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    policy = FeedbackGuidedDiffusionPolicy.from_pretrained(state_checkpoint)
+    memory = policy.expert_memory
+    latent_dim = policy.config.latent_dim
+    assert memory.feedback_gain_dt.shape == (latent_dim,) and memory.residual_autocorrelation.shape == (
+        latent_dim,
+    )
+    assert ((memory.feedback_gain_dt >= 0) & (memory.feedback_gain_dt < 2)).all()
+    # Gain 0 exactly where the residual's lag-1 autocorrelation is at most 1/3 (feedback_gain.py).
+    assert (memory.feedback_gain_dt[memory.residual_autocorrelation <= 0.33] == 0).all()
+    assert (
+        memory.gate_distances.numel() > 0 and (memory.gate_distances[1:] >= memory.gate_distances[:-1]).all()
+    )
+    assert 0 < memory.gate_threshold(0.5) <= memory.gate_threshold(0.95)
+
+    policy.configure_guidance(feedback_gain="calibrated", guidance_gate_quantile=0.95)
+    assert torch.allclose(policy.observer.gain, memory.feedback_gain_dt / policy.config.feedback_dt)
+    chunk = _select_chunk(policy, observation(batch_size=2))
+    assert chunk.shape == (2, 4, 4) and torch.isfinite(chunk).all()
+
+    # A format-1 memory (no calibration tensors) cannot serve `calibrated` or the gate.
+    old = tmp_path / "old_memory"
+    shutil.copytree(state_checkpoint, old)
+    tensors = load_file(old / EXPERT_MEMORY_FILE)
+    save_file({k: tensors[k] for k in ("latents", "controllability")}, old / EXPERT_MEMORY_FILE)
+    old_policy = FeedbackGuidedDiffusionPolicy.from_pretrained(old)
+    old_policy.configure_guidance(feedback_gain="calibrated")
+    with (
+        pytest.raises(ValueError, match="no calibrated gain.*lerobot-fbwm-calibrate"),
+        torch.inference_mode(),
+    ):
+        old_policy.select_action(observation())
+    old_policy.configure_guidance(feedback_gain=0.5, guidance_gate_quantile=0.9)
+    with (
+        pytest.raises(ValueError, match="held-out demo distances.*lerobot-fbwm-calibrate"),
+        torch.inference_mode(),
+    ):
+        old_policy.select_action(observation())
