@@ -3,11 +3,13 @@
     python examples/benchmark_latency.py [--repeats 5] [--output outputs/benchmarks/latency.json]
 
 Measures, side by side in one run (ratios are what count on noisy machines):
-- p50/p95 of the chunk-generating ``select_action`` call for off / open_loop / feedback / feedback+beta,
-  for a state-only and a two-camera (96x96) config, with DDPM 100 steps and DDIM 10 steps, guidance on
-  the last 10 denoising steps, and an expert memory of 100k latents;
+- p50/p95 of the chunk-generating ``select_action`` call for every mode in ``MODES`` (off, the paper's
+  score form open-loop / feedback / feedback+beta, the step form, sample-and-rank with N = 8 and 16
+  alone and N = 8 with the step form), for a state-only and a two-camera (96x96) config, with DDPM 100
+  steps and DDIM 10 steps, guidance on the last 10 denoising steps, and an expert memory of 100k latents;
 - p50/p95 of the exact nearest-neighbour search over 100k expert latents.
-Targets: guided / off <= 1.25 for DDPM 100 steps with guidance_steps=10; NN search <= 2 ms.
+Targets: gradient-guided / off <= 1.25 at the bench's settings; sample-and-rank N = 16 <= 2x off;
+NN search <= 2 ms.
 """
 
 from __future__ import annotations
@@ -25,17 +27,33 @@ from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
 from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
 MEMORY_SIZE = 100_000
+# Every mode sets every field it depends on, so the order of the modes does not matter.
+_SCORE = {"guidance_form": "score", "guidance_scale": 1.0, "num_candidates": 1, "action_aware_beta": 0.0}
 MODES = {
-    "off": {"guidance": "off", "action_aware_beta": 0.0},
-    "open_loop": {"guidance": "open_loop", "action_aware_beta": 0.0},
-    "feedback": {"guidance": "feedback", "action_aware_beta": 0.0},
-    "feedback+beta": {"guidance": "feedback", "action_aware_beta": 0.5},
+    "off": {**_SCORE, "guidance": "off"},
+    "open_loop": {**_SCORE, "guidance": "open_loop"},
+    "feedback": {**_SCORE, "guidance": "feedback"},
+    "feedback+beta": {**_SCORE, "guidance": "feedback", "action_aware_beta": 0.5},
+    "step": {**_SCORE, "guidance": "feedback", "guidance_form": "step", "guidance_step": 0.1},
+    "rank N=8": {**_SCORE, "guidance": "feedback", "guidance_scale": 0.0, "num_candidates": 8},
+    "rank N=16": {**_SCORE, "guidance": "feedback", "guidance_scale": 0.0, "num_candidates": 16},
+    "rank N=8+step": {
+        **_SCORE,
+        "guidance": "feedback",
+        "guidance_form": "step",
+        "guidance_step": 0.1,
+        "num_candidates": 8,
+    },
 }
 SCHEDULERS = {"DDPM-100": ("DDPM", 100), "DDIM-10": ("DDIM", 10)}
 
 
 def make_policy(
-    with_cameras: bool, scheduler: str, steps: int, down_dims: tuple[int, ...] = (256, 512, 1024)
+    with_cameras: bool,
+    scheduler: str,
+    steps: int,
+    down_dims: tuple[int, ...] = (256, 512, 1024),
+    memory_size: int = MEMORY_SIZE,
 ) -> FeedbackGuidedDiffusionPolicy:
     inputs = {
         "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
@@ -62,7 +80,7 @@ def make_policy(
     policy = FeedbackGuidedDiffusionPolicy(config).eval()
     torch.nn.init.normal_(policy.world_model.delta_out.weight, std=0.1)
     dim = config.latent_dim
-    policy.expert_memory.set(torch.randn(MEMORY_SIZE, dim), torch.rand(dim) + 0.1)
+    policy.expert_memory.set(torch.randn(memory_size, dim), torch.rand(dim) + 0.1)
     return policy
 
 
@@ -93,11 +111,14 @@ def time_chunk_generation(policy, obs) -> float:
     return time.perf_counter() - start
 
 
-def benchmark_select_action(repeats: int, down_dims: tuple[int, ...]) -> list[dict]:
+def benchmark_select_action(
+    repeats: int, down_dims: tuple[int, ...], memory_size: int, schedulers: list[str]
+) -> list[dict]:
     rows = []
     for obs_name, with_cameras in (("state", False), ("2x96x96 cameras", True)):
-        for sched_name, (scheduler, steps) in SCHEDULERS.items():
-            policy = make_policy(with_cameras, scheduler, steps, down_dims)
+        for sched_name in schedulers:
+            scheduler, steps = SCHEDULERS[sched_name]
+            policy = make_policy(with_cameras, scheduler, steps, down_dims, memory_size)
             obs = observation(with_cameras)
             n = repeats if steps > 10 else 4 * repeats
             samples: dict[str, list[float]] = {mode: [] for mode in MODES}
@@ -124,10 +145,10 @@ def benchmark_select_action(repeats: int, down_dims: tuple[int, ...]) -> list[di
     return rows
 
 
-def benchmark_nearest_neighbour(repeats: int = 200) -> list[dict]:
+def benchmark_nearest_neighbour(memory_size: int, repeats: int = 200) -> list[dict]:
     rows = []
     for obs_name, with_cameras in (("state", False), ("2x96x96 cameras", True)):
-        memory = make_policy(with_cameras, "DDIM", 10, down_dims=(32, 64, 128)).expert_memory
+        memory = make_policy(with_cameras, "DDIM", 10, (32, 64, 128), memory_size).expert_memory
         for batch in (1, 8):
             query = torch.randn(batch, memory.latent_dim)
             samples = []
@@ -138,7 +159,7 @@ def benchmark_nearest_neighbour(repeats: int = 200) -> list[dict]:
             rows.append(
                 {
                     "observations": obs_name,
-                    "memory_size": MEMORY_SIZE,
+                    "memory_size": memory_size,
                     "latent_dim": memory.latent_dim,
                     "batch": batch,
                     **percentiles(samples[5:]),
@@ -154,23 +175,26 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed chunks per mode (x4 for DDIM-10)")
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/latency.json"))
     parser.add_argument("--down_dims", type=int, nargs="+", default=[256, 512, 1024], help="U-Net widths")
+    parser.add_argument("--memory_size", type=int, default=MEMORY_SIZE, help="expert latents")
+    parser.add_argument("--schedulers", nargs="+", default=list(SCHEDULERS), choices=list(SCHEDULERS))
     args = parser.parse_args()
     torch.manual_seed(0)
-    rows = benchmark_select_action(args.repeats, tuple(args.down_dims))
-    nn_stats = benchmark_nearest_neighbour()
+    rows = benchmark_select_action(args.repeats, tuple(args.down_dims), args.memory_size, args.schedulers)
+    nn_stats = benchmark_nearest_neighbour(args.memory_size)
     print(f"{'observations':<17} {'scheduler':<9} {'mode':<14} {'p50 ms':>9} {'p95 ms':>9} {'x off':>6}")
     for row in rows:
         print(
             f"{row['observations']:<17} {row['scheduler']:<9} {row['mode']:<14} {row['p50_ms']:>9.1f} "
             f"{row['p95_ms']:>9.1f} {row['ratio_vs_off_p50']:>6.2f}"
         )
-    for key in ("batch_1", "batch_8"):
-        s = nn_stats[key]
+    for s in nn_stats:
         print(
-            f"nearest neighbour over {MEMORY_SIZE} latents ({key}): p50 {s['p50_ms']:.3f} ms, p95 {s['p95_ms']:.3f} ms"
+            f"nearest neighbour over {s['memory_size']} latents ({s['observations']}, batch {s['batch']}): "
+            f"p50 {s['p50_ms']:.3f} ms, p95 {s['p95_ms']:.3f} ms"
         )
     result = {
         "down_dims": args.down_dims,
+        "modes": MODES,
         "machine": {
             "platform": platform.platform(),
             "torch": torch.__version__,

@@ -159,6 +159,32 @@ def pretrained_dir(output_dir: Path) -> Path:
     return Path(output_dir) / "checkpoints" / "last" / "pretrained_model"
 
 
+def train_tiny(
+    dataset: tuple[str, str],
+    output_dir: Path,
+    steps: int,
+    policy_type: str = "fbwm",
+    policy_flags: list[str] = TINY_POLICY_FLAGS,
+    extra: list[str] = (),
+) -> Path:
+    """A tiny offline `lerobot-train` run that saves once at the end; returns its pretrained_model dir."""
+    repo_id, root = dataset
+    run_lerobot_train(
+        [
+            f"--policy.type={policy_type}",
+            f"--dataset.repo_id={repo_id}",
+            f"--dataset.root={root}",
+            *policy_flags,
+            *TINY_TRAIN_FLAGS,
+            f"--steps={steps}",
+            f"--save_freq={steps}",
+            f"--output_dir={output_dir}",
+            *extra,
+        ]
+    )
+    return pretrained_dir(output_dir)
+
+
 class FolderHub:
     """A fake Hub: `upload_folder` writes into the local HF cache layout, so the real (offline)
     `hf_hub_download` / `from_pretrained` by repo id read back exactly what was pushed."""

@@ -39,3 +39,91 @@ def test_benchmark_training_writes_both_policies_and_the_breakdown(tmp_path):
     assert {"U-Net forward (dp_loss)", "world model forward (encode + predict)", "optimizer step"} <= set(
         parts
     )
+
+
+def _run_example(name: str, args: list[str], cwd: Path, timeout: int = 600) -> str:
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / name), *args],
+        cwd=cwd,
+        env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HF_HUB_OFFLINE": "1"},
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    assert done.returncode == 0, (done.stdout[-2000:], done.stderr[-3000:])
+    return done.stdout
+
+
+def test_benchmark_latency_lists_every_mode_and_writes_json(tmp_path):
+    from examples.benchmark_latency import MODES
+
+    output = tmp_path / "latency.json"
+    argv = ["--repeats=1", "--down_dims", "16", "32", "--memory_size=200", "--schedulers", "DDIM-10"]
+    stdout = _run_example("benchmark_latency.py", [*argv, f"--output={output}"], tmp_path)
+    report = json.loads(output.read_text())
+    rows = report["select_action"]
+    assert {r["mode"] for r in rows} == set(MODES) >= {"off", "feedback", "step", "rank N=8", "rank N=16"}
+    assert len(rows) == 2 * len(MODES)  # state and cameras
+    for row in rows:
+        assert row["p50_ms"] > 0 and row["ratio_vs_off_p50"] > 0
+        assert row["mode"] in stdout
+    assert len(report["nearest_neighbour"]) == 4 and "nearest neighbour over 200 latents" in stdout
+
+
+def test_guidance_strength_table_on_a_trained_checkpoint(state_dataset, tmp_path):
+    from tests.fbwm_helpers import train_tiny
+
+    checkpoint = train_tiny(state_dataset, tmp_path / "train", steps=4)
+    repo_id, root = state_dataset
+    output = tmp_path / "strength.json"
+    argv = [
+        f"--policy_path={checkpoint}",
+        f"--dataset_repo_id={repo_id}",
+        f"--dataset_root={root}",
+        "--frames=6",
+        "--guidance_steps",
+        "3",
+        f"--output={output}",
+    ]
+    stdout = _run_example("guidance_strength.py", argv, tmp_path)
+    report = json.loads(output.read_text())
+    forms = {(r["form"], r["strength"]) for r in report["rows"]}
+    assert ("score", 0.5) in forms and ("step", 0.1) in forms and len(forms) == 9
+    for row in report["rows"]:
+        assert row["mean_abs_change"] >= 0 and row["energy"] >= 0 and row["mean_abs_change_physical"] >= 0
+        if row["form"] == "step":  # every accepted step lowers the energy
+            assert row["step_size"] is not None and 0 <= row["step_size"] <= row["strength"] + 1e-6
+    assert "x off" in stdout
+
+
+def test_collect_throughput_and_expert_success_run_tiny(tmp_path):
+    throughput = tmp_path / "throughput.json"
+    _run_example(
+        "collect_throughput.py",
+        ["--state-episodes=2", "--pixel-episodes=1", f"--output={throughput}"],
+        tmp_path,
+    )
+    runs = json.loads(throughput.read_text())
+    assert len(runs) == 2 and all(r["episodes"] >= 1 for r in runs)
+    success = tmp_path / "success.json"
+    stdout = _run_example(
+        "expert_success.py", ["--episodes=1", "--sigmas", "0.0", f"--output={success}"], tmp_path
+    )
+    rows = json.loads(success.read_text())
+    assert rows and all(0 <= r["success_rate"] <= 1 and r["episodes"] == 1 for r in rows)
+    assert "wrote" in stdout
+
+
+def test_benchmark_bridge_latency_runs_tiny(tmp_path):
+    output = tmp_path / "bridge.json"
+    stdout = _run_example(
+        "benchmark_bridge_latency.py",
+        ["--rates", "15", "--commands=5", "--image-size=32", f"--out={output}"],
+        tmp_path,
+    )
+    report = json.loads(output.read_text())
+    assert (
+        report["results"][0]["rate_hz"] == 15.0
+        and report["results"][0]["command_to_fresh_state"]["p50_ms"] > 0
+    )
+    assert "target p50" in stdout

@@ -19,13 +19,12 @@ from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
 from tests.fbwm_helpers import (
     TINY_POLICY_FLAGS,
-    TINY_TRAIN_FLAGS,
     FolderHub,
     observation,
     pretrained_dir,
     read_json,
     run_cli,
-    run_lerobot_train,
+    train_tiny,
 )
 
 pytestmark = pytest.mark.slow
@@ -35,21 +34,8 @@ STEPS = 6
 def _train(
     dataset: tuple[str, str], output_dir: Path, policy_type: str = "fbwm", extra: list[str] = ()
 ) -> Path:
-    repo_id, root = dataset
-    flags = [f"--policy.type={policy_type}", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}"]
     policy_flags = TINY_POLICY_FLAGS if policy_type == "fbwm" else _diffusion_flags()
-    run_lerobot_train(
-        [
-            *flags,
-            *policy_flags,
-            *TINY_TRAIN_FLAGS,
-            f"--steps={STEPS}",
-            f"--save_freq={STEPS}",
-            f"--output_dir={output_dir}",
-            *extra,
-        ]
-    )
-    return pretrained_dir(output_dir)
+    return train_tiny(dataset, output_dir, STEPS, policy_type, policy_flags, extra)
 
 
 def _diffusion_flags() -> list[str]:
