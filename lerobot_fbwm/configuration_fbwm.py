@@ -102,10 +102,13 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
 
     # Guidance (docs/method.md, "Equations").
     guidance: str = "feedback"
-    guidance_form: str = "score"
+    # Step form on the last 3 steps by default: on a trained r1lite checkpoint (docs/results) it lowers
+    # the executed chunk's energy ~20x with a 0.03 mean action change; the paper's score form at
+    # lambda = 0.5-1 on all 10 steps raises it.
+    guidance_form: str = "step"
     guidance_scale: float = 1.0
     guidance_step: float = 0.1
-    guidance_steps: int = 10
+    guidance_steps: int = 3
     action_aware_beta: float = 0.5
     feedback_gain: float | list[float] | str = 0.5
     feedback_dt: float = 1.0

@@ -186,6 +186,7 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         for name, value in fields.items():
             setattr(self.config, name, value)
         self._rebuild_observer()
+        self.reset()
 
     def _rebuild_observer(self) -> None:
         """A fresh observer with the configured gain (``calibrated``: the one the expert memory holds)."""
@@ -196,7 +197,6 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
             gain = self.expert_memory.calibrated_gain(cfg.feedback_dt) if stored else None
         self.observer = FeedbackObserver(gain, cfg.feedback_dt, cfg.latent_dim, allow_all_zero=calibrated)
         self.guide.observer = self.observer
-        self.reset()
 
     def reset(self) -> None:
         """Clear the observation/action queues and the feedback state (call at every episode start)."""

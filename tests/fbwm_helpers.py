@@ -110,6 +110,7 @@ def tiny_config(image_size: int | None = None, **overrides):
         down_dims=(16, 32),
         num_train_timesteps=10,
         guidance_steps=3,
+        guidance_form="score",  # the unit tests that set guidance_scale test the paper's form
         wm_dim=32,
         wm_heads=2,
         wm_depth=1,
@@ -141,6 +142,16 @@ def observation(batch_size: int = 2, image_size: int | None = None, seed: int = 
     if image_size is not None:
         obs["observation.images.cam"] = torch.rand(batch_size, 3, image_size, image_size, generator=generator)
     return obs
+
+
+def last_action_of_two_chunks(policy, noise: torch.Tensor) -> torch.Tensor:
+    """A fresh episode of two chunks on changing observations (the world model mispredicts them,
+    so e_t != 0 in the second chunk); returns the last action."""
+    policy.reset()
+    with torch.inference_mode():
+        for step in range(2 * policy.config.n_action_steps):
+            action = policy.select_action(observation(batch_size=1, seed=step), noise=noise.clone())
+    return action
 
 
 def run_cli(main, argv: list[str]) -> None:

@@ -19,9 +19,9 @@ TINY = [
     "--eval_episodes=2",
     "--validation_episodes=2",
     "--eval_batch_size=2",
-    "--guidance_scales",
-    "0.5",
-    "2.0",
+    "--guidance_strengths",
+    "0",
+    "0.1",
     "--rollout_baselines=true",
     "--rollout_checkpoints=2",
     "--rollout_episodes=2",
@@ -62,9 +62,11 @@ def test_results_json_has_every_method_with_intervals(bench_run):
     tuned = saved["tuning"]["methods"]
     assert set(tuned) == {"std_guidance", "feedback_wm", "ours"}
     for tuning in tuned.values():
-        assert len(tuning["grid"]) == 2  # two guidance scales, one value for everything else
-        assert tuning["chosen"]["guidance_scale"] in (0.5, 2.0)
-    assert set(tuned["std_guidance"]["grid"][0]) == {"guidance_scale", "guidance_steps", "validation_success"}
+        assert len(tuning["grid"]) == 2  # strength 0 and one guided strength, one value for everything else
+        assert tuning["grid"][0]["guidance_step"] == 0.0
+        assert tuning["chosen"]["guidance_step"] == 0.1 and tuning["chosen"]["guidance_form"] == "step"
+        assert isinstance(tuning["no_gain"], bool)
+    assert set(tuned["std_guidance"]["grid"][0]) == {"guidance_step", "guidance_steps", "validation_success"}
     assert tuned["std_guidance"]["chosen"]["action_aware_beta"] == 0.0
     # Each method is evaluated with its own settings; Rollout guidance with those of Std. guidance.
     for method, source in (
@@ -73,7 +75,8 @@ def test_results_json_has_every_method_with_intervals(bench_run):
         ("ours", "ours"),
     ):
         stage = json.loads((output_dir / "stages" / f"eval_{method}_ood.json").read_text())["result"]
-        assert stage["guidance"]["guidance_scale"] == tuned[source]["chosen"]["guidance_scale"]
+        assert stage["guidance"]["guidance_step"] == tuned[source]["chosen"]["guidance_step"]
+        assert stage["guidance"]["guidance_form"] == "step"
 
 
 def test_latent_mse_and_residual_are_consistent(bench_run):
@@ -131,7 +134,7 @@ def test_rollout_baselines_warm_start_from_base_and_guide_towards_demos(bench_ru
 
 
 def test_methods_share_the_diffusion_noise_on_the_same_starts(bench_run):
-    """Common random numbers: lambda = 0 guidance reproduces the unguided rollouts exactly."""
+    """Common random numbers: strength-0 guidance reproduces the unguided rollouts exactly (both forms)."""
     import numpy as np
 
     from lerobot_fbwm.bench.evaluate import PolicyEvaluator
@@ -143,15 +146,22 @@ def test_methods_share_the_diffusion_noise_on_the_same_starts(bench_run):
     try:
         seeds = [20_000, 20_001]
         off = evaluator.evaluate("ood", seeds, {"guidance": "off"})
-        zero = evaluator.evaluate("ood", seeds, {"guidance": "feedback", "guidance_scale": 0.0})
-        guided = evaluator.evaluate("ood", seeds, {"guidance": "feedback", "guidance_scale": 50.0})
+        runs = {
+            (form, strength): evaluator.evaluate(
+                "ood", seeds, {"guidance": "feedback", "guidance_form": form, field: strength}
+            )
+            for form, field, strong in (("score", "guidance_scale", 50.0), ("step", "guidance_step", 0.3))
+            for strength in (0.0, strong)
+        }
     finally:
         evaluator.close()
     key = "open_loop_rollout_mse"
-    assert all(np.array_equal(a, b) for a, b in zip(off.latent_mse[key], zero.latent_mse[key], strict=True))
-    assert not all(
-        np.array_equal(a, b) for a, b in zip(off.latent_mse[key], guided.latent_mse[key], strict=True)
-    )
+
+    def same(a, b) -> bool:
+        return all(np.array_equal(x, y) for x, y in zip(a.latent_mse[key], b.latent_mse[key], strict=True))
+
+    assert same(off, runs[("score", 0.0)]) and same(off, runs[("step", 0.0)])
+    assert not same(off, runs[("score", 50.0)]) and not same(off, runs[("step", 0.3)])
 
 
 def test_rerun_skips_finished_stages(bench_run, capsys):

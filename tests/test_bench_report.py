@@ -175,7 +175,48 @@ def test_success_summary_counts_and_interval():
     summary = stats.success_summary([True] * 7 + [False] * 3)
     assert (summary["successes"], summary["episodes"], summary["rate"]) == (7, 10, 0.7)
     assert summary["ci95"] == pytest.approx([0.3968, 0.8922], abs=1e-3)
-    assert stats.success_summary([]) == {"successes": 0, "episodes": 0, "rate": 0.0, "ci95": [0.0, 1.0]}
+    assert summary["outcomes"] == [1] * 7 + [0] * 3
+    assert stats.success_summary([]) == {
+        "successes": 0,
+        "episodes": 0,
+        "rate": 0.0,
+        "ci95": [0.0, 1.0],
+        "outcomes": [],
+    }
+
+
+def test_mcnemar_exact_hand_computed_tables():
+    # 8 discordant pairs, 7 won by A: p = 2 * (C(8,0) + C(8,1)) / 2^8 = 18 / 256.
+    a = [1] * 7 + [0] + [1] * 5 + [0] * 3
+    b = [0] * 7 + [1] + [1] * 5 + [0] * 3
+    test = stats.mcnemar_exact(a, b)
+    assert (test["a_only"], test["b_only"], test["episodes"]) == (7, 1, 16)
+    assert test["p_value"] == pytest.approx(18 / 256)
+    # 10 to 0: p = 2 / 2^10; a balanced table and no discordant pair give p = 1.
+    assert stats.mcnemar_exact([1] * 10, [0] * 10)["p_value"] == pytest.approx(2 / 1024)
+    assert stats.mcnemar_exact([1, 0, 1, 0], [0, 1, 0, 1])["p_value"] == 1.0
+    assert stats.mcnemar_exact([1, 1, 0], [1, 1, 0]) == {
+        "a_only": 0,
+        "b_only": 0,
+        "episodes": 3,
+        "p_value": 1.0,
+    }
+    # Symmetric in its arguments, apart from which side is A.
+    swapped = stats.mcnemar_exact(b, a)
+    assert (swapped["a_only"], swapped["b_only"], swapped["p_value"]) == (1, 7, test["p_value"])
+    with pytest.raises(ValueError, match="differ in length"):
+        stats.mcnemar_exact([1, 0], [1])
+
+
+def test_report_and_table_give_paired_mcnemar_lines(missing_results):
+    results = copy.deepcopy(missing_results)
+    results["methods"]["ours"]["ood"]["outcomes"] = [1] * 5 + [0] * 5
+    results["methods"]["base"]["ood"]["outcomes"] = [0] * 4 + [1] + [0] * 5
+    tests = report.paired_tests(report.summarised_methods(results))
+    assert [(t["a"], t["b"], t["split"]) for t in tests] == [("ours", "base", "ood")]
+    assert (tests[0]["a_only"], tests[0]["b_only"]) == (4, 0) and tests[0]["p_value"] == pytest.approx(2 / 16)
+    table = report.format_table(results)
+    assert "vs Base (OOD): 4 episodes won by" in table and "exact McNemar p = 0.125" in table
 
 
 def test_mse_reduction_top_share_and_bound_hand_cases():

@@ -7,7 +7,7 @@ import torch
 
 from lerobot_fbwm.calibration import held_out_distances
 from lerobot_fbwm.expert_memory import ExpertLatentMemory
-from tests.fbwm_helpers import observation, tiny_policy
+from tests.fbwm_helpers import last_action_of_two_chunks, observation, tiny_policy
 
 BATCH = 4
 # The bench's sampler (deterministic DDIM); tests that need DDPM's noise seed it.
@@ -117,10 +117,7 @@ def test_belief_and_observation_sources_guide_differently():
     last = {}
     for source in ("observation", "belief"):
         policy.config.feedback_source = source
-        policy.reset()
-        with torch.inference_mode():
-            for step in range(2 * policy.config.n_action_steps):
-                last[source] = policy.select_action(observation(batch_size=1, seed=step), noise=noise.clone())
+        last[source] = last_action_of_two_chunks(policy, noise)
     assert not torch.allclose(last["observation"], last["belief"])
 
 

@@ -7,7 +7,7 @@ import torch
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
-from tests.fbwm_helpers import observation, tiny_policy
+from tests.fbwm_helpers import last_action_of_two_chunks, observation, tiny_policy
 
 
 def _chunk(policy, obs, mode: str, noise: torch.Tensor, **overrides) -> tuple[torch.Tensor, torch.Tensor]:
@@ -48,12 +48,7 @@ def test_feedback_and_open_loop_differ_once_residual_is_nonzero():
     chunks = {}
     for mode in ("open_loop", "feedback"):
         policy.config.guidance = mode
-        policy.reset()
-        with torch.inference_mode():
-            for step in range(2 * policy.config.n_action_steps):
-                obs = observation(batch_size=1, seed=step)  # the world model mispredicts these: e_t != 0
-                action = policy.select_action(obs, noise=noise.clone())
-        chunks[mode] = action
+        chunks[mode] = last_action_of_two_chunks(policy, noise)
     assert policy.observer.residual.abs().max() > 0
     assert not torch.allclose(chunks["open_loop"], chunks["feedback"])
 

@@ -43,8 +43,11 @@ def build_parser() -> argparse.ArgumentParser:
     for name in OVERRIDABLE:
         parser.add_argument(f"--{name}", type=int)
     parser.add_argument("--rollout_baselines", choices=("true", "false"))
-    for name in ("guidance_scales", "feedback_gains", "betas"):
+    for name in ("guidance_strengths", "feedback_gains", "betas"):
         parser.add_argument(f"--{name}", type=float, nargs="+")
+    parser.add_argument(
+        "--guidance_form", choices=("score", "step"), help="strength form of the guided methods"
+    )
     parser.add_argument("--guidance_steps", type=int, nargs="+")
     parser.add_argument(
         "--analysis",
@@ -58,7 +61,14 @@ def run_bench(argv: list[str] | None = None) -> dict:
     """Parse ``argv``, run the benchmark, write results.json + report; returns the results."""
     args = build_parser().parse_args(argv)
     overrides = json.loads(args.config.read_text()) if args.config else {}
-    for name in (*OVERRIDABLE, "guidance_scales", "feedback_gains", "betas", "guidance_steps"):
+    for name in (
+        *OVERRIDABLE,
+        "guidance_strengths",
+        "guidance_form",
+        "feedback_gains",
+        "betas",
+        "guidance_steps",
+    ):
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
     if args.rollout_baselines is not None:

@@ -41,12 +41,14 @@ from lerobot_fbwm.bench.stats import mse_reduction, residual_bound, success_summ
 
 logger = logging.getLogger(__name__)
 
-# Guided method -> the guidance fields tuned for it; (lambda, tau_g) first, searched as a grid.
+# Guided method -> the guidance fields tuned for it; (strength, tau_g) first, searched as a grid.
+# "strength" is the field of the preset's guidance_form (STRENGTH_FIELD).
 TUNED_FIELDS = {
-    "std_guidance": ("guidance_scale", "guidance_steps"),
-    "feedback_wm": ("guidance_scale", "guidance_steps", "feedback_gain"),
-    "ours": ("guidance_scale", "guidance_steps", "feedback_gain", "action_aware_beta"),
+    "std_guidance": ("strength", "guidance_steps"),
+    "feedback_wm": ("strength", "guidance_steps", "feedback_gain"),
+    "ours": ("strength", "guidance_steps", "feedback_gain", "action_aware_beta"),
 }
+STRENGTH_FIELD = {"score": "guidance_scale", "step": "guidance_step"}
 # Methods run with another method's tuned settings: Rollout guidance is Std. guidance on another world
 # model; unguided methods only use L, for the observer that measures the latent MSE along their rollouts.
 TUNING_SOURCE = {
@@ -297,32 +299,63 @@ class Benchmark:
             evaluator.close()
 
     def _search(self, evaluator: PolicyEvaluator, method: str, fields: tuple[str, ...]) -> dict[str, Any]:
-        """Coordinate search: the grid of (lambda, tau_g), then each other field in turn."""
+        """Coordinate search: the grid of (strength, tau_g), then each other field in turn.
+
+        Strength 0 (the unguided policy) is scored once. Ties go to the weaker setting (the grid runs
+        from weak to strong and only a strictly better rate replaces the best). The chosen point is the
+        best guided one (strength > 0); ``no_gain`` says it does not beat strength 0 on validation.
+        """
         p = self.preset
+        strength_field = STRENGTH_FIELD[p.guidance_form]
+        fields = tuple(strength_field if f == "strength" else f for f in fields)
         values = {
-            "guidance_scale": p.guidance_scales,
-            "guidance_steps": p.guidance_steps,
+            strength_field: sorted(p.guidance_strengths),
+            "guidance_steps": sorted(p.guidance_steps),
             "feedback_gain": p.feedback_gains,
             "action_aware_beta": p.betas,
         }
+        guided_strengths = [v for v in values[strength_field] if v > 0] or [max(values[strength_field])]
         best = {name: options[0] for name, options in values.items()}
-        best_score, grid = -1.0, []
+        best[strength_field] = guided_strengths[0]
+        best_score, grid, scored = -1.0, [], set()
+        zero_score = None
+
+        def score(candidate: dict) -> float:
+            guidance = {"guidance_form": p.guidance_form, **candidate, **METHOD_GUIDANCE[method]}
+            rate = float(np.mean(evaluator.evaluate("ood", self.validation_seeds, guidance).successes))
+            grid.append({**{k: candidate[k] for k in fields}, "validation_success": rate})
+            return rate
+
+        if 0.0 in values[strength_field]:
+            zero_score = score({**best, strength_field: 0.0})
         first = [
-            {"guidance_scale": s, "guidance_steps": n} for s in p.guidance_scales for n in p.guidance_steps
+            {strength_field: s, "guidance_steps": n}
+            for s in guided_strengths
+            for n in values["guidance_steps"]
         ]
         stages = [first] + [[{name: v} for v in values[name]] for name in fields[2:]]
         for stage in stages:
             for change in stage:
                 candidate = {**best, **change}
-                if grid and candidate == best:
-                    continue  # already scored
-                guidance = {**candidate, **METHOD_GUIDANCE[method]}
-                rate = float(np.mean(evaluator.evaluate("ood", self.validation_seeds, guidance).successes))
-                grid.append({**{k: candidate[k] for k in fields}, "validation_success": rate})
+                key = tuple(sorted(candidate.items()))
+                if key in scored:
+                    continue
+                scored.add(key)
+                rate = score(candidate)
                 if rate > best_score:
                     best, best_score = candidate, rate
-        chosen = {**best, **{k: v for k, v in METHOD_GUIDANCE[method].items() if k in best}}
-        return {"grid": grid, "chosen": chosen, "validation_success": best_score}
+        chosen = {
+            "guidance_form": p.guidance_form,
+            **best,
+            **{k: v for k, v in METHOD_GUIDANCE[method].items() if k in best},
+        }
+        return {
+            "grid": grid,
+            "chosen": chosen,
+            "validation_success": best_score,
+            "strength_zero_success": zero_score,
+            "no_gain": zero_score is not None and best_score <= zero_score,
+        }
 
     def evaluate_method(self, checkpoint: str, method: str, chosen: dict, setting: str) -> dict[str, Any]:
         guidance = {**chosen, **METHOD_GUIDANCE[method]}

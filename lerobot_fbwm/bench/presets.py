@@ -50,8 +50,11 @@ class BenchPreset:
     eval_episodes: int  # per method and setting (ID, OOD), on the test seeds
     validation_episodes: int  # per grid point, OOD, on the validation seeds
     eval_batch_size: int
-    # Guidance hyper-parameter grid searched on the validation seeds (product of the lists).
-    guidance_scales: list[float]
+    # Guidance hyper-parameter grid searched on the validation seeds: (strength, tau_g) as a product,
+    # then the other fields one at a time. The strength is lambda for guidance_form=score and eta
+    # (normalised action units) for guidance_form=step; the grid holds 0 (= Base) and is log-spaced up
+    # to where guidance clearly hurts.
+    guidance_strengths: list[float]
     guidance_steps: list[int]
     feedback_gains: list[float]
     betas: list[float]
@@ -63,6 +66,7 @@ class BenchPreset:
     rollout_episodes: int = 10
     retrain_steps: int | None = None
     policy_flags: list[str] = field(default_factory=list)
+    guidance_form: str = "step"
 
     def with_overrides(self, **overrides: Any) -> BenchPreset:
         return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})
@@ -95,8 +99,8 @@ PRESETS: dict[str, BenchPreset] = {
         eval_episodes=20,
         validation_episodes=10,
         eval_batch_size=10,
-        guidance_scales=[0.5, 2.0],
-        guidance_steps=[5],
+        guidance_strengths=[0.0, 0.03, 0.1, 0.3],
+        guidance_steps=[3],
         feedback_gains=[0.5],
         betas=[0.5],
         rollout_baselines=False,
@@ -109,8 +113,8 @@ PRESETS: dict[str, BenchPreset] = {
         eval_episodes=100,
         validation_episodes=50,
         eval_batch_size=20,
-        guidance_scales=[0.5, 1.0, 2.0, 4.0],
-        guidance_steps=[3, 6],
+        guidance_strengths=[0.0, 0.01, 0.03, 0.1, 0.3, 1.0],
+        guidance_steps=[3, 10],
         feedback_gains=[0.3, 0.8],
         betas=[0.25, 0.75],
         rollout_baselines=True,

@@ -23,6 +23,7 @@ from lerobot_fbwm.bench.plots import (
 from lerobot_fbwm.bench.stats import (
     complete_summary,
     entry_reduction,
+    mcnemar_exact,
     residual_bound,
     top_count,
     top_share,
@@ -42,6 +43,7 @@ METHOD_LABELS = {
 VERSION_KEYS = ("python", "torch", "lerobot", "mujoco", "lerobot_policy_fbwm")
 HYPERPARAMETER_LABELS = {
     "guidance_scale": "λ (guidance_scale)",
+    "guidance_step": "η (guidance_step)",
     "guidance_steps": "τ_g (guidance_steps)",
     "feedback_gain": "L (feedback_gain)",
     "action_aware_beta": "β (action_aware_beta)",
@@ -86,6 +88,32 @@ def summarised_methods(results: Mapping[str, Any]) -> dict[str, dict]:
         }
         for key in ordered
     }
+
+
+# Paired comparisons on the test episodes: (A, B) method keys.
+PAIRED_COMPARISONS = (("ours", "base"), ("ours", "std_guidance"))
+
+
+def paired_tests(methods: Mapping[str, dict]) -> list[dict]:
+    """Exact McNemar tests of ``PAIRED_COMPARISONS`` per split, where both sides kept their outcomes."""
+    tests = []
+    for a, b in PAIRED_COMPARISONS:
+        for split in ("id", "ood"):
+            left, right = (methods.get(k, {}).get(split) or {} for k in (a, b))
+            if "outcomes" in left and "outcomes" in right and len(left["outcomes"]) == len(right["outcomes"]):
+                tests.append(
+                    {"a": a, "b": b, "split": split, **mcnemar_exact(left["outcomes"], right["outcomes"])}
+                )
+    return tests
+
+
+def _paired_lines(methods: Mapping[str, dict]) -> list[str]:
+    labels = {key: entry["label"] for key, entry in methods.items()}
+    return [
+        f"{labels[t['a']]} vs {labels[t['b']]} ({t['split'].upper()}): {t['a_only']} episodes won by "
+        f"{labels[t['a']]} alone, {t['b_only']} by {labels[t['b']]} alone, exact McNemar p = {t['p_value']:.3g}"
+        for t in paired_tests(methods)
+    ]
 
 
 def _missing_methods(methods: Mapping[str, Any]) -> list[str]:
@@ -338,6 +366,7 @@ def format_table(results: Mapping[str, Any]) -> str:
     ]
     if missing := _missing_methods(methods):
         lines.append(f"Not run: {', '.join(missing)}")
+    lines += _paired_lines(methods)
     lines.append(_mse_line(results))
     if results.get("latent_mse_one_step"):
         lines.append(_mse_line(results, "latent_mse_one_step", ", one-step"))
@@ -415,6 +444,13 @@ def _section_results(
     ]
     if missing := _missing_methods(methods):
         lines += [f"Not run: {', '.join(missing)}.", ""]
+    if paired := _paired_lines(methods):
+        lines += [
+            "Paired test episodes (same seeds for every method):",
+            "",
+            *[f"- {line}" for line in paired],
+            "",
+        ]
     lines += [images["success"], "", "## Latent prediction MSE (open-loop vs feedback world model)", ""]
     latent_mse = results.get("latent_mse") or {}
     one_step = results.get("latent_mse_one_step") or {}
@@ -488,6 +524,13 @@ def _section_tuning(results: Mapping[str, Any]) -> list[str]:
         score = tuning.get("validation_success")
         suffix = f" (validation success {_fmt(score)})" if score is not None else ""
         lines += [f"### {METHOD_LABELS.get(method, method)}", "", f"Chosen: {settings}{suffix}.", ""]
+        if tuning.get("no_gain"):
+            lines += [
+                f"**No gain**: no guided setting beats strength 0 (validation success "
+                f"{_fmt(tuning.get('strength_zero_success'))}) on validation; the best guided setting is "
+                "evaluated and reported anyway.",
+                "",
+            ]
         if tuning.get("grid"):
             lines += [_markdown_table(*_hyperparameter_rows(tuning)), ""]
     return lines

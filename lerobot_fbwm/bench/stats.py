@@ -53,8 +53,26 @@ def complete_summary(split: Mapping[str, Any] | None) -> dict | None:
 
 
 def success_summary(successes: list[bool]) -> dict:
-    """Success count, rate and 95 % Wilson interval of a list of per-episode outcomes."""
-    return summary_from_counts(sum(bool(s) for s in successes), len(successes))
+    """Success count, rate, 95 % Wilson interval, and the per-episode outcomes (for paired tests)."""
+    return {
+        **summary_from_counts(sum(bool(s) for s in successes), len(successes)),
+        "outcomes": [int(bool(s)) for s in successes],
+    }
+
+
+def mcnemar_exact(outcomes_a: Sequence[int], outcomes_b: Sequence[int]) -> dict:
+    """Exact two-sided McNemar test on paired binary outcomes (same episodes, same seeds).
+
+    Only discordant pairs count: ``a_only`` episodes succeed with A alone, ``b_only`` with B alone;
+    under H0 each discordant pair is a fair coin, so p = min(1, 2 P[Bin(a_only + b_only, 1/2) <= min]).
+    """
+    if len(outcomes_a) != len(outcomes_b):
+        raise ValueError(f"Paired outcomes differ in length: {len(outcomes_a)} vs {len(outcomes_b)}.")
+    a_only = sum(1 for a, b in zip(outcomes_a, outcomes_b, strict=True) if a and not b)
+    b_only = sum(1 for a, b in zip(outcomes_a, outcomes_b, strict=True) if b and not a)
+    discordant = a_only + b_only
+    tail = sum(math.comb(discordant, k) for k in range(min(a_only, b_only) + 1)) / 2**discordant
+    return {"a_only": a_only, "b_only": b_only, "episodes": len(outcomes_a), "p_value": min(1.0, 2 * tail)}
 
 
 def mse_reduction(open_loop_mse: float, feedback_mse: float) -> float:
