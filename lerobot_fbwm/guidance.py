@@ -328,10 +328,8 @@ class GuidedDiffusionModel(DiffusionModel):
                 model_output = self.unet(sample, t_batch, global_cond=global_cond)
                 self._record_clipping(sample, model_output, alpha_bar)
                 out = scheduler.step(model_output, t, sample, generator=generator)
+                # Gated-off rows get a zero gradient in energy_gradient, hence no step.
                 shift = guide.descent_step(out.pred_original_sample)
-                gate = guide.gate_rows(sample.shape[0])
-                if gate is not None:
-                    shift = shift * gate[:, None, None]
                 sample = out.prev_sample + x0_weight(scheduler, int(t)) * shift
                 continue
             sample = scheduler.step(model_output, t, sample, generator=generator).prev_sample
