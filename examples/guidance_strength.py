@@ -70,6 +70,7 @@ def main() -> None:
     args = parser.parse_args()
 
     policy = FeedbackGuidedDiffusionPolicy.from_pretrained(args.policy_path).eval()
+    policy.record_evaluation()  # the executed chunk's energy is an evaluation-only record
     preprocessor, _ = make_pre_post_processors(policy.config, pretrained_path=args.policy_path)
     raw = load_frames(policy, args.dataset_repo_id, args.dataset_root, args.frames)
     batch = preprocessor(dict(raw))

@@ -16,6 +16,22 @@ GUIDANCE_MODES = ("off", "open_loop", "feedback")
 GUIDANCE_GRADIENTS = ("noisy_action", "x0")
 GUIDANCE_FORMS = ("score", "step")
 FEEDBACK_SOURCES = ("observation", "belief")
+# The fields a trained checkpoint may switch at run time (FeedbackGuidedDiffusionPolicy.configure_guidance):
+# every baseline and ablation is a setting of these on one checkpoint.
+GUIDANCE_FIELDS = (
+    "guidance",
+    "guidance_form",
+    "guidance_scale",
+    "guidance_step",
+    "guidance_steps",
+    "action_aware_beta",
+    "feedback_gain",
+    "feedback_dt",
+    "feedback_source",
+    "guidance_grad",
+    "num_candidates",
+    "guidance_gate_quantile",
+)
 # `feedback_gain` value that selects the gain stored by calibration (feedback_gain.py).
 CALIBRATED_GAIN = "calibrated"
 # The diffusion RGB encoder (ResNet, stride 32, then spatial softmax) needs a feature map of at least
@@ -84,8 +100,9 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
 
     Wrapping a trained plain ``diffusion`` checkpoint:
         base_policy_path: local dir or Hub repo id of a LeRobot ``diffusion`` policy. Its architecture
-            fields and weights are taken over, the diffusion policy is frozen and only the world model
-            is trained (``--policy.type=fbwm --policy.base_policy_path=...``). The normalisation stats
+            fields (read when the policy is built: ``adopt_base_policy_architecture``) and weights are
+            taken over, the diffusion policy is frozen and only the world model is trained
+            (``--policy.type=fbwm --policy.base_policy_path=...``). The normalisation stats
             are the wrapped checkpoint's own, whatever the training dataset: its weights expect them.
         freeze_base_policy: False fine-tunes the wrapped diffusion weights together with the world
             model instead of freezing them (e.g. on demos plus rollouts, the Mixed / Filtered BC
@@ -152,13 +169,13 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     load_base_world_model: bool = False
 
     def __post_init__(self) -> None:
+        # Validation only: no file or Hub access here (the wrapped checkpoint is read by
+        # adopt_base_policy_architecture, at policy construction).
         if self.base_policy_path is None and (self.load_base_world_model or not self.freeze_base_policy):
             raise ValueError(
                 "`load_base_world_model` and `freeze_base_policy=false` act on the checkpoint named by "
                 "`base_policy_path`, which is not set."
             )
-        if self.base_policy_path is not None:
-            self._adopt_base_policy_architecture()
         super().__post_init__()
         if self.guidance not in GUIDANCE_MODES:
             raise ValueError(f"`guidance` must be one of {GUIDANCE_MODES}, got {self.guidance!r}.")
@@ -208,19 +225,40 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
             raise ValueError(f"`wm_dim` ({self.wm_dim}) must be divisible by `wm_heads` ({self.wm_heads}).")
         self._check_gain()
 
-    def _adopt_base_policy_architecture(self) -> None:
-        """Copy the architecture fields of the wrapped diffusion checkpoint, so its weights fit.
+    def adopt_base_policy_architecture(self) -> list[str]:
+        """Copy the architecture fields of the wrapped checkpoint (``base_policy_path``) so its weights fit.
 
-        Idempotent; silently skipped when the base checkpoint is not reachable (e.g. when a trained fbwm
-        checkpoint is reloaded on another machine: its config already holds the adopted fields).
+        The explicit step that reads the checkpoint (a local directory or the Hub); the policy runs it
+        when it is constructed for training, never when a trained fbwm checkpoint is loaded (its config
+        already holds the adopted fields). Returns the names of the fields that changed. Raises
+        ValueError when the checkpoint cannot be read, and when it changes a field that sets the
+        training windows (``n_obs_steps``, ``horizon``, ``n_action_steps``): ``lerobot-train`` builds
+        the dataset from those before the policy exists, so they must be given on the command line.
         """
         from lerobot_fbwm.base_policy import load_base_diffusion_config
 
-        base = load_base_diffusion_config(self.base_policy_path, required=False)
-        if base is None:
-            return
-        for name in DIFFUSION_ARCHITECTURE_FIELDS:
+        if self.base_policy_path is None:
+            return []
+        try:
+            base = load_base_diffusion_config(self.base_policy_path, required=True)
+        except FileNotFoundError as err:
+            raise ValueError(f"`base_policy_path` {self.base_policy_path!r} cannot be read: {err}") from err
+        changed = [
+            name for name in DIFFUSION_ARCHITECTURE_FIELDS if getattr(self, name) != getattr(base, name)
+        ]
+        windows = [name for name in WINDOW_FIELDS if name in changed]
+        if windows:
+            flags = " ".join(f"--policy.{name}={getattr(base, name)}" for name in windows)
+            raise ValueError(
+                f"The wrapped checkpoint {self.base_policy_path} was trained with "
+                + ", ".join(f"{name}={getattr(base, name)}" for name in windows)
+                + f", this config has {', '.join(f'{n}={getattr(self, n)}' for n in windows)}. They set the "
+                f"training windows, which are built before the policy: pass {flags}."
+            )
+        for name in changed:
             setattr(self, name, getattr(base, name))
+        self.__post_init__()  # validate the adopted combination
+        return changed
 
     @property
     def resolved_num_inference_steps(self) -> int:
@@ -290,6 +328,8 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
         check_feedback_gain(self.feedback_gain, self.feedback_dt, latent_dim=latent_dim)
 
 
+# Fields that set the dataset's sampling windows (observation_delta_indices, action_delta_indices).
+WINDOW_FIELDS = ("n_obs_steps", "horizon", "n_action_steps")
 # DiffusionConfig fields that define the network and the noise schedule of a diffusion checkpoint.
 DIFFUSION_ARCHITECTURE_FIELDS = (
     "n_obs_steps",

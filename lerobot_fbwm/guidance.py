@@ -103,6 +103,9 @@ class FeedbackGuide:
         self.chunk_end = self.chunk_start + config.n_action_steps
         self.latent: Tensor | None = None
         self.gate: Tensor | None = None  # (B,) 1.0 where guidance acts, None = everywhere
+        # Evaluation-only work (one more nearest-neighbour search per chunk): the executed chunk's
+        # energy and the nearest-expert distance of ungated chunks. Off at deployment.
+        self.record = False
         self.last_chunk_energy: Tensor | None = None
         self.last_candidate_energies: Tensor | None = None  # (B, N) with sample-and-rank
         self.diagnostics = GuidanceDiagnostics()
@@ -142,10 +145,11 @@ class FeedbackGuide:
         self.latent = self.current_latent(global_cond)
         self.observer.observe(self.latent)
         self.gate = None
-        if cfg.guidance != "off" and not self.memory.is_empty:
+        gated = cfg.guidance_gate_quantile is not None
+        if cfg.guidance != "off" and not self.memory.is_empty and (gated or self.record):
             distance = self.memory.nearest_distance(self.latent)
             self.diagnostics.add("nearest_distance", distance)
-            if cfg.guidance_gate_quantile is not None:
+            if gated:
                 threshold = self.memory.gate_threshold(cfg.guidance_gate_quantile)
                 self.gate = (distance > threshold).to(self.latent.dtype)
                 self.diagnostics.add("gate_active", self.gate)
@@ -243,7 +247,7 @@ class FeedbackGuide:
     def end_chunk(self, actions: Tensor) -> None:
         executed = self.executed_chunk(actions)
         open_loop = self.world_model(self.latent, executed)
-        if not self.memory.is_empty:
+        if self.record and not self.memory.is_empty:
             prediction = open_loop + self.guidance_correction()
             self.last_chunk_energy = control_energy(prediction, self.memory, self.weights())
         self.observer.advance(self.latent, open_loop)

@@ -23,7 +23,7 @@ from safetensors.torch import load_file
 from torch import Tensor
 
 from lerobot_fbwm.base_policy import base_policy_weights_file, resolve_checkpoint_file
-from lerobot_fbwm.configuration_fbwm import CALIBRATED_GAIN, FeedbackGuidedDiffusionConfig
+from lerobot_fbwm.configuration_fbwm import CALIBRATED_GAIN, GUIDANCE_FIELDS, FeedbackGuidedDiffusionConfig
 from lerobot_fbwm.expert_memory import CALIBRATE_HINT, EXPERT_MEMORY_FILE, ExpertLatentMemory
 from lerobot_fbwm.guidance import FeedbackGuide, GuidedDiffusionModel
 from lerobot_fbwm.observer import FeedbackObserver
@@ -41,6 +41,11 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
 
     def __init__(self, config: FeedbackGuidedDiffusionConfig, **kwargs: Any):
         # kwargs: `dataset_stats` / `dataset_meta` from lerobot-train's make_policy.
+        wrapping = config.base_policy_path is not None and not _LOADING_CHECKPOINT.get()
+        if wrapping:  # before the U-Net is built: it must have the wrapped checkpoint's shape
+            adopted = config.adopt_base_policy_architecture()
+            if adopted:
+                logging.info("fbwm: took %s from the wrapped checkpoint.", ", ".join(adopted))
         super().__init__(config, **kwargs)
         # Method-only subclass of DiffusionModel (overrides conditional_sample): swapping the class keeps
         # the module, its weights and its state-dict keys, and avoids building the U-Net twice.
@@ -59,12 +64,13 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         # Saved with the weights: gates `wm_start_step` and survives resume.
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
         self.guide = FeedbackGuide(config, self.world_model, self.expert_memory, None)
+        self._recording = False
         self._rebuild_observer()
         self.diffusion.guide = self.guide
         self._dataset_meta = kwargs.get("dataset_meta")
         self._dataset_stats = kwargs.get("dataset_stats")
         self._memory_train_step: int | None = None
-        if config.base_policy_path is not None and not _LOADING_CHECKPOINT.get():
+        if wrapping:
             self._load_base_policy(config.base_policy_path)
 
     # ------------------------------------------------------------------ wrapping a diffusion checkpoint
@@ -174,13 +180,14 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
 
     # ------------------------------------------------------------------ inference
     def configure_guidance(self, **fields: Any) -> None:
-        """Switch method at run time (``guidance``, ``guidance_scale``, ``feedback_gain``, ...).
-
-        Validates like the config does and rebuilds the observer when the gain changes.
+        """Switch method at run time: any of ``GUIDANCE_FIELDS`` (``guidance``, ``guidance_step``,
+        ``feedback_gain``, ...). Validates like the config does, rebuilds the observer and resets it.
         """
-        unknown = set(fields) - set(self.config.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"Unknown fbwm config fields: {sorted(unknown)}")
+        other = sorted(set(fields) - set(GUIDANCE_FIELDS))
+        if other:
+            raise ValueError(
+                f"configure_guidance only switches the guidance fields {list(GUIDANCE_FIELDS)}; got {other}."
+            )
         candidate = dataclasses.replace(self.config, **fields)  # runs __post_init__ validation
         candidate.validate_features()
         for name, value in fields.items():
@@ -195,8 +202,19 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         if calibrated:
             stored = self.expert_memory.feedback_gain_dt.numel() > 0
             gain = self.expert_memory.calibrated_gain(cfg.feedback_dt) if stored else None
-        self.observer = FeedbackObserver(gain, cfg.feedback_dt, cfg.latent_dim, allow_all_zero=calibrated)
+        self.observer = FeedbackObserver(
+            gain, cfg.feedback_dt, cfg.latent_dim, allow_all_zero=calibrated, record=self._recording
+        )
         self.guide.observer = self.observer
+
+    def record_evaluation(self, enabled: bool = True) -> None:
+        """Keep the evaluation-only records: the observer's per-step history and the executed chunk's
+        energy (``guide.last_chunk_energy``). Off by default, so a deployed policy keeps constant memory
+        and skips the extra nearest-neighbour search; the bench and the tests switch it on.
+        """
+        self._recording = enabled
+        self.observer.record = enabled
+        self.guide.record = enabled
 
     def reset(self) -> None:
         """Clear the observation/action queues and the feedback state (call at every episode start)."""

@@ -87,8 +87,9 @@ class FeedbackObserver:
     Lazily initialised from the first latent after ``reset()`` (the batch size is unknown before).
     ``feedback_gain=None`` is a gain not known yet (``calibrated`` before a calibrated memory is loaded):
     such an observer refuses to run.
-    With ``record=True`` it keeps, per control step, the open-loop and corrected one-step prediction
-    errors and the latents, for evaluation (see ``history``).
+    With ``record=True`` (off by default, so a policy deployed for hours keeps constant memory) it keeps,
+    per control step, the open-loop and corrected one-step prediction errors and the latents, for
+    evaluation (see ``history``). ``num_observed`` counts the observations since ``reset()`` either way.
     """
 
     def __init__(
@@ -97,6 +98,7 @@ class FeedbackObserver:
         feedback_dt: float,
         latent_dim: int,
         allow_all_zero: bool = False,
+        record: bool = False,
     ):
         self.gain = (
             None
@@ -105,7 +107,7 @@ class FeedbackObserver:
         )
         self.dt = float(feedback_dt)
         self.latent_dim = latent_dim
-        self.record = True
+        self.record = record
         self.reset()
 
     def reset(self) -> None:
@@ -114,6 +116,7 @@ class FeedbackObserver:
         self.open_loop_belief: Tensor | None = None  # z_ol_t: the belief with L = 0 (evaluation only)
         self._pending_open_loop: Tensor | None = None  # f(z_t, A_exec), compared with z_{t+1}
         self._pending_feedback: Tensor | None = None  # z_fb(A_exec)
+        self.num_observed = 0
         self.history: dict[str, list[Tensor]] = {
             "latent": [],
             "open_loop_prediction": [],
@@ -154,6 +157,7 @@ class FeedbackObserver:
                 f"{CALIBRATE_HINT}"
             )
         latent = latent.detach()
+        self.num_observed += 1
         if self.belief is None or self.belief.shape != latent.shape:
             self.belief = latent.clone()
             self.open_loop_belief = latent.clone()

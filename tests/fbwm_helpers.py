@@ -120,8 +120,13 @@ def tiny_config(image_size: int | None = None, **overrides):
     return FeedbackGuidedDiffusionConfig(**kwargs)
 
 
-def tiny_policy(image_size: int | None = None, memory_size: int = 64, seed: int = 0, **overrides):
-    """A tiny fbwm policy with a non-trivial (random) world model and a random expert memory."""
+def tiny_policy(
+    image_size: int | None = None, memory_size: int = 64, seed: int = 0, record: bool = True, **overrides
+):
+    """A tiny fbwm policy with a non-trivial (random) world model and a random expert memory.
+
+    ``record``: keep the evaluation-only records (observer history, chunk energy) as the bench does.
+    """
     from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     torch.manual_seed(seed)
@@ -130,6 +135,7 @@ def tiny_policy(image_size: int | None = None, memory_size: int = 64, seed: int 
     if memory_size:
         latent_dim = policy.config.latent_dim
         policy.expert_memory.set(torch.randn(memory_size, latent_dim), torch.rand(latent_dim) + 0.1)
+    policy.record_evaluation(record)
     return policy.eval()
 
 

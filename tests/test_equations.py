@@ -18,7 +18,7 @@ from lerobot_fbwm.world_model import LatentWorldModel
 
 
 def test_observer_first_observation_sets_belief_and_zero_residual():
-    observer = FeedbackObserver(0.5, 1.0, latent_dim=3)
+    observer = FeedbackObserver(0.5, 1.0, latent_dim=3, record=True)
     z0 = torch.tensor([[1.0, 2.0, 3.0], [0.0, -1.0, 4.0]])
     residual = observer.observe(z0)
     assert torch.equal(observer.belief, z0)
@@ -27,7 +27,7 @@ def test_observer_first_observation_sets_belief_and_zero_residual():
 
 def test_observer_update_and_residual_match_method_equations():
     gain, dt = torch.tensor([0.5, 0.25]), 0.8
-    observer = FeedbackObserver(gain.tolist(), dt, latent_dim=2)
+    observer = FeedbackObserver(gain.tolist(), dt, latent_dim=2, record=True)
     z0 = torch.tensor([[1.0, -1.0]])
     observer.observe(z0)
     f0 = torch.tensor([[1.5, -0.5]])  # f(z_0, A_0)
@@ -52,7 +52,7 @@ def test_observer_update_and_residual_match_method_equations():
 
 def _run_constant_residual(gain: float, dt: float, residual: torch.Tensor, steps: int):
     """z_{t+1} = f(z_t, A_t) + d: a world model that is always off by the same d."""
-    observer = FeedbackObserver(gain, dt, latent_dim=residual.numel())
+    observer = FeedbackObserver(gain, dt, latent_dim=residual.numel(), record=True)
     z = torch.zeros(1, residual.numel())
     observer.observe(z)
     for _ in range(steps):
@@ -97,7 +97,7 @@ def test_residual_bound_gamma_over_lambda_min(gain):
     """With ||Delta|| <= gamma (velocity residual, d = dt*Delta), lim ||e|| <= gamma / lambda_min(L)."""
     dt, gamma = 0.5, 0.4
     generator = torch.Generator().manual_seed(0)
-    observer = FeedbackObserver(gain, dt, latent_dim=2)
+    observer = FeedbackObserver(gain, dt, latent_dim=2, record=True)
     z = torch.zeros(1, 2)
     observer.observe(z)
     worst = 0.0

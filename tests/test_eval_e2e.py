@@ -111,7 +111,7 @@ def test_lerobot_eval_resets_fbwm_observer_for_every_batch(demos, tmp_path, monk
 
     def spying_reset(self) -> None:
         live_before = hasattr(self, "observer") and self.observer.initialized
-        steps_before = len(self.observer.history["latent"]) if hasattr(self, "observer") else 0
+        steps_before = self.observer.num_observed if hasattr(self, "observer") else 0
         original_reset(self)
         if inspect.stack()[1].function == "rollout":
             resets.append(

@@ -85,6 +85,28 @@ def test_observer_is_reset_and_records_prediction_errors():
     assert policy.observer.prediction_errors()["open_loop_mse"].numel() == 0
 
 
+def test_a_deployed_policy_keeps_no_history_and_skips_the_energy_record():
+    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+
+    fresh = FeedbackGuidedDiffusionPolicy(tiny_policy().config)
+    assert fresh.observer.record is False and fresh.guide.record is False  # the default is deployment
+    policy = tiny_policy(guidance="feedback", record=False)
+    chunks = 100
+    with torch.inference_mode():
+        for step in range(chunks * policy.config.n_action_steps):
+            policy.select_action(observation(batch_size=1, seed=step % 7))
+    assert policy.observer.num_observed == chunks
+    assert all(len(values) == 0 for values in policy.observer.history.values())
+    assert policy.guide.last_chunk_energy is None
+    # Switching recording on (as the bench's evaluator does) survives a gain change and records.
+    policy.record_evaluation()
+    policy.configure_guidance(feedback_gain=0.3)
+    with torch.inference_mode():
+        for step in range(2 * policy.config.n_action_steps):
+            policy.select_action(observation(batch_size=1, seed=step))
+    assert len(policy.observer.history["latent"]) == 2 and policy.guide.last_chunk_energy is not None
+
+
 def test_guidance_without_memory_names_the_calibrate_command():
     policy = tiny_policy(memory_size=0, guidance="feedback")
     with pytest.raises(RuntimeError, match="lerobot-fbwm-calibrate"), torch.inference_mode():

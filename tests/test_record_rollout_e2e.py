@@ -162,17 +162,17 @@ class ObserverSpy:
 
         def spy_reset(policy, *args, **kwargs):
             observer = getattr(policy, "observer", None)
-            held = len(observer.history["latent"]) if observer is not None else 0
+            held = observer.num_observed if observer is not None else 0
             reset(policy, *args, **kwargs)
             if observer is None:  # DiffusionPolicy.__init__ calls reset() before the observer exists
                 return
             self.events.append(("reset", held))
-            if observer.initialized or any(observer.history.values()):
+            if observer.initialized or observer.num_observed:
                 self.violations.append(f"observer not cleared by reset #{len(self.resets)}")
 
         def spy_select(policy, *args, **kwargs):
             out = select(policy, *args, **kwargs)
-            self.events.append(("select", len(policy.observer.history["latent"])))
+            self.events.append(("select", policy.observer.num_observed))
             return out
 
         return (

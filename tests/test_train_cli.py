@@ -82,6 +82,7 @@ def test_train_state_logs_losses_and_writes_ready_checkpoint(state_dataset, tmp_
     assert policy.expert_memory.metadata["train_step"] == str(STEPS)
     assert int(policy.train_step) == STEPS
     assert policy.config.guidance == "feedback"
+    policy.record_evaluation()
     chunk = _select_chunk(policy, observation(batch_size=2))
     assert chunk.shape == (2, 4, 4) and torch.isfinite(chunk).all()
     assert policy.guide.last_chunk_energy is not None
@@ -313,3 +314,59 @@ def test_checkpoint_memory_holds_calibrated_gain_and_gate_distances(state_checkp
         torch.inference_mode(),
     ):
         old_policy.select_action(observation())
+
+
+_IO_EVENTS: list[tuple] | None = None  # the audit hook below records only while this is a list
+
+
+def _record_io(event: str, args: tuple) -> None:
+    if _IO_EVENTS is not None and (
+        event in ("open", "os.listdir", "os.scandir", "urllib.Request") or event.startswith("socket.")
+    ):
+        _IO_EVENTS.append((event, str(args[0])[:120] if args else ""))
+
+
+def test_config_construction_does_no_file_or_network_io(state_checkpoint):
+    import sys
+
+    from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
+
+    global _IO_EVENTS
+    FeedbackGuidedDiffusionConfig()  # the validation's lazy imports read files once; not what is tested
+    sys.addaudithook(_record_io)
+    _IO_EVENTS = []
+    try:
+        wrapped = FeedbackGuidedDiffusionConfig(base_policy_path=str(state_checkpoint))
+        FeedbackGuidedDiffusionConfig(base_policy_path="someone/a-diffusion-policy-on-the-hub")
+        dataclasses.replace(wrapped, guidance_step=0.2, feedback_gain=[0.5, 0.3])
+        events, _IO_EVENTS = _IO_EVENTS, None
+    finally:
+        _IO_EVENTS = None
+    assert events == []
+    # The architecture is left as given until the policy adopts it: construction read nothing.
+    assert (
+        wrapped.down_dims != FeedbackGuidedDiffusionPolicy.from_pretrained(state_checkpoint).config.down_dims
+    )
+
+
+def test_unreachable_base_checkpoint_is_a_clear_error_at_policy_construction(tmp_path):
+    from tests.fbwm_helpers import tiny_config
+
+    config = tiny_config(base_policy_path=str(tmp_path / "no-such-checkpoint"))  # constructing is fine
+    with pytest.raises(ValueError, match=r"`base_policy_path` .*no-such-checkpoint.* cannot be read"):
+        FeedbackGuidedDiffusionPolicy(config)
+
+
+def test_wrapping_adopts_the_architecture_and_names_window_flags(state_checkpoint):
+    trained = FeedbackGuidedDiffusionPolicy.from_pretrained(state_checkpoint).config
+    config = dataclasses.replace(
+        trained, base_policy_path=str(state_checkpoint), down_dims=(8, 16), kernel_size=3
+    )
+    policy = FeedbackGuidedDiffusionPolicy(config)
+    assert tuple(policy.config.down_dims) == tuple(trained.down_dims)
+    assert policy.config.kernel_size == trained.kernel_size
+    mismatched = dataclasses.replace(config, horizon=2 * trained.horizon)
+    with pytest.raises(ValueError, match=rf"pass --policy.horizon={trained.horizon}"):
+        FeedbackGuidedDiffusionPolicy(mismatched)
+    with pytest.raises(ValueError, match="only switches the guidance fields"):
+        policy.configure_guidance(horizon=2 * trained.horizon)

@@ -2,11 +2,15 @@
 
 Episodes run through LeRobot's own ``lerobot_eval.rollout`` (same preprocessing, inference mode and
 ``policy.reset()`` per batch as ``lerobot-eval``); after each batch the feedback observer's history
-gives the open-loop and feedback-corrected one-step latent errors along the executed chunks.
+gives the open-loop and feedback-corrected one-step latent errors along the executed chunks. An
+evaluation also returns the sampler's guidance diagnostics over its rollouts and, on request, the
+first-chunk probe (``PolicyEvaluator.first_chunk_probe``). ``RolloutRecorder`` records unguided
+rollouts as dataset frames for the rollout-data baselines.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -14,21 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from lerobot_fbwm.bench.methods import STRENGTH_FIELD
 from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
-
-# Method -> guidance overrides (docs/method.md, "Baselines and ablations"); the tuned lambda / tau_g / L / beta
-# are merged in by the pipeline.
-METHOD_GUIDANCE = {
-    "base": {"guidance": "off"},
-    "std_guidance": {"guidance": "open_loop", "action_aware_beta": 0.0},
-    "feedback_wm": {"guidance": "feedback", "action_aware_beta": 0.0},
-    "ours": {"guidance": "feedback"},
-    # Rollout-data baselines (paper appendix): standard guidance with the rollout-enhanced world model,
-    # and the retrained policies without guidance.
-    "rollout_guidance": {"guidance": "open_loop", "action_aware_beta": 0.0},
-    "mixed_bc": {"guidance": "off"},
-    "filtered_bc": {"guidance": "off"},
-}
 
 # Trajectory entry -> observer history key of the predictions of z_{t+1}, one per executed chunk.
 TRAJECTORY_PREDICTIONS = {
@@ -47,6 +38,9 @@ class EpisodeBatchResult:
     latent_mse: dict[str, list[np.ndarray]] = field(default_factory=dict)
     # First episode of the run: latents / predictions / residual norms per chunk (for the plots).
     trajectory: dict[str, list] | None = None
+    # Running means of the sampler's guidance diagnostics over every chunk of the run
+    # (``GuidanceDiagnostics.pop()``: None for a quantity that was never recorded).
+    sampler: dict[str, float | None] = field(default_factory=dict)
 
 
 class PolicyEvaluator:
@@ -58,6 +52,7 @@ class PolicyEvaluator:
 
         self.policy = FeedbackGuidedDiffusionPolicy.from_pretrained(checkpoint)
         self.policy.eval()
+        self.policy.record_evaluation()
         self.preprocessor, self.postprocessor = make_pre_post_processors(
             policy_cfg=self.policy.config,
             pretrained_path=str(checkpoint),
@@ -113,6 +108,7 @@ class PolicyEvaluator:
         self, setting: str, seeds: list[int], guidance: dict[str, Any], keep_trajectory: bool = False
     ) -> EpisodeBatchResult:
         self.policy.configure_guidance(**guidance)
+        self.policy.guide.diagnostics.clear()
         result = EpisodeBatchResult()
         chunk = self.policy.config.n_action_steps
         for batch_seeds, data, last_step in self.rollout_batches(setting, seeds):
@@ -137,4 +133,132 @@ class PolicyEvaluator:
                         },
                         "residual_norms": [float(e[b]) for e in history["residual_norm"][:steps]],
                     }
+        # Padded episodes of a partial last batch are in these means too; they repeat a real seed.
+        result.sampler = self.policy.guide.diagnostics.pop()
         return result
+
+    # ------------------------------------------------------------------ first-chunk probe
+    def first_observations(self, setting: str, seeds: list[int]) -> dict[str, Any]:
+        """The processed first observation of each seeded episode, exactly as ``rollout`` builds it."""
+        from lerobot.envs import preprocess_observation
+        from lerobot.envs.utils import NEW_ROLLOUT_OPTION
+
+        env = self.envs[setting]
+        env_pre, _ = self.env_processors[setting]
+        observation, _ = env.reset(seed=seeds, options={NEW_ROLLOUT_OPTION: True})
+        observation = preprocess_observation(observation)
+        try:
+            observation["task"] = list(env.call("task_description"))
+        except (AttributeError, NotImplementedError):
+            observation["task"] = [""] * env.num_envs
+        return self.preprocessor(env_pre(observation))
+
+    def _first_chunk(
+        self, observation: dict[str, Any], noise: torch.Tensor, guidance: dict[str, Any]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(executed chunk (B, T_a, A) in normalised units, its energy E_ctrl (B,)) of a fresh episode."""
+        from lerobot.utils.constants import ACTION
+
+        policy = self.policy
+        policy.configure_guidance(**guidance)  # also resets the episode: e_0 = 0
+        with torch.inference_mode():
+            first = policy.select_action(dict(observation), noise=noise.clone())
+        # select_action returns the chunk's first action and queues the rest (DiffusionPolicy).
+        chunk = torch.stack([first, *policy._queues[ACTION]], dim=1)
+        energy = policy.guide.last_chunk_energy
+        if energy is None:
+            raise RuntimeError("No chunk energy was recorded: the probe needs record_evaluation() and a memory.")
+        return chunk.clone(), energy.detach().clone()
+
+    def first_chunk_probe(self, setting: str, seeds: list[int], guidance: dict[str, Any]) -> dict[str, Any]:
+        """What guidance does to the first executed chunk of each seeded episode.
+
+        For every seed: the first chunk of the episode (its first observation, e_0 = 0) sampled twice
+        from the same noise, with ``guidance`` and with the same settings at strength 0 (the unguided
+        sampler, bit for bit). Returns the mean |guided - unguided| over the executed chunk in
+        normalised action units and in physical ones (through the policy's postprocessor), and the
+        mean energy E_ctrl of the executed chunk in both cases (the method's own prediction and
+        weights). Costs two chunk samples per episode.
+        """
+        form = guidance.get("guidance_form", self.policy.config.guidance_form)
+        unguided = {**guidance, STRENGTH_FIELD[form]: 0.0}
+        change, change_physical, energy, energy_off = [], [], [], []
+        for start in range(0, len(seeds), self.batch_size):
+            batch_seeds = seeds[start : start + self.batch_size]
+            padded = batch_seeds + [batch_seeds[-1]] * (self.batch_size - len(batch_seeds))
+            observation = self.first_observations(setting, padded)
+            cfg = self.policy.config
+            rows = len(padded) * self.policy.guide.num_candidates
+            noise = torch.randn(
+                (rows, cfg.horizon, cfg.action_feature.shape[0]),
+                generator=torch.Generator().manual_seed(batch_seeds[0]),
+            ).to(cfg.device)
+            guided, guided_energy = self._first_chunk(observation, noise, guidance)
+            off, off_energy = self._first_chunk(observation, noise, unguided)
+            real = slice(0, len(batch_seeds))
+            change.append((guided - off).abs()[real].flatten(1).mean(1))
+            physical = [self.postprocessor(c.reshape(-1, c.shape[-1])).reshape(c.shape) for c in (guided, off)]
+            change_physical.append((physical[0] - physical[1]).abs()[real].flatten(1).mean(1).cpu())
+            energy.append(guided_energy[real].cpu())
+            energy_off.append(off_energy[real].cpu())
+        self.policy.configure_guidance(**guidance)
+
+        def mean(parts: list[torch.Tensor]) -> float:
+            return float(torch.cat(parts).float().mean())
+
+        energy_guided, energy_unguided = mean(energy), mean(energy_off)
+        return {
+            "episodes": len(seeds),
+            "action_change": mean(change),
+            "action_change_physical": mean(change_physical),
+            "energy_guided": energy_guided,
+            "energy_unguided": energy_unguided,
+            "energy_ratio": energy_guided / energy_unguided if energy_unguided > 0 else None,
+        }
+
+    def residual_autocorrelation(self) -> dict[str, Any] | None:
+        """Summary of the per-dimension lag-1 residual autocorrelation rho stored with the memory.
+
+        None for a memory without it (older checkpoints, demos too short for two control steps).
+        ``persistent_fraction``: the share of dimensions with rho > 1/3, the only ones the calibrated
+        gain feeds back (docs/method.md, "The calibrated gain").
+        """
+        rho = getattr(self.policy.expert_memory, "residual_autocorrelation", None)
+        if rho is None or rho.numel() == 0:
+            return None
+        rho = rho.detach().double().cpu()
+        return {
+            "dims": int(rho.numel()),
+            "mean": float(rho.mean()),
+            "min": float(rho.min()),
+            "max": float(rho.max()),
+            "persistent_fraction": float((rho > 1 / 3).double().mean()),
+            "values": rho.tolist(),
+        }
+
+
+class RolloutRecorder(PolicyEvaluator):
+    """Base-policy rollouts (guidance off) returned as dataset frames, for the rollout-data baselines."""
+
+    def __init__(self, checkpoint: Path, env_cfg: Any, batch_size: int):
+        super().__init__(checkpoint, {"id": env_cfg}, batch_size)
+        self.env_cfg = env_cfg
+
+    def record(self, seeds: list[int]) -> Iterator[tuple[list[dict[str, Any]], bool]]:
+        """Yield (frames, success) per episode of ``seeds``, frames as ``LeRobotDataset.add_frame`` takes them."""
+        self.policy.configure_guidance(guidance="off")
+        features = self.env_cfg.dataset_features(False)
+        for batch, data, last in self.rollout_batches("id", seeds, return_observations=True):
+            for b in range(len(batch)):
+                frames = []
+                for t in range(last[b] + 1):
+                    frame = {"action": data["action"][b, t].numpy().astype(np.float32)}
+                    for key, spec in features.items():
+                        if key == "action":
+                            continue
+                        value = data["observation"][key][b, t]
+                        if spec["dtype"] in ("image", "video"):
+                            value = (value.permute(1, 2, 0).clamp(0, 1) * 255).round().to(dtype=torch.uint8)
+                        frame[key] = value.numpy()
+                    frames.append(frame)
+                yield frames, bool(data["success"][b, : last[b] + 1].any())
