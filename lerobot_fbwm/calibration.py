@@ -10,19 +10,38 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import torch
 from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION
 from torch import Tensor
+from tqdm import tqdm
 
+from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
 from lerobot_fbwm.controllability import controllability_weights, uniformly_spaced_indices
+from lerobot_fbwm.expert_memory import ExpertLatentMemory
 from lerobot_fbwm.feedback_gain import calibrate_gain, residual_chains
+from lerobot_fbwm.world_model import LatentWorldModel
 
-if TYPE_CHECKING:
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+
+class CalibratedPolicy(Protocol):
+    """What calibration needs of the policy (FeedbackGuidedDiffusionPolicy), so that the policy module
+    can import this one without a cycle."""
+
+    config: FeedbackGuidedDiffusionConfig
+    world_model: LatentWorldModel
+    expert_memory: ExpertLatentMemory
+    train_step: Tensor
+    training: bool
+
+    def encode_frames(self, frames: dict[str, Tensor]) -> Tensor: ...
+
+    def train(self, mode: bool = True) -> Any: ...
+
+    def eval(self) -> Any: ...
+
 
 CONTROLLABILITY_SEED = 0
 # Demo frames whose held-out nearest-expert distance is measured for the OOD gate's threshold.
@@ -40,13 +59,14 @@ def open_demo_dataset(
 
 @torch.no_grad()
 def encode_demonstrations(
-    policy: FeedbackGuidedDiffusionPolicy, dataset: LeRobotDataset, preprocessor: Any, batch_size: int
+    policy: CalibratedPolicy, dataset: LeRobotDataset, preprocessor: Any, batch_size: int
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Latents z = psi(o) of every frame, its executed chunk, whether that chunk is unpadded, and
     the frame's episode index."""
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
     latents, chunks, valid, episodes = [], [], [], []
-    for batch in loader:
+    # Runs at every checkpoint save; the bar shows on a terminal only (disable=None), not in CI logs.
+    for batch in tqdm(loader, desc="fbwm: encoding demos", unit="batch", leave=False, disable=None):
         episodes.append(torch.as_tensor(batch["episode_index"]).reshape(-1).cpu())
         batch = preprocessor(batch)
         frames = {k: v[:, None] for k, v in batch.items() if k in policy.config.input_features}
@@ -59,7 +79,7 @@ def encode_demonstrations(
 
 @torch.no_grad()
 def demo_residual_chains(
-    policy: FeedbackGuidedDiffusionPolicy, latents: Tensor, chunks: Tensor, valid: Tensor, episodes: Tensor
+    policy: CalibratedPolicy, latents: Tensor, chunks: Tensor, valid: Tensor, episodes: Tensor
 ) -> list[Tensor]:
     """d_t = z_{t+1} - f(z_t, A_t) along the demos, one executed chunk apart, as per-episode chains."""
     stride = policy.config.n_action_steps
@@ -101,7 +121,7 @@ def held_out_distances(
 
 
 def calibrate_policy(
-    policy: FeedbackGuidedDiffusionPolicy, dataset: LeRobotDataset, preprocessor: Any
+    policy: CalibratedPolicy, dataset: LeRobotDataset, preprocessor: Any
 ) -> dict[str, float]:
     """Fill ``policy.expert_memory`` (latents + raw controllability weights) from demonstrations."""
     cfg = policy.config

@@ -23,11 +23,12 @@ from safetensors.torch import load_file
 from torch import Tensor
 
 from lerobot_fbwm.base_policy import base_policy_weights_file, resolve_checkpoint_file
+from lerobot_fbwm.calibration import calibrate_policy, open_demo_dataset
 from lerobot_fbwm.configuration_fbwm import CALIBRATED_GAIN, GUIDANCE_FIELDS, FeedbackGuidedDiffusionConfig
 from lerobot_fbwm.expert_memory import CALIBRATE_HINT, EXPERT_MEMORY_FILE, ExpertLatentMemory
 from lerobot_fbwm.guidance import FeedbackGuide, GuidedDiffusionModel
 from lerobot_fbwm.observer import FeedbackObserver
-from lerobot_fbwm.processor_fbwm import check_inputs
+from lerobot_fbwm.processor_fbwm import check_inputs, make_fbwm_pre_post_processors
 from lerobot_fbwm.world_model import LatentWorldModel
 
 # Set while ``from_pretrained`` builds the instance: its weights come from the checkpoint, so the
@@ -243,17 +244,12 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
     # ------------------------------------------------------------------ expert memory
     def calibrate(self, dataset: Any, preprocessor: Any) -> dict[str, float]:
         """(Re)build the expert memory and controllability weights from demonstrations."""
-        from lerobot_fbwm.calibration import calibrate_policy
-
         summary = calibrate_policy(self, dataset, preprocessor)
         self._memory_train_step = int(self.train_step)
         self._rebuild_observer()
         return summary
 
     def _calibrate_from_training_dataset(self) -> None:
-        from lerobot_fbwm.calibration import open_demo_dataset
-        from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
-
         meta = self._dataset_meta
         dataset = open_demo_dataset(meta.repo_id, meta.root, self.config.n_action_steps)
         # The same normalisation as training (its device step moves batches to config.device).

@@ -1,0 +1,72 @@
+"""The package's import graph has no cycles (lazy imports inside functions and TYPE_CHECKING count)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import lerobot_fbwm
+
+PACKAGE_DIR = Path(lerobot_fbwm.__file__).parent
+# The one allowed back edge: bridge.py is copied alone to the robot (standard library + pyzmq), so its
+# optional simulated backend, which needs the full install, lives in a module that subclasses its
+# Backend and is imported lazily, only for --backend=sim.
+OPTIONAL_EXTENSIONS = {("lerobot_fbwm.robots.bridge", "lerobot_fbwm.robots.sim_backend")}
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE_DIR.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph() -> dict[str, set[str]]:
+    modules = {_module_name(p): p for p in PACKAGE_DIR.rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                candidates = [node.module, *(f"{node.module}.{alias.name}" for alias in node.names)]
+            elif isinstance(node, ast.Import):
+                candidates = [alias.name for alias in node.names]
+            else:
+                continue
+            targets |= {c for c in candidates if c in modules and c != name}
+        # A package's __init__ re-exporting its modules is not a dependency of those modules on it.
+        graph[name] = {
+            t for t in targets if not name.startswith(t + ".") and (name, t) not in OPTIONAL_EXTENSIONS
+        }
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = 1
+        stack.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                return stack[stack.index(nxt) :] + [nxt]
+            if nxt not in state and (cycle := visit(nxt)):
+                return cycle
+        stack.pop()
+        state[node] = 2
+        return None
+
+    for node in sorted(graph):
+        if node not in state and (cycle := visit(node)):
+            return cycle
+    return None
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set()}) is None
+
+
+def test_package_imports_have_no_cycle():
+    graph = import_graph()
+    assert "lerobot_fbwm.calibration" in graph["lerobot_fbwm.modeling_fbwm"]
+    assert find_cycle(graph) is None, find_cycle(graph)
