@@ -11,7 +11,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_fbwm.envs import FetchOODEnvConfig, R1LiteSimEnvConfig
 from lerobot_fbwm.scripts import collect as collect_script
-from lerobot_fbwm.scripts.collect import collect, collect_dataset
+from lerobot_fbwm.scripts.collect import collect
 from tests.fbwm_helpers import TINY_TRAIN_FLAGS, pretrained_dir, run_cli, run_lerobot_train
 from tests.test_eval_e2e import POLICY_TRAIN_FLAGS
 
@@ -81,10 +81,10 @@ def test_failed_episodes_are_dropped_unless_kept(tmp_path) -> None:
     assert dataset.num_episodes == 2 and dataset.num_frames == 10
 
 
-def test_collect_dataset_is_seeded(tmp_path) -> None:
+def test_collect_is_seeded(tmp_path) -> None:
     cfg = R1LiteSimEnvConfig(joint_noise_std=0.1)
-    first = collect_dataset(cfg, 1, "local/a", tmp_path / "a", seed=7, progress=False)
-    second = collect_dataset(cfg, 1, "local/b", tmp_path / "b", seed=7, progress=False)
+    first = collect(cfg, 1, "local/a", tmp_path / "a", seed=7, progress=False).dataset
+    second = collect(cfg, 1, "local/b", tmp_path / "b", seed=7, progress=False).dataset
     np.testing.assert_array_equal(
         first[0]["observation.state"].numpy(), second[0]["observation.state"].numpy()
     )

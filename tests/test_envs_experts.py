@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import lerobot_fbwm.envs  # noqa: F401  (registers the gym ids)
-from lerobot_fbwm.envs.experts import ExpertTeleop, R1LiteExpert, make_expert, rollout_expert
+from lerobot_fbwm.envs.experts import R1LiteExpert, make_expert, rollout_expert
 from lerobot_fbwm.envs.spec import FETCH_TASKS, R1LITE_TASKS
 
 GYM_IDS = [t.gym_id for t in R1LITE_TASKS.values()] + [t.gym_id for t in FETCH_TASKS.values()]
@@ -47,22 +47,7 @@ def test_r1lite_expert_in_both_action_modes_and_absolute_targets() -> None:
     delta.close()
 
 
-def test_expert_teleop_returns_named_actions() -> None:
-    env = gym.make("lerobot_fbwm/R1LiteTwoStage-v0")
-    teleop = ExpertTeleop(env)
-    env.reset(seed=0)
-    teleop.reset()
-    action = teleop.get_action()
-    assert list(action) == [f"right_arm_joint{i}.delta" for i in range(1, 7)] + ["gripper.pos"]
-    assert list(teleop.action_features) == list(action)
-    env.step(np.array(list(action.values()), dtype=np.float32))
-    fetch = gym.make("lerobot_fbwm/FetchPush-v4")
-    fetch_teleop = ExpertTeleop(fetch)
-    fetch.reset(seed=0)
-    fetch_teleop.reset()
-    assert list(fetch_teleop.get_action()) == ["dx", "dy", "dz", "gripper"]
-    env.close()
-    fetch.close()
+def test_make_expert_refuses_an_env_without_one() -> None:
     with pytest.raises(TypeError, match="no scripted expert"):
         make_expert(gym.make("CartPole-v1"))
 

@@ -6,9 +6,6 @@ Python use::
     obs, info = env.reset(seed=0); expert.reset()
     action = expert.act(obs)           # in the env's action mode
 
-Teleoperator-like use (``lerobot-record`` style, no observation argument): ``ExpertTeleop(env)`` has
-``reset()``, ``get_action() -> {action_name: value}`` and ``action_features``.
-
 The R1-Lite expert additionally offers :meth:`R1LiteExpert.absolute_targets` (6 absolute joint targets
 + gripper stroke for the current sim state), which the ``r1lite_scripted`` teleoperator forwards to the
 robot plugin's sim transport.
@@ -92,34 +89,6 @@ def rollout_expert(
             on_step(observation, action)
             observation, *_ = base.step(action)
     return success, steps
-
-
-class ExpertTeleop:
-    """A LeRobot-teleoperator-like face for an expert: ``get_action()`` returns a named action dict."""
-
-    def __init__(self, env: gym.Env) -> None:
-        self.expert = make_expert(env)
-
-    @property
-    def action_features(self) -> dict[str, type]:
-        return dict.fromkeys(self.expert.action_names, float)
-
-    @property
-    def is_connected(self) -> bool:
-        return True
-
-    def connect(self, calibrate: bool = True) -> None:
-        """Nothing to connect: the expert reads the in-process simulator."""
-
-    def disconnect(self) -> None:
-        """Nothing to release."""
-
-    def reset(self) -> None:
-        self.expert.reset()
-
-    def get_action(self) -> dict[str, float]:
-        action = self.expert.act()
-        return {name: float(value) for name, value in zip(self.expert.action_names, action, strict=True)}
 
 
 # --------------------------------------------------------------------------------------- R1-Lite

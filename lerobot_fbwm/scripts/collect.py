@@ -15,7 +15,7 @@ holds still; the env's termination is ignored there): LeRobot's diffusion sample
 ``drop_n_last_frames`` frames of every episode as sample starts, so without that tail the final phase of
 the task (lower, release) would never be the current frame of a training sample. Keep it at least the
 policy's ``horizon``; 0 ends episodes at the success step. The loop runs as fast as the
-simulator allows (not paced to real time). Python use: :func:`collect_dataset` / :func:`collect`.
+simulator allows (not paced to real time). Python use: :func:`collect`.
 """
 
 # No `from __future__ import annotations`: lerobot's parser.wrap and draccus read real annotation types.
@@ -168,17 +168,6 @@ def collect(
     if kept < num_episodes:
         logger.warning("only %d of %d episodes kept after %d attempts", kept, num_episodes, attempted)
     return CollectSummary(dataset, kept, attempted, successes, elapsed)
-
-
-def collect_dataset(
-    env_cfg: SimEnvConfig,
-    num_episodes: int,
-    repo_id: str,
-    root: str | Path | None = None,
-    **kwargs: Any,
-) -> LeRobotDataset:
-    """Like :func:`collect`, returning just the dataset (for the benchmark pipeline)."""
-    return collect(env_cfg, num_episodes, repo_id, root, **kwargs).dataset
 
 
 @parser.wrap()
