@@ -1,16 +1,13 @@
-"""OOD Fetch envs: perturbation (persists thanks to the mocap re-sync), the
-int-comparing joint helpers that make gymnasium-robotics work with mujoco >= 3.12, errors."""
+"""OOD Fetch envs: perturbation (persists thanks to the mocap re-sync), errors."""
 
 from __future__ import annotations
 
 import warnings
 
-import mujoco
 import numpy as np
 import pytest
-from gymnasium_robotics.utils import mujoco_utils
 
-from lerobot_fbwm.envs.fetch import ARM_JOINT_NAMES, FetchOODEnv, _JointSafeMujocoUtils
+from lerobot_fbwm.envs.fetch import FetchOODEnv
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*infinity:UserWarning")
 GOAL = slice(12, 15)  # desired goal inside environment_state
@@ -50,63 +47,6 @@ def test_offset_std_matches_sigma() -> None:
     # relative standard error of the std of 360 normals: 3.7 %; +-15 % is 4 SE
     assert abs(unclipped.std() / 0.1 - 1.0) < 0.15
     assert offsets.std() < 0.1 * 1.15  # clipping only ever shrinks the offsets
-
-
-class _OpaqueJointType:
-    """A joint-type value that compares equal to nothing but converts with int(): what mujoco >= 3.12
-    enums effectively give gymnasium-robotics' ``joint_type in (mjJNT_HINGE, mjJNT_SLIDE)`` check."""
-
-    def __init__(self, value: int) -> None:
-        self._value = int(value)
-
-    def __int__(self) -> int:
-        return self._value
-
-    def __eq__(self, other: object) -> bool:
-        return NotImplemented
-
-    __hash__ = None  # type: ignore[assignment]
-
-
-class _ModelWithOpaqueJointTypes:
-    def __init__(self, model: mujoco.MjModel) -> None:
-        self._model = model
-        self.jnt_type = [_OpaqueJointType(t) for t in model.jnt_type]
-
-    def __getattr__(self, name: str):
-        return getattr(self._model, name)
-
-
-def test_joint_helpers_do_not_rely_on_enum_equality() -> None:
-    env = FetchOODEnv()
-    env.reset(seed=0)
-    model, data = env.fetch.model, env.fetch.data
-    safe, opaque = _JointSafeMujocoUtils(), _ModelWithOpaqueJointTypes(model)
-    # (joint, qpos width, qvel width): free joint, hinge, slide
-    for name, nq, nv in (
-        ("object0:joint", 7, 6),
-        (ARM_JOINT_NAMES[0], 1, 1),
-        ("robot0:l_gripper_finger_joint", 1, 1),
-    ):
-        joint = model.joint(name)
-        qadr, dadr = int(model.jnt_qposadr[joint.id]), int(model.jnt_dofadr[joint.id])
-        np.testing.assert_array_equal(safe.get_joint_qpos(opaque, data, name), data.qpos[qadr : qadr + nq])
-        np.testing.assert_array_equal(safe.get_joint_qvel(opaque, data, name), data.qvel[dadr : dadr + nv])
-    lift = model.joint(ARM_JOINT_NAMES[1])
-    safe.set_joint_qpos(opaque, data, ARM_JOINT_NAMES[1], 0.25)
-    safe.set_joint_qvel(opaque, data, ARM_JOINT_NAMES[1], -0.5)
-    assert data.qpos[model.jnt_qposadr[lift.id]] == 0.25 and data.qvel[model.jnt_dofadr[lift.id]] == -0.5
-    joint_names = env.fetch._model_names.joint_names
-    robot_joints = [model.joint(n) for n in joint_names if n.startswith("robot")]
-    qpos, qvel = safe.robot_get_obs(opaque, data, joint_names)
-    np.testing.assert_array_equal(qpos, [data.qpos[model.jnt_qposadr[j.id]] for j in robot_joints])
-    np.testing.assert_array_equal(qvel, [data.qvel[model.jnt_dofadr[j.id]] for j in robot_joints])
-    with pytest.raises(KeyError):
-        safe.get_joint_qpos(opaque, data, "no_such_joint")
-    # the env's own helper object is the safe one, and the real module is left untouched
-    assert isinstance(env.fetch._utils, _JointSafeMujocoUtils)
-    assert mujoco_utils.get_joint_qpos.__module__ == "gymnasium_robotics.utils.mujoco_utils"
-    env.close()
 
 
 def test_bad_arguments_raise_clear_errors() -> None:

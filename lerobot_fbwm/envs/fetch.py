@@ -11,11 +11,8 @@ protocol, mapped to LeRobot observation keys.
   close-up free camera. Action: 4-D end-effector displacement + gripper, in [-1, 1]. 25 Hz; the
   episode terminates on success; gymnasium's TimeLimit truncates at 50 steps.
 
-mujoco >= 3.12 compatibility: gymnasium-robotics 1.4.2's joint helpers test
-``joint_type in (mjJNT_HINGE, mjJNT_SLIDE)``; from mujoco 3.12 on, the enum's ``__eq__`` no longer
-accepts ``numpy.int32``, so every Fetch env dies in an ``AssertionError``. Our subclasses give their
-instance (``self._utils``) a copy of the helper module whose joint helpers compare plain ints
-(:class:`_JointSafeMujocoUtils`); nothing is patched globally.
+mujoco is pinned below 3.12: from 3.12 on, gymnasium-robotics 1.4.2's joint helpers compare the joint
+type enum with ``numpy.int32`` and every Fetch env dies in an ``AssertionError``.
 """
 
 from __future__ import annotations
@@ -70,55 +67,11 @@ _OBJ_ROT, _OBJ_VELP, _OBJ_VELR = slice(11, 14), slice(14, 17), slice(17, 20)
 _GRIP_VELP, _GRIPPER_VEL = slice(20, 23), slice(23, 25)
 
 
-class _JointSafeMujocoUtils:
-    """``gymnasium_robotics.utils.mujoco_utils`` with int-comparing joint helpers (mujoco >= 3.12).
-
-    Attribute access falls through to the real module, so only the joint helpers differ.
-    """
-
-    _QPOS_WIDTH = {int(mujoco.mjtJoint.mjJNT_FREE): 7, int(mujoco.mjtJoint.mjJNT_BALL): 4}
-    _QVEL_WIDTH = {int(mujoco.mjtJoint.mjJNT_FREE): 6, int(mujoco.mjtJoint.mjJNT_BALL): 3}
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(mujoco_utils, name)
-
-    def _joint_slice(self, model: Any, name: str, velocity: bool) -> slice:
-        joint_id = model.joint(name).id  # KeyError for an unknown name
-        joint_type = int(model.jnt_type[joint_id])  # int() on both sides: the enum/np.int32 fix
-        widths, addresses = (
-            (self._QVEL_WIDTH, model.jnt_dofadr) if velocity else (self._QPOS_WIDTH, model.jnt_qposadr)
-        )
-        start = int(addresses[joint_id])
-        return slice(start, start + widths.get(joint_type, 1))  # hinge and slide joints: 1
-
-    def get_joint_qpos(self, model: Any, data: Any, name: str) -> np.ndarray:
-        return data.qpos[self._joint_slice(model, name, velocity=False)].copy()
-
-    def get_joint_qvel(self, model: Any, data: Any, name: str) -> np.ndarray:
-        return data.qvel[self._joint_slice(model, name, velocity=True)].copy()
-
-    def set_joint_qpos(self, model: Any, data: Any, name: str, value: Any) -> None:
-        data.qpos[self._joint_slice(model, name, velocity=False)] = value
-
-    def set_joint_qvel(self, model: Any, data: Any, name: str, value: Any) -> None:
-        data.qvel[self._joint_slice(model, name, velocity=True)] = value
-
-    def robot_get_obs(self, model: Any, data: Any, joint_names: list[str]) -> tuple[np.ndarray, np.ndarray]:
-        # The original calls the module-level (enum-broken) getters, so it is re-implemented here.
-        names = [n for n in joint_names if n.startswith("robot")]
-        if data.qpos is None or not names:
-            return np.zeros(0), np.zeros(0)
-        qpos = np.squeeze(np.array([self.get_joint_qpos(model, data, n) for n in names]))
-        qvel = np.squeeze(np.array([self.get_joint_qvel(model, data, n) for n in names]))
-        return qpos, qvel
-
-
 class _OODFetchMixin:
     """Initial-joint perturbation for a gymnasium-robotics Fetch env (put first in the bases)."""
 
     model: Any
     data: Any
-    _utils: Any
 
     def __init__(self, joint_noise_std: float = 0.0, **kwargs: Any) -> None:
         self.joint_perturbation = JointPerturbation(joint_noise_std)
@@ -126,7 +79,6 @@ class _OODFetchMixin:
         super().__init__(**kwargs)
 
     def _initialize_simulation(self) -> None:
-        self._utils = _JointSafeMujocoUtils()  # before the model is loaded: _env_setup uses it
         super()._initialize_simulation()  # type: ignore[misc]
         ids = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ARM_JOINT_NAMES]
         self._arm_qadr = np.array([self.model.jnt_qposadr[j] for j in ids])
