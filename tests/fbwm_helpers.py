@@ -34,6 +34,20 @@ TINY_POLICY_FLAGS = [
     "--policy.controllability_num_states=20",
     "--policy.controllability_num_actions=8",
 ]
+
+
+def diffusion_flags() -> list[str]:
+    """TINY_POLICY_FLAGS for a plain `--policy.type=diffusion` run (the same network, no fbwm fields)."""
+    fbwm_only = ("--policy.guidance", "--policy.wm_", "--policy.controllability", "--policy.push_to_hub")
+    flags = [f for f in TINY_POLICY_FLAGS if not f.startswith(fbwm_only)]
+    return [
+        *flags,
+        "--policy.push_to_hub=false",
+        "--policy.pretrained_backbone_weights=null",
+        "--policy.use_group_norm=true",
+    ]
+
+
 TINY_TRAIN_FLAGS = [
     "--dataset.video_backend=pyav",
     "--batch_size=8",

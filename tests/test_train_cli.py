@@ -20,6 +20,7 @@ from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
 from tests.fbwm_helpers import (
     TINY_POLICY_FLAGS,
     FolderHub,
+    diffusion_flags,
     observation,
     pretrained_dir,
     read_json,
@@ -34,19 +35,8 @@ STEPS = 6
 def _train(
     dataset: tuple[str, str], output_dir: Path, policy_type: str = "fbwm", extra: list[str] = ()
 ) -> Path:
-    policy_flags = TINY_POLICY_FLAGS if policy_type == "fbwm" else _diffusion_flags()
+    policy_flags = TINY_POLICY_FLAGS if policy_type == "fbwm" else diffusion_flags()
     return train_tiny(dataset, output_dir, STEPS, policy_type, policy_flags, extra)
-
-
-def _diffusion_flags() -> list[str]:
-    fbwm_only = ("--policy.guidance", "--policy.wm_", "--policy.controllability", "--policy.push_to_hub")
-    flags = [f for f in TINY_POLICY_FLAGS if not f.startswith(fbwm_only)]
-    return [
-        *flags,
-        "--policy.push_to_hub=false",
-        "--policy.pretrained_backbone_weights=null",
-        "--policy.use_group_norm=true",
-    ]
 
 
 @pytest.fixture(scope="module")
