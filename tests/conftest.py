@@ -33,3 +33,30 @@ def camera_dataset(tmp_path_factory) -> tuple[str, str]:
     root = tmp_path_factory.mktemp("datasets") / "camera"
     make_synthetic_dataset("local/fbwm_camera", root, num_episodes=3, episode_length=20, image_size=32)
     return "local/fbwm_camera", str(root)
+
+
+# Every simulated env type and task the package ships (lerobot-eval's --env.type / --env.task).
+SIM_TASKS = [
+    ("r1lite_sim", "pick_place"),
+    ("r1lite_sim", "two_stage"),
+    ("fetch_ood", "FetchPickAndPlace-v4"),
+    ("fetch_ood", "FetchPush-v4"),
+]
+
+
+@pytest.fixture(scope="session")
+def sim_checkpoints(tmp_path_factory) -> dict[tuple[str, str], str]:
+    """A tiny fbwm checkpoint per simulated task, trained two steps on two expert demos of it."""
+    from lerobot.envs.configs import EnvConfig
+
+    from lerobot_fbwm.scripts.collect import collect
+    from tests.fbwm_helpers import train_tiny
+
+    checkpoints = {}
+    for env_type, task in SIM_TASKS:
+        base = tmp_path_factory.mktemp(f"{env_type}_{task}")
+        env_cfg = EnvConfig.get_choice_class(env_type)(task=task)
+        repo_id = f"local/{env_type}_{task}".replace("-", "_")
+        collect(env_cfg, 2, repo_id, base / "demos", progress=False)
+        checkpoints[(env_type, task)] = str(train_tiny((repo_id, str(base / "demos")), base / "train", 2))
+    return checkpoints

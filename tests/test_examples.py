@@ -127,3 +127,26 @@ def test_benchmark_bridge_latency_runs_tiny(tmp_path):
         and report["results"][0]["command_to_fresh_state"]["p50_ms"] > 0
     )
     assert "target p50" in stdout
+
+
+def test_eval_throughput_table_for_sync_and_async_envs(sim_checkpoints, tmp_path):
+    output = tmp_path / "throughput.json"
+    argv = [
+        f"--policy=r1lite_sim:pick_place={sim_checkpoints[('r1lite_sim', 'pick_place')]}",
+        f"--policy=fetch_ood:FetchPush-v4={sim_checkpoints[('fetch_ood', 'FetchPush-v4')]}",
+        "--env_arg=r1lite_sim.episode_length=6",
+        "--env_arg=fetch_ood.episode_length=6",
+        "--guidance=off",
+        "--batch_sizes",
+        "1",
+        "2",
+        "--episodes=2",
+        f"--output={output}",
+    ]
+    stdout = _run_example("benchmark_eval_throughput.py", argv, tmp_path)
+    report = json.loads(output.read_text())
+    settings = {(r["env"], r["batch_size"], r["vector_env"]) for r in report["rows"]}
+    for env in ("r1lite_sim:pick_place", "fetch_ood:FetchPush-v4"):
+        assert {(env, 1, "sync"), (env, 2, "sync"), (env, 2, "async")} <= settings
+        assert env in report["fastest"] and f"fastest on {env}" in stdout
+    assert all(r["episodes"] == 2 and r["episodes_per_minute"] > 0 for r in report["rows"])
