@@ -45,8 +45,9 @@ SIM_TASKS = [
 
 
 @pytest.fixture(scope="session")
-def sim_checkpoints(tmp_path_factory) -> dict[tuple[str, str], str]:
-    """A tiny fbwm checkpoint per simulated task, trained two steps on two expert demos of it."""
+def sim_checkpoints(tmp_path_factory) -> dict[tuple[str, str], dict[str, str]]:
+    """Per simulated task: two expert demos (``repo_id``, ``root``) and a tiny fbwm ``checkpoint``
+    trained two steps on them."""
     from lerobot.envs.configs import EnvConfig
 
     from lerobot_fbwm.scripts.collect import collect
@@ -58,5 +59,10 @@ def sim_checkpoints(tmp_path_factory) -> dict[tuple[str, str], str]:
         env_cfg = EnvConfig.get_choice_class(env_type)(task=task)
         repo_id = f"local/{env_type}_{task}".replace("-", "_")
         collect(env_cfg, 2, repo_id, base / "demos", progress=False)
-        checkpoints[(env_type, task)] = str(train_tiny((repo_id, str(base / "demos")), base / "train", 2))
+        checkpoint = train_tiny((repo_id, str(base / "demos")), base / "train", 2)
+        checkpoints[(env_type, task)] = {
+            "checkpoint": str(checkpoint),
+            "repo_id": repo_id,
+            "root": str(base / "demos"),
+        }
     return checkpoints

@@ -34,7 +34,7 @@ def test_lerobot_eval_with_default_async_envs(env_type, task, sim_checkpoints, t
     monkeypatch.setattr(gym.vector.AsyncVectorEnv, "__init__", spy_init)
     argv = [
         "lerobot-eval",
-        f"--policy.path={sim_checkpoints[(env_type, task)]}",
+        f"--policy.path={sim_checkpoints[(env_type, task)]['checkpoint']}",
         "--policy.device=cpu",
         f"--env.type={env_type}",
         f"--env.task={task}",

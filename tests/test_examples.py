@@ -132,8 +132,8 @@ def test_benchmark_bridge_latency_runs_tiny(tmp_path):
 def test_eval_throughput_table_for_sync_and_async_envs(sim_checkpoints, tmp_path):
     output = tmp_path / "throughput.json"
     argv = [
-        f"--policy=r1lite_sim:pick_place={sim_checkpoints[('r1lite_sim', 'pick_place')]}",
-        f"--policy=fetch_ood:FetchPush-v4={sim_checkpoints[('fetch_ood', 'FetchPush-v4')]}",
+        f"--policy=r1lite_sim:pick_place={sim_checkpoints[('r1lite_sim', 'pick_place')]['checkpoint']}",
+        f"--policy=fetch_ood:FetchPush-v4={sim_checkpoints[('fetch_ood', 'FetchPush-v4')]['checkpoint']}",
         "--env_arg=r1lite_sim.episode_length=6",
         "--env_arg=fetch_ood.episode_length=6",
         "--guidance=off",
@@ -150,3 +150,27 @@ def test_eval_throughput_table_for_sync_and_async_envs(sim_checkpoints, tmp_path
         assert {(env, 1, "sync"), (env, 2, "sync"), (env, 2, "async")} <= settings
         assert env in report["fastest"] and f"fastest on {env}" in stdout
     assert all(r["episodes"] == 2 and r["episodes_per_minute"] > 0 for r in report["rows"])
+
+
+def test_energy_shares_split_the_distance_over_named_dim_groups(sim_checkpoints, tmp_path):
+    run = sim_checkpoints[("fetch_ood", "FetchPickAndPlace-v4")]
+    output = tmp_path / "shares.json"
+    argv = [
+        f"--policy_path={run['checkpoint']}",
+        f"--dataset_repo_id={run['repo_id']}",
+        f"--dataset_root={run['root']}",
+        "--env_type=fetch_ood",
+        "--env_task=FetchPickAndPlace-v4",
+        "--frames=40",
+        "--starts=3",
+        f"--output={output}",
+    ]
+    stdout = _run_example("energy_shares.py", argv, tmp_path)
+    groups = json.loads(output.read_text())["groups"]
+    assert set(groups) == {"end effector", "gripper", "object", "goal"}
+    assert sum(g["dims"] for g in groups.values()) == 10 + 15  # agent_pos + environment_state
+    for kind in ("nearest_neighbour_share", "energy_share"):
+        for setting in ("id", "ood"):
+            total = sum(g[kind][setting] for g in groups.values())
+            assert abs(total - 1.0) < 1e-4, (kind, setting, total)
+    assert all(name in stdout for name in groups)
