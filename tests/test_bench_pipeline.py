@@ -19,9 +19,7 @@ TINY = [
     "--eval_episodes=2",
     "--validation_episodes=2",
     "--eval_batch_size=2",
-    "--guidance_strengths",
-    "0",
-    "0.1",
+    "--guidance_strengths=[0,0.1]",
     "--rollout_baselines=true",
     "--rollout_checkpoints=2",
     "--rollout_episodes=2",
@@ -33,7 +31,9 @@ PLOTS = (
     "controllability.png",
     "success.png",
     "residual_bound.png",
+    "validation_success.png",
 )
+GUIDED = {"std_guidance", "feedback_wm", "ours", "rollout_guidance"}
 
 
 @pytest.fixture(scope="module")
@@ -116,6 +116,38 @@ def test_report_and_plots_written(bench_run):
         assert f"]({name})" in report
 
 
+def test_guidance_diagnostics_are_recorded_for_every_guided_method(bench_run):
+    import math
+
+    output_dir, results = bench_run
+    saved = json.loads((output_dir / "results.json").read_text())
+    diagnostics = saved["diagnostics"]
+    assert diagnostics["test_episodes"] == 2 and "same noise" in diagnostics["probe"]
+    assert set(diagnostics["methods"]) == GUIDED  # unguided methods have nothing to diagnose
+    for entry in diagnostics["methods"].values():
+        for setting in ("id", "ood"):
+            chunk, sampler = entry[setting]["first_chunk"], entry[setting]["sampler"]
+            assert chunk["episodes"] == 2
+            for key in ("action_change", "action_change_physical", "energy_guided", "energy_unguided"):
+                assert math.isfinite(chunk[key]) and chunk[key] >= 0, key
+            assert chunk["energy_ratio"] == pytest.approx(chunk["energy_guided"] / chunk["energy_unguided"])
+            assert 0.0 <= sampler["clip_fraction"] <= 1.0
+            assert 0.0 <= sampler["step_size"] <= 0.1 + 1e-6  # eta, accumulated in float32
+            assert math.isfinite(sampler["nearest_distance"]) and sampler["nearest_distance"] >= 0
+            # No gate configured, and the step form adds no noise-relative guidance term.
+            assert entry[setting]["gate_quantile"] is None and sampler["gate_active"] is None
+            assert sampler["guidance_to_eps_ratio"] is None
+        rho = entry["residual_autocorrelation"]
+        if rho is not None:
+            assert rho["dims"] == len(saved["controllability"]["weights"]) == len(rho["values"])
+            assert all(math.isfinite(v) for v in rho["values"]) and 0.0 <= rho["persistent_fraction"] <= 1.0
+            assert rho["min"] <= rho["mean"] <= rho["max"]
+    report = (output_dir / "report.md").read_text()
+    assert "## Guidance diagnostics" in report and "Nearest-expert distance of the observed latents" in report
+    assert "| + Action-aware (ours) | OOD |" in report
+    assert "](validation_success.png)" in report
+
+
 def test_rollout_baselines_warm_start_from_base_and_guide_towards_demos(bench_run):
     from safetensors import safe_open
 
@@ -170,3 +202,36 @@ def test_rerun_skips_finished_stages(bench_run, capsys):
     out = capsys.readouterr().out
     assert "running" not in out and out.count("done earlier, skipped") == 24
     assert again["methods"] == results["methods"]
+
+
+def test_first_chunk_probe_is_exactly_zero_unguided_and_scales_to_physical_units(bench_run):
+    import torch
+    from lerobot.utils.constants import ACTION
+
+    from lerobot_fbwm.bench.evaluate import PolicyEvaluator
+    from lerobot_fbwm.bench.pipeline import make_env_config
+
+    output_dir, _ = bench_run
+    checkpoint = output_dir / "train" / "fbwm" / "checkpoints" / "last" / "pretrained_model"
+    evaluator = PolicyEvaluator(checkpoint, {"ood": make_env_config("r1lite_pick_place", 0.1)}, 2)
+    seeds = [20_000, 20_001, 20_002]  # a partial last batch: padding must not count
+    base = {"guidance": "feedback", "guidance_form": "step"}
+    try:
+        zero = evaluator.first_chunk_probe("ood", seeds, {**base, "guidance_step": 0.0})
+        strong = evaluator.first_chunk_probe("ood", seeds, {**base, "guidance_step": 0.3})
+        stats = next(s.stats[ACTION] for s in evaluator.postprocessor.steps if getattr(s, "stats", None))
+        assert evaluator.policy.config.guidance_step == 0.3  # the probe leaves the evaluated settings on
+    finally:
+        evaluator.close()
+    assert zero["episodes"] == 3
+    assert zero["action_change"] == zero["action_change_physical"] == 0.0  # strength 0 is bit for bit
+    assert zero["energy_ratio"] == pytest.approx(1.0)
+    assert strong["action_change"] > 0
+    assert strong["energy_unguided"] == pytest.approx(zero["energy_unguided"])  # same noise, same starts
+    # MIN_MAX actions: a physical change is the normalised one times half the demo range per dimension.
+    half_range = (torch.as_tensor(stats["max"]) - torch.as_tensor(stats["min"])).float() / 2
+    assert (
+        float(half_range.min()) * strong["action_change"] - 1e-6
+        <= strong["action_change_physical"]
+        <= float(half_range.max()) * strong["action_change"] + 1e-6
+    )

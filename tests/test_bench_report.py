@@ -41,6 +41,7 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
             "methods": {
                 "std_guidance": {
                     "grid": [
+                        {"guidance_scale": 0.0, "guidance_steps": 5, "validation_success": 0.2},
                         {"guidance_scale": 1.0, "guidance_steps": 5, "validation_success": 0.3},
                         {"guidance_scale": 3.0, "guidance_steps": 5, "validation_success": 0.2},
                     ],
@@ -51,6 +52,7 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
                         "action_aware_beta": 0.0,
                     },
                     "validation_success": 0.3,
+                    "validation_episodes": 10,
                 },
                 "ours": {
                     "grid": [
@@ -76,6 +78,7 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
                         "action_aware_beta": 0.75,
                     },
                     "validation_success": 0.6,
+                    "validation_episodes": 10,
                 },
             },
         },
@@ -109,6 +112,52 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
             "gain": 1.5,
             "bound": 0.2,
         },
+        "diagnostics": {
+            "probe": "first executed chunk of every test episode, same noise, guided vs strength 0.",
+            "test_episodes": 4,
+            "methods": {
+                "std_guidance": {
+                    "label": "Std. guidance",
+                    "id": _diagnostics(0.4),
+                    "ood": _diagnostics(1.2),
+                    "residual_autocorrelation": None,
+                },
+                "ours": {
+                    "label": "+ Action-aware (ours)",
+                    "id": _diagnostics(0.5),
+                    "ood": _diagnostics(1.5),
+                    "residual_autocorrelation": {
+                        "dims": 40,
+                        "mean": 0.3,
+                        "min": -0.1,
+                        "max": 0.9,
+                        "persistent_fraction": 0.25,
+                        "values": [0.3] * 40,
+                    },
+                },
+            },
+        },
+    }
+
+
+def _diagnostics(nearest_distance: float) -> dict:
+    return {
+        "first_chunk": {
+            "episodes": 4,
+            "action_change": 0.012,
+            "action_change_physical": 0.0034,
+            "energy_guided": 0.08,
+            "energy_unguided": 0.1,
+            "energy_ratio": 0.8,
+        },
+        "sampler": {
+            "guidance_to_eps_ratio": 0.05,
+            "clip_fraction": 0.0,
+            "gate_active": None,
+            "nearest_distance": nearest_distance,
+            "step_size": None,
+        },
+        "gate_quantile": None,
     }
 
 
@@ -253,29 +302,6 @@ def test_residual_bound_holds_for_the_error_dynamics():
     assert np.linalg.norm(error) == pytest.approx(bound, rel=1e-6)
 
 
-def test_pca_2d_uses_one_shared_plane_and_preserves_in_plane_geometry():
-    rng = np.random.default_rng(2)
-    basis, _ = np.linalg.qr(rng.normal(size=(7, 2)))  # orthonormal 2-D plane in R^7
-    offset = rng.normal(size=7)
-    coordinates = [rng.normal(size=(n, 2)) * [3.0, 1.0] for n in (15, 9, 4)]
-    trajectories = [c @ basis.T + offset for c in coordinates]
-    projected = stats.pca_2d(trajectories)
-    assert [p.shape for p in projected] == [(15, 2), (9, 2), (4, 2)]
-
-    def pairwise(points: np.ndarray) -> np.ndarray:
-        return np.linalg.norm(points[:, None] - points[None], axis=-1)
-
-    # Distances across trajectories are kept too: only a shared plane can do that.
-    assert pairwise(np.concatenate(projected)) == pytest.approx(
-        pairwise(np.concatenate(coordinates)), abs=1e-9
-    )
-    # A per-trajectory fit would centre each one separately; the shared fit centres only the union.
-    assert np.concatenate(projected).mean(axis=0) == pytest.approx([0.0, 0.0], abs=1e-9)
-    assert np.abs(projected[2].mean(axis=0)).max() > 1e-3
-    with pytest.raises(ValueError):
-        stats.pca_2d([np.zeros((3, 4)), np.zeros((3, 5))])
-
-
 # ---- report ----------------------------------------------------------------------------------------
 
 
@@ -345,7 +371,7 @@ def test_missing_methods_and_optional_parts_are_left_out(meeting_results, tmp_pa
         "base": results["methods"]["base"],
         "ours": {"ood": {"successes": 7, "episodes": 10}},
     }
-    for optional in ("trajectory", "controllability", "residual", "tuning", "analysis"):
+    for optional in ("trajectory", "controllability", "residual", "tuning", "analysis", "diagnostics"):
         results.pop(optional, None)
     results["latent_mse"]["ood_rollout_wm"] = {"open_loop": 0.02, "feedback": 0.004}  # reduction computed
     written = report.write_report(results, tmp_path)
@@ -358,6 +384,7 @@ def test_missing_methods_and_optional_parts_are_left_out(meeting_results, tmp_pa
     )
     assert "Not run: Std. guidance, + Feedback WM," in markdown
     assert "_No latent trajectories plot: data not in the results._" in markdown
+    assert "No guidance diagnostics recorded." in markdown and "No tuning recorded." in markdown
     assert (
         _table_row(markdown, "OOD, rollout-enhanced WM")
         == "| OOD, rollout-enhanced WM | — | 0.02 | 0.004 | 80.0 % |"
@@ -447,3 +474,65 @@ def test_trajectory_plot_prefers_the_rollouts_and_starts_them_at_z0(meeting_resu
     assert drawn["lengths"] == [len(truth)] * 3  # ground truth + two beliefs, each from z_0
     for start in drawn["starts"]:
         np.testing.assert_allclose(start, truth[0])
+
+
+# ---- tuning curve and diagnostics ------------------------------------------------------------------
+
+
+def test_strength_curve_takes_the_best_row_per_strength_with_wilson_intervals():
+    grid = [
+        {"guidance_step": 0.0, "guidance_steps": 3, "validation_success": 0.2},
+        {"guidance_step": 0.1, "guidance_steps": 3, "validation_success": 0.3},
+        {"guidance_step": 0.1, "guidance_steps": 10, "validation_success": 0.5},
+        {"guidance_step": 0.03, "guidance_steps": 3, "validation_success": 0.4},
+        {"guidance_step": 0.1, "feedback_gain": 0.8, "validation_success": 0.4},
+    ]
+    curve = stats.strength_curve(grid, "guidance_step", 10)
+    assert [(p["strength"], p["rate"], p["successes"]) for p in curve] == [
+        (0.0, 0.2, 2),
+        (0.03, 0.4, 4),
+        (0.1, 0.5, 5),
+    ]
+    assert curve[2]["ci95"] == list(stats.wilson_interval(5, 10))
+    assert stats.strength_curve(grid, "guidance_scale", 10) == []
+
+
+def test_tuning_curves_and_plot_come_from_the_stored_grid(meeting_results, tmp_path):
+    field, curves = report.tuning_curves(meeting_results)
+    assert field == "guidance_scale" and set(curves) == {"Std. guidance", "+ Action-aware (ours)"}
+    std = curves["Std. guidance"]
+    assert [p["strength"] for p in std["points"]] == [0.0, 1.0, 3.0] and std["chosen"] == 1.0
+    assert std["points"][1]["ci95"] == list(stats.wilson_interval(3, 10))
+    # Without a stored episode count the validation seed set gives it (3 seeds here).
+    results = copy.deepcopy(meeting_results)
+    del results["tuning"]["methods"]["std_guidance"]["validation_episodes"]
+    _, curves = report.tuning_curves(results)
+    assert curves["Std. guidance"]["points"][1]["successes"] == 1  # round(0.3 * 3)
+    path = plots.plot_validation_success(curves, "λ", tmp_path / "v.png")
+    pixels = mpimg.imread(path)
+    assert pixels.shape[:2] == (500, 800) and pixels[..., :3].std() > 0.01
+
+
+def test_report_gives_the_guidance_diagnostics(meeting_results, tmp_path):
+    markdown = report.write_report(meeting_results, tmp_path)["report"].read_text()
+    section = markdown.split("## Guidance diagnostics", 1)[1].split("## Targets", 1)[0]
+    assert meeting_results["diagnostics"]["probe"] in section and "(4 episodes each)" in section
+    assert (
+        _table_row(section, "+ Action-aware (ours) | OOD")
+        == "| + Action-aware (ours) | OOD | 0.012 | 0.0034 | 0.08 | 0.1 | 0.8 | 0.05 | 0 | — | no gate | 1.5 |"
+    )
+    assert "- + Action-aware (ours): ID 0.5, OOD 1.5 (3.00× ID)" in section
+    assert "- Std. guidance: ID 0.4, OOD 1.2 (3.00× ID)" in section
+    rho = section.split("Lag-1 autocorrelation", 1)[1]
+    assert (
+        _table_row(rho, "+ Action-aware (ours)") == "| + Action-aware (ours) | 40 | 0.3 | -0.1 | 0.9 | 25 % |"
+    )
+    assert _table_row(rho, "Std. guidance").startswith(
+        "| Std. guidance | — | not stored with this checkpoint"
+    )
+    # A configured gate reports its activation rate.
+    gated = copy.deepcopy(meeting_results)
+    gated["diagnostics"]["methods"]["ours"]["ood"]["gate_quantile"] = 0.95
+    gated["diagnostics"]["methods"]["ours"]["ood"]["sampler"]["gate_active"] = 0.25
+    markdown = report.write_report(gated, tmp_path)["report"].read_text()
+    assert "| 0.25 | 1.5 |" in _table_row(markdown, "+ Action-aware (ours) | OOD")

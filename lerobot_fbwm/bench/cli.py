@@ -1,80 +1,105 @@
 """``lerobot-fbwm-bench``: reproduce the paper's evidence in simulation from one command.
 
     lerobot-fbwm-bench --preset=quick --task=r1lite_pick_place --output_dir=outputs/bench_quick
+    lerobot-fbwm-bench --preset=full --task=fetch_pick_place --output_dir=outputs/bench_fetch \\
+        --rollout_baselines=false --guidance_strengths='[0,0.1,0.3]' --train_steps=4000
 
 Stages: collect in-distribution expert demos -> train fbwm (diffusion policy + world model) ->
 [rollout-data baselines] -> tune guidance on validation seeds -> evaluate every method ID and OOD
 (sigma = 0.1 rad) on the same seeded test starts -> results.json, report.md and plots. Finished
-stages are skipped when the command is re-run with the same --output_dir.
+stages are skipped when the command is re-run with the same --output_dir. Every preset value
+(``BenchPreset``) can be overridden by its flag (lists as ``'[a,b]'``), or from a JSON file
+(``--config``); flags win over the file.
 """
 
-from __future__ import annotations
-
-import argparse
+# No `from __future__ import annotations`: draccus reads real annotation types.
+import dataclasses
 import json
 import logging
 import shlex
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from lerobot_fbwm.bench.presets import PRESETS, TASKS
+import draccus
+from lerobot.configs import parser
 
-OVERRIDABLE = (
-    "num_demos",
-    "train_steps",
-    "batch_size",
-    "eval_episodes",
-    "validation_episodes",
-    "eval_batch_size",
-    "rollout_checkpoints",
-    "rollout_episodes",
-    "retrain_steps",
-)
+from lerobot_fbwm.bench.presets import PRESETS, TASKS, BenchPreset
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="lerobot-fbwm-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="quick")
-    parser.add_argument("--task", choices=sorted(TASKS), default="r1lite_pick_place")
-    parser.add_argument("--output_dir", type=Path, required=True)
-    parser.add_argument("--config", type=Path, help="JSON file with preset overrides (CLI flags win)")
-    for name in OVERRIDABLE:
-        parser.add_argument(f"--{name}", type=int)
-    parser.add_argument("--rollout_baselines", choices=("true", "false"))
-    for name in ("guidance_strengths", "feedback_gains", "betas"):
-        parser.add_argument(f"--{name}", type=float, nargs="+")
-    parser.add_argument(
-        "--guidance_form", choices=("score", "step"), help="strength form of the guided methods"
-    )
-    parser.add_argument("--guidance_steps", type=int, nargs="+")
-    parser.add_argument(
-        "--analysis",
-        type=Path,
-        help="Markdown file with the analysis of missed targets; stored in results.json and quoted in the report",
-    )
-    return parser
+@dataclass
+class PresetOverrides:
+    """One optional flag per ``BenchPreset`` field; None keeps the preset's value."""
+
+    num_demos: int | None = None
+    train_steps: int | None = None
+    batch_size: int | None = None
+    # Test episodes per method and setting (ID, OOD).
+    eval_episodes: int | None = None
+    # OOD validation episodes per tuning grid point.
+    validation_episodes: int | None = None
+    eval_batch_size: int | None = None
+    # Tuning grid: strengths (lambda for guidance_form=score, eta for step; 0 = unguided), tau_g, L, beta.
+    guidance_strengths: list[float] | None = None
+    guidance_steps: list[int] | None = None
+    feedback_gains: list[float] | None = None
+    betas: list[float] | None = None
+    # Run the rollout-data baselines (Mixed BC, Filtered BC, Rollout guidance).
+    rollout_baselines: bool | None = None
+    rollout_checkpoints: int | None = None
+    rollout_episodes: int | None = None
+    # Extra training steps of each rollout-data baseline (the preset's None: train_steps).
+    retrain_steps: int | None = None
+    # lerobot-train --policy.* flags of every training run.
+    policy_flags: list[str] | None = None
+    # Strength form of the guided methods: score or step.
+    guidance_form: str | None = None
+
+    def overrides(self) -> dict[str, Any]:
+        return {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(PresetOverrides)
+            if getattr(self, f.name) is not None
+        }
 
 
-def run_bench(argv: list[str] | None = None) -> dict:
-    """Parse ``argv``, run the benchmark, write results.json + report; returns the results."""
-    args = build_parser().parse_args(argv)
-    overrides = json.loads(args.config.read_text()) if args.config else {}
-    for name in (
-        *OVERRIDABLE,
-        "guidance_strengths",
-        "guidance_form",
-        "feedback_gains",
-        "betas",
-        "guidance_steps",
-    ):
-        if getattr(args, name) is not None:
-            overrides[name] = getattr(args, name)
-    if args.rollout_baselines is not None:
-        overrides["rollout_baselines"] = args.rollout_baselines == "true"
-    preset = PRESETS[args.preset].with_overrides(**overrides)
-    command = shlex.join(["lerobot-fbwm-bench", *(sys.argv[1:] if argv is None else argv)])
+@dataclass
+class BenchConfig(PresetOverrides):
+    # Where stages, data, checkpoints, results.json, report.md and the plots go (required).
+    output_dir: Path | None = None
+    # Preset: quick or full.
+    preset: str = "quick"
+    # Task: r1lite_pick_place, r1lite_two_stage, fetch_pick_place, r1lite_pick_place_images.
+    task: str = "r1lite_pick_place"
+    # JSON file with preset overrides (the flags above win).
+    config: Path | None = None
+    # Markdown file with the analysis of missed targets; stored in results.json and quoted in the report.
+    analysis: Path | None = None
+    # Progress bars (demo collection, rollout recording, tuning grid).
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.output_dir is None:
+            raise ValueError("lerobot-fbwm-bench needs --output_dir=<directory>.")
+        if self.preset not in PRESETS:
+            raise ValueError(f"Unknown --preset={self.preset!r}; choose one of {sorted(PRESETS)}.")
+        if self.task not in TASKS:
+            raise ValueError(f"Unknown --task={self.task!r}; choose one of {sorted(TASKS)}.")
+        self.output_dir = Path(self.output_dir)
+
+    def resolved_preset(self) -> BenchPreset:
+        """The preset with the ``--config`` file's overrides, then the flags'."""
+        from_file = json.loads(Path(self.config).read_text()) if self.config else {}
+        unknown = sorted(set(from_file) - {f.name for f in dataclasses.fields(BenchPreset)})
+        if unknown:
+            raise ValueError(f"{self.config}: unknown preset fields {unknown}.")
+        return PRESETS[self.preset].with_overrides(**{**from_file, **self.overrides()})
+
+
+def run_benchmark(cfg: BenchConfig, command: str) -> dict:
+    """Run the benchmark of ``cfg``, write results.json + report; returns the results."""
+    preset = cfg.resolved_preset()
 
     from lerobot.utils.import_utils import register_third_party_plugins
 
@@ -82,22 +107,38 @@ def run_bench(argv: list[str] | None = None) -> dict:
     from lerobot_fbwm.bench.pipeline import Benchmark
     from lerobot_fbwm.bench.report import format_table, write_report
 
-    analysis = args.analysis.read_text().strip() if args.analysis else None
-    results = Benchmark(args.task, args.preset, preset, args.output_dir, command).run()
+    analysis = Path(cfg.analysis).read_text().strip() if cfg.analysis else None
+    output_dir = Path(cfg.output_dir)
+    results = Benchmark(cfg.task, cfg.preset, preset, output_dir, command, progress=cfg.progress).run()
     if analysis:
         results["analysis"] = analysis
-    (args.output_dir / "results.json").write_text(json.dumps(results, indent=2))
-    written = write_report(results, args.output_dir)
+    (output_dir / "results.json").write_text(json.dumps(results, indent=2))
+    written = write_report(results, output_dir)
     print(format_table(results))
-    print(
-        f"wrote {args.output_dir / 'results.json'} and {', '.join(sorted(str(p) for p in written.values()))}"
-    )
+    print(f"wrote {output_dir / 'results.json'} and {', '.join(sorted(str(p) for p in written.values()))}")
     return results
+
+
+def parse_config(argv: list[str] | None = None) -> BenchConfig:
+    """``argv`` (default: the command line) as a ``BenchConfig``."""
+    return draccus.parse(BenchConfig, args=sys.argv[1:] if argv is None else list(argv))
+
+
+def run_bench(argv: list[str] | None = None) -> dict:
+    """Parse ``argv`` (default: the command line), run the benchmark; returns the results."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    return run_benchmark(parse_config(args), shlex.join(["lerobot-fbwm-bench", *args]))
+
+
+@parser.wrap()
+def bench(cfg: BenchConfig) -> dict:
+    """The console script: LeRobot's draccus wrapper (``--help``, ``--config_path``) over ``sys.argv``."""
+    return run_benchmark(cfg, shlex.join(["lerobot-fbwm-bench", *sys.argv[1:]]))
 
 
 def main() -> None:
     logging.basicConfig(level=logging.WARNING)
-    run_bench()
+    bench()
 
 
 if __name__ == "__main__":

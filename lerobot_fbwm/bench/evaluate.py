@@ -167,7 +167,9 @@ class PolicyEvaluator:
         chunk = torch.stack([first, *policy._queues[ACTION]], dim=1)
         energy = policy.guide.last_chunk_energy
         if energy is None:
-            raise RuntimeError("No chunk energy was recorded: the probe needs record_evaluation() and a memory.")
+            raise RuntimeError(
+                "No chunk energy was recorded: the probe needs record_evaluation() and a memory."
+            )
         return chunk.clone(), energy.detach().clone()
 
     def first_chunk_probe(self, setting: str, seeds: list[int], guidance: dict[str, Any]) -> dict[str, Any]:
@@ -180,8 +182,8 @@ class PolicyEvaluator:
         mean energy E_ctrl of the executed chunk in both cases (the method's own prediction and
         weights). Costs two chunk samples per episode.
         """
-        form = guidance.get("guidance_form", self.policy.config.guidance_form)
-        unguided = {**guidance, STRENGTH_FIELD[form]: 0.0}
+        self.policy.configure_guidance(**guidance)  # the candidate count below is the method's
+        unguided = {**guidance, STRENGTH_FIELD[self.policy.config.guidance_form]: 0.0}
         change, change_physical, energy, energy_off = [], [], [], []
         for start in range(0, len(seeds), self.batch_size):
             batch_seeds = seeds[start : start + self.batch_size]
@@ -197,7 +199,9 @@ class PolicyEvaluator:
             off, off_energy = self._first_chunk(observation, noise, unguided)
             real = slice(0, len(batch_seeds))
             change.append((guided - off).abs()[real].flatten(1).mean(1))
-            physical = [self.postprocessor(c.reshape(-1, c.shape[-1])).reshape(c.shape) for c in (guided, off)]
+            physical = [
+                self.postprocessor(c.reshape(-1, c.shape[-1])).reshape(c.shape) for c in (guided, off)
+            ]
             change_physical.append((physical[0] - physical[1]).abs()[real].flatten(1).mean(1).cpu())
             energy.append(guided_energy[real].cpu())
             energy_off.append(off_energy[real].cpu())

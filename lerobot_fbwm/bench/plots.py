@@ -240,3 +240,55 @@ def plot_residual_bound(residual_norms: list[float], bound: float, path: str | P
     axes.set_ylim(bottom=0.0)
     axes.legend()
     return _save(figure, path)
+
+
+# One colour per tuned method in the tuning plot (Dark2, after the colours used above).
+METHOD_PALETTE = ("#d95f02", "#7570b3", "#1b9e77", "#e7298a", "#66a61e", "#e6ab02")
+
+
+def plot_validation_success(
+    curves: Mapping[str, Mapping[str, Any]], strength_label: str, path: str | Path
+) -> Path:
+    """Validation success against guidance strength per tuned method, with 95 % Wilson intervals.
+
+    ``curves[label]`` holds ``points`` (``stats.strength_curve``: strength, rate, ci95 per strength)
+    and optionally ``chosen``, the strength the search chose (drawn as a star). Strengths sit on
+    evenly spaced ticks (the grids are log-spaced and hold 0); methods are offset a little so their
+    intervals do not overlap.
+    """
+    strengths = sorted({float(p["strength"]) for c in curves.values() for p in c["points"]})
+    if not strengths:
+        raise ValueError("No tuning points to plot.")
+    index = {s: i for i, s in enumerate(strengths)}
+    figure, axes = _new_figure()
+    spread = 0.3
+    for k, (label, curve) in enumerate(curves.items()):
+        offset = (k - (len(curves) - 1) / 2) * spread / max(len(curves), 1)
+        points = curve["points"]
+        x = np.array([index[float(p["strength"])] for p in points]) + offset
+        rates = np.array([float(p["rate"]) for p in points])
+        below = np.maximum(0.0, rates - np.array([p["ci95"][0] for p in points]))
+        above = np.maximum(0.0, np.array([p["ci95"][1] for p in points]) - rates)
+        color = METHOD_PALETTE[k % len(METHOD_PALETTE)]
+        axes.errorbar(x, rates, yerr=[below, above], fmt="o-", capsize=4, color=color, label=label)
+        chosen = curve.get("chosen")
+        if chosen is not None and float(chosen) in index:
+            at = next(i for i, p in enumerate(points) if float(p["strength"]) == float(chosen))
+            axes.plot(x[at], rates[at], "*", ms=16, color=color, mec="black", zorder=5)
+    axes.plot([], [], "*", ms=12, color="white", mec="black", label="chosen")
+    axes.set_xticks(range(len(strengths)), [f"{s:g}" for s in strengths])
+    axes.set_xlim(-0.5, len(strengths) - 0.5)
+    axes.set_xlabel(f"guidance strength {strength_label} (0 = unguided)")
+    # A little room below 0 so markers at a zero rate stay visible.
+    axes.set_ylim(-0.04, 1.2)
+    axes.set_yticks(np.linspace(0.0, 1.0, 6))
+    axes.set_ylabel("validation success (OOD), best setting at each strength")
+    axes.set_title("Tuning: validation success against guidance strength, 95 % Wilson intervals")
+    # Methods first, the marker's meaning last (matplotlib lists plain lines before error bars).
+    handles, labels = axes.get_legend_handles_labels()
+    order = sorted(range(len(labels)), key=lambda i: labels[i] == "chosen")
+    axes.legend(
+        [handles[i] for i in order], [labels[i] for i in order], loc="upper center", ncol=min(4, len(labels))
+    )
+    axes.grid(axis="y", alpha=0.3)
+    return _save(figure, path)

@@ -13,33 +13,28 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from lerobot_fbwm.bench.methods import METHOD_LABELS, STRENGTH_FIELD
 from lerobot_fbwm.bench.plots import (
     plot_controllability,
     plot_latent_mse,
     plot_latent_trajectories,
     plot_residual_bound,
     plot_success,
+    plot_validation_success,
 )
 from lerobot_fbwm.bench.stats import (
     complete_summary,
     entry_reduction,
     mcnemar_exact,
     residual_bound,
+    strength_curve,
     top_count,
     top_share,
 )
 
-# Canonical method keys in the order of the paper's tables, with labels for entries that lack one.
-# (The rollout-enhanced world model itself is a latent-MSE row, "ood_rollout_wm", not a policy.)
-METHOD_LABELS = {
-    "base": "Base",
-    "std_guidance": "Std. guidance",
-    "feedback_wm": "+ Feedback WM",
-    "ours": "+ Action-aware (ours)",
-    "rollout_guidance": "Rollout guidance",
-    "mixed_bc": "Mixed BC",
-    "filtered_bc": "Filtered BC",
-}
+# METHOD_LABELS (bench/methods.py) gives the canonical method keys in the order of the paper's
+# tables, with labels for entries that lack one. (The rollout-enhanced world model itself is a
+# latent-MSE row, "ood_rollout_wm", not a policy.)
 VERSION_KEYS = ("python", "torch", "lerobot", "mujoco", "lerobot_policy_fbwm")
 HYPERPARAMETER_LABELS = {
     "guidance_scale": "λ (guidance_scale)",
@@ -68,6 +63,7 @@ PLOT_FILES = {
     "controllability": "controllability.png",
     "success": "success.png",
     "residual_bound": "residual_bound.png",
+    "validation_success": "validation_success.png",
 }
 REPORT_FILE = "report.md"
 
@@ -506,7 +502,7 @@ def _section_weights_and_residual(results: Mapping[str, Any], images: Mapping[st
     return lines
 
 
-def _section_tuning(results: Mapping[str, Any]) -> list[str]:
+def _section_tuning(results: Mapping[str, Any], images: Mapping[str, str]) -> list[str]:
     tuned = (results.get("tuning") or {}).get("methods") or {}
     lines = ["## Guidance hyper-parameters", ""]
     if not tuned:
@@ -516,6 +512,12 @@ def _section_tuning(results: Mapping[str, Any]) -> list[str]:
         "(λ, τ_g) grid, then L, then β, over the fields the method uses). Rollout guidance uses the "
         "Std. guidance settings; unguided methods use the L of Ours for the observer that measures "
         "their latent MSE.",
+        "",
+        "Validation success against guidance strength, per tuned method: at each strength the best "
+        "setting the search visited (τ_g, L, β), with its 95 % Wilson interval; the star marks the "
+        "chosen strength.",
+        "",
+        images["validation_success"],
         "",
     ]
     for method, tuning in tuned.items():
@@ -534,6 +536,149 @@ def _section_tuning(results: Mapping[str, Any]) -> list[str]:
         if tuning.get("grid"):
             lines += [_markdown_table(*_hyperparameter_rows(tuning)), ""]
     return lines
+
+
+DIAGNOSTIC_HEADERS = [
+    "Method",
+    "Split",
+    "mean \\|ΔA\\| (normalised)",
+    "mean \\|ΔA\\| (physical)",
+    "E guided",
+    "E unguided",
+    "E guided / unguided",
+    "guidance / ε",
+    "clip fraction",
+    "step size",
+    "gate active",
+    "nearest-expert distance",
+]
+RHO_HEADERS = ["Method", "Dims", "mean ρ", "min ρ", "max ρ", "share ρ > 1/3"]
+
+
+def _diagnostic_rows(methods: Mapping[str, Mapping[str, Any]]) -> list[list[str]]:
+    rows = []
+    for key, entry in methods.items():
+        for split in ("id", "ood"):
+            found = entry.get(split)
+            if not found:
+                continue
+            chunk = found.get("first_chunk") or {}
+            sampler = found.get("sampler") or {}
+            gate = sampler.get("gate_active")
+            gate_text = (
+                _fmt(gate) if gate is not None or found.get("gate_quantile") is not None else "no gate"
+            )
+            rows.append(
+                [
+                    entry.get("label") or METHOD_LABELS.get(key, key),
+                    split.upper(),
+                    *(
+                        _fmt(chunk.get(k))
+                        for k in (
+                            "action_change",
+                            "action_change_physical",
+                            "energy_guided",
+                            "energy_unguided",
+                            "energy_ratio",
+                        )
+                    ),
+                    *(_fmt(sampler.get(k)) for k in ("guidance_to_eps_ratio", "clip_fraction", "step_size")),
+                    gate_text,
+                    _fmt(sampler.get("nearest_distance")),
+                ]
+            )
+    return rows
+
+
+def _nearest_distance_lines(methods: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    lines = []
+    for key, entry in methods.items():
+        distances = {
+            s: ((entry.get(s) or {}).get("sampler") or {}).get("nearest_distance") for s in ("id", "ood")
+        }
+        if distances["id"] is None or distances["ood"] is None:
+            continue
+        ratio = f" ({distances['ood'] / distances['id']:.2f}× ID)" if distances["id"] > 0 else ""
+        lines.append(
+            f"- {entry.get('label') or METHOD_LABELS.get(key, key)}: ID {_fmt(distances['id'])}, "
+            f"OOD {_fmt(distances['ood'])}{ratio}"
+        )
+    return lines
+
+
+def _rho_rows(methods: Mapping[str, Mapping[str, Any]]) -> list[list[str]]:
+    rows = []
+    for key, entry in methods.items():
+        label = entry.get("label") or METHOD_LABELS.get(key, key)
+        rho = entry.get("residual_autocorrelation")
+        if not rho:
+            rows.append([label, "—", "not stored with this checkpoint's memory", "—", "—", "—"])
+            continue
+        share = rho.get("persistent_fraction")
+        rows.append(
+            [
+                label,
+                _fmt(rho.get("dims")),
+                *(_fmt(rho.get(k)) for k in ("mean", "min", "max")),
+                "—" if share is None else f"{100 * share:.0f} %",
+            ]
+        )
+    return rows
+
+
+def _section_diagnostics(results: Mapping[str, Any]) -> list[str]:
+    diagnostics = results.get("diagnostics") or {}
+    methods = diagnostics.get("methods") or {}
+    lines = ["## Guidance diagnostics", ""]
+    if not methods:
+        return [*lines, "No guidance diagnostics recorded.", ""]
+    lines += [
+        f"Per guided method and test split ({_fmt(diagnostics.get('test_episodes'))} episodes each). "
+        f"Measured on the {diagnostics.get('probe', 'first chunk of every test episode')}",
+        "",
+        "guidance / ε: RMS of the guidance term over that of the predicted noise (`score` form only); "
+        "clip fraction: share of x̂0 entries outside the clip range; step size: accepted step of the "
+        "`step` form; gate active: share of observations the OOD gate lets guidance act on; "
+        "nearest-expert distance: ‖z_t − z^E_i*‖ at every chunk.",
+        "",
+        _markdown_table(DIAGNOSTIC_HEADERS, _diagnostic_rows(methods)),
+        "",
+    ]
+    if nearest := _nearest_distance_lines(methods):
+        lines += ["Nearest-expert distance of the observed latents, ID vs OOD:", "", *nearest, ""]
+    lines += [
+        "Lag-1 autocorrelation ρ of the world model's one-step residual per latent dimension, as the "
+        "checkpoint's expert memory stores it (from the demos); feedback can help the one-step "
+        "prediction only where the residual persists (the calibrated gain is 0 wherever ρ ≤ 1/3).",
+        "",
+        _markdown_table(RHO_HEADERS, _rho_rows(methods)),
+        "",
+    ]
+    return lines
+
+
+def _strength_field(grid: list[Mapping[str, Any]]) -> str | None:
+    fields = [f for f in STRENGTH_FIELD.values() if any(f in row for row in grid)]
+    return fields[0] if fields else None
+
+
+def tuning_curves(results: Mapping[str, Any]) -> tuple[str | None, dict[str, dict]]:
+    """(strength field, label -> {"points", "chosen"}) of every tuned method with a grid."""
+    tuned = (results.get("tuning") or {}).get("methods") or {}
+    fallback = len((results.get("seeds") or {}).get("validation") or [])
+    curves, field = {}, None
+    for method, tuning in tuned.items():
+        grid = tuning.get("grid") or []
+        strength = _strength_field(grid)
+        if strength is None:
+            continue
+        field = field or strength
+        episodes = int(tuning.get("validation_episodes") or fallback)
+        curves[METHOD_LABELS.get(method, method)] = {
+            "points": strength_curve(grid, strength, episodes),
+            "chosen": (tuning.get("chosen") or {}).get(strength),
+        }
+    return field, {label: curve for label, curve in curves.items() if curve["points"]}
 
 
 def _section_targets(results: Mapping[str, Any]) -> list[str]:
@@ -576,6 +721,8 @@ def _make_plots(results: Mapping[str, Any], methods: Mapping[str, dict], output_
     residual = results.get("residual") or {}
     bound = _residual_bound_value(residual)
     ood_mse = latent_mse.get("ood") or {}
+    strength_field, curves = tuning_curves(results)
+    strength_labels = {"guidance_scale": "λ", "guidance_step": "η"}
     jobs: dict[str, tuple[bool, Callable[[Path], Path]]] = {
         "latent_mse": (
             ood_mse.get("open_loop") is not None and ood_mse.get("feedback") is not None,
@@ -592,6 +739,10 @@ def _make_plots(results: Mapping[str, Any], methods: Mapping[str, dict], output_
         "residual_bound": (
             bool(residual.get("norms")) and bound is not None,
             lambda p: plot_residual_bound(residual["norms"], bound, p),
+        ),
+        "validation_success": (
+            bool(curves),
+            lambda p: plot_validation_success(curves, strength_labels.get(strength_field, ""), p),
         ),
     }
     return {
@@ -618,7 +769,8 @@ def write_report(results: dict, output_dir: Path) -> dict[str, Path]:
         *_section_header(results),
         *_section_results(results, methods, images),
         *_section_weights_and_residual(results, images),
-        *_section_tuning(results),
+        *_section_tuning(results, images),
+        *_section_diagnostics(results),
         *_section_targets(results),
     ]
     report_path = output_dir / REPORT_FILE

@@ -1,4 +1,5 @@
-"""Statistics behind the benchmark report: success intervals, MSE reduction, weight shares, bounds, PCA.
+"""Statistics behind the benchmark report: success intervals, MSE reduction, weight shares, bounds, PCA,
+tuning curves.
 
 Pure functions of plain numbers / numpy arrays, so the report can be rebuilt from ``results.json``
 alone and every number in it is checkable by hand.
@@ -58,6 +59,29 @@ def success_summary(successes: list[bool]) -> dict:
         **summary_from_counts(sum(bool(s) for s in successes), len(successes)),
         "outcomes": [int(bool(s)) for s in successes],
     }
+
+
+def strength_curve(grid: Sequence[Mapping[str, Any]], strength_field: str, episodes: int) -> list[dict]:
+    """Validation success against strength from a tuning grid, with 95 % Wilson intervals.
+
+    Several grid rows share a strength (tau_g, L, beta vary); each strength gets its best row, the
+    point the search could choose there. Rates are k/n over ``episodes`` validation episodes, so the
+    count is recovered as round(rate * n). Sorted by strength.
+    """
+    best: dict[float, float] = {}
+    for row in grid:
+        if row.get(strength_field) is None or row.get("validation_success") is None:
+            continue
+        strength, rate = float(row[strength_field]), float(row["validation_success"])
+        best[strength] = max(best.get(strength, -math.inf), rate)
+    curve = []
+    for strength in sorted(best):
+        successes = min(max(round(best[strength] * episodes), 0), max(episodes, 0))
+        low, high = wilson_interval(successes, max(episodes, 0))
+        curve.append(
+            {"strength": strength, "rate": best[strength], "successes": successes, "ci95": [low, high]}
+        )
+    return curve
 
 
 def mcnemar_exact(outcomes_a: Sequence[int], outcomes_b: Sequence[int]) -> dict:
@@ -167,12 +191,3 @@ def fit_pca_plane(arrays: list[np.ndarray]) -> PcaPlane:
     pad = 2 - len(components)
     components = np.vstack([components, np.zeros((pad, stacked.shape[1]))])
     return PcaPlane(mean, components, np.concatenate([ratio, np.zeros(pad)]))
-
-
-def pca_2d(arrays: list[np.ndarray]) -> list[np.ndarray]:
-    """Project several ``(T_i, D)`` latent trajectories into one shared PCA plane, ``(T_i, 2)`` each.
-
-    A shared plane (not one per trajectory) is what makes ground truth and predictions comparable.
-    """
-    plane = fit_pca_plane(arrays)
-    return [plane.project(a) for a in arrays]
