@@ -7,25 +7,40 @@ finished stages, so an interrupted benchmark resumes where it stopped.
 from __future__ import annotations
 
 import json
-import logging
+import os
 import platform
 import shutil
+import subprocess
 import sys
 import time
 from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
 from typing import Any
-from unittest.mock import patch
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from lerobot_fbwm.bench.evaluate import (
-    METHOD_GUIDANCE,
     TRAJECTORY_PREDICTIONS,
     EpisodeBatchResult,
     PolicyEvaluator,
+    RolloutRecorder,
+)
+from lerobot_fbwm.bench.methods import (
+    BASE_CHECKPOINT,
+    BASE_METHOD,
+    METHOD_LABELS,
+    METHODS,
+    ROLLOUT_WM_METHOD,
+    STRENGTH,
+    STRENGTH_FIELD,
+    Method,
+    guidance_for,
+    methods_to_run,
+    rollout_baselines,
+    tuned_methods,
 )
 from lerobot_fbwm.bench.presets import (
     DEMO_SEED,
@@ -36,27 +51,20 @@ from lerobot_fbwm.bench.presets import (
     VALIDATION_SEED,
     BenchPreset,
 )
-from lerobot_fbwm.bench.report import METHOD_LABELS
 from lerobot_fbwm.bench.stats import mse_reduction, residual_bound, success_summary
+from lerobot_fbwm.bench.tuning import coordinate_search, search_size
 
-logger = logging.getLogger(__name__)
-
-# Guided method -> the guidance fields tuned for it; (strength, tau_g) first, searched as a grid.
-# "strength" is the field of the preset's guidance_form (STRENGTH_FIELD).
-TUNED_FIELDS = {
-    "std_guidance": ("strength", "guidance_steps"),
-    "feedback_wm": ("strength", "guidance_steps", "feedback_gain"),
-    "ours": ("strength", "guidance_steps", "feedback_gain", "action_aware_beta"),
-}
-STRENGTH_FIELD = {"score": "guidance_scale", "step": "guidance_step"}
-# Methods run with another method's tuned settings: Rollout guidance is Std. guidance on another world
-# model; unguided methods only use L, for the observer that measures the latent MSE along their rollouts.
-TUNING_SOURCE = {
-    "base": "ours",
-    "mixed_bc": "ours",
-    "filtered_bc": "ours",
-    "rollout_guidance": "std_guidance",
-}
+# Augmented data set of the rollout-data baselines (``Retraining.data``) -> the stage that builds it.
+MERGE_STAGES = {"all": "merge_mixed", "success": "merge_filtered"}
+# How the guided methods' diagnostics are measured (stated in results.json and in the report).
+PROBE_DESCRIPTION = (
+    "first executed chunk of every test episode (its first observation, e_0 = 0), sampled twice "
+    "from the same noise: with the method's guidance and at strength 0 (the unguided sampler); "
+    "|dA| is the mean |guided - unguided| over the executed chunk, in normalised action units and in "
+    "physical ones (the policy's postprocessor), the energies are E_ctrl of that chunk with the "
+    "method's own prediction and weights. Sampler diagnostics are running means over every chunk of "
+    "the method's test rollouts."
+)
 
 
 def make_env_config(task: str, joint_noise_std: float):
@@ -112,18 +120,13 @@ class StageRunner:
             handle.write(stamped + "\n")
 
 
-def train_policy(
+def train_args(
     dataset: tuple[str, Path], output_dir: Path, steps: int, preset: BenchPreset, extra: list[str] = ()
-) -> Path:
-    """One ``lerobot-train --policy.type=fbwm`` run, in process (plugin discovery included)."""
-    from lerobot.scripts import lerobot_train
-
-    if output_dir.exists():  # a run interrupted before its stage finished: lerobot-train refuses to reuse it
-        shutil.rmtree(output_dir)
+) -> list[str]:
+    """The ``lerobot-train`` flags of one bench training run."""
     # Intermediate checkpoints feed the rollout-data baselines (also when those run in a later resume).
     save_freq = max(1, steps // max(1, preset.rollout_checkpoints))
-    argv = [
-        "lerobot-train",
+    return [
         "--policy.type=fbwm",
         "--policy.device=cpu",
         "--policy.push_to_hub=false",
@@ -136,30 +139,66 @@ def train_policy(
         f"--save_freq={save_freq}",
         f"--log_freq={max(1, steps // 10)}",
         # One loader worker overlaps data loading with compute on a 2-core machine; tiny runs skip its start-up.
-        f"--num_workers={1 if steps >= 500 else 0}",
+        f"--num_workers={loader_workers(steps)}",
         "--env_eval_freq=0",
         "--wandb.enable=false",
         f"--output_dir={output_dir}",
         *extra,
     ]
-    with patch.object(sys, "argv", argv):
-        lerobot_train.main()
+
+
+def loader_workers(steps: int) -> int:
+    """One loader worker overlaps data loading with compute; tiny runs skip its start-up."""
+    return 1 if steps >= 500 else 0
+
+
+def train_policy(
+    dataset: tuple[str, Path], output_dir: Path, steps: int, preset: BenchPreset, extra: list[str] = ()
+) -> Path:
+    """One ``lerobot-train --policy.type=fbwm`` run, in process: the config parsed from the flags."""
+    import draccus
+    from lerobot.configs.train import TrainPipelineConfig
+    from lerobot.scripts.lerobot_train import train
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    # What lerobot-train's main() does first: plugin discovery, so --policy.type=fbwm resolves.
+    register_third_party_plugins()
+    if output_dir.exists():  # a run interrupted before its stage finished: lerobot-train refuses to reuse it
+        shutil.rmtree(output_dir)
+    cfg = draccus.parse(TrainPipelineConfig, args=train_args(dataset, output_dir, steps, preset, extra))
+    # The loader worker takes a core: with torch's default one thread per core the two fight, and
+    # OpenMP's spinning made the update 2x slower (2 cores, 1 worker: 0.41-0.46 s vs 0.19 s per update,
+    # 200 steps in 130 s vs 91 s).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) - loader_workers(steps)))
+    try:
+        # parser.wrap passes a parsed config through; validate() still reads --policy.path from sys.argv,
+        # which the bench's own command line never holds.
+        train(cfg)
+    finally:
+        torch.set_num_threads(threads)
     return output_dir / "checkpoints" / "last" / "pretrained_model"
 
 
 def calibrate_on_demos(checkpoint: str, demos: dict[str, Any]) -> str:
-    """``lerobot-fbwm-calibrate`` in process: the checkpoint's expert memory from the demo set."""
-    from lerobot_fbwm.scripts import calibrate
+    """``lerobot-fbwm-calibrate`` on the demo set: the checkpoint's expert memory from the demos alone.
+
+    Runs the CLI in a subprocess: its config takes ``--policy.path`` from the command line only
+    (LeRobot's path-field convention), so it cannot be built in process without touching sys.argv.
+    """
+    from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
 
     argv = [
-        "lerobot-fbwm-calibrate",
+        sys.executable,
+        "-m",
+        "lerobot_fbwm.scripts.calibrate",
         f"--policy.path={checkpoint}",
         f"--dataset.repo_id={demos['repo_id']}",
         f"--dataset.root={demos['root']}",
         "--dataset.video_backend=pyav",
     ]
-    with patch.object(sys, "argv", argv):
-        return str(calibrate.calibrate())
+    subprocess.run(argv, check=True)
+    return str(Path(checkpoint) / EXPERT_MEMORY_FILE)
 
 
 def checkpoint_dirs(train_dir: Path) -> list[Path]:
@@ -188,22 +227,34 @@ def mean_mse(result: EpisodeBatchResult, kind: str = "rollout") -> dict[str, flo
 
 
 class Benchmark:
-    def __init__(self, task: str, preset_name: str, preset: BenchPreset, output_dir: Path, command: str):
+    def __init__(
+        self,
+        task: str,
+        preset_name: str,
+        preset: BenchPreset,
+        output_dir: Path,
+        command: str,
+        progress: bool = True,
+    ):
         if task not in TASKS:
             raise ValueError(f"Unknown task {task!r}; choose one of {sorted(TASKS)}.")
         self.task, self.preset_name, self.preset = task, preset_name, preset
         self.output_dir = Path(output_dir)
         self.output_dir.mkdir(parents=True, exist_ok=True)
         self.command = command
+        self.progress = progress
         self.validation_seeds = list(range(VALIDATION_SEED, VALIDATION_SEED + preset.validation_episodes))
         self.test_seeds = list(range(TEST_SEED, TEST_SEED + preset.eval_episodes))
         self.envs = {"id": make_env_config(task, 0.0), "ood": make_env_config(task, OOD_JOINT_NOISE_STD)}
-        methods = 4 + (3 if preset.rollout_baselines else 0)
-        # collect + train + tune, one eval per method and setting; rollouts + 2 merges + 3 retrainings
-        # + 1 calibration.
-        self.stages = StageRunner(
-            self.output_dir, total=3 + 2 * methods + (7 if preset.rollout_baselines else 0)
-        )
+        self.methods = methods_to_run(preset.rollout_baselines)
+        # collect + train + tune, one eval per method and setting; with the rollout-data baselines also
+        # the rollouts, one merge per augmented set, one training per baseline and their calibrations.
+        total = 3 + 2 * len(self.methods)
+        if preset.rollout_baselines:
+            baselines = rollout_baselines()
+            total += 1 + len({m.retraining.data for m in baselines}) + len(baselines)
+            total += sum(m.retraining.calibrate_on_demos for m in baselines)
+        self.stages = StageRunner(self.output_dir, total=total)
 
     # ---------------------------------------------------------------- stages
     def collect_demos(self) -> dict[str, Any]:
@@ -219,6 +270,7 @@ class Benchmark:
             root,
             seed=DEMO_SEED,
             use_videos=False,
+            progress=self.progress,
         )
         return {
             "repo_id": "local/bench_demos",
@@ -247,21 +299,25 @@ class Benchmark:
                 robot_type=cfg.type,
             )
         successes: list[bool] = []
-        for index, checkpoint in enumerate(checkpoints):
-            evaluator = RolloutRecorder(Path(checkpoint), cfg, self.preset.eval_batch_size)
-            seeds = list(
-                range(ROLLOUT_SEED + index * 1000, ROLLOUT_SEED + index * 1000 + self.preset.rollout_episodes)
-            )
-            try:
-                for episode, success in evaluator.record(seeds):
-                    successes.append(success)
-                    targets = [datasets["all"]] + ([datasets["success"]] if success else [])
-                    for dataset in targets:
-                        for frame in episode:
-                            dataset.add_frame({**frame, "task": cfg.task_description})
-                        dataset.save_episode()
-            finally:
-                evaluator.close()
+        episodes = self.preset.rollout_episodes
+        with tqdm(
+            total=len(checkpoints) * episodes, desc="recording rollouts", disable=not self.progress
+        ) as bar:
+            for index, checkpoint in enumerate(checkpoints):
+                recorder = RolloutRecorder(Path(checkpoint), cfg, self.preset.eval_batch_size)
+                seeds = list(range(ROLLOUT_SEED + index * 1000, ROLLOUT_SEED + index * 1000 + episodes))
+                try:
+                    for episode, success in recorder.record(seeds):
+                        successes.append(success)
+                        targets = [datasets["all"]] + ([datasets["success"]] if success else [])
+                        for dataset in targets:
+                            for frame in episode:
+                                dataset.add_frame({**frame, "task": cfg.task_description})
+                            dataset.save_episode()
+                        bar.update(1)
+                        bar.set_postfix(checkpoint=index + 1, successes=sum(successes))
+                finally:
+                    recorder.close()
         for dataset in datasets.values():
             dataset.finalize()
         return {
@@ -287,83 +343,82 @@ class Benchmark:
             merge_datasets(sources, f"local/bench_demos_plus_{which}", root)
         return {"repo_id": f"local/bench_demos_plus_{which}", "root": str(root)}
 
+    def search_values(self) -> dict[str, list]:
+        """The options of every guidance field the tuning sets (untuned fields take the first one)."""
+        p = self.preset
+        return {
+            STRENGTH_FIELD[p.guidance_form]: list(p.guidance_strengths),
+            "guidance_steps": list(p.guidance_steps),
+            "feedback_gain": list(p.feedback_gains),
+            "action_aware_beta": list(p.betas),
+        }
+
+    def tuned_fields(self, method: Method) -> tuple[str, ...]:
+        strength_field = STRENGTH_FIELD[self.preset.guidance_form]
+        return tuple(strength_field if f == STRENGTH else f for f in method.tuned_fields)
+
     def tune(self, checkpoint: str) -> dict[str, Any]:
-        """Tune every guided method on its own (TUNED_FIELDS), on the OOD validation seeds.
+        """Tune every guided method on its own (``Method.tuned_fields``), on the OOD validation seeds.
 
         An ablation is thus not handicapped by settings chosen for another method.
         """
+        strength_field = STRENGTH_FIELD[self.preset.guidance_form]
+        values = self.search_values()
+        total = sum(search_size(values, self.tuned_fields(m), strength_field) for m in tuned_methods())
         evaluator = PolicyEvaluator(Path(checkpoint), {"ood": self.envs["ood"]}, self.preset.eval_batch_size)
         try:
-            return {"methods": {m: self._search(evaluator, m, f) for m, f in TUNED_FIELDS.items()}}
+            with tqdm(total=total, desc="tuning guidance", disable=not self.progress) as bar:
+                return {"methods": {m.name: self.tune_method(evaluator, m, bar) for m in tuned_methods()}}
         finally:
             evaluator.close()
 
-    def _search(self, evaluator: PolicyEvaluator, method: str, fields: tuple[str, ...]) -> dict[str, Any]:
-        """Coordinate search: the grid of (strength, tau_g), then each other field in turn.
+    def tune_method(self, evaluator: Any, method: Method, bar: tqdm | None = None) -> dict[str, Any]:
+        """The coordinate search (``tuning.coordinate_search``) of one method's tuned fields.
 
-        Strength 0 (the unguided policy) is scored once. Ties go to the weaker setting (the grid runs
-        from weak to strong and only a strictly better rate replaces the best). The chosen point is the
-        best guided one (strength > 0); ``no_gain`` says it does not beat strength 0 on validation.
+        ``evaluator.evaluate(setting, seeds, guidance)`` scores a candidate by its validation success.
         """
         p = self.preset
         strength_field = STRENGTH_FIELD[p.guidance_form]
-        fields = tuple(strength_field if f == "strength" else f for f in fields)
-        values = {
-            strength_field: sorted(p.guidance_strengths),
-            "guidance_steps": sorted(p.guidance_steps),
-            "feedback_gain": p.feedback_gains,
-            "action_aware_beta": p.betas,
-        }
-        guided_strengths = [v for v in values[strength_field] if v > 0] or [max(values[strength_field])]
-        best = {name: options[0] for name, options in values.items()}
-        best[strength_field] = guided_strengths[0]
-        best_score, grid, scored = -1.0, [], set()
-        zero_score = None
 
-        def score(candidate: dict) -> float:
-            guidance = {"guidance_form": p.guidance_form, **candidate, **METHOD_GUIDANCE[method]}
+        def score(candidate: dict[str, Any]) -> float:
+            guidance = guidance_for(method, {"guidance_form": p.guidance_form, **candidate})
             rate = float(np.mean(evaluator.evaluate("ood", self.validation_seeds, guidance).successes))
-            grid.append({**{k: candidate[k] for k in fields}, "validation_success": rate})
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(method=method.name, success=f"{rate:.2f}")
             return rate
 
-        if 0.0 in values[strength_field]:
-            zero_score = score({**best, strength_field: 0.0})
-        first = [
-            {strength_field: s, "guidance_steps": n}
-            for s in guided_strengths
-            for n in values["guidance_steps"]
-        ]
-        stages = [first] + [[{name: v} for v in values[name]] for name in fields[2:]]
-        for stage in stages:
-            for change in stage:
-                candidate = {**best, **change}
-                key = tuple(sorted(candidate.items()))
-                if key in scored:
-                    continue
-                scored.add(key)
-                rate = score(candidate)
-                if rate > best_score:
-                    best, best_score = candidate, rate
+        found = coordinate_search(self.search_values(), self.tuned_fields(method), score, strength_field)
+        best = found["best"]
         chosen = {
             "guidance_form": p.guidance_form,
             **best,
-            **{k: v for k, v in METHOD_GUIDANCE[method].items() if k in best},
+            **{k: v for k, v in method.guidance.items() if k in best},
         }
         return {
-            "grid": grid,
+            "grid": found["grid"],
             "chosen": chosen,
-            "validation_success": best_score,
-            "strength_zero_success": zero_score,
-            "no_gain": zero_score is not None and best_score <= zero_score,
+            "validation_success": found["validation_success"],
+            "strength_zero_success": found["strength_zero_success"],
+            "no_gain": found["no_gain"],
+            "validation_episodes": len(self.validation_seeds),
         }
 
-    def evaluate_method(self, checkpoint: str, method: str, chosen: dict, setting: str) -> dict[str, Any]:
-        guidance = {**chosen, **METHOD_GUIDANCE[method]}
+    def evaluate_method(self, checkpoint: str, method: Method, chosen: dict, setting: str) -> dict[str, Any]:
+        guidance = guidance_for(method, chosen)
         evaluator = PolicyEvaluator(
             Path(checkpoint), {setting: self.envs[setting]}, self.preset.eval_batch_size
         )
         try:
             result = evaluator.evaluate(setting, self.test_seeds, guidance, keep_trajectory=True)
+            diagnostics = None
+            if method.guided:
+                diagnostics = {
+                    "first_chunk": evaluator.first_chunk_probe(setting, self.test_seeds, guidance),
+                    "sampler": result.sampler,
+                    "gate_quantile": evaluator.policy.config.guidance_gate_quantile,
+                    "residual_autocorrelation": evaluator.residual_autocorrelation(),
+                }
             controllability = evaluator.policy.expert_memory.controllability.tolist()
             feedback_dt = evaluator.policy.config.feedback_dt
         finally:
@@ -376,6 +431,7 @@ class Benchmark:
             "controllability": controllability,
             "guidance": guidance,
             "feedback_dt": feedback_dt,
+            "diagnostics": diagnostics,
         }
 
     # ---------------------------------------------------------------- the whole run
@@ -391,55 +447,68 @@ class Benchmark:
                 ),
             )
         )
-        checkpoints = {"base": final, "std_guidance": final, "feedback_wm": final, "ours": final}
+        checkpoints = {BASE_CHECKPOINT: final}
 
         if p.rollout_baselines:
             intermediate = [str(c) for c in checkpoint_dirs(train_dir)[:-1]] or [final]
             rollouts = run("record_rollouts", lambda: self.record_rollouts(intermediate))
-            mixed = run("merge_mixed", lambda: self.merge(demos, rollouts, "all"))
-            filtered = run("merge_filtered", lambda: self.merge(demos, rollouts, "success"))
+            augmented = {
+                which: run(stage, lambda which=which: self.merge(demos, rollouts, which))
+                for which, stage in MERGE_STAGES.items()
+                if any(m.retraining.data == which for m in rollout_baselines())
+            }
             # Each baseline starts from the final base checkpoint (policy and world model) and trains
             # `retrain_steps` more on its augmented set, so it never gets less training than Base.
             steps = p.retrain_steps or p.train_steps
             warm_start = [f"--policy.base_policy_path={final}", "--policy.load_base_world_model=true"]
-            for name, data, extra in (
-                ("mixed_bc", mixed, [*warm_start, "--policy.freeze_base_policy=false"]),
-                ("filtered_bc", filtered, [*warm_start, "--policy.freeze_base_policy=false"]),
-                # Same policy, rollout-enhanced world model; its memory is built from the demos below.
-                ("rollout_guidance", mixed, [*warm_start, "--policy.memory_on_save=false"]),
-            ):
-                out = self.output_dir / "train" / name
-                checkpoints[name] = str(
+            for method in rollout_baselines():
+                data, out = augmented[method.retraining.data], self.output_dir / "train" / method.name
+                extra = [*warm_start, *method.retraining.flags]
+                checkpoints[method.name] = str(
                     run(
-                        f"train_{name}",
+                        f"train_{method.name}",
                         lambda data=data, out=out, extra=extra: str(
                             train_policy((data["repo_id"], Path(data["root"])), out, steps, p, extra)
                         ),
                     )
                 )
-            # Guidance pulls towards *expert* latents: rebuild the memory from the demos alone.
-            run(
-                "calibrate_rollout_guidance",
-                lambda: calibrate_on_demos(checkpoints["rollout_guidance"], demos),
-            )
+            # Guidance pulls towards *expert* latents: rebuild those memories from the demos alone.
+            for method in rollout_baselines():
+                if method.retraining.calibrate_on_demos:
+                    run(
+                        f"calibrate_{method.name}",
+                        lambda c=checkpoints[method.name]: calibrate_on_demos(c, demos),
+                    )
 
         tuning = run("tune_guidance", lambda: self.tune(final))
-        evaluations: dict[str, dict[str, Any]] = {}
-        for method, checkpoint in checkpoints.items():
-            chosen = tuning["methods"][TUNING_SOURCE.get(method, method)]["chosen"]
+        evaluations: dict[tuple[str, str], dict[str, Any]] = {}
+        for method in self.methods:
+            checkpoint = checkpoints[method.checkpoint]
+            chosen = tuning["methods"][method.settings_from]["chosen"]
             for setting in ("id", "ood"):
-                evaluations[(method, setting)] = run(
-                    f"eval_{method}_{setting}",
+                evaluations[(method.name, setting)] = run(
+                    f"eval_{method.name}_{setting}",
                     lambda m=method, c=checkpoint, s=setting, g=chosen: self.evaluate_method(c, m, g, s),
                 )
-        results = self.assemble(demos, tuning, evaluations)
-        return results
+        return self.assemble(demos, tuning, evaluations)
+
+    def diagnostics(self, evaluations: dict) -> dict[str, Any]:
+        """Per guided method: the ID and OOD diagnostics and the memory's residual autocorrelation."""
+        methods: dict[str, dict[str, Any]] = {}
+        for (method, setting), evaluation in evaluations.items():
+            found = evaluation.get("diagnostics")
+            if not found:  # unguided, or a stage cached before diagnostics existed
+                continue
+            entry = methods.setdefault(method, {"label": METHOD_LABELS[method]})
+            entry[setting] = {k: v for k, v in found.items() if k != "residual_autocorrelation"}
+            entry["residual_autocorrelation"] = found.get("residual_autocorrelation")
+        return {"probe": PROBE_DESCRIPTION, "test_episodes": len(self.test_seeds), "methods": methods}
 
     def assemble(self, demos: dict, tuning: dict, evaluations: dict) -> dict[str, Any]:
         methods = {}
         for (method, setting), evaluation in evaluations.items():
-            methods.setdefault(method, {"label": METHOD_LABELS[method]})[setting] = evaluation["summary"]
-        base_ood = evaluations[("base", "ood")]
+            methods.setdefault(method, {"label": METHODS[method].label})[setting] = evaluation["summary"]
+        base_ood = evaluations[(BASE_METHOD, "ood")]
         gain = base_ood["guidance"]["feedback_gain"]  # the observer's L along the base rollouts
         trajectory = base_ood["trajectory"] or {}
         residual = {}
@@ -456,9 +525,9 @@ class Benchmark:
             }
         mse_tables = {}
         for kind in ("latent_mse", "latent_mse_one_step"):
-            table = {setting: evaluations[("base", setting)][kind] for setting in ("id", "ood")}
-            if ("rollout_guidance", "ood") in evaluations:
-                table["ood_rollout_wm"] = evaluations[("rollout_guidance", "ood")][kind]
+            table = {setting: evaluations[(BASE_METHOD, setting)][kind] for setting in ("id", "ood")}
+            if (ROLLOUT_WM_METHOD, "ood") in evaluations:
+                table["ood_rollout_wm"] = evaluations[(ROLLOUT_WM_METHOD, "ood")][kind]
             for entry in table.values():
                 entry["episodes"] = len(self.test_seeds)
             mse_tables[kind] = table
@@ -484,31 +553,6 @@ class Benchmark:
                 k: trajectory[k] for k in ("ground_truth", *TRAJECTORY_PREDICTIONS) if k in trajectory
             },
             "residual": residual,
+            "diagnostics": self.diagnostics(evaluations),
             "stage_seconds": self.stages.durations,
         }
-
-
-class RolloutRecorder(PolicyEvaluator):
-    """Base-policy rollouts (guidance off) returned as dataset frames, for the rollout-data baselines."""
-
-    def __init__(self, checkpoint: Path, env_cfg: Any, batch_size: int):
-        super().__init__(checkpoint, {"id": env_cfg}, batch_size)
-        self.env_cfg = env_cfg
-
-    def record(self, seeds: list[int]):
-        self.policy.configure_guidance(guidance="off")
-        features = self.env_cfg.dataset_features(False)
-        for batch, data, last in self.rollout_batches("id", seeds, return_observations=True):
-            for b in range(len(batch)):
-                frames = []
-                for t in range(last[b] + 1):
-                    frame = {"action": data["action"][b, t].numpy().astype(np.float32)}
-                    for key, spec in features.items():
-                        if key == "action":
-                            continue
-                        value = data["observation"][key][b, t]
-                        if spec["dtype"] in ("image", "video"):
-                            value = (value.permute(1, 2, 0).clamp(0, 1) * 255).round().to(dtype=torch.uint8)
-                        frame[key] = value.numpy()
-                    frames.append(frame)
-                yield frames, bool(data["success"][b, : last[b] + 1].any())

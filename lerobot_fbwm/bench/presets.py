@@ -72,8 +72,14 @@ class BenchPreset:
         return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
-# A CPU-sized diffusion policy: 10 DDIM steps at inference, a small U-Net.
+# A CPU-sized diffusion policy: 10 DDIM steps at inference, a small U-Net, and the U-Net predicting the
+# clean chunk (x0) instead of the noise. The scripted experts are deterministic, so the demo action
+# distribution is unimodal and x0-prediction learns it as a regression from the first steps; at this
+# budget epsilon-prediction's chunks miss the grasp and the pad. Measured (40 demos x 2000 steps,
+# batch 32, guidance off, validation seeds 10000-10019, ID / OOD): r1lite pick_place (absolute)
+# epsilon 0.05 / 0.10, sample 0.65 / 0.45; FetchPickAndPlace epsilon 0.05 / 0.05, sample 0.45 / 0.25.
 CPU_POLICY_FLAGS = [
+    "--policy.prediction_type=sample",
     "--policy.horizon=16",
     "--policy.n_obs_steps=2",
     "--policy.n_action_steps=8",
