@@ -34,12 +34,13 @@ GUIDANCE_FIELDS = (
 )
 # `feedback_gain` value that selects the gain stored by calibration (feedback_gain.py).
 CALIBRATED_GAIN = "calibrated"
+POLICY_TYPE = "fbwm"
 # The diffusion RGB encoder (ResNet, stride 32, then spatial softmax) needs a feature map of at least
 # 1x1; below 32 px per side the backbone output is empty.
 MIN_IMAGE_SIDE = 32
 
 
-@PreTrainedConfig.register_subclass("fbwm")
+@PreTrainedConfig.register_subclass(POLICY_TYPE)
 @dataclass
 class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     """Diffusion policy guided by a latent world model with a feedback observer (docs/method.md).

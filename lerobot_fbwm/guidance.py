@@ -109,6 +109,11 @@ class FeedbackGuide:
         self.last_chunk_energy: Tensor | None = None
         self.last_candidate_energies: Tensor | None = None  # (B, N) with sample-and-rank
         self.diagnostics = GuidanceDiagnostics()
+        # Served (async inference): the robot runs a merge of overlapping chunks, so the belief update
+        # waits for the next observation and the actions the robot really executed (``report_executed``).
+        self.deferred = False
+        self._pending: tuple[Tensor, Tensor] | None = None  # (z_t, sampled sequence) not yet advanced
+        self._executed: tuple[Tensor, Tensor] | None = None  # (executed, upcoming) reported by the server
 
     @property
     def strength(self) -> float:
@@ -142,6 +147,8 @@ class FeedbackGuide:
                 f"guidance={cfg.guidance!r} needs the expert latent memory, but this policy has none. "
                 f"{CALIBRATE_HINT} Or run with --policy.guidance=off."
             )
+        if self._pending is not None:
+            self._advance_pending()
         self.latent = self.current_latent(global_cond)
         self.observer.observe(self.latent)
         self.gate = None
@@ -250,7 +257,44 @@ class FeedbackGuide:
         if self.record and not self.memory.is_empty:
             prediction = open_loop + self.guidance_correction()
             self.last_chunk_energy = control_energy(prediction, self.memory, self.weights())
-        self.observer.advance(self.latent, open_loop)
+        if self.deferred:
+            self._pending = (self.latent, actions)
+        else:
+            self.observer.advance(self.latent, open_loop)
+
+    def reset(self) -> None:
+        self._pending = None
+        self._executed = None
+
+    def report_executed(self, executed: Tensor, upcoming: Tensor) -> None:
+        """The actions (B, k, A) the robot ran since the last chunk and the ones it holds next (B, m, A)."""
+        self._executed = (executed, upcoming)
+
+    @torch.no_grad()
+    def _advance_pending(self) -> None:
+        """The deferred belief update, over the executed actions in pieces of T_a (the last one partial).
+
+        Without a report the chunk ran as sampled (the synchronous case). A partial piece is padded with
+        the actions the robot holds next (then its last action) and advances by its share of dt.
+        """
+        latent, actions = self._pending
+        self._pending = None
+        if self._executed is None:
+            self.observer.advance(latent, self.world_model(latent, self.executed_chunk(actions)))
+            return
+        executed, upcoming = self._executed
+        self._executed = None
+        length = self.config.n_action_steps
+        for start in range(0, executed.shape[1], length):
+            piece = executed[:, start : start + length]
+            taken = piece.shape[1]
+            if taken < length:
+                filler = torch.cat([upcoming.to(piece), piece[:, -1:].expand(-1, length, -1)], dim=1)
+                piece = torch.cat([piece, filler[:, : length - taken]], dim=1)
+            prediction = self.world_model(latent, piece.to(latent))
+            fraction = taken / length
+            self.observer.advance(latent, prediction, fraction)
+            latent = latent + fraction * (prediction - latent)
 
 
 def x0_weight(scheduler: DDIMScheduler | DDPMScheduler, timestep: int) -> float:

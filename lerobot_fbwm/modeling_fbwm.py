@@ -17,6 +17,7 @@ from typing import Any
 
 import torch
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file
@@ -24,7 +25,12 @@ from torch import Tensor
 
 from lerobot_fbwm.base_policy import base_policy_weights_file, resolve_checkpoint_file
 from lerobot_fbwm.calibration import calibrate_policy, open_demo_dataset
-from lerobot_fbwm.configuration_fbwm import CALIBRATED_GAIN, GUIDANCE_FIELDS, FeedbackGuidedDiffusionConfig
+from lerobot_fbwm.configuration_fbwm import (
+    CALIBRATED_GAIN,
+    GUIDANCE_FIELDS,
+    POLICY_TYPE,
+    FeedbackGuidedDiffusionConfig,
+)
 from lerobot_fbwm.expert_memory import CALIBRATE_HINT, EXPERT_MEMORY_FILE, ExpertLatentMemory
 from lerobot_fbwm.guidance import FeedbackGuide, GuidedDiffusionModel
 from lerobot_fbwm.observer import FeedbackObserver
@@ -38,7 +44,7 @@ _LOADING_CHECKPOINT = contextvars.ContextVar("fbwm_loading_checkpoint", default=
 
 class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
     config_class = FeedbackGuidedDiffusionConfig
-    name = "fbwm"
+    name = POLICY_TYPE
 
     def __init__(self, config: FeedbackGuidedDiffusionConfig, **kwargs: Any):
         # kwargs: `dataset_stats` / `dataset_meta` from lerobot-train's make_policy.
@@ -66,6 +72,7 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
         self.guide = FeedbackGuide(config, self.world_model, self.expert_memory, None)
         self._recording = False
+        self._selecting = False
         self._rebuild_observer()
         self.diffusion.guide = self.guide
         self._dataset_meta = kwargs.get("dataset_meta")
@@ -223,6 +230,29 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         # DiffusionPolicy.__init__ calls reset() before the observer exists.
         if hasattr(self, "observer"):
             self.observer.reset()
+            self.guide.reset()
+
+    # ------------------------------------------------------------------ served (async inference)
+    def serve_async(self, enabled: bool = True) -> None:
+        """Served by a policy server (``lerobot_fbwm.serving``): the robot runs a merge of overlapping
+        chunks, so the observer's belief update waits for ``report_executed_actions`` at the next
+        observation instead of assuming the sampled chunk ran. Without a report it still assumes so.
+        """
+        self.guide.deferred = enabled
+        self.reset()
+
+    def report_executed_actions(self, executed: Tensor, upcoming: Tensor | None = None) -> None:
+        """Normalised actions (k, A) the robot executed since the last chunk, and (m, A) it holds next
+        (pads a partial chunk for the world model). Call before ``predict_action_chunk``."""
+        if not self.guide.deferred:
+            raise RuntimeError("report_executed_actions() needs serve_async() first.")
+        action_dim = self.config.action_feature.shape[0]
+        if upcoming is None:
+            upcoming = executed[:0]
+        for name, actions in (("executed", executed), ("upcoming", upcoming)):
+            if actions.ndim != 2 or actions.shape[-1] != action_dim:
+                raise ValueError(f"{name} actions must be (k, {action_dim}), got {tuple(actions.shape)}.")
+        self.guide.report_executed(executed[None], upcoming[None])
 
     def _check_observation(self, batch: dict[str, Tensor]) -> None:
         # The same checks as the preprocessor's fbwm_check_inputs step, for callers that skip it.
@@ -230,7 +260,13 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """A chunk for a batch of stacked frames (B, n_obs_steps, ...) or, as a policy server sends it,
+        the current frame alone (B, ...): that one joins the observation queues, as in ``select_action``."""
         self._check_observation(batch)
+        if not self._selecting and self._is_single_frame(batch):
+            # A server's batch is a whole processed transition (``action: None`` included).
+            batch = self._stack_cameras({k: v for k, v in batch.items() if k.startswith("observation.")})
+            self._queues = populate_queues(self._queues, batch)
         actions = super().predict_action_chunk(batch, noise=noise)
         if not torch.isfinite(actions).all():
             raise RuntimeError("The policy produced non-finite actions; none were returned.")
@@ -239,7 +275,22 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         self._check_observation(batch)
-        return super().select_action(batch, noise=noise)
+        self._selecting = True  # select_action queues the frame itself before predict_action_chunk
+        try:
+            return super().select_action(batch, noise=noise)
+        finally:
+            self._selecting = False
+
+    def _is_single_frame(self, batch: dict[str, Tensor]) -> bool:
+        state = batch[OBS_STATE]
+        return state.ndim == 1 + len(self.config.robot_state_feature.shape)
+
+    def _stack_cameras(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        if not self.config.image_features:
+            return batch
+        batch = dict(batch)
+        batch[OBS_IMAGES] = torch.stack([batch[key] for key in self.config.image_features], dim=-4)
+        return batch
 
     # ------------------------------------------------------------------ expert memory
     def calibrate(self, dataset: Any, preprocessor: Any) -> dict[str, float]:

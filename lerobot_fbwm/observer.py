@@ -10,6 +10,9 @@ Equations (one control step t = one generated chunk):
     e_{t+1}     = z_{t+1} - z_bar_{t+1}                       residual when the next latent arrives
     z_bar_0     = z_0  (so e_0 = 0)                           at every episode start
 
+A served policy's robot may run only k of the chunk's T_a actions before the next observation (the
+async client merges overlapping chunks): the belief then takes the step k / T_a of dt (``fraction``).
+
 Error dynamics: e_{t+1} = (I - dt L) e_t + d_t with d_t = z_{t+1} - f(z_t, A_t); stable iff the
 spectral radius of I - dt L is < 1, which ``check_feedback_gain`` enforces. A diagonal gain may be 0 on
 some dimensions (the calibrated gain, ``feedback_gain.py``, gives no feedback where the residual does
@@ -180,17 +183,26 @@ class FeedbackObserver:
         """z_fb = f(z_t, A) + dt L e_t (``open_loop_prediction`` may carry extra leading dims)."""
         return open_loop_prediction + self.correction()
 
-    def advance(self, latent: Tensor, open_loop_prediction: Tensor) -> None:
+    def advance(self, latent: Tensor, open_loop_prediction: Tensor, fraction: float = 1.0) -> None:
         """Belief update with the executed chunk: z_bar_{t+1} = z_bar_t + dt * v_hat_t(A_exec).
 
-        ``latent`` is z_t and ``open_loop_prediction`` is f(z_t, A_exec).
+        ``latent`` is z_t and ``open_loop_prediction`` is f(z_t, A_exec). ``fraction`` < 1: only that
+        share of the chunk ran before the next observation (a served policy, whose robot merges
+        overlapping chunks); the velocity form makes that a shorter step, z_bar += fraction * dt * v_hat.
         """
+        if not 0.0 < fraction <= 1.0:
+            raise ValueError(f"`fraction` must be in (0, 1], got {fraction}.")
+        step = self.dt * fraction
         velocity = (open_loop_prediction.detach() - latent.detach()) / self.dt
         corrected_velocity = velocity + self.gain.to(latent) * self.residual
-        self.belief = self.belief + self.dt * corrected_velocity
-        self.open_loop_belief = self.open_loop_belief + self.dt * velocity
-        self._pending_open_loop = open_loop_prediction.detach()
-        self._pending_feedback = self.corrected_prediction(open_loop_prediction.detach())
+        self.belief = self.belief + step * corrected_velocity
+        self.open_loop_belief = self.open_loop_belief + step * velocity
+        if fraction == 1.0:
+            self._pending_open_loop = open_loop_prediction.detach()
+            self._pending_feedback = self.corrected_prediction(self._pending_open_loop)
+        else:
+            self._pending_open_loop = latent.detach() + step * velocity
+            self._pending_feedback = self._pending_open_loop + step * self.gain.to(latent) * self.residual
         if self.record:
             self.history["open_loop_prediction"].append(self._pending_open_loop.cpu())
             self.history["feedback_prediction"].append(self._pending_feedback.cpu())

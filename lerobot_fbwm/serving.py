@@ -1,0 +1,196 @@
+"""Serving ``fbwm`` through LeRobot's async inference (``policy_server`` + ``robot_client``, gRPC).
+
+LeRobot 0.6.1's ``python -m lerobot.async_inference.policy_server`` imports no plugins and refuses every
+policy type outside ``lerobot.async_inference.constants.SUPPORTED_POLICIES``. ``lerobot-fbwm-policy-server``
+takes the same flags: it imports the plugins, adds ``fbwm`` to that list and runs LeRobot's ``PolicyServer``
+subclassed for the feedback observer (``FeedbackPolicyServer``). The robot side is LeRobot's own
+``python -m lerobot.async_inference.robot_client``, which imports plugins itself.
+
+The observer's belief update assumes the robot ran the chunk it was given. Through the server it runs a
+merge instead: the client keeps a queue, merges each new chunk into it with ``--aggregate_fn_name`` and
+asks for the next chunk when the queue is ``--chunk_size_threshold`` full. Each observation carries the
+timestep of the last action executed, so the server replays that merge over the chunks it sent
+(``ClientQueueReplay``) and hands the policy the actions executed since the previous observation; the
+policy's deferred belief update takes them, in pieces of ``n_action_steps`` with a partial last piece
+(``FeedbackGuide._advance_pending``). The replay assumes a chunk reaches the client before it executes
+the next action; with more latency the first actions of a chunk are off by the merge they missed.
+The policy and its observer are reset whenever a client connects.
+"""
+
+from __future__ import annotations
+
+import logging
+from concurrent import futures
+from dataclasses import asdict, dataclass
+from pprint import pformat
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from lerobot_fbwm.configuration_fbwm import POLICY_TYPE
+
+
+def register_async_inference() -> None:
+    """Let LeRobot's policy server accept ``fbwm``: its module binds the list object, so extend it in place."""
+    from lerobot.async_inference import constants
+
+    if POLICY_TYPE not in constants.SUPPORTED_POLICIES:
+        constants.SUPPORTED_POLICIES.append(POLICY_TYPE)
+
+
+class ClientQueueReplay:
+    """The robot client's action queue, rebuilt on the server from the chunks it sent.
+
+    Mirrors ``RobotClient._aggregate_action_queues``: a chunk's actions at timesteps already executed are
+    dropped, the others are merged into the queued action of the same timestep with the client's aggregate
+    function, or queued. ``executed_until(t)`` pops the actions with timesteps <= t (an observation at
+    timestep t follows the execution of action t).
+    """
+
+    def __init__(self, aggregate_fn_name: str = "weighted_average"):
+        from lerobot.async_inference.configs import get_aggregate_function
+
+        self.aggregate = get_aggregate_function(aggregate_fn_name)
+        self.reset()
+
+    def reset(self) -> None:
+        self.queue: dict[int, Tensor] = {}
+        self.latest = -1  # last executed timestep; the client starts at -1
+
+    def add_chunk(self, first_timestep: int, actions: Tensor) -> None:
+        for offset, action in enumerate(actions):
+            timestep = first_timestep + offset
+            if timestep <= self.latest:
+                continue
+            queued = self.queue.get(timestep)
+            self.queue[timestep] = action if queued is None else self.aggregate(queued, action)
+
+    def executed_until(self, timestep: int) -> tuple[Tensor | None, Tensor | None]:
+        """(executed (k, A), upcoming (m, A)): actions run up to ``timestep`` and those still queued."""
+        done = sorted(t for t in self.queue if t <= timestep)
+        executed = [self.queue.pop(t) for t in done]
+        # The client stamps its first observations with timestep 0 before it has executed anything.
+        if timestep > 0 or done:
+            self.latest = max(self.latest, timestep)
+        upcoming = [self.queue[t] for t in sorted(self.queue)]
+        stack = lambda rows: torch.stack(rows) if rows else None  # noqa: E731
+        return stack(executed), stack(upcoming)
+
+
+def _fbwm(policy: Any) -> bool:
+    return getattr(policy, "name", None) == POLICY_TYPE
+
+
+def make_server_class() -> type:
+    """``FeedbackPolicyServer``, built on first use: importing LeRobot's server needs ``grpcio``."""
+    from lerobot.async_inference.policy_server import PolicyServer
+
+    class FeedbackPolicyServer(PolicyServer):
+        """LeRobot's ``PolicyServer``; for fbwm policies it resets the observer at every connection and
+        reports the executed actions (``ClientQueueReplay``) before each chunk."""
+
+        def __init__(self, config: FeedbackPolicyServerConfig):
+            super().__init__(config)
+            self.replay = ClientQueueReplay(config.aggregate_fn_name)
+            self._observation_timestep = 0
+            self.connections = 0
+
+        def Ready(self, request, context):  # noqa: N802  (gRPC method name)
+            response = super().Ready(request, context)
+            self.connections += 1
+            self.replay.reset()
+            if self.policy is not None:
+                self.policy.reset()
+            return response
+
+        def SendPolicyInstructions(self, request, context):  # noqa: N802
+            response = super().SendPolicyInstructions(request, context)
+            if _fbwm(self.policy):
+                self.policy.serve_async()
+                self.logger.info(
+                    f"fbwm: observer reset for connection #{self.connections} "
+                    f"(observations seen: {self.policy.observer.num_observed})"
+                )
+            return response
+
+        def _predict_action_chunk(self, observation_t):
+            self._observation_timestep = observation_t.get_timestep()
+            return super()._predict_action_chunk(observation_t)
+
+        def _get_action_chunk(self, observation: dict[str, Tensor]) -> Tensor:
+            timestep = self._observation_timestep
+            served = _fbwm(self.policy)
+            if served:
+                executed, upcoming = self.replay.executed_until(timestep)
+                if executed is not None:
+                    self.policy.report_executed_actions(executed, upcoming)
+            chunk = super()._get_action_chunk(observation)  # normalised: postprocessing comes after
+            self.replay.add_chunk(timestep, chunk[0])
+            if served:
+                observer = self.policy.observer
+                self.logger.info(
+                    f"fbwm: connection #{self.connections} observation {observer.num_observed} "
+                    f"(timestep {timestep}) residual norm {observer.residual.norm(dim=-1).max().item():.4f}"
+                )
+            return chunk
+
+    return FeedbackPolicyServer
+
+
+@dataclass
+class FeedbackPolicyServerConfig:
+    """``PolicyServerConfig``'s fields (host, port, fps, inference_latency, obs_queue_timeout) plus the
+    client's aggregate function, which the executed-action replay must share with the client."""
+
+    host: str = "localhost"
+    port: int = 8080
+    fps: int = 30
+    inference_latency: float = 1 / 30
+    obs_queue_timeout: float = 2.0
+    # The robot client's --aggregate_fn_name (its default is weighted_average).
+    aggregate_fn_name: str = "weighted_average"
+
+    def __post_init__(self) -> None:
+        from lerobot.async_inference.configs import PolicyServerConfig, get_aggregate_function
+
+        get_aggregate_function(self.aggregate_fn_name)
+        PolicyServerConfig(  # LeRobot's own validation of the shared fields
+            host=self.host,
+            port=self.port,
+            fps=self.fps,
+            inference_latency=self.inference_latency,
+            obs_queue_timeout=self.obs_queue_timeout,
+        )
+
+    @property
+    def environment_dt(self) -> float:
+        return 1 / self.fps
+
+
+def serve(cfg: FeedbackPolicyServerConfig) -> None:
+    """Run the server until it is terminated (what LeRobot's ``policy_server.serve`` does)."""
+    import grpc
+    from lerobot.transport import services_pb2_grpc
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    register_third_party_plugins()
+    register_async_inference()
+    logging.info(pformat(asdict(cfg)))
+    policy_server = make_server_class()(cfg)
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+    services_pb2_grpc.add_AsyncInferenceServicer_to_server(policy_server, server)
+    server.add_insecure_port(f"{cfg.host}:{cfg.port}")
+    policy_server.logger.info(f"PolicyServer (fbwm) started on {cfg.host}:{cfg.port}")
+    server.start()
+    server.wait_for_termination()
+
+
+def main() -> None:
+    import draccus
+
+    serve(draccus.parse(FeedbackPolicyServerConfig))
+
+
+if __name__ == "__main__":
+    main()
