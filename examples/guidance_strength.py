@@ -22,10 +22,10 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import ACTION
 
+from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
 STRENGTHS = {"score": [0.5, 4.0, 50.0, 500.0], "step": [0.01, 0.03, 0.1, 0.3, 1.0]}
-STRENGTH_FIELD = {"score": "guidance_scale", "step": "guidance_step"}
 
 
 def load_frames(policy: FeedbackGuidedDiffusionPolicy, repo_id: str, root: str | None, frames: int):

@@ -15,6 +15,8 @@ from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 GUIDANCE_MODES = ("off", "open_loop", "feedback")
 GUIDANCE_GRADIENTS = ("noisy_action", "x0")
 GUIDANCE_FORMS = ("score", "step")
+# The config field that holds the guidance strength of each form: lambda (score) or eta (step).
+STRENGTH_FIELD = {"score": "guidance_scale", "step": "guidance_step"}
 FEEDBACK_SOURCES = ("observation", "belief")
 # The fields a trained checkpoint may switch at run time (FeedbackGuidedDiffusionPolicy.configure_guidance):
 # every baseline and ablation is a setting of these on one checkpoint.

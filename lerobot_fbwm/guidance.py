@@ -38,7 +38,7 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionModel
 from torch import Tensor
 
-from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
+from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD, FeedbackGuidedDiffusionConfig
 from lerobot_fbwm.controllability import action_aware_weights
 from lerobot_fbwm.expert_memory import CALIBRATE_HINT, ExpertLatentMemory
 from lerobot_fbwm.observer import FeedbackObserver
@@ -118,7 +118,7 @@ class FeedbackGuide:
     @property
     def strength(self) -> float:
         cfg = self.config
-        return cfg.guidance_scale if cfg.guidance_form == "score" else cfg.guidance_step
+        return getattr(cfg, STRENGTH_FIELD[cfg.guidance_form])
 
     @property
     def active(self) -> bool:

@@ -123,7 +123,7 @@ def make_server_class() -> type:
             served = _fbwm(self.policy)
             if served:
                 executed, upcoming = self.replay.executed_until(timestep)
-                if executed is not None:
+                if executed is not None and self.config.replay_executed_actions:
                     self.policy.report_executed_actions(executed, upcoming)
             chunk = super()._get_action_chunk(observation)  # normalised: postprocessing comes after
             self.replay.add_chunk(timestep, chunk[0])
@@ -150,6 +150,8 @@ class FeedbackPolicyServerConfig:
     obs_queue_timeout: float = 2.0
     # The robot client's --aggregate_fn_name (its default is weighted_average).
     aggregate_fn_name: str = "weighted_average"
+    # false: the observer assumes every sampled chunk ran whole (the synchronous assumption); for comparison.
+    replay_executed_actions: bool = True
 
     def __post_init__(self) -> None:
         from lerobot.async_inference.configs import PolicyServerConfig, get_aggregate_function

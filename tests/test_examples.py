@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -174,3 +175,22 @@ def test_energy_shares_split_the_distance_over_named_dim_groups(sim_checkpoints,
             total = sum(g[kind][setting] for g in groups.values())
             assert abs(total - 1.0) < 1e-4, (kind, setting, total)
     assert all(name in stdout for name in groups)
+
+
+def test_benchmark_serving_compares_the_served_and_synchronous_residuals(tmp_path):
+    output = tmp_path / "serving.json"
+    args = ["--demo_episodes=2", "--train_steps=2", "--episodes=1", "--steps=20", f"--output={output}"]
+    stdout = _run_example("benchmark_serving.py", args, tmp_path)
+    assert "mean ‖e‖" in stdout
+    results = json.loads(output.read_text())["results"]
+    assert len(results) == 5
+    sync = results["synchronous (lerobot-rollout path)"]
+    assert sync["actions_between_observations"] == 8  # n_action_steps: each chunk runs whole
+    # Whole chunks through the server: LeRobot's client drops each chunk's first action (stamped with
+    # the observation's own timestep), so 7 actions run between two observations.
+    whole = results["served, chunk_size_threshold=0.0, replay on"]
+    assert whole["actions_between_observations"] == 7
+    merged = results["served, chunk_size_threshold=0.5, replay on"]
+    assert merged["actions_between_observations"] < 7 and merged["observations_per_episode"] > 3
+    for row in results.values():
+        assert row["mean_residual_norm"] > 0 and math.isfinite(row["mean_residual_norm"])

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from lerobot_fbwm.bench.methods import STRENGTH_FIELD
+from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
 # Trajectory entry -> observer history key of the predictions of z_{t+1}, one per executed chunk.

@@ -11,8 +11,6 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
 
-# The strength of guidance is a different config field per guidance form.
-STRENGTH_FIELD = {"score": "guidance_scale", "step": "guidance_step"}
 # Placeholder in ``Method.tuned_fields`` for the strength field of the run's guidance form.
 STRENGTH = "strength"
 # The checkpoint of the base ``lerobot-train`` run (every method that is not retrained runs on it).

@@ -35,7 +35,6 @@ from lerobot_fbwm.bench.methods import (
     METHODS,
     ROLLOUT_WM_METHOD,
     STRENGTH,
-    STRENGTH_FIELD,
     Method,
     guidance_for,
     methods_to_run,
@@ -53,6 +52,7 @@ from lerobot_fbwm.bench.presets import (
 )
 from lerobot_fbwm.bench.stats import mse_reduction, residual_bound, success_summary
 from lerobot_fbwm.bench.tuning import coordinate_search, search_size
+from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 
 # Augmented data set of the rollout-data baselines (``Retraining.data``) -> the stage that builds it.
 MERGE_STAGES = {"all": "merge_mixed", "success": "merge_filtered"}

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from lerobot_fbwm.bench.methods import METHOD_LABELS, STRENGTH_FIELD
+from lerobot_fbwm.bench.methods import METHOD_LABELS
 from lerobot_fbwm.bench.plots import (
     plot_controllability,
     plot_latent_mse,
@@ -31,6 +31,7 @@ from lerobot_fbwm.bench.stats import (
     top_count,
     top_share,
 )
+from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 
 # METHOD_LABELS (bench/methods.py) gives the canonical method keys in the order of the paper's
 # tables, with labels for entries that lack one. (The rollout-enhanced world model itself is a
