@@ -66,7 +66,8 @@ def test_replay_refuses_an_unknown_aggregate_function():
         ClientQueueReplay("median")
 
 
-def test_fbwm_is_registered_with_the_policy_server():
+def test_fbwm_is_registered_with_the_policy_server(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # importing LeRobot's server module creates ./logs
     from lerobot.async_inference import constants, policy_server
 
     register_async_inference()
