@@ -98,9 +98,11 @@ CPU_POLICY_FLAGS = [
 ]
 
 PRESETS: dict[str, BenchPreset] = {
+    # Quick: 100 demos x 4000 steps (r1lite pick_place, test seeds, guidance off: ID / OOD 0.50 / 0.45 at
+    # 40 x 2000 in 6.6 min, 0.90 / 0.70 at 100 x 4000 in 10.9 min on 2 cores; training is data-bound).
     "quick": BenchPreset(
-        num_demos=40,
-        train_steps=2000,
+        num_demos=100,
+        train_steps=4000,
         batch_size=32,
         eval_episodes=20,
         validation_episodes=10,
