@@ -85,6 +85,13 @@ def main() -> None:
     parser.add_argument("--batch_sizes", type=int, nargs="+", default=[1, 10, 50])
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument(
+        "--max_async_envs",
+        type=int,
+        default=16,
+        help="skip async runs with more workers: each forkserver worker imports torch and LeRobot "
+        "(~0.46 GB resident each, measured), so 50 workers exhaust a 24 GB machine",
+    )
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/eval_throughput.json"))
     args = parser.parse_args()
 
@@ -102,7 +109,7 @@ def main() -> None:
         env_task, _, checkpoint = entry.partition("=")
         env_type, _, task = env_task.partition(":")
         for batch in args.batch_sizes:
-            for use_async in (False, True) if batch > 1 else (False,):
+            for use_async in (False, True) if 1 < batch <= args.max_async_envs else (False,):
                 settings.append((env_type, task, checkpoint, batch, use_async))
     runs: dict[tuple, list[tuple]] = {s: [] for s in settings}
     for _ in range(args.rounds):
@@ -148,6 +155,7 @@ def main() -> None:
             "threads": torch.get_num_threads(),
         },
         "args": {k: str(v) for k, v in vars(args).items()},
+        "async_skipped": [b for b in args.batch_sizes if b > args.max_async_envs],
         "rows": rows,
         "fastest": {env: {k: row[k] for k in ("batch_size", "vector_env")} for env, row in fastest.items()},
     }

@@ -61,7 +61,9 @@ class PolicyEvaluator:
         self.batch_size = batch_size
         self.env_configs = env_configs
         self.envs = {
-            name: cfg.create_envs(n_envs=batch_size)[cfg.type][0] for name, cfg in env_configs.items()
+            # Sync vector envs: faster than async on these cheap sims (presets.py, eval_batch_size).
+            name: cfg.create_envs(n_envs=batch_size, use_async_envs=False)[cfg.type][0]
+            for name, cfg in env_configs.items()
         }
         self.env_processors = {
             name: make_env_pre_post_processors(env_cfg=cfg, policy_cfg=self.policy.config)

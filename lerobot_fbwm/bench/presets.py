@@ -120,7 +120,11 @@ PRESETS: dict[str, BenchPreset] = {
         batch_size=64,
         eval_episodes=100,
         validation_episodes=50,
-        eval_batch_size=20,
+        # Sync envs, one batch per 50 episodes: lerobot-eval on r1lite pick_place ran 114 / 138 / 260
+        # episodes/min at batch 1 / 10 / 50 (sync); async at batch 10 ran 180/min after a 42 s worker
+        # start-up, and 50 async workers (~0.46 GB each) exhaust a 24 GB machine
+        # (examples/benchmark_eval_throughput.py, 2 cores).
+        eval_batch_size=50,
         guidance_strengths=[0.0, 0.01, 0.03, 0.1, 0.3, 1.0],
         guidance_steps=[3, 10],
         feedback_gains=[0.3, 0.8],
