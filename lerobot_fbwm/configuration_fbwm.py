@@ -121,9 +121,14 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     push_to_hub: bool = False
 
     # Guidance (docs/method.md, "Equations").
-    guidance: str = "feedback"
-    # Step form on the last 3 steps by default: on a trained r1lite checkpoint (docs/results) it lowers
-    # the executed chunk's energy ~20x with a 0.03 mean action change; the paper's score form at
+    # Off by default: no guided setting has yet beaten the unguided policy on the bench's tasks. On the
+    # quick preset's r1lite pick_place policy (validation seeds 10000-10029, ID / OOD) off scored
+    # 0.83 / 0.67 and feedback guidance at these defaults 0.47 / 0.33; a 0.95 OOD gate, eta = 0.03 or a
+    # context-matched expert search got closest (0.80 / 0.63) but not above. Turn it on with
+    # --policy.guidance=feedback once lerobot-fbwm-bench shows a gain on validation seeds.
+    guidance: str = "off"
+    # Step form on the last 3 steps: on a trained r1lite checkpoint (docs/results) it lowers the
+    # executed chunk's energy ~20x with a 0.03 mean action change; the paper's score form at
     # lambda = 0.5-1 on all 10 steps raises it.
     guidance_form: str = "step"
     guidance_scale: float = 1.0

@@ -124,6 +124,7 @@ def tiny_config(image_size: int | None = None, **overrides):
         down_dims=(16, 32),
         num_train_timesteps=10,
         guidance_steps=3,
+        guidance="feedback",  # the shipped default is off; the unit tests test the guided policy
         guidance_form="score",  # the unit tests that set guidance_scale test the paper's form
         wm_dim=32,
         wm_heads=2,

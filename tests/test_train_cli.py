@@ -71,7 +71,7 @@ def test_train_state_logs_losses_and_writes_ready_checkpoint(state_dataset, tmp_
     assert len(policy.expert_memory) == 120
     assert policy.expert_memory.metadata["train_step"] == str(STEPS)
     assert int(policy.train_step) == STEPS
-    assert policy.config.guidance == "feedback"
+    assert policy.config.guidance == "off"  # the shipped default (configuration_fbwm.py says why)
     policy.record_evaluation()
     chunk = _select_chunk(policy, observation(batch_size=2))
     assert chunk.shape == (2, 4, 4) and torch.isfinite(chunk).all()
