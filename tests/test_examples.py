@@ -194,3 +194,18 @@ def test_benchmark_serving_compares_the_served_and_synchronous_residuals(tmp_pat
     assert merged["actions_between_observations"] < 7 and merged["observations_per_episode"] > 3
     for row in results.values():
         assert row["mean_residual_norm"] > 0 and math.isfinite(row["mean_residual_norm"])
+
+
+def test_guidance_settings_compares_off_and_the_defaults_on_shared_seeds(sim_checkpoints, tmp_path):
+    output = tmp_path / "settings.json"
+    checkpoint = sim_checkpoints[("r1lite_sim", "pick_place")]["checkpoint"]
+    args = [f"--checkpoint={checkpoint}", "--episodes=2", "--batch_size=2", f"--output={output}"]
+    stdout = _run_example("guidance_settings.py", args, tmp_path)
+    report = json.loads(output.read_text())
+    assert list(report["settings"]) == ["off", "defaults, guidance on", "defaults, guidance on, 0.95 gate"]
+    assert report["shipped_defaults"]["guidance"] == "off" and report["seeds"] == [10000, 10001]
+    for row in report["settings"].values():
+        assert 0.0 <= row["id"] <= 1.0 and 0.0 <= row["ood"] <= 1.0
+    gated = report["settings"]["defaults, guidance on, 0.95 gate"]
+    assert 0.0 <= gated["gate_active_id"] <= 1.0 and report["settings"]["off"]["gate_active_id"] is None
+    assert "defaults, guidance on" in stdout
