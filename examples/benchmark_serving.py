@@ -50,7 +50,7 @@ def run_cli(main, argv: list[str]) -> None:
         main()
 
 
-def build_checkpoint(work: Path, demo_episodes: int, train_steps: int) -> Path:
+def build_checkpoint(work: Path, demo_episodes: int, train_steps: int, episode_time_s: float) -> Path:
     from lerobot.scripts import lerobot_record, lerobot_train
 
     root = work / "demos"
@@ -69,7 +69,7 @@ def build_checkpoint(work: Path, demo_episodes: int, train_steps: int) -> Path:
             f"--dataset.root={root}",
             "--dataset.push_to_hub=false",
             f"--dataset.num_episodes={demo_episodes}",
-            "--dataset.episode_time_s=6",
+            f"--dataset.episode_time_s={episode_time_s}",
             "--dataset.reset_time_s=0",
             f"--dataset.fps={FPS}",
             "--dataset.single_task=pick",
@@ -240,6 +240,9 @@ def main() -> None:
     parser.add_argument("--checkpoint", type=Path, default=None)
     parser.add_argument("--demo_episodes", type=int, default=20)
     parser.add_argument("--train_steps", type=int, default=1500)
+    parser.add_argument(
+        "--episode_time_s", type=float, default=6.0, help="per recorded demo (one expert run)"
+    )
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--steps", type=int, default=60, help="control steps per episode")
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/serving.json"))
@@ -247,7 +250,9 @@ def main() -> None:
     torch.set_num_threads(1)
 
     work = Path(tempfile.mkdtemp(prefix="fbwm_serving_"))
-    checkpoint = args.checkpoint or build_checkpoint(work, args.demo_episodes, args.train_steps)
+    checkpoint = args.checkpoint or build_checkpoint(
+        work, args.demo_episodes, args.train_steps, args.episode_time_s
+    )
     seeds = list(range(100, 100 + args.episodes))
     settings = {"synchronous (lerobot-rollout path)": lambda s: run_synchronous(checkpoint, s, args.steps)}
     for threshold in (0.0, 0.5):

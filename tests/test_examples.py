@@ -179,7 +179,8 @@ def test_energy_shares_split_the_distance_over_named_dim_groups(sim_checkpoints,
 
 def test_benchmark_serving_compares_the_served_and_synchronous_residuals(tmp_path):
     output = tmp_path / "serving.json"
-    args = ["--demo_episodes=2", "--train_steps=2", "--episodes=1", "--steps=20", f"--output={output}"]
+    args = ["--demo_episodes=2", "--episode_time_s=1.5", "--train_steps=2", "--episodes=1", "--steps=20"]
+    args.append(f"--output={output}")
     stdout = _run_example("benchmark_serving.py", args, tmp_path)
     assert "mean ‖e‖" in stdout
     results = json.loads(output.read_text())["results"]

@@ -238,6 +238,7 @@ def test_missing_memory_file_then_calibrate_command(state_checkpoint, state_data
     (stripped / EXPERT_MEMORY_FILE).unlink()
     policy = FeedbackGuidedDiffusionPolicy.from_pretrained(stripped)
     assert policy.expert_memory.is_empty
+    policy.configure_guidance(guidance="feedback")  # guidance needs the memory (off, the default, does not)
     with pytest.raises(RuntimeError, match="lerobot-fbwm-calibrate"), torch.inference_mode():
         policy.select_action(observation())
     (stripped / EXPERT_MEMORY_FILE).write_bytes(b"not a safetensors file")
@@ -281,7 +282,7 @@ def test_checkpoint_memory_holds_calibrated_gain_and_gate_distances(state_checkp
     )
     assert 0 < memory.gate_threshold(0.5) <= memory.gate_threshold(0.95)
 
-    policy.configure_guidance(feedback_gain="calibrated", guidance_gate_quantile=0.95)
+    policy.configure_guidance(guidance="feedback", feedback_gain="calibrated", guidance_gate_quantile=0.95)
     assert torch.allclose(policy.observer.gain, memory.feedback_gain_dt / policy.config.feedback_dt)
     chunk = _select_chunk(policy, observation(batch_size=2))
     assert chunk.shape == (2, 4, 4) and torch.isfinite(chunk).all()
@@ -292,7 +293,7 @@ def test_checkpoint_memory_holds_calibrated_gain_and_gate_distances(state_checkp
     tensors = load_file(old / EXPERT_MEMORY_FILE)
     save_file({k: tensors[k] for k in ("latents", "controllability")}, old / EXPERT_MEMORY_FILE)
     old_policy = FeedbackGuidedDiffusionPolicy.from_pretrained(old)
-    old_policy.configure_guidance(feedback_gain="calibrated")
+    old_policy.configure_guidance(guidance="feedback", feedback_gain="calibrated")
     with (
         pytest.raises(ValueError, match="no calibrated gain.*lerobot-fbwm-calibrate"),
         torch.inference_mode(),
