@@ -149,6 +149,7 @@ class FeedbackGuide:
             )
         if self._pending is not None:
             self._advance_pending()
+        self._executed = None  # a report before the first chunk has nothing to update
         self.latent = self.current_latent(global_cond)
         self.observer.observe(self.latent)
         self.gate = None

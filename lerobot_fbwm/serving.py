@@ -74,8 +74,11 @@ class ClientQueueReplay:
         if timestep > 0 or done:
             self.latest = max(self.latest, timestep)
         upcoming = [self.queue[t] for t in sorted(self.queue)]
-        stack = lambda rows: torch.stack(rows) if rows else None  # noqa: E731
-        return stack(executed), stack(upcoming)
+        return _stack_or_none(executed), _stack_or_none(upcoming)
+
+
+def _stack_or_none(rows: list[Tensor]) -> Tensor | None:
+    return torch.stack(rows) if rows else None
 
 
 def _fbwm(policy: Any) -> bool:
@@ -123,7 +126,9 @@ def make_server_class() -> type:
             served = _fbwm(self.policy)
             if served:
                 executed, upcoming = self.replay.executed_until(timestep)
-                if executed is not None and self.config.replay_executed_actions:
+                if self.config.replay_executed_actions:
+                    if executed is None:  # nothing ran since the last chunk: no belief step
+                        executed = torch.empty(0, self.policy.config.action_feature.shape[0])
                     self.policy.report_executed_actions(executed, upcoming)
             chunk = super()._get_action_chunk(observation)  # normalised: postprocessing comes after
             self.replay.add_chunk(timestep, chunk[0])

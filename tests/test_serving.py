@@ -132,6 +132,20 @@ def test_served_update_uses_the_executed_actions():
         fresh.report_executed_actions(torch.zeros(2, ACTION_DIM))
 
 
+def test_an_empty_report_keeps_the_belief_and_an_early_report_is_dropped():
+    policy = tiny_policy(guidance="feedback")
+    policy.serve_async()
+    policy.report_executed_actions(torch.full((4, ACTION_DIM), 0.9))  # before any chunk: dropped
+    policy.predict_action_chunk(observation(batch_size=1, seed=0))
+    assert policy.guide._executed is None
+    belief = policy.observer.belief.clone()
+    policy.report_executed_actions(torch.empty(0, ACTION_DIM))  # nothing ran since that chunk
+    policy.predict_action_chunk(observation(batch_size=1, seed=1))
+    assert torch.equal(policy.observer.belief, belief)
+    # The second latent's residual is against the unmoved belief.
+    assert torch.allclose(policy.observer.residual, policy.guide.latent - belief)
+
+
 def test_a_single_frame_chunk_equals_the_select_action_chunk():
     """A policy server sends the current frame alone; the policy queues it as select_action does."""
     noise = torch.randn(1, 8, ACTION_DIM, generator=torch.Generator().manual_seed(3))
