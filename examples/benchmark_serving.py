@@ -30,7 +30,6 @@ import sys
 import tempfile
 import threading
 import time
-from concurrent import futures
 from pathlib import Path
 from unittest.mock import patch
 
@@ -161,25 +160,16 @@ class _Lines(logging.Handler):
         self.lines.append(record.getMessage())
 
 
-def start_server(replay: bool):
-    import grpc
-    from lerobot.transport import services_pb2_grpc
+def start_local_server(replay: bool):
+    from lerobot_fbwm.serving import FeedbackPolicyServerConfig, start_server
 
-    from lerobot_fbwm.serving import FeedbackPolicyServerConfig, make_server_class, register_async_inference
-
-    register_async_inference()
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     config = FeedbackPolicyServerConfig(
         host="127.0.0.1", port=port, fps=FPS, inference_latency=0.0, replay_executed_actions=replay
     )
-    policy_server = make_server_class()(config)
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
-    services_pb2_grpc.add_AsyncInferenceServicer_to_server(policy_server, server)
-    server.add_insecure_port(f"127.0.0.1:{port}")
-    server.start()
-    return server, port
+    return start_server(config), port
 
 
 def run_served(checkpoint: Path, seed: int, steps: int, threshold: float, replay: bool) -> dict:
@@ -187,7 +177,7 @@ def run_served(checkpoint: Path, seed: int, steps: int, threshold: float, replay
     from lerobot.async_inference.configs import RobotClientConfig
     from lerobot.async_inference.robot_client import RobotClient
 
-    server, port = start_server(replay)
+    server, port = start_local_server(replay)
     lines = _Lines()
     logging.getLogger("policy_server").addHandler(lines)
     client = RobotClient(

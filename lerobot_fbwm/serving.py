@@ -26,6 +26,7 @@ from pprint import pformat
 from typing import Any
 
 import torch
+from lerobot.async_inference.configs import PolicyServerConfig, get_aggregate_function
 from torch import Tensor
 
 from lerobot_fbwm.configuration_fbwm import POLICY_TYPE
@@ -49,8 +50,6 @@ class ClientQueueReplay:
     """
 
     def __init__(self, aggregate_fn_name: str = "weighted_average"):
-        from lerobot.async_inference.configs import get_aggregate_function
-
         self.aggregate = get_aggregate_function(aggregate_fn_name)
         self.reset()
 
@@ -86,7 +85,7 @@ def _fbwm(policy: Any) -> bool:
 
 
 def make_server_class() -> type:
-    """``FeedbackPolicyServer``, built on first use: importing LeRobot's server needs ``grpcio``."""
+    """``FeedbackPolicyServer``, built on first use: importing LeRobot's server module creates ./logs."""
     from lerobot.async_inference.policy_server import PolicyServer
 
     class FeedbackPolicyServer(PolicyServer):
@@ -144,53 +143,42 @@ def make_server_class() -> type:
 
 
 @dataclass
-class FeedbackPolicyServerConfig:
-    """``PolicyServerConfig``'s fields (host, port, fps, inference_latency, obs_queue_timeout) plus the
-    client's aggregate function, which the executed-action replay must share with the client."""
+class FeedbackPolicyServerConfig(PolicyServerConfig):
+    """LeRobot's server flags plus the client's aggregate function, which the executed-action replay
+    must share with the client."""
 
-    host: str = "localhost"
-    port: int = 8080
-    fps: int = 30
-    inference_latency: float = 1 / 30
-    obs_queue_timeout: float = 2.0
     # The robot client's --aggregate_fn_name (its default is weighted_average).
     aggregate_fn_name: str = "weighted_average"
     # false: the observer assumes every sampled chunk ran whole (the synchronous assumption); for comparison.
     replay_executed_actions: bool = True
 
     def __post_init__(self) -> None:
-        from lerobot.async_inference.configs import PolicyServerConfig, get_aggregate_function
-
+        super().__post_init__()
         get_aggregate_function(self.aggregate_fn_name)
-        PolicyServerConfig(  # LeRobot's own validation of the shared fields
-            host=self.host,
-            port=self.port,
-            fps=self.fps,
-            inference_latency=self.inference_latency,
-            obs_queue_timeout=self.obs_queue_timeout,
-        )
-
-    @property
-    def environment_dt(self) -> float:
-        return 1 / self.fps
 
 
-def serve(cfg: FeedbackPolicyServerConfig) -> None:
-    """Run the server until it is terminated (what LeRobot's ``policy_server.serve`` does)."""
+def start_server(cfg: FeedbackPolicyServerConfig) -> Any:
+    """The gRPC server with a ``FeedbackPolicyServer``, started on ``cfg.host:cfg.port``."""
     import grpc
     from lerobot.transport import services_pb2_grpc
-    from lerobot.utils.import_utils import register_third_party_plugins
 
-    register_third_party_plugins()
     register_async_inference()
-    logging.info(pformat(asdict(cfg)))
     policy_server = make_server_class()(cfg)
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
     services_pb2_grpc.add_AsyncInferenceServicer_to_server(policy_server, server)
     server.add_insecure_port(f"{cfg.host}:{cfg.port}")
-    policy_server.logger.info(f"PolicyServer (fbwm) started on {cfg.host}:{cfg.port}")
     server.start()
-    server.wait_for_termination()
+    policy_server.logger.info(f"PolicyServer (fbwm) started on {cfg.host}:{cfg.port}")
+    return server
+
+
+def serve(cfg: FeedbackPolicyServerConfig) -> None:
+    """Run the server until it is terminated (what LeRobot's ``policy_server.serve`` does)."""
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    register_third_party_plugins()
+    logging.info(pformat(asdict(cfg)))
+    start_server(cfg).wait_for_termination()
 
 
 def main() -> None:
