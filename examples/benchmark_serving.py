@@ -11,7 +11,10 @@ Then, for the same sim seeds, it runs each episode of ``--steps`` control steps
   frame, the robot runs every sampled chunk whole);
 - through ``lerobot-fbwm-policy-server`` (in-process, 127.0.0.1) and LeRobot's ``RobotClient``, with the
   client's ``--chunk_size_threshold`` 0 (whole chunks) and 0.5 (overlapping, merged chunks), each with the
-  executed-action replay on and off (off: the observer assumes every sampled chunk ran whole).
+  server's three fbwm switches: chunk alignment (off: LeRobot's stamping, the client drops each chunk's
+  first action), the repeated current frame (off: the policy stacks frames a chunk apart) and the
+  executed-action replay (off: the observer assumes every sampled chunk ran whole); all off is LeRobot's
+  own behaviour.
 
 and prints, per setting, the observations per episode, the actions executed between observations and
 the mean feedback residual ‖e_t‖ (the observer's belief error when a latent arrives; smaller is better).
@@ -39,6 +42,19 @@ import torch
 FPS = 10
 IMAGE = 32
 CAMERAS = f"{{head: {{width: {IMAGE}, height: {IMAGE}}}}}"
+# The server's fbwm switches: align_chunks, repeat_current_frame, replay_executed_actions.
+SWITCHES = ("aligned", "repeated frame", "replay")
+# (client chunk_size_threshold, switches): LeRobot's behaviour (all off), then the switches one by one.
+SERVED_SETTINGS = [
+    (0.0, (False, False, False)),
+    (0.0, (True, False, False)),
+    (0.0, (True, True, False)),
+    (0.0, (True, True, True)),
+    (0.5, (False, False, False)),
+    (0.5, (False, False, True)),
+    (0.5, (True, True, False)),
+    (0.5, (True, True, True)),
+]
 RESIDUAL_LINE = re.compile(
     r"fbwm: connection #(\d+) observation (\d+) \(timestep (\d+)\) residual norm ([\d.]+)"
 )
@@ -160,31 +176,39 @@ class _Lines(logging.Handler):
         self.lines.append(record.getMessage())
 
 
-def start_local_server(replay: bool):
+def start_local_server(replay: bool, align: bool, repeat: bool):
     from lerobot_fbwm.serving import FeedbackPolicyServerConfig, start_server
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     config = FeedbackPolicyServerConfig(
-        host="127.0.0.1", port=port, fps=FPS, inference_latency=0.0, replay_executed_actions=replay
+        host="127.0.0.1",
+        port=port,
+        fps=FPS,
+        inference_latency=0.0,
+        replay_executed_actions=replay,
+        align_chunks=align,
+        repeat_current_frame=repeat,
     )
     return start_server(config), port
 
 
-def run_served(checkpoint: Path, seed: int, steps: int, threshold: float, replay: bool) -> dict:
+def run_served(
+    checkpoint: Path, seed: int, steps: int, threshold: float, align: bool, repeat: bool, replay: bool
+) -> dict:
     """One episode through the server: ``steps`` actions executed, residuals from the server's log."""
     from lerobot.async_inference.configs import RobotClientConfig
     from lerobot.async_inference.robot_client import RobotClient
 
-    server, port = start_local_server(replay)
+    server, port = start_local_server(replay, align, repeat)
     lines = _Lines()
     logging.getLogger("policy_server").addHandler(lines)
     client = RobotClient(
         RobotClientConfig(
             policy_type="fbwm",
             pretrained_name_or_path=str(checkpoint),
-            robot=robot_config(seed, f"served{threshold}{replay}"),
+            robot=robot_config(seed, f"served{threshold}{align}{repeat}{replay}"),
             actions_per_chunk=8,
             server_address=f"127.0.0.1:{port}",
             fps=FPS,
@@ -208,8 +232,13 @@ def run_served(checkpoint: Path, seed: int, steps: int, threshold: float, replay
         logging.getLogger("policy_server").removeHandler(lines)
     parsed = [m.groups() for m in map(RESIDUAL_LINE.search, lines.lines) if m]
     timesteps = [int(t) for _, _, t, _ in parsed]
+    timesteps[:1] = [-1]  # the first observation precedes every action (the client stamps it 0)
     norms = [float(n) for _, _, _, n in parsed]
     return {"residual_norms": norms[1:], "actions_between": list(np.diff(timesteps).tolist())}
+
+
+def _on(flag: bool) -> str:
+    return "on" if flag else "off"
 
 
 def summarise(runs: list[dict]) -> dict:
@@ -236,27 +265,31 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--steps", type=int, default=60, help="control steps per episode")
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/serving.json"))
+    parser.add_argument(
+        "--work_dir", type=Path, default=None, help="demos and training (default: a new temp dir)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
 
-    work = Path(tempfile.mkdtemp(prefix="fbwm_serving_"))
+    work = args.work_dir or Path(tempfile.mkdtemp(prefix="fbwm_serving_"))
     checkpoint = args.checkpoint or build_checkpoint(
         work, args.demo_episodes, args.train_steps, args.episode_time_s
     )
     seeds = list(range(100, 100 + args.episodes))
     settings = {"synchronous (lerobot-rollout path)": lambda s: run_synchronous(checkpoint, s, args.steps)}
-    for threshold in (0.0, 0.5):
-        for replay in (True, False):
-            name = f"served, chunk_size_threshold={threshold}, replay {'on' if replay else 'off'}"
-            settings[name] = lambda s, t=threshold, r=replay: run_served(checkpoint, s, args.steps, t, r)
+    for threshold, switches in SERVED_SETTINGS:
+        name = f"served, threshold {threshold}, " + ", ".join(
+            f"{label} {_on(flag)}" for label, flag in zip(SWITCHES, switches, strict=True)
+        )
+        settings[name] = lambda s, t=threshold, f=switches: run_served(checkpoint, s, args.steps, t, *f)
     results = {name: summarise([run(seed) for seed in seeds]) for name, run in settings.items()}
 
-    print(f"\n{'setting':<52} {'obs/ep':>7} {'actions between':>16} {'mean ‖e‖':>9}")
+    print(f"\n{'setting':<72} {'obs/ep':>7} {'actions between':>16} {'mean ‖e‖':>9}")
     for name, row in results.items():
         between = row["actions_between_observations"]
         norm = row["mean_residual_norm"]
         print(
-            f"{name:<52} {row['observations_per_episode']:>7.1f} "
+            f"{name:<72} {row['observations_per_episode']:>7.1f} "
             f"{'—' if between is None else f'{between:.2f}':>16} {'—' if norm is None else f'{norm:.4f}':>9}"
         )
     args.output.parent.mkdir(parents=True, exist_ok=True)

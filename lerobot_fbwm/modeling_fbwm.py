@@ -73,6 +73,7 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         self.guide = FeedbackGuide(config, self.world_model, self.expert_memory, None)
         self._recording = False
         self._selecting = False
+        self._repeat_served_frame = False
         self._rebuild_observer()
         self.diffusion.guide = self.guide
         self._dataset_meta = kwargs.get("dataset_meta")
@@ -233,12 +234,17 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
             self.guide.reset()
 
     # ------------------------------------------------------------------ served (async inference)
-    def serve_async(self, enabled: bool = True) -> None:
+    def serve_async(self, enabled: bool = True, repeat_current_frame: bool = True) -> None:
         """Served by a policy server (``lerobot_fbwm.serving``): the robot runs a merge of overlapping
         chunks, so the observer's belief update waits for ``report_executed_actions`` at the next
         observation instead of assuming the sampled chunk ran. Without a report it still assumes so.
+
+        A server sees one frame per chunk, so with ``n_obs_steps > 1`` the stacked frames would be a
+        chunk apart instead of one control step (a history the policy never trained on).
+        ``repeat_current_frame`` conditions on the current frame repeated instead, as at an episode start.
         """
         self.guide.deferred = enabled
+        self._repeat_served_frame = enabled and repeat_current_frame
         self.reset()
 
     def report_executed_actions(self, executed: Tensor, upcoming: Tensor | None = None) -> None:
@@ -266,6 +272,10 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         if not self._selecting and self._is_single_frame(batch):
             # A server's batch is a whole processed transition (``action: None`` included).
             batch = self._stack_cameras({k: v for k, v in batch.items() if k.startswith("observation.")})
+            if self._repeat_served_frame:
+                for key in batch:
+                    if key in self._queues:
+                        self._queues[key].clear()  # populate_queues then fills it with this frame
             self._queues = populate_queues(self._queues, batch)
         actions = super().predict_action_chunk(batch, noise=noise)
         if not torch.isfinite(actions).all():

@@ -15,6 +15,11 @@ policy's deferred belief update takes them, in pieces of ``n_action_steps`` with
 (``FeedbackGuide._advance_pending``). The replay assumes a chunk reaches the client before it executes
 the next action; with more latency the first actions of a chunk are off by the merge they missed.
 The policy and its observer are reset whenever a client connects.
+
+LeRobot stamps a chunk's first action with the observation's own timestep, an action the client has already
+executed, so the client drops it and runs actions 2.. of every chunk. For fbwm the server repeats the first
+action in front of the chunk whenever the client will drop that timestep (``align_chunk_to_client``): the
+robot then runs the chunk the policy sampled, the window its world model was trained on.
 """
 
 from __future__ import annotations
@@ -65,6 +70,10 @@ class ClientQueueReplay:
             queued = self.queue.get(timestep)
             self.queue[timestep] = action if queued is None else self.aggregate(queued, action)
 
+    def drops(self, timestep: int) -> bool:
+        """Whether the client drops a chunk's action stamped ``timestep`` (it executed that timestep)."""
+        return timestep <= self.latest
+
     def executed_until(self, timestep: int) -> tuple[Tensor | None, Tensor | None]:
         """(executed (k, A), upcoming (m, A)): actions run up to ``timestep`` and those still queued."""
         done = sorted(t for t in self.queue if t <= timestep)
@@ -74,6 +83,12 @@ class ClientQueueReplay:
             self.latest = max(self.latest, timestep)
         upcoming = [self.queue[t] for t in sorted(self.queue)]
         return _stack_or_none(executed), _stack_or_none(upcoming)
+
+
+def align_chunk_to_client(chunk: Tensor, first_dropped: bool) -> Tensor:
+    """(B, n, A) -> (B, n + 1, A) with the first action repeated in front when the client drops the first
+    timestep, so that the actions it keeps are the whole sampled chunk; unchanged otherwise."""
+    return torch.cat([chunk[:, :1], chunk], dim=1) if first_dropped else chunk
 
 
 def _stack_or_none(rows: list[Tensor]) -> Tensor | None:
@@ -109,7 +124,7 @@ def make_server_class() -> type:
         def SendPolicyInstructions(self, request, context):  # noqa: N802
             response = super().SendPolicyInstructions(request, context)
             if _fbwm(self.policy):
-                self.policy.serve_async()
+                self.policy.serve_async(repeat_current_frame=self.config.repeat_current_frame)
                 self.logger.info(
                     f"fbwm: observer reset for connection #{self.connections} "
                     f"(observations seen: {self.policy.observer.num_observed})"
@@ -130,6 +145,8 @@ def make_server_class() -> type:
                         executed = torch.empty(0, self.policy.config.action_feature.shape[0])
                     self.policy.report_executed_actions(executed, upcoming)
             chunk = super()._get_action_chunk(observation)  # normalised: postprocessing comes after
+            if served and self.config.align_chunks:
+                chunk = align_chunk_to_client(chunk, self.replay.drops(timestep))
             self.replay.add_chunk(timestep, chunk[0])
             if served:
                 observer = self.policy.observer
@@ -151,6 +168,12 @@ class FeedbackPolicyServerConfig(PolicyServerConfig):
     aggregate_fn_name: str = "weighted_average"
     # false: the observer assumes every sampled chunk ran whole (the synchronous assumption); for comparison.
     replay_executed_actions: bool = True
+    # Repeat a chunk's first action in front of it when the client will drop that timestep, so that the
+    # robot runs the whole sampled chunk (false: LeRobot's stamping, actions 2.. of each chunk run).
+    align_chunks: bool = True
+    # The server sees one frame per chunk: condition on the current frame repeated n_obs_steps times (as at
+    # an episode start) instead of on frames a chunk apart (false: LeRobot's behaviour).
+    repeat_current_frame: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -180,19 +180,24 @@ def test_energy_shares_split_the_distance_over_named_dim_groups(sim_checkpoints,
 def test_benchmark_serving_compares_the_served_and_synchronous_residuals(tmp_path):
     output = tmp_path / "serving.json"
     args = ["--demo_episodes=2", "--episode_time_s=1.5", "--train_steps=2", "--episodes=1", "--steps=20"]
-    args.append(f"--output={output}")
+    args += [f"--output={output}", f"--work_dir={tmp_path / 'work'}"]
     stdout = _run_example("benchmark_serving.py", args, tmp_path)
     assert "mean ‖e‖" in stdout
     results = json.loads(output.read_text())["results"]
-    assert len(results) == 5
+    assert len(results) == 9
     sync = results["synchronous (lerobot-rollout path)"]
     assert sync["actions_between_observations"] == 8  # n_action_steps: each chunk runs whole
     # Whole chunks through the server: LeRobot's client drops each chunk's first action (stamped with
-    # the observation's own timestep), so 7 actions run between two observations.
-    whole = results["served, chunk_size_threshold=0.0, replay on"]
-    assert whole["actions_between_observations"] == 7
-    merged = results["served, chunk_size_threshold=0.5, replay on"]
-    assert merged["actions_between_observations"] < 7 and merged["observations_per_episode"] > 3
+    # the observation's own timestep), so 7 actions run between two observations; aligned chunks run 8.
+    stock = "served, threshold {}, aligned off, repeated frame off, replay off"
+    assert 7 <= results[stock.format(0.0)]["actions_between_observations"] < 8  # 8 before the 2nd obs, then 7
+    for switches in (
+        "aligned on, repeated frame off, replay off",
+        "aligned on, repeated frame on, replay on",
+    ):
+        assert results[f"served, threshold 0.0, {switches}"]["actions_between_observations"] == 8
+    merged = results["served, threshold 0.5, aligned on, repeated frame on, replay on"]
+    assert merged["actions_between_observations"] < 8 and merged["observations_per_episode"] > 3
     for row in results.values():
         assert row["mean_residual_norm"] > 0 and math.isfinite(row["mean_residual_norm"])
 

@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from lerobot_fbwm.observer import FeedbackObserver
-from lerobot_fbwm.serving import ClientQueueReplay, register_async_inference
+from lerobot_fbwm.serving import ClientQueueReplay, align_chunk_to_client, register_async_inference
 from tests.fbwm_helpers import (
     TINY_POLICY_FLAGS,
     TINY_TRAIN_FLAGS,
@@ -64,6 +64,27 @@ def test_replay_latest_only_takes_the_newest_chunk():
 def test_replay_refuses_an_unknown_aggregate_function():
     with pytest.raises(ValueError, match="Unknown aggregate function 'median'"):
         ClientQueueReplay("median")
+
+
+def test_aligned_chunks_run_whole_and_unaligned_ones_lose_their_first_action():
+    for align in (True, False):
+        replay = ClientQueueReplay("latest_only")
+        ran: list[float] = []
+        timestep = 0
+        for first in (0.0, 100.0, 200.0):  # chunks [first, first + 1, first + 2, first + 3]
+            executed, _ = replay.executed_until(timestep)
+            ran += [] if executed is None else executed[:, 0].tolist()
+            chunk = _actions([first + i for i in range(4)])[None]
+            if align:
+                chunk = align_chunk_to_client(chunk, replay.drops(timestep))
+            replay.add_chunk(timestep, chunk[0])
+            timestep = max(replay.queue)  # the client runs the queue empty, then observes
+        executed, _ = replay.executed_until(timestep)
+        ran += executed[:, 0].tolist()
+        if align:  # the first chunk is never dropped; later ones run whole, from their first action
+            assert ran == [0, 1, 2, 3, 100, 101, 102, 103, 200, 201, 202, 203]
+        else:
+            assert ran == [0, 1, 2, 3, 101, 102, 103, 201, 202, 203]
 
 
 def test_fbwm_is_registered_with_the_policy_server(tmp_path, monkeypatch):
@@ -167,6 +188,28 @@ def test_a_single_frame_chunk_equals_the_select_action_chunk():
     for selected, served in zip(chunks[0], chunks[1], strict=True):
         assert torch.allclose(selected, served[:, 0])
     assert chunks[1][0].shape == (1, 4, ACTION_DIM)
+
+
+def test_a_served_policy_conditions_on_the_current_frame_repeated():
+    """One frame per chunk reaches a server: stacking it with the last served frame would put frames a
+    chunk apart; served, the policy repeats the current frame as at an episode start."""
+    noise = torch.randn(1, 8, ACTION_DIM, generator=torch.Generator().manual_seed(3))
+    first, current = observation(batch_size=1, seed=0), observation(batch_size=1, seed=1)
+    policy = tiny_policy(guidance="off")  # the chunk then depends on the conditioning and the noise alone
+    policy.reset()
+    torch.manual_seed(0)  # the sampler's own steps draw noise too
+    episode_start = policy.predict_action_chunk(current, noise=noise.clone())
+    chunks = {}
+    for repeat in (True, False):
+        policy.serve_async(repeat_current_frame=repeat)
+        policy.predict_action_chunk(first, noise=noise.clone())
+        torch.manual_seed(0)
+        chunks[repeat] = policy.predict_action_chunk(current, noise=noise.clone())
+        stacked = torch.stack(list(policy._queues["observation.state"]), dim=1)
+        expected = [current, current] if repeat else [first, current]
+        assert torch.equal(stacked, torch.stack([o["observation.state"] for o in expected], dim=1))
+    assert torch.allclose(chunks[True], episode_start)
+    assert not torch.allclose(chunks[False], episode_start)
 
 
 # ---------------------------------------------------------------------------------- loopback
