@@ -120,6 +120,27 @@ def held_out_distances(
     return torch.cat(distances)
 
 
+def calibrate_gate_on_rollouts(policy: CalibratedPolicy, latents: Tensor, source: str) -> dict[str, float]:
+    """Set the OOD gate's reference distances from latents the policy observed in its own unguided
+    in-distribution rollouts (N, D), instead of held-out demo frames.
+
+    Closed-loop states sit farther from the memory than held-out demo frames, so a gate calibrated on
+    demos fires on in-distribution episodes; this one fires on states farther than the policy's own
+    in-distribution ones. Returns the 0.95 quantile of both references (demo: None when absent).
+    """
+    memory = policy.expert_memory
+    if memory.is_empty:
+        raise ValueError("The OOD gate needs the expert memory first (calibrate on demos).")
+    if latents.ndim != 2 or latents.shape[0] == 0:
+        raise ValueError(f"Rollout latents must be a non-empty (N, D) tensor, got {tuple(latents.shape)}.")
+    demo_q95 = memory.gate_threshold(0.95) if memory.gate_distances.numel() else None
+    with torch.no_grad():
+        distances = memory.nearest_distance(latents.to(memory.latents.device))
+    memory.set_calibration(gate_distances=distances)
+    memory.metadata["gate_source"] = source
+    return {"rollout_q95": memory.gate_threshold(0.95), "demo_q95": demo_q95, "num_latents": len(latents)}
+
+
 def calibrate_policy(
     policy: CalibratedPolicy, dataset: LeRobotDataset, preprocessor: Any
 ) -> dict[str, float]:
@@ -163,6 +184,7 @@ def calibrate_policy(
         "num_frames": str(len(latents)),
         "num_episodes": str(dataset.num_episodes),
         "train_step": str(int(policy.train_step)),
+        "gate_source": f"held-out demo frames of {dataset.repo_id}",
     }
     policy.expert_memory.set(memory_latents, raw, metadata)
     summary = {

@@ -24,7 +24,8 @@ MEMORY_FORMAT_VERSION = "2"
 CALIBRATION_TENSORS = {
     "feedback_gain_dt": "calibrated dt * L per latent dimension",
     "residual_autocorrelation": "lag-1 autocorrelation of the one-step residual per latent dimension",
-    "gate_distances": "sorted nearest-expert distances of demo frames, their own episode left out",
+    "gate_distances": "sorted nearest-expert distances of demo frames, their own episode left out, or of "
+    "the policy's own unguided in-distribution rollouts (lerobot-fbwm-calibrate --gate_env)",
 }
 CALIBRATE_HINT = (
     "Build it with `lerobot-fbwm-calibrate --policy.path=<checkpoint> --dataset.repo_id=<demos> "
@@ -99,7 +100,7 @@ class ExpertLatentMemory(nn.Module):
         return self.feedback_gain_dt / feedback_dt
 
     def gate_threshold(self, quantile: float) -> float:
-        """The OOD gate's distance threshold: this quantile of held-out demo distances."""
+        """The OOD gate's distance threshold: this quantile of the stored in-distribution distances."""
         if self.gate_distances.numel() == 0:
             raise ValueError(
                 "guidance_gate_quantile is set, but this policy's expert memory holds no held-out demo "

@@ -235,3 +235,49 @@ def test_first_chunk_probe_is_exactly_zero_unguided_and_scales_to_physical_units
         <= strong["action_change_physical"]
         <= float(half_range.max()) * strong["action_change"] + 1e-6
     )
+
+
+def test_calibrate_takes_the_gate_from_the_policys_own_unguided_rollouts(bench_run, tmp_path, capsys):
+    import torch
+
+    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.scripts import calibrate
+    from tests.fbwm_helpers import run_cli
+
+    output_dir, _ = bench_run
+    base = output_dir / "train" / "fbwm" / "checkpoints" / "last" / "pretrained_model"
+    demos = json.loads((output_dir / "stages" / "collect_demos.json").read_text())["result"]
+    gated = tmp_path / "gated"
+    argv = [
+        "lerobot-fbwm-calibrate",
+        f"--policy.path={base}",
+        f"--dataset.repo_id={demos['repo_id']}",
+        f"--dataset.root={demos['root']}",
+        f"--output_dir={gated}",
+        "--gate_env.type=r1lite_sim",
+        "--gate_env.task=pick_place",
+        "--gate_env.episode_length=20",
+        "--gate_episodes=2",
+        "--gate_batch_size=2",
+    ]
+    run_cli(calibrate.main, argv)
+    assert (
+        "fbwm OOD gate: 6 latents from 2 unguided rollouts in r1lite_sim/pick_place"
+        in capsys.readouterr().out
+    )
+    from_demos = FeedbackGuidedDiffusionPolicy.from_pretrained(base).expert_memory
+    memory = FeedbackGuidedDiffusionPolicy.from_pretrained(gated).expert_memory
+    assert torch.allclose(memory.latents, from_demos.latents, atol=1e-5)  # only the gate changed
+    # Two 20-step episodes the 2-step policy cannot finish: chunk starts at steps 0, 8 and 16 of each.
+    assert memory.gate_distances.numel() == 6 and from_demos.gate_distances.numel() != 6
+    assert memory.metadata["gate_source"].startswith("2 unguided rollouts in r1lite_sim/pick_place")
+    assert from_demos.metadata["gate_source"].startswith("held-out demo frames")
+    assert (memory.gate_distances > 0).all() and torch.equal(
+        memory.gate_distances, memory.gate_distances.sort().values
+    )
+    # The gate fires on at most 1 - q of the very states it was calibrated on.
+    threshold = memory.gate_threshold(0.8)
+    assert (memory.gate_distances > threshold).float().mean() <= 0.2 + 1e-6
+    with pytest.raises(Exception) as refused:  # noqa: B017  (draccus wraps __post_init__'s ValueError)
+        run_cli(calibrate.main, [*argv[:-2], "--gate_episodes=0"])
+    assert "--gate_episodes must be at least 1, got 0" in str(refused.value.__cause__ or refused.value)

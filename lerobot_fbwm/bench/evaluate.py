@@ -46,11 +46,14 @@ class EpisodeBatchResult:
 class PolicyEvaluator:
     """Holds one checkpoint, its processors and the ID / OOD vector envs; evaluates methods on seeds."""
 
-    def __init__(self, checkpoint: Path, env_configs: dict[str, Any], batch_size: int):
+    def __init__(
+        self, checkpoint: Path, env_configs: dict[str, Any], batch_size: int, config: Any | None = None
+    ):
         from lerobot.envs import make_env_pre_post_processors
         from lerobot.policies import make_pre_post_processors
 
-        self.policy = FeedbackGuidedDiffusionPolicy.from_pretrained(checkpoint)
+        # config: the checkpoint's config with overrides (device, ...); None loads it as saved.
+        self.policy = FeedbackGuidedDiffusionPolicy.from_pretrained(checkpoint, config=config)
         self.policy.eval()
         self.policy.record_evaluation()
         self.preprocessor, self.postprocessor = make_pre_post_processors(
@@ -138,6 +141,18 @@ class PolicyEvaluator:
         # Padded episodes of a partial last batch are in these means too; they repeat a real seed.
         result.sampler = self.policy.guide.diagnostics.pop()
         return result
+
+    def observed_latents(self, setting: str, seeds: list[int]) -> torch.Tensor:
+        """The latents z_t the unguided policy observed at its chunk starts (N, D), each episode up to
+        its end (the OOD gate's in-distribution reference when ``setting`` is unperturbed)."""
+        self.policy.configure_guidance(guidance="off")
+        chunk = self.policy.config.n_action_steps
+        latents = []
+        for batch_seeds, _, last_step in self.rollout_batches(setting, seeds):
+            history = torch.stack(self.policy.observer.history["latent"])  # (chunks, B, D)
+            for b in range(len(batch_seeds)):
+                latents.append(history[: int(last_step[b]) // chunk + 1, b])
+        return torch.cat(latents)
 
     # ------------------------------------------------------------------ first-chunk probe
     def first_observations(self, setting: str, seeds: list[int]) -> dict[str, Any]:

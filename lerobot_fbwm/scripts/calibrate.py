@@ -1,10 +1,13 @@
 """``lerobot-fbwm-calibrate``: (re)build the expert latent memory and controllability weights.
 
     lerobot-fbwm-calibrate --policy.path=outputs/train/.../pretrained_model \
-        --dataset.repo_id=user/demos [--dataset.root=DIR] [--output_dir=DIR]
+        --dataset.repo_id=user/demos [--dataset.root=DIR] [--output_dir=DIR] \
+        [--gate_env.type=r1lite_sim --gate_env.task=pick_place --gate_episodes=20]
 
 For a checkpoint trained elsewhere or on other demonstrations. Writes ``expert_memory.safetensors``
 into the checkpoint directory (or ``--output_dir``, which then gets a full copy of the checkpoint).
+With ``--gate_env`` (an unperturbed, in-distribution env) the OOD gate's reference distances come from
+the policy's own unguided rollouts there instead of held-out demo frames.
 """
 
 import logging
@@ -15,6 +18,7 @@ from pathlib import Path
 from lerobot.configs import parser
 from lerobot.configs.default import DatasetConfig
 from lerobot.configs.policies import PreTrainedConfig
+from lerobot.envs.configs import EnvConfig
 from lerobot.utils.import_utils import register_third_party_plugins
 
 from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
@@ -27,6 +31,11 @@ class CalibrateConfig:
     # Where to write the calibrated checkpoint; defaults to the (local) policy directory itself.
     output_dir: Path | None = None
     device: str | None = None
+    # The OOD gate from the policy's own unguided rollouts in this env (in distribution: no perturbation).
+    gate_env: EnvConfig | None = None
+    gate_episodes: int = 20
+    gate_first_seed: int = 30_000
+    gate_batch_size: int = 10
 
     def __post_init__(self) -> None:
         policy_path = parser.get_path_arg("policy")
@@ -46,6 +55,8 @@ class CalibrateConfig:
             self.output_dir = Path(policy_path)
         if self.device is not None:
             self.policy.device = self.device
+        if self.gate_env is not None and self.gate_episodes < 1:
+            raise ValueError(f"--gate_episodes must be at least 1, got {self.gate_episodes}.")
 
     @classmethod
     def __get_path_fields__(cls) -> list[str]:
@@ -83,7 +94,33 @@ def calibrate_checkpoint(cfg: CalibrateConfig) -> Path:
         f"{cfg.dataset.repo_id}; controllability max/mean {summary['controllability_max_over_mean']:.2f}; "
         f"wrote {path}"
     )
+    if cfg.gate_env is not None:
+        calibrate_gate(cfg, output_dir)
     return path
+
+
+def calibrate_gate(cfg: CalibrateConfig, checkpoint: Path) -> dict[str, float]:
+    """Roll the calibrated checkpoint out unguided in ``cfg.gate_env`` and store the gate's distances."""
+    from lerobot_fbwm.bench.evaluate import PolicyEvaluator
+    from lerobot_fbwm.calibration import calibrate_gate_on_rollouts
+
+    seeds = list(range(cfg.gate_first_seed, cfg.gate_first_seed + cfg.gate_episodes))
+    evaluator = PolicyEvaluator(checkpoint, {"id": cfg.gate_env}, cfg.gate_batch_size, config=cfg.policy)
+    try:
+        latents = evaluator.observed_latents("id", seeds)
+    finally:
+        evaluator.close()
+    task = getattr(cfg.gate_env, "task", None)
+    source = f"{len(seeds)} unguided rollouts in {cfg.gate_env.type}{f'/{task}' if task else ''} from seed {seeds[0]}"
+    summary = calibrate_gate_on_rollouts(evaluator.policy, latents, source)
+    path = evaluator.policy.expert_memory.save(checkpoint)
+    demo = summary["demo_q95"]
+    print(
+        f"fbwm OOD gate: {summary['num_latents']} latents from {source}; 0.95 quantile of the nearest-expert "
+        f"distance {summary['rollout_q95']:.3f} (held-out demo frames: {'—' if demo is None else f'{demo:.3f}'}); "
+        f"wrote {path}"
+    )
+    return summary
 
 
 @parser.wrap()
@@ -97,7 +134,7 @@ def main() -> None:
     calibrate()
 
 
-__all__ = ["CalibrateConfig", "EXPERT_MEMORY_FILE", "calibrate_checkpoint", "main"]
+__all__ = ["CalibrateConfig", "EXPERT_MEMORY_FILE", "calibrate_checkpoint", "calibrate_gate", "main"]
 
 
 if __name__ == "__main__":
