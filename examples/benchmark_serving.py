@@ -152,6 +152,7 @@ def run_synchronous(checkpoint: Path, seed: int, steps: int) -> dict:
     features = hw_to_dataset_features(robot.observation_features, "observation", use_video=False)
     names = list(robot.action_features)
     policy.reset()
+    torch.manual_seed(seed)  # the diffusion noise, as on the served path
     try:
         for _ in range(steps):
             frame = build_dataset_frame(features, robot.get_observation(), prefix="observation")
@@ -201,6 +202,7 @@ def run_served(
     from lerobot.async_inference.configs import RobotClientConfig
     from lerobot.async_inference.robot_client import RobotClient
 
+    torch.manual_seed(seed)  # the server samples in this process, chunk after chunk
     server, port = start_local_server(replay, align, repeat)
     lines = _Lines()
     logging.getLogger("policy_server").addHandler(lines)
