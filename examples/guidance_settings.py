@@ -7,7 +7,8 @@ Every setting runs on the same seeds with the same diffusion noise (the bench's 
 the differences between rows come from the guidance. Without ``--setting`` it compares ``off``, the
 shipped defaults with guidance switched on, and the same with the 0.95 OOD gate. A setting is a JSON
 object of ``configure_guidance`` fields; fields it leaves out keep the checkpoint's config values.
-Prints success and the gate's activation rate per setting and writes them as JSON.
+Prints success, the gate's activation rate and the mean nearest-expert distance of the states visited
+within the episodes per setting, and writes them as JSON.
 """
 
 from __future__ import annotations
@@ -61,7 +62,8 @@ def main() -> None:
     }
     seeds = list(range(args.first_seed, args.first_seed + args.episodes))
     rows = {}
-    print(f"{'setting':<40} {'ID':>6} {'OOD':>6} {'gate ID':>8} {'gate OOD':>9}")
+    header = f"{'setting':<40} {'ID':>6} {'OOD':>6} {'gate ID':>8} {'gate OOD':>9}"
+    print(f"{header} {'visited dist. ID':>17} {'OOD':>6}")
     try:
         for name, fields in settings.items():
             row = {"fields": fields}
@@ -69,10 +71,15 @@ def main() -> None:
                 result = evaluator.evaluate(split, seeds, {**baseline, **fields})
                 row[split] = float(np.mean(result.successes))
                 row[f"gate_active_{split}"] = result.sampler.get("gate_active")
+                # Mean nearest-expert distance of the states visited within the episodes.
+                row[f"visited_distance_{split}"] = float(np.mean(result.visited_distances))
             rows[name] = row
             gate = [row[f"gate_active_{s}"] for s in ("id", "ood")]
             gate_text = ["—" if g is None else f"{g:.2f}" for g in gate]
-            print(f"{name:<40} {row['id']:>6.2f} {row['ood']:>6.2f} {gate_text[0]:>8} {gate_text[1]:>9}")
+            print(
+                f"{name:<40} {row['id']:>6.2f} {row['ood']:>6.2f} {gate_text[0]:>8} {gate_text[1]:>9} "
+                f"{row['visited_distance_id']:>17.3f} {row['visited_distance_ood']:>6.3f}"
+            )
     finally:
         evaluator.close()
     args.output.parent.mkdir(parents=True, exist_ok=True)

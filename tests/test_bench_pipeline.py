@@ -146,6 +146,16 @@ def test_guidance_diagnostics_are_recorded_for_every_guided_method(bench_run):
     assert "## Guidance diagnostics" in report and "Nearest-expert distance of the observed latents" in report
     assert "| + Action-aware (ours) | OOD |" in report
     assert "](validation_success.png)" in report
+    # Visited states for every method, Base included: positive, finite distances from the episodes.
+    own = saved["own_rollouts"]
+    assert set(own) == set(saved["methods"])
+    for entry in own.values():
+        for split in ("id", "ood"):
+            assert math.isfinite(entry[split]["visited_distance"]) and entry[split]["visited_distance"] > 0
+            assert math.isfinite(entry[split]["one_step_mse"]) and entry[split]["one_step_mse"] >= 0
+    # Base's row is the latent-MSE table's one-step number.
+    assert own["base"]["ood"]["one_step_mse"] == saved["latent_mse_one_step"]["ood"]["open_loop"]
+    assert "Along each method's own test rollouts" in report and "| Base |" in report
 
 
 def test_rollout_baselines_warm_start_from_base_and_guide_towards_demos(bench_run):
@@ -256,6 +266,7 @@ def test_calibrate_takes_the_gate_from_the_policys_own_unguided_rollouts(bench_r
         f"--output_dir={gated}",
         "--gate_env.type=r1lite_sim",
         "--gate_env.task=pick_place",
+        "--gate_env.action_mode=absolute",  # as the bench trains it
         "--gate_env.episode_length=20",
         "--gate_episodes=2",
         "--gate_batch_size=2",

@@ -30,6 +30,11 @@ TRAJECTORY_PREDICTIONS = {
 }
 
 
+def episode_latents(history: dict[str, list], row: int, last_step: int, chunk: int) -> torch.Tensor:
+    """(k, D) latents of batch row ``row`` observed at the chunk starts 0, T_a, .. up to ``last_step``."""
+    return torch.stack([z[row] for z in history["latent"][: last_step // chunk + 1]])
+
+
 @dataclass
 class EpisodeBatchResult:
     successes: list[bool] = field(default_factory=list)
@@ -41,6 +46,9 @@ class EpisodeBatchResult:
     # Running means of the sampler's guidance diagnostics over every chunk of the run
     # (``GuidanceDiagnostics.pop()``: None for a quantity that was never recorded).
     sampler: dict[str, float | None] = field(default_factory=dict)
+    # Nearest-expert distance of every latent observed at a chunk start inside its episode (any method,
+    # unguided included; empty without an expert memory): how far the visited states are from the demos.
+    visited_distances: list[float] = field(default_factory=list)
 
 
 class PolicyEvaluator:
@@ -116,11 +124,17 @@ class PolicyEvaluator:
         self.policy.guide.diagnostics.clear()
         result = EpisodeBatchResult()
         chunk = self.policy.config.n_action_steps
+        memory = self.policy.expert_memory
         for batch_seeds, data, last_step in self.rollout_batches(setting, seeds):
             history = self.policy.observer.history
             errors = self.policy.observer.prediction_errors()
             for b in range(len(batch_seeds)):
                 result.successes.append(bool(data["success"][b, : last_step[b] + 1].any()))
+                if not memory.is_empty:
+                    visited = episode_latents(history, b, int(last_step[b]), chunk)
+                    result.visited_distances += memory.nearest_distance(
+                        visited.to(memory.latents.device)
+                    ).tolist()
                 # Error k compares the prediction of chunk k with the latent observed at env step
                 # (k + 1) * T_a; it is valid while that observation belongs to the same episode.
                 valid = [(k + 1) * chunk <= last_step[b] for k in range(errors["open_loop_mse"].shape[0])]
@@ -140,6 +154,16 @@ class PolicyEvaluator:
                     }
         # Padded episodes of a partial last batch are in these means too; they repeat a real seed.
         result.sampler = self.policy.guide.diagnostics.pop()
+        # A batch samples chunks until its last episode ends, so the sampler's running means also count
+        # chunks after an episode ended. The gate's decision and the distance depend on z_t alone: take
+        # both over the chunks inside the episodes instead.
+        cfg = self.policy.config
+        if result.visited_distances and cfg.guidance != "off":
+            distances = np.asarray(result.visited_distances)
+            result.sampler["nearest_distance"] = float(distances.mean())
+            if cfg.guidance_gate_quantile is not None:
+                threshold = memory.gate_threshold(cfg.guidance_gate_quantile)
+                result.sampler["gate_active"] = float((distances > threshold).mean())
         return result
 
     def observed_latents(self, setting: str, seeds: list[int]) -> torch.Tensor:
@@ -149,9 +173,10 @@ class PolicyEvaluator:
         chunk = self.policy.config.n_action_steps
         latents = []
         for batch_seeds, _, last_step in self.rollout_batches(setting, seeds):
-            history = torch.stack(self.policy.observer.history["latent"])  # (chunks, B, D)
-            for b in range(len(batch_seeds)):
-                latents.append(history[: int(last_step[b]) // chunk + 1, b])
+            history = self.policy.observer.history
+            latents += [
+                episode_latents(history, b, int(last_step[b]), chunk) for b in range(len(batch_seeds))
+            ]
         return torch.cat(latents)
 
     # ------------------------------------------------------------------ first-chunk probe

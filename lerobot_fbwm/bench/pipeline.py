@@ -432,6 +432,10 @@ class Benchmark:
             "guidance": guidance,
             "feedback_dt": feedback_dt,
             "diagnostics": diagnostics,
+            # Mean nearest-expert distance of the latents observed inside the episodes (any method).
+            "visited_distance": float(np.mean(result.visited_distances))
+            if result.visited_distances
+            else None,
         }
 
     # ---------------------------------------------------------------- the whole run
@@ -508,6 +512,15 @@ class Benchmark:
         methods = {}
         for (method, setting), evaluation in evaluations.items():
             methods.setdefault(method, {"label": METHODS[method].label})[setting] = evaluation["summary"]
+        # Per method, along its own test rollouts: the world model's one-step error on the chunks it ran
+        # and the nearest-expert distance of the states it visited (absent in stages cached before it).
+        own_rollouts: dict[str, dict[str, Any]] = {}
+        for (method, setting), evaluation in evaluations.items():
+            entry = own_rollouts.setdefault(method, {"label": METHODS[method].label})
+            entry[setting] = {
+                "one_step_mse": evaluation["latent_mse_one_step"].get("open_loop"),
+                "visited_distance": evaluation.get("visited_distance"),
+            }
         base_ood = evaluations[(BASE_METHOD, "ood")]
         gain = base_ood["guidance"]["feedback_gain"]  # the observer's L along the base rollouts
         trajectory = base_ood["trajectory"] or {}
@@ -554,5 +567,6 @@ class Benchmark:
             },
             "residual": residual,
             "diagnostics": self.diagnostics(evaluations),
+            "own_rollouts": own_rollouts,
             "stage_seconds": self.stages.durations,
         }

@@ -627,6 +627,29 @@ def _rho_rows(methods: Mapping[str, Mapping[str, Any]]) -> list[list[str]]:
     return rows
 
 
+OWN_ROLLOUT_HEADERS = [
+    "Method",
+    "one-step WM error ID",
+    "one-step WM error OOD",
+    "visited distance ID",
+    "visited distance OOD",
+]
+
+
+def _own_rollout_rows(results: Mapping[str, Any]) -> list[list[str]]:
+    rows = []
+    for key, entry in (results.get("own_rollouts") or {}).items():
+        splits = [entry.get(s) or {} for s in ("id", "ood")]
+        rows.append(
+            [
+                entry.get("label") or METHOD_LABELS.get(key, key),
+                *(_fmt(split.get("one_step_mse")) for split in splits),
+                *(_fmt(split.get("visited_distance")) for split in splits),
+            ]
+        )
+    return rows
+
+
 def _section_diagnostics(results: Mapping[str, Any]) -> list[str]:
     diagnostics = results.get("diagnostics") or {}
     methods = diagnostics.get("methods") or {}
@@ -639,14 +662,27 @@ def _section_diagnostics(results: Mapping[str, Any]) -> list[str]:
         "",
         "guidance / ε: RMS of the guidance term over that of the predicted noise (`score` form only); "
         "clip fraction: share of x̂0 entries outside the clip range; step size: accepted step of the "
-        "`step` form; gate active: share of observations the OOD gate lets guidance act on; "
-        "nearest-expert distance: ‖z_t − z^E_i*‖ at every chunk.",
+        "`step` form; gate active: share of the observations inside the episodes that the OOD gate "
+        "lets guidance act on; nearest-expert distance: mean ‖z_t − z^E_i*‖ at the chunk starts inside "
+        "the episodes.",
         "",
         _markdown_table(DIAGNOSTIC_HEADERS, _diagnostic_rows(methods)),
         "",
     ]
     if nearest := _nearest_distance_lines(methods):
         lines += ["Nearest-expert distance of the observed latents, ID vs OOD:", "", *nearest, ""]
+    if own := _own_rollout_rows(results):
+        lines += [
+            "Along each method's own test rollouts (Base included): the world model's one-step error "
+            "‖f(z_t, A_exec) − z_{t+T_a}‖² / D on the chunks the method executed, and the mean "
+            "nearest-expert distance of the latents observed at the chunk starts inside the episodes. "
+            "Guidance lowers the energy of the world model's *prediction*; a one-step error above Base's "
+            "says the guided chunks leave the data the world model was trained on, and the distance says "
+            "where the policy actually went.",
+            "",
+            _markdown_table(OWN_ROLLOUT_HEADERS, own),
+            "",
+        ]
     lines += [
         "Lag-1 autocorrelation ρ of the world model's one-step residual per latent dimension, as the "
         "checkpoint's expert memory stores it (from the demos); feedback can help the one-step "
