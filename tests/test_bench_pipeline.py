@@ -156,6 +156,12 @@ def test_guidance_diagnostics_are_recorded_for_every_guided_method(bench_run):
     # Base's row is the latent-MSE table's one-step number.
     assert own["base"]["ood"]["one_step_mse"] == saved["latent_mse_one_step"]["ood"]["open_loop"]
     assert "Along each method's own test rollouts" in report and "| Base |" in report
+    # The rollout reduction comes with what white residuals would give over the same chunks.
+    for split in ("id", "ood"):
+        entry = saved["latent_mse"][split]
+        assert sum(entry["chunks_per_episode"]) == entry["steps"] and len(entry["chunks_per_episode"]) == 2
+        assert 0.0 < entry["white_residual_reduction"] < 1.0
+    assert "White-residual reference" in report
 
 
 def test_rollout_baselines_warm_start_from_base_and_guide_towards_demos(bench_run):

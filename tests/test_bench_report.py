@@ -92,6 +92,7 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
                 "feedback": feedback_mse,
                 "reduction": stats.mse_reduction(open_loop_mse, feedback_mse),
                 "episodes": 10,
+                "white_residual_reduction": 0.528,
             },
             "id": {"open_loop": 0.004, "feedback": 0.002, "reduction": 0.5, "episodes": 10},
         },
@@ -323,7 +324,8 @@ def test_write_report_writes_real_pngs_and_tables_from_the_numbers(meeting_resul
     assert "`[100, 101, 102]`" in markdown and "`[0, 1, 2, 3]`" in markdown
     assert _table_row(markdown, "Base") == "| Base | 0.90 (9/10) [0.60, 0.98] | 0.20 (2/10) [0.06, 0.51] |"
     assert "0.30 (3/10) [0.11, 0.60]" in _table_row(markdown, "+ Action-aware (ours)")
-    assert _table_row(markdown, "OOD") == "| OOD | 10 | 0.012 | 0.003 | 75.0 % |"
+    rollout = markdown.split("**Rollout**", 1)[1]
+    assert _table_row(rollout, "OOD") == "| OOD | 10 | 0.012 | 0.003 | 75.0 % | 52.8 % |"
     assert "Not run" not in markdown
     # Tuning: the chosen configuration is the marked row.
     # Tuning: one section per guided method; its chosen configuration is the marked row.
@@ -387,7 +389,7 @@ def test_missing_methods_and_optional_parts_are_left_out(meeting_results, tmp_pa
     assert "No guidance diagnostics recorded." in markdown and "No tuning recorded." in markdown
     assert (
         _table_row(markdown, "OOD, rollout-enhanced WM")
-        == "| OOD, rollout-enhanced WM | — | 0.02 | 0.004 | 80.0 % |"
+        == "| OOD, rollout-enhanced WM | — | 0.02 | 0.004 | 80.0 % | — |"
     )
     statuses = _target_statuses(markdown)
     assert statuses["OOD latent-MSE reduction ≥ 70 %"] == "MET"
@@ -403,7 +405,7 @@ def test_format_table_prints_the_numbers(missing_results):
     assert re.split(r"\s*\|\s*", header) == report.SUCCESS_HEADERS
     ours = next(line for line in lines if line.startswith("+ Action-aware (ours)"))
     assert re.split(r"\s*\|\s*", ours)[1:] == ["0.50 (5/10) [0.24, 0.76]", "0.50 (5/10) [0.24, 0.76]"]
-    assert "Latent MSE (OOD, 10 episodes): open-loop 0.01, feedback 0.005, reduction 50.0 %" in table
+    assert "Latent MSE, rollout (OOD, 10 episodes): open-loop 0.01, feedback 0.005, reduction 50.0 %" in table
     assert "Targets: 0 MET, 5 MISSED, 0 INCONCLUSIVE, 0 NOT EVALUATED" in table
 
 
@@ -444,14 +446,19 @@ def test_plot_latent_mse_accepts_several_tasks(tmp_path):
     assert math.isclose(stats.entry_reduction({"open_loop": 0.012, "feedback": 0.003}), 0.75)
 
 
-def test_report_gives_rollout_and_one_step_latent_mse(meeting_results, tmp_path):
+def test_report_leads_with_one_step_and_gives_the_white_residual_reference(meeting_results, tmp_path):
     markdown = report.write_report(meeting_results, tmp_path)["report"].read_text()
-    rollout, one_step = markdown.split("**One-step**", 1)
-    assert "**Rollout**" in rollout and _table_row(rollout, "OOD") == "| OOD | 10 | 0.012 | 0.003 | 75.0 % |"
-    assert _table_row(one_step, "OOD") == "| OOD | 10 | 0.002 | 0.0025 | -25.0 % |"
-    # The target is checked on the rollout numbers; the one-step reduction is named beside it.
+    one_step, rollout = markdown.split("**Rollout**", 1)
+    assert (
+        "**One-step**" in one_step
+        and _table_row(one_step, "OOD") == "| OOD | 10 | 0.002 | 0.0025 | -25.0 % |"
+    )
+    assert _table_row(rollout, "OOD") == "| OOD | 10 | 0.012 | 0.003 | 75.0 % | 52.8 % |"
+    assert _table_row(rollout, "ID") == "| ID | 10 | 0.004 | 0.002 | 50.0 % | — |"  # no reference stored
+    # The target is checked on the rollout numbers; the one-step reduction leads, the reference follows.
     target = _table_row(markdown, "OOD latent-MSE reduction ≥ 70 %")
-    assert "rollout reduction 75.0 %" in target and "one-step reduction -25.0 %" in target
+    assert "one-step reduction -25.0 %; rollout reduction 75.0 %" in target
+    assert "white-residual reference 52.8 %" in target
     table = report.format_table(meeting_results)
     assert (
         "Latent MSE, one-step (OOD, 10 episodes): open-loop 0.002, feedback 0.0025, reduction -25.0 %"
@@ -536,3 +543,36 @@ def test_report_gives_the_guidance_diagnostics(meeting_results, tmp_path):
     gated["diagnostics"]["methods"]["ours"]["ood"]["sampler"]["gate_active"] = 0.25
     markdown = report.write_report(gated, tmp_path)["report"].read_text()
     assert "| 0.25 | 1.5 |" in _table_row(markdown, "+ Action-aware (ours) | OOD")
+
+
+def test_white_residual_reduction_matches_the_closed_form():
+    # dt L = 0.3 over 6 and 9 chunks: the +53 % and +65 % a white residual gives (random walk vs filter).
+    assert stats.white_residual_reduction(0.3, [6]) == pytest.approx(0.5282, abs=1e-4)
+    assert stats.white_residual_reduction(0.3, [9]) == pytest.approx(0.6496, abs=1e-4)
+    # Two chunks, g = 0.5: E|e|^2 = 1, 1.25 against 1, 2.
+    assert stats.white_residual_reduction(0.5, [2]) == pytest.approx(1 - 2.25 / 3)
+    assert stats.white_residual_reduction(0.0, [5, 7]) == pytest.approx(0.0)  # no feedback, no reduction
+    # Episodes pool their chunks; a diagonal gain averages its dimensions.
+    pooled = stats.white_residual_reduction(0.3, [6, 9])
+    assert stats.white_residual_reduction(0.3, [6]) < pooled < stats.white_residual_reduction(0.3, [9])
+    diagonal = stats.white_residual_reduction([0.3, 0.0], [6])
+    assert 0.0 < diagonal < stats.white_residual_reduction(0.3, [6])
+
+
+def test_white_residual_reduction_matches_a_simulation():
+    rng = np.random.default_rng(0)
+    g, chunks, runs = 0.4, 7, 20000
+    d = rng.standard_normal((runs, chunks))
+    open_loop, feedback = np.zeros(runs), np.zeros(runs)
+    ol_sq, fb_sq = 0.0, 0.0
+    for k in range(chunks):
+        open_loop, feedback = open_loop + d[:, k], (1 - g) * feedback + d[:, k]
+        ol_sq, fb_sq = ol_sq + (open_loop**2).mean(), fb_sq + (feedback**2).mean()
+    assert stats.white_residual_reduction(g, [chunks]) == pytest.approx(1 - fb_sq / ol_sq, abs=0.01)
+
+
+def test_white_residual_reduction_refuses_unstable_gains_and_empty_episodes():
+    with pytest.raises(ValueError, match=r"dt \* L must lie in \[0, 2\)"):
+        stats.white_residual_reduction(2.0, [4])
+    with pytest.raises(ValueError, match="at least one episode"):
+        stats.white_residual_reduction(0.3, [0])

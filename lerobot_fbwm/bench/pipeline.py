@@ -50,7 +50,7 @@ from lerobot_fbwm.bench.presets import (
     VALIDATION_SEED,
     BenchPreset,
 )
-from lerobot_fbwm.bench.stats import mse_reduction, residual_bound, success_summary
+from lerobot_fbwm.bench.stats import mse_reduction, residual_bound, success_summary, white_residual_reduction
 from lerobot_fbwm.bench.tuning import coordinate_search, search_size
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 
@@ -223,7 +223,14 @@ def mean_mse(result: EpisodeBatchResult, kind: str = "rollout") -> dict[str, flo
     if not open_loop.size:
         return {"open_loop": float("nan"), "feedback": float("nan"), "reduction": float("nan"), "steps": 0}
     ol, fb = float(open_loop.mean()), float(feedback.mean())
-    return {"open_loop": ol, "feedback": fb, "reduction": mse_reduction(ol, fb), "steps": int(open_loop.size)}
+    return {
+        "open_loop": ol,
+        "feedback": fb,
+        "reduction": mse_reduction(ol, fb),
+        "steps": int(open_loop.size),
+        # Valid chunks per episode: what the white-residual reference averages over.
+        "chunks_per_episode": [int(e.size) for e in result.latent_mse.get("open_loop" + suffix, [])],
+    }
 
 
 class Benchmark:
@@ -537,12 +544,19 @@ class Benchmark:
                 "bound": residual_bound(gain, gamma),
             }
         mse_tables = {}
+        sources = {setting: (BASE_METHOD, setting) for setting in ("id", "ood")}
+        if (ROLLOUT_WM_METHOD, "ood") in evaluations:
+            sources["ood_rollout_wm"] = (ROLLOUT_WM_METHOD, "ood")
         for kind in ("latent_mse", "latent_mse_one_step"):
-            table = {setting: evaluations[(BASE_METHOD, setting)][kind] for setting in ("id", "ood")}
-            if (ROLLOUT_WM_METHOD, "ood") in evaluations:
-                table["ood_rollout_wm"] = evaluations[(ROLLOUT_WM_METHOD, "ood")][kind]
-            for entry in table.values():
-                entry["episodes"] = len(self.test_seeds)
+            table = {}
+            for row, source in sources.items():
+                evaluation = evaluations[source]
+                entry = table[row] = {**evaluation[kind], "episodes": len(self.test_seeds)}
+                # Beside the measured rollout reduction: what white residuals would give with this L.
+                row_gain, chunks = evaluation["guidance"]["feedback_gain"], entry.get("chunks_per_episode")
+                if kind == "latent_mse" and chunks and any(chunks) and not isinstance(row_gain, str):
+                    gain_dt = np.asarray(row_gain, dtype=np.float64) * evaluation["feedback_dt"]
+                    entry["white_residual_reduction"] = white_residual_reduction(gain_dt, chunks)
             mse_tables[kind] = table
         return {
             "task": self.task,

@@ -178,9 +178,11 @@ def _check_mse_reduction(results: Mapping[str, Any], methods: Mapping[str, dict]
     if reduction is None:
         return TargetCheck(name, NOT_EVALUATED, "no OOD latent-MSE measurement in the results")
     detail = f"rollout reduction {100 * reduction:.1f} % (open-loop {_fmt(entry.get('open_loop'))}, feedback {_fmt(entry.get('feedback'))})"
+    if entry.get("white_residual_reduction") is not None:
+        detail += f", white-residual reference {_percent(entry['white_residual_reduction'])}"
     one_step = (results.get("latent_mse_one_step") or {}).get("ood")
     if one_step and entry_reduction(one_step) is not None:
-        detail += f"; one-step reduction {100 * entry_reduction(one_step):.1f} %"
+        detail = f"one-step reduction {100 * entry_reduction(one_step):.1f} %; {detail}"
     gaps = []
     if reduction < MSE_REDUCTION_TARGET - _TOLERANCE:
         gaps.append(
@@ -301,6 +303,7 @@ def success_cell(summary: Mapping[str, Any] | None) -> str:
 
 SUCCESS_HEADERS = ["Method", "ID success [95% CI]", "OOD success [95% CI]"]
 MSE_HEADERS = ["Split", "Episodes", "Open-loop MSE", "Feedback MSE", "Reduction"]
+ROLLOUT_MSE_HEADERS = [*MSE_HEADERS, "White-residual reference"]
 MSE_SPLIT_LABELS = {"ood": "OOD", "id": "ID", "ood_rollout_wm": "OOD, rollout-enhanced WM"}
 
 
@@ -313,18 +316,24 @@ def _reduction_text(entry: Mapping[str, Any]) -> str:
     return "—" if reduction is None else f"{100 * reduction:.1f} %"
 
 
-def _mse_rows(latent_mse: Mapping[str, Any]) -> list[list[str]]:
+def _percent(value: float | None) -> str:
+    return "—" if value is None else f"{100 * value:.1f} %"
+
+
+def _mse_rows(latent_mse: Mapping[str, Any], white_reference: bool = False) -> list[list[str]]:
     splits = [s for s in ("ood", "id") if s in latent_mse] + [s for s in latent_mse if s not in ("ood", "id")]
-    return [
-        [
+    rows = []
+    for split in splits:
+        entry = latent_mse[split]
+        row = [
             MSE_SPLIT_LABELS.get(split, split),
-            _fmt(latent_mse[split].get("episodes")),
-            _fmt(latent_mse[split].get("open_loop")),
-            _fmt(latent_mse[split].get("feedback")),
-            _reduction_text(latent_mse[split]),
+            _fmt(entry.get("episodes")),
+            _fmt(entry.get("open_loop")),
+            _fmt(entry.get("feedback")),
+            _reduction_text(entry),
         ]
-        for split in splits
-    ]
+        rows.append([*row, _percent(entry.get("white_residual_reduction"))] if white_reference else row)
+    return rows
 
 
 def _markdown_table(headers: list[str], rows: list[list[str]]) -> str:
@@ -347,9 +356,11 @@ def _mse_line(results: Mapping[str, Any], key: str = "latent_mse", kind: str = "
     if not entry:
         return f"Latent MSE{kind} (OOD): not measured"
     episodes = f", {entry['episodes']} episodes" if entry.get("episodes") is not None else ""
+    white = entry.get("white_residual_reduction")
     return (
         f"Latent MSE{kind} (OOD{episodes}): open-loop {_fmt(entry.get('open_loop'))}, "
         f"feedback {_fmt(entry.get('feedback'))}, reduction {_reduction_text(entry)}"
+        + ("" if white is None else f" (white-residual reference {_percent(white)})")
     )
 
 
@@ -364,9 +375,9 @@ def format_table(results: Mapping[str, Any]) -> str:
     if missing := _missing_methods(methods):
         lines.append(f"Not run: {', '.join(missing)}")
     lines += _paired_lines(methods)
-    lines.append(_mse_line(results))
     if results.get("latent_mse_one_step"):
         lines.append(_mse_line(results, "latent_mse_one_step", ", one-step"))
+    lines.append(_mse_line(results, kind=", rollout"))
     statuses = [check.status for check in check_targets(results)]
     lines.append("Targets: " + ", ".join(f"{statuses.count(s)} {s}" for s in STATUSES))
     return "\n".join(lines)
@@ -451,24 +462,29 @@ def _section_results(
     lines += [images["success"], "", "## Latent prediction MSE (open-loop vs feedback world model)", ""]
     latent_mse = results.get("latent_mse") or {}
     one_step = results.get("latent_mse_one_step") or {}
-    lines += [
-        "Along the base policy's rollouts, per executed chunk. **Rollout** (the paper's Base WM vs "
-        "Feedback WM): the open-loop belief z_ol, propagated with the world model's velocity and no "
-        "feedback (L = 0), against the feedback belief z̄; both start at z_0 and their errors are "
-        "accumulated since the episode start (z − z_ol = Σ d_k, z − z̄ = e_t).",
-        "",
-        _markdown_table(MSE_HEADERS, _mse_rows(latent_mse)) if latent_mse else "Not measured.",
-        "",
-    ]
+    lines += ["Along the base policy's rollouts, per executed chunk.", ""]
     if one_step:
         lines += [
-            "**One-step**: f(z_t, A) against the corrected z_fb(A) = f(z_t, A) + δt·L·e_t, both from the "
-            "observed z_t (what the guidance energy sees at each step); feedback helps here only as far "
+            "**One-step** (what the guidance energy depends on): f(z_t, A) against the corrected "
+            "z_fb(A) = f(z_t, A) + δt·L·e_t, both from the observed z_t; feedback helps here only as far "
             "as the one-step residual d_t persists from one chunk to the next.",
             "",
             _markdown_table(MSE_HEADERS, _mse_rows(one_step)),
             "",
         ]
+    lines += [
+        "**Rollout** (the paper's Base WM vs Feedback WM): the open-loop belief z_ol, propagated with "
+        "the world model's velocity and no feedback (L = 0), against the feedback belief z̄; both start "
+        "at z_0 and their errors are accumulated since the episode start (z − z_ol = Σ d_k, z − z̄ = e_t). "
+        "This compares a random walk with a low-pass filter, so it is large even when feedback predicts "
+        "nothing: the last column is the reduction that white (unpredictable) one-step residuals would "
+        "give with the same L, δt and chunks per episode (`stats.white_residual_reduction`).",
+        "",
+        _markdown_table(ROLLOUT_MSE_HEADERS, _mse_rows(latent_mse, white_reference=True))
+        if latent_mse
+        else "Not measured.",
+        "",
+    ]
     lines += [
         "Reduction = 1 − MSE_feedback / MSE_open-loop.",
         "",

@@ -99,6 +99,31 @@ def mcnemar_exact(outcomes_a: Sequence[int], outcomes_b: Sequence[int]) -> dict:
     return {"a_only": a_only, "b_only": b_only, "episodes": len(outcomes_a), "p_value": min(1.0, 2 * tail)}
 
 
+def white_residual_reduction(gain_dt: float | Sequence[float], chunks_per_episode: Sequence[int]) -> float:
+    """The rollout MSE reduction that white one-step residuals would give, for comparison.
+
+    With e_{k+1} = (I - dt L) e_k + d_k and the open-loop error e^ol_{k+1} = e^ol_k + d_k (both 0 at the
+    start), white d_k of variance s^2 per dimension give E|e^ol_k|^2 = k s^2 and
+    E|e_k|^2 = s^2 sum_{i<k} (1 - g)^(2i) after k chunks, g = dt L. Averaged over the chunks k = 1..n of
+    every episode as the measured rollout MSE is; dimensions of a diagonal gain weigh equally (for a
+    scalar gain s^2 cancels). A random walk against a low-pass filter: large by construction.
+    """
+    counts = [int(n) for n in chunks_per_episode if int(n) > 0]
+    if not counts:
+        raise ValueError("Need at least one episode with a chunk.")
+    gains = np.atleast_1d(np.asarray(gain_dt, dtype=np.float64))
+    if np.any(gains < 0) or np.any(gains >= 2):
+        raise ValueError(f"dt * L must lie in [0, 2) (a stable observer), got {gains.tolist()}.")
+    k = np.arange(1, max(counts) + 1)
+    decay = (1.0 - gains[:, None]) ** 2  # (dims, 1)
+    # sum_{i<k} decay^i, the i = 0 term included; decay = 1 (no feedback) gives k.
+    partial = np.cumsum(decay ** (k[None, :] - 1), axis=1).mean(axis=0)
+    weights = np.zeros(len(k))
+    for n in counts:
+        weights[:n] += 1
+    return float(1.0 - (weights * partial).sum() / (weights * k).sum())
+
+
 def mse_reduction(open_loop_mse: float, feedback_mse: float) -> float:
     """Relative reduction ``1 - MSE_fb / MSE_open`` of the latent prediction error (docs/method.md)."""
     if not (math.isfinite(open_loop_mse) and math.isfinite(feedback_mse)):
