@@ -124,9 +124,8 @@ def calibrate_gate_on_rollouts(policy: CalibratedPolicy, latents: Tensor, source
     """Set the OOD gate's reference distances from latents the policy observed in its own unguided
     in-distribution rollouts (N, D), instead of held-out demo frames.
 
-    Closed-loop states sit farther from the memory than held-out demo frames, so a gate calibrated on
-    demos fires on in-distribution episodes; this one fires on states farther than the policy's own
-    in-distribution ones. Returns the 0.95 quantile of both references (demo: None when absent).
+    The reference is then the states this policy reaches unguided, not the demos; the gate fires on
+    states farther than those. Returns the 0.95 quantile of both references (demo: None when absent).
     """
     memory = policy.expert_memory
     if memory.is_empty:

@@ -516,15 +516,15 @@ class Benchmark:
         return {"probe": PROBE_DESCRIPTION, "test_episodes": len(self.test_seeds), "methods": methods}
 
     def assemble(self, demos: dict, tuning: dict, evaluations: dict) -> dict[str, Any]:
-        methods = {}
-        for (method, setting), evaluation in evaluations.items():
-            methods.setdefault(method, {"label": METHODS[method].label})[setting] = evaluation["summary"]
-        # Per method, along its own test rollouts: the world model's one-step error on the chunks it ran
-        # and the nearest-expert distance of the states it visited (absent in stages cached before it).
+        # Per method: success, and along its own test rollouts the world model's one-step error on the
+        # chunks it ran and the nearest-expert distance of the states it visited (absent in stages cached
+        # before it).
+        methods: dict[str, dict[str, Any]] = {}
         own_rollouts: dict[str, dict[str, Any]] = {}
         for (method, setting), evaluation in evaluations.items():
-            entry = own_rollouts.setdefault(method, {"label": METHODS[method].label})
-            entry[setting] = {
+            label = METHODS[method].label
+            methods.setdefault(method, {"label": label})[setting] = evaluation["summary"]
+            own_rollouts.setdefault(method, {"label": label})[setting] = {
                 "one_step_mse": evaluation["latent_mse_one_step"].get("open_loop"),
                 "visited_distance": evaluation.get("visited_distance"),
             }

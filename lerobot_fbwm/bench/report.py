@@ -311,13 +311,12 @@ def _success_rows(methods: Mapping[str, dict]) -> list[list[str]]:
     return [[m["label"], success_cell(m["id"]), success_cell(m["ood"])] for m in methods.values()]
 
 
-def _reduction_text(entry: Mapping[str, Any]) -> str:
-    reduction = entry_reduction(entry)
-    return "—" if reduction is None else f"{100 * reduction:.1f} %"
-
-
 def _percent(value: float | None) -> str:
     return "—" if value is None else f"{100 * value:.1f} %"
+
+
+def _reduction_text(entry: Mapping[str, Any]) -> str:
+    return _percent(entry_reduction(entry))
 
 
 def _mse_rows(latent_mse: Mapping[str, Any], white_reference: bool = False) -> list[list[str]]:
