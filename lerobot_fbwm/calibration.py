@@ -3,7 +3,8 @@
 Used when ``lerobot-train`` saves a checkpoint (so it is ready for guided inference) and by
 ``lerobot-fbwm-calibrate``. Every frame is encoded with the policy's final encoder, in eval mode.
 The same pass stores the calibrated feedback gain (``feedback_gain.py``, from the one-step residuals
-of the world model on the demos) and the held-out nearest-expert distances of the OOD gate.
+of the world model on the demos) and the held-out nearest-expert distances of the OOD gate;
+``calibrate_on_rollouts`` refits both on the policy's own unguided rollouts.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from tqdm import tqdm
 from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
 from lerobot_fbwm.controllability import controllability_weights, uniformly_spaced_indices
 from lerobot_fbwm.expert_memory import ExpertLatentMemory
-from lerobot_fbwm.feedback_gain import calibrate_gain, residual_chains
+from lerobot_fbwm.feedback_gain import calibrate_gain, one_step_errors, residual_chains
 from lerobot_fbwm.world_model import LatentWorldModel
 
 
@@ -120,16 +121,25 @@ def held_out_distances(
     return torch.cat(distances)
 
 
-def calibrate_gate_on_rollouts(policy: CalibratedPolicy, latents: Tensor, source: str) -> dict[str, float]:
-    """Set the OOD gate's reference distances from latents the policy observed in its own unguided
-    in-distribution rollouts (N, D), instead of held-out demo frames.
+def calibrate_on_rollouts(
+    policy: CalibratedPolicy, latents: Tensor, residual_chains: list[Tensor], source: str
+) -> dict[str, Any]:
+    """Recalibrate the OOD gate and the feedback gain from the policy's own unguided in-distribution
+    rollouts, instead of the demos.
 
-    The reference is then the states this policy reaches unguided, not the demos; the gate fires on
-    states farther than those. Returns the 0.95 quantile of both references (demo: None when absent).
+    ``latents`` (N, D): the latents observed at the chunk starts; ``residual_chains``: per episode, its
+    one-step residuals d_i (k, D) along the executed chunks. The gate's reference becomes the states this
+    policy reaches unguided. The gain is refitted (``feedback_gain.calibrate_gain``) on the residuals of
+    those rollouts: on its own training demos the world model's residual is white, so a demo-calibrated
+    gain is ~0, while along rollouts the residual persists. Episodes shorter than two executed chunks give
+    no residual pair; with none at all the demo gain stays and ``gain_source`` says so.
+
+    Returns the 0.95 quantile of both gate references (demo: None when absent), the rollout gain's
+    summary, and the one-step reduction of the demo gain on the same rollouts (None without one).
     """
     memory = policy.expert_memory
     if memory.is_empty:
-        raise ValueError("The OOD gate needs the expert memory first (calibrate on demos).")
+        raise ValueError("Calibrating on rollouts needs the expert memory first (calibrate on demos).")
     if latents.ndim != 2 or latents.shape[0] == 0:
         raise ValueError(f"Rollout latents must be a non-empty (N, D) tensor, got {tuple(latents.shape)}.")
     demo_q95 = memory.gate_threshold(0.95) if memory.gate_distances.numel() else None
@@ -137,7 +147,34 @@ def calibrate_gate_on_rollouts(policy: CalibratedPolicy, latents: Tensor, source
         distances = memory.nearest_distance(latents.to(memory.latents.device))
     memory.set_calibration(gate_distances=distances)
     memory.metadata["gate_source"] = source
-    return {"rollout_q95": memory.gate_threshold(0.95), "demo_q95": demo_q95, "num_latents": len(latents)}
+    summary: dict[str, Any] = {
+        "rollout_q95": memory.gate_threshold(0.95),
+        "demo_q95": demo_q95,
+        "num_latents": len(latents),
+    }
+    chains = [c.detach().cpu() for c in residual_chains if len(c) > 1]
+    if not chains:
+        summary["gain"] = None
+        previous = memory.metadata.get("gain_source", "demos")
+        memory.metadata["gain_source"] = f"{previous} (not refitted: {source} ran under two executed chunks)"
+        return summary
+    demo_gain = memory.feedback_gain_dt.detach().cpu()
+    if demo_gain.numel():
+        open_loop, corrected = one_step_errors(chains, demo_gain)
+        summary["demo_gain_reduction"] = float(1 - corrected.sum() / open_loop.sum().clamp(min=1e-12))
+    else:
+        summary["demo_gain_reduction"] = None
+    gain = calibrate_gain(chains)
+    memory.set_calibration(feedback_gain_dt=gain["scaled_gain"], residual_autocorrelation=gain["rho"])
+    memory.metadata["gain_source"] = source
+    summary["gain"] = {
+        "reduction": gain["measured_reduction"],
+        "mean_scaled_gain": float(gain["scaled_gain"].mean()),
+        "dims_fed_back": int((gain["scaled_gain"] > 0).sum()),
+        "dims": int(gain["scaled_gain"].numel()),
+        "residual_pairs": sum(len(c) - 1 for c in chains),
+    }
+    return summary
 
 
 def calibrate_policy(
@@ -184,6 +221,7 @@ def calibrate_policy(
         "num_episodes": str(dataset.num_episodes),
         "train_step": str(int(policy.train_step)),
         "gate_source": f"held-out demo frames of {dataset.repo_id}",
+        "gain_source": f"demo residuals of {dataset.repo_id}",
     }
     policy.expert_memory.set(memory_latents, raw, metadata)
     summary = {

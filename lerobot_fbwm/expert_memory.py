@@ -22,10 +22,11 @@ EXPERT_MEMORY_FILE = "expert_memory.safetensors"
 MEMORY_FORMAT_VERSION = "2"
 # Optional tensors of the memory file (format 2): name -> what it holds.
 CALIBRATION_TENSORS = {
-    "feedback_gain_dt": "calibrated dt * L per latent dimension",
+    "feedback_gain_dt": "calibrated dt * L per latent dimension, fitted on the demo residuals or on the "
+    "policy's own unguided in-distribution rollouts (lerobot-fbwm-calibrate --rollout_env)",
     "residual_autocorrelation": "lag-1 autocorrelation of the one-step residual per latent dimension",
     "gate_distances": "sorted nearest-expert distances of demo frames, their own episode left out, or of "
-    "the policy's own unguided in-distribution rollouts (lerobot-fbwm-calibrate --gate_env)",
+    "the policy's own unguided in-distribution rollouts (lerobot-fbwm-calibrate --rollout_env)",
 }
 CALIBRATE_HINT = (
     "Build it with `lerobot-fbwm-calibrate --policy.path=<checkpoint> --dataset.repo_id=<demos> "

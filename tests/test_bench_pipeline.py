@@ -24,6 +24,7 @@ TINY = [
     "--rollout_checkpoints=2",
     "--rollout_episodes=2",
     "--retrain_steps=2",
+    "--calibration_episodes=2",
 ]
 PLOTS = (
     "latent_mse.png",
@@ -88,6 +89,20 @@ def test_latent_mse_and_residual_are_consistent(bench_run):
             assert mse["reduction"] == pytest.approx(1 - mse["feedback"] / mse["open_loop"])
     # Same chunks for both kinds of error.
     assert results["latent_mse"]["ood"]["steps"] == results["latent_mse_one_step"]["ood"]["steps"]
+    # The calibrated gain's one-step error on the same Base chunks, from their residuals offline: its
+    # open-loop part is the observer's own; the gain was fitted on 2 unguided ID rollouts of their own.
+    calibration = results["calibration"]
+    assert calibration["source"] == "2 unguided rollouts in r1lite_sim/pick_place from seed 40000"
+    assert calibration["num_latents"] >= 2
+    for setting in ("id", "ood"):
+        calibrated, one_step = (
+            results["latent_mse_one_step_calibrated"][setting],
+            results["latent_mse_one_step"][setting],
+        )
+        assert calibrated["steps"] == one_step["steps"]
+        assert calibrated["open_loop"] == pytest.approx(one_step["open_loop"], rel=1e-4)
+        assert calibrated["reduction"] == pytest.approx(1 - calibrated["feedback"] / calibrated["open_loop"])
+        assert calibrated["gain_source"] == calibration["source"]
     residual = results["residual"]
     assert residual["norms"][0] == 0.0  # e_0 = 0 at the episode start
     assert residual["bound"] == pytest.approx(residual["gamma"] / residual["gain"])
@@ -216,7 +231,7 @@ def test_rerun_skips_finished_stages(bench_run, capsys):
     output_dir, results = bench_run
     again = run_bench([*TINY, f"--output_dir={output_dir}"])
     out = capsys.readouterr().out
-    assert "running" not in out and out.count("done earlier, skipped") == 24
+    assert "running" not in out and out.count("done earlier, skipped") == 25
     assert again["methods"] == results["methods"]
 
 
@@ -253,9 +268,14 @@ def test_first_chunk_probe_is_exactly_zero_unguided_and_scales_to_physical_units
     )
 
 
-def test_calibrate_takes_the_gate_from_the_policys_own_unguided_rollouts(bench_run, tmp_path, capsys):
+def test_calibrate_takes_the_gate_and_the_gain_from_the_policys_own_unguided_rollouts(
+    bench_run, tmp_path, capsys
+):
     import torch
 
+    from lerobot_fbwm.bench.evaluate import PolicyEvaluator
+    from lerobot_fbwm.envs.configs import R1LiteSimEnvConfig
+    from lerobot_fbwm.feedback_gain import calibrate_gain
     from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
     from lerobot_fbwm.scripts import calibrate
     from tests.fbwm_helpers import run_cli
@@ -270,31 +290,48 @@ def test_calibrate_takes_the_gate_from_the_policys_own_unguided_rollouts(bench_r
         f"--dataset.repo_id={demos['repo_id']}",
         f"--dataset.root={demos['root']}",
         f"--output_dir={gated}",
-        "--gate_env.type=r1lite_sim",
-        "--gate_env.task=pick_place",
-        "--gate_env.action_mode=absolute",  # as the bench trains it
-        "--gate_env.episode_length=20",
-        "--gate_episodes=2",
-        "--gate_batch_size=2",
+        "--rollout_env.type=r1lite_sim",
+        "--rollout_env.task=pick_place",
+        "--rollout_env.action_mode=absolute",  # as the bench trains it
+        "--rollout_env.episode_length=20",
+        "--rollout_first_seed=30000",
+        "--rollout_episodes=2",
+        "--rollout_batch_size=2",
     ]
+    # The bench already refitted its checkpoint on rollouts: the demo-only reference is rebuilt here.
+    demo_only = tmp_path / "demo_only"
+    run_cli(calibrate.main, [*argv[:4], f"--output_dir={demo_only}"])
     run_cli(calibrate.main, argv)
-    assert (
-        "fbwm OOD gate: 6 latents from 2 unguided rollouts in r1lite_sim/pick_place"
-        in capsys.readouterr().out
-    )
-    from_demos = FeedbackGuidedDiffusionPolicy.from_pretrained(base).expert_memory
+    printed = capsys.readouterr().out
+    assert "fbwm OOD gate: 6 latents from 2 unguided rollouts in r1lite_sim/pick_place" in printed
+    assert "fbwm feedback gain: fed back on" in printed
+    from_demos = FeedbackGuidedDiffusionPolicy.from_pretrained(demo_only).expert_memory
     memory = FeedbackGuidedDiffusionPolicy.from_pretrained(gated).expert_memory
-    assert torch.allclose(memory.latents, from_demos.latents, atol=1e-5)  # only the gate changed
+    assert torch.allclose(memory.latents, from_demos.latents, atol=1e-5)  # the memory itself is unchanged
     # Two 20-step episodes the 2-step policy cannot finish: chunk starts at steps 0, 8 and 16 of each.
     assert memory.gate_distances.numel() == 6 and from_demos.gate_distances.numel() != 6
     assert memory.metadata["gate_source"].startswith("2 unguided rollouts in r1lite_sim/pick_place")
+    assert memory.metadata["gain_source"] == memory.metadata["gate_source"]
     assert from_demos.metadata["gate_source"].startswith("held-out demo frames")
+    assert from_demos.metadata["gain_source"].startswith("demo residuals")
     assert (memory.gate_distances > 0).all() and torch.equal(
         memory.gate_distances, memory.gate_distances.sort().values
     )
     # The gate fires on at most 1 - q of the very states it was calibrated on.
     threshold = memory.gate_threshold(0.8)
     assert (memory.gate_distances > threshold).float().mean() <= 0.2 + 1e-6
+    # The gain is the one fitted on those rollouts' residuals: the same seeds rolled out again (the
+    # evaluator seeds the noise per batch) give two residuals d_0, d_1 per episode and the same fit.
+    env = R1LiteSimEnvConfig(task="pick_place", action_mode="absolute", episode_length=20)
+    evaluator = PolicyEvaluator(gated, {"id": env}, batch_size=2)
+    try:
+        latents, chains = evaluator.observed_rollouts("id", [30000, 30001])
+    finally:
+        evaluator.close()
+    assert latents.shape[0] == 6 and [tuple(c.shape) for c in chains] == [(2, latents.shape[1])] * 2
+    refit = calibrate_gain(chains)
+    assert torch.allclose(memory.residual_autocorrelation, refit["rho"], atol=1e-4)
+    assert torch.allclose(memory.feedback_gain_dt, refit["scaled_gain"], atol=1e-4)
     with pytest.raises(Exception) as refused:  # noqa: B017  (draccus wraps __post_init__'s ValueError)
-        run_cli(calibrate.main, [*argv[:-2], "--gate_episodes=0"])
-    assert "--gate_episodes must be at least 1, got 0" in str(refused.value.__cause__ or refused.value)
+        run_cli(calibrate.main, [*argv[:-2], "--rollout_episodes=0"])
+    assert "--rollout_episodes must be at least 1, got 0" in str(refused.value.__cause__ or refused.value)

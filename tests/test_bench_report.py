@@ -99,6 +99,18 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
         "latent_mse_one_step": {
             "ood": {"open_loop": 0.002, "feedback": 0.0025, "reduction": -0.25, "episodes": 10},
         },
+        "latent_mse_one_step_calibrated": {
+            split: {
+                "open_loop": 0.002,
+                "feedback": 0.002 * (1 - reduction),
+                "reduction": reduction,
+                "episodes": 10,
+                "dims_fed_back": 3,
+                "dims": 40,
+                "gain_source": "20 unguided rollouts in r1lite_sim/pick_place from seed 40000",
+            }
+            for split, reduction in (("ood", 0.1), ("id", 0.0))
+        },
         "controllability": {"weights": list(np.geomspace(5.0, 0.01, 40))},
         "trajectory": {
             "ground_truth": truth.tolist(),
@@ -192,6 +204,7 @@ def missing_results() -> dict:
     id_ = {"base": 9, "std_guidance": 9, "feedback_wm": 8, "ours": 5}
     results = _results(ood, id_, (0.010, 0.005))
     results["seeds"]["validation"] = [0, 100]  # seed 0 leaks into the test set
+    results["latent_mse_one_step_calibrated"]["id"]["reduction"] = -0.05
     results["analysis"] = "The world model was trained for too few steps to generalise."
     return results
 
@@ -341,8 +354,16 @@ def test_write_report_writes_real_pngs_and_tables_from_the_numbers(meeting_resul
 def test_targets_met_case(meeting_results, tmp_path):
     markdown = report.write_report(meeting_results, tmp_path)["report"].read_text()
     statuses = _target_statuses(markdown)
-    assert len(statuses) == 5
+    assert len(statuses) == 6
     assert set(statuses.values()) == {"MET"}
+    assert (
+        "ID +0.0 %, OOD +10.0 % along the Base test rollouts (gain fitted on 20 unguided rollouts in "
+        "r1lite_sim/pick_place from seed 40000)" in markdown
+    )
+    assert (
+        "fitted on 20 unguided rollouts in r1lite_sim/pick_place from seed 40000 and fed back on 3 of 40"
+        in (markdown)
+    )
     assert "Why targets were missed" not in markdown
 
 
@@ -351,6 +372,7 @@ def test_targets_missed_case_names_the_gaps(missing_results, tmp_path):
     statuses = _target_statuses(markdown)
     assert statuses == {
         "OOD latent-MSE reduction ≥ 70 %": "MISSED",
+        "One-step latent-MSE reduction ≥ 0 with the calibrated gain": "MISSED",
         "OOD success: Ours ≥ Base + 10 points and ≥ Std. guidance": "MISSED",
         "ID success: Ours ≥ Base − 3 points": "MISSED",
         "Ablation ordering (OOD): Base ≤ + Feedback WM ≤ + Action-aware": "MISSED",
@@ -362,6 +384,7 @@ def test_targets_missed_case_names_the_gaps(missing_results, tmp_path):
     assert "40.0 points below Base (0.90)" in analysis
     assert "+ Feedback WM (0.30) is 10.0 points below Base (0.40)" in analysis
     assert "Seeds [0]" in analysis
+    assert "With the calibrated gain the ID one-step latent MSE rises by 5.0 %." in analysis
     assert missing_results["analysis"] in analysis
     # Only the rollout / BC baselines were not run: the report says so and draws the rest.
     assert "Not run: Rollout guidance, Mixed BC, Filtered BC." in markdown
@@ -406,7 +429,11 @@ def test_format_table_prints_the_numbers(missing_results):
     ours = next(line for line in lines if line.startswith("+ Action-aware (ours)"))
     assert re.split(r"\s*\|\s*", ours)[1:] == ["0.50 (5/10) [0.24, 0.76]", "0.50 (5/10) [0.24, 0.76]"]
     assert "Latent MSE, rollout (OOD, 10 episodes): open-loop 0.01, feedback 0.005, reduction 50.0 %" in table
-    assert "Targets: 0 MET, 5 MISSED, 0 INCONCLUSIVE, 0 NOT EVALUATED" in table
+    assert (
+        "Latent MSE, one-step, calibrated gain (OOD, 10 episodes): open-loop 0.002, feedback 0.0018, "
+        "reduction 10.0 %" in table
+    )
+    assert "Targets: 0 MET, 6 MISSED, 0 INCONCLUSIVE, 0 NOT EVALUATED" in table
 
 
 def test_success_targets_are_inconclusive_without_a_working_base_policy(meeting_results):

@@ -81,3 +81,43 @@ def test_zero_gain_allowed_per_dimension_all_zero_only_when_calibrated():
     observer = FeedbackObserver(torch.zeros(2), 1.0, 2, allow_all_zero=True)
     observer.observe(torch.ones(1, 2))
     assert observer.correction().abs().max() == 0
+
+
+def test_rollout_calibration_refits_the_gain_and_gate_on_rollout_residuals():
+    from types import SimpleNamespace
+
+    from lerobot_fbwm.calibration import calibrate_on_rollouts
+    from lerobot_fbwm.expert_memory import ExpertLatentMemory
+
+    dim = 3
+    memory = ExpertLatentMemory(dim)
+    memory.set(torch.zeros(4, dim), torch.ones(dim), {"gain_source": "demo residuals of local/demos"})
+    memory.set_calibration(feedback_gain_dt=torch.zeros(dim), gate_distances=torch.tensor([0.1, 0.2]))
+    policy = SimpleNamespace(expert_memory=memory)
+    latents = torch.tensor([[3.0, 4.0, 0.0], [0.0, 0.0, 2.0]])
+    # A persistent residual in dims 0-1 (rho 0.9), white in dim 2: only dims 0-1 are fed back.
+    chains = [
+        torch.stack([c[:, 0], c[:, 1], w[:, 0]], -1)
+        for c, w in zip(
+            _ar1_chains(0.9, dim=2, num=100), _ar1_chains(0.0, dim=1, num=100, seed=3), strict=True
+        )
+    ]
+    summary = calibrate_on_rollouts(policy, latents, chains, "100 unguided rollouts")
+    gain = memory.feedback_gain_dt
+    assert (gain[:2] > 0.5).all() and gain[2] == 0
+    assert torch.allclose(memory.gate_distances, torch.tensor([2.0, 5.0]))
+    assert memory.metadata["gain_source"] == memory.metadata["gate_source"] == "100 unguided rollouts"
+    assert summary["gain"]["dims_fed_back"] == 2 and summary["gain"]["reduction"] > 0.2
+    assert summary["demo_gain_reduction"] == pytest.approx(0.0, abs=1e-12)  # the demo gain was 0
+    assert summary["demo_q95"] == pytest.approx(0.195) and summary["rollout_q95"] == pytest.approx(4.85)
+
+    # Episodes shorter than two executed chunks give no residual pair: the gain stays, the gate moves.
+    before = memory.feedback_gain_dt.clone()
+    summary = calibrate_on_rollouts(policy, latents * 2, [torch.ones(1, dim)], "short rollouts")
+    assert summary["gain"] is None and torch.equal(memory.feedback_gain_dt, before)
+    assert memory.metadata["gain_source"] == (
+        "100 unguided rollouts (not refitted: short rollouts ran under two executed chunks)"
+    )
+    assert torch.allclose(memory.gate_distances, torch.tensor([4.0, 10.0]))
+    with pytest.raises(ValueError, match="non-empty"):
+        calibrate_on_rollouts(policy, torch.empty(0, dim), chains, "none")

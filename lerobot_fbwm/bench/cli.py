@@ -55,6 +55,8 @@ class PresetOverrides:
     policy_flags: list[str] | None = None
     # Strength form of the guided methods: score or step.
     guidance_form: str | None = None
+    # Unguided ID episodes of the base policy that refit its OOD gate and calibrated feedback gain.
+    calibration_episodes: int | None = None
 
     def overrides(self) -> dict[str, Any]:
         return {

@@ -35,6 +35,17 @@ def episode_latents(history: dict[str, list], row: int, last_step: int, chunk: i
     return torch.stack([z[row] for z in history["latent"][: last_step // chunk + 1]])
 
 
+def episode_residuals(history: dict[str, list], row: int, last_step: int, chunk: int) -> torch.Tensor:
+    """(k, D) one-step residuals d_i = z_{i+1} - f(z_i, A_i) of batch row ``row`` along its executed chunks,
+    for every chunk i whose next observation, at env step (i + 1) * T_a, is still inside the episode."""
+    count = min(len(history["open_loop_prediction"]), len(history["latent"]) - 1, last_step // chunk)
+    if count == 0:
+        return torch.empty(0, history["latent"][0].shape[-1])
+    return torch.stack(
+        [history["latent"][i + 1][row] - history["open_loop_prediction"][i][row] for i in range(count)]
+    )
+
+
 @dataclass
 class EpisodeBatchResult:
     successes: list[bool] = field(default_factory=list)
@@ -49,6 +60,9 @@ class EpisodeBatchResult:
     # Nearest-expert distance of every latent observed at a chunk start inside its episode (any method,
     # unguided included; empty without an expert memory): how far the visited states are from the demos.
     visited_distances: list[float] = field(default_factory=list)
+    # Per episode: the one-step residuals d_i along its executed chunks (``episode_residuals``), from which
+    # the one-step error of any feedback gain follows offline (exact for an unguided method).
+    residual_chains: list[torch.Tensor] = field(default_factory=list)
 
 
 class PolicyEvaluator:
@@ -130,6 +144,7 @@ class PolicyEvaluator:
             errors = self.policy.observer.prediction_errors()
             for b in range(len(batch_seeds)):
                 result.successes.append(bool(data["success"][b, : last_step[b] + 1].any()))
+                result.residual_chains.append(episode_residuals(history, b, int(last_step[b]), chunk))
                 if not memory.is_empty:
                     visited = episode_latents(history, b, int(last_step[b]), chunk)
                     result.visited_distances += memory.nearest_distance(
@@ -166,18 +181,22 @@ class PolicyEvaluator:
                 result.sampler["gate_active"] = float((distances > threshold).mean())
         return result
 
-    def observed_latents(self, setting: str, seeds: list[int]) -> torch.Tensor:
-        """The latents z_t the unguided policy observed at its chunk starts (N, D), each episode up to
-        its end (the OOD gate's in-distribution reference when ``setting`` is unperturbed)."""
+    def observed_rollouts(self, setting: str, seeds: list[int]) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """What the unguided policy observed in its own rollouts, each episode up to its end.
+
+        Returns the latents z_t at its chunk starts (N, D) (the OOD gate's in-distribution reference
+        when ``setting`` is unperturbed) and, per episode, its one-step residuals d_i (k, D) (the
+        calibrated feedback gain's data).
+        """
         self.policy.configure_guidance(guidance="off")
         chunk = self.policy.config.n_action_steps
-        latents = []
+        latents, chains = [], []
         for batch_seeds, _, last_step in self.rollout_batches(setting, seeds):
             history = self.policy.observer.history
-            latents += [
-                episode_latents(history, b, int(last_step[b]), chunk) for b in range(len(batch_seeds))
-            ]
-        return torch.cat(latents)
+            for b in range(len(batch_seeds)):
+                latents.append(episode_latents(history, b, int(last_step[b]), chunk))
+                chains.append(episode_residuals(history, b, int(last_step[b]), chunk))
+        return torch.cat(latents), chains
 
     # ------------------------------------------------------------------ first-chunk probe
     def first_observations(self, setting: str, seeds: list[int]) -> dict[str, Any]:

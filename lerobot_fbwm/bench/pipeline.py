@@ -42,6 +42,7 @@ from lerobot_fbwm.bench.methods import (
     tuned_methods,
 )
 from lerobot_fbwm.bench.presets import (
+    CALIBRATION_SEED,
     DEMO_SEED,
     OOD_JOINT_NOISE_STD,
     ROLLOUT_SEED,
@@ -233,6 +234,32 @@ def mean_mse(result: EpisodeBatchResult, kind: str = "rollout") -> dict[str, flo
     }
 
 
+def calibrated_one_step(result: EpisodeBatchResult, memory: Any) -> dict[str, Any] | None:
+    """One-step latent MSE, open loop and corrected with the memory's calibrated gain, along the
+    episodes' residual chains (the observer's recursion, ``feedback_gain.one_step_errors``).
+
+    None without a calibrated gain or without a residual.
+    """
+    from lerobot_fbwm.feedback_gain import one_step_errors
+
+    chains = [c for c in result.residual_chains if len(c)]
+    if memory.feedback_gain_dt.numel() == 0 or not chains:
+        return None
+    gain_dt = memory.feedback_gain_dt.detach().double().cpu()
+    open_loop, corrected = one_step_errors(chains, gain_dt)
+    count = sum(len(c) for c in chains) * gain_dt.numel()
+    ol, fb = float(open_loop.sum()) / count, float(corrected.sum()) / count
+    return {
+        "open_loop": ol,
+        "feedback": fb,
+        "reduction": mse_reduction(ol, fb),
+        "steps": sum(len(c) for c in chains),
+        "dims_fed_back": int((gain_dt > 0).sum()),
+        "dims": int(gain_dt.numel()),
+        "gain_source": memory.metadata.get("gain_source"),
+    }
+
+
 class Benchmark:
     def __init__(
         self,
@@ -254,9 +281,10 @@ class Benchmark:
         self.test_seeds = list(range(TEST_SEED, TEST_SEED + preset.eval_episodes))
         self.envs = {"id": make_env_config(task, 0.0), "ood": make_env_config(task, OOD_JOINT_NOISE_STD)}
         self.methods = methods_to_run(preset.rollout_baselines)
-        # collect + train + tune, one eval per method and setting; with the rollout-data baselines also
-        # the rollouts, one merge per augmented set, one training per baseline and their calibrations.
-        total = 3 + 2 * len(self.methods)
+        # collect + train + calibrate on own rollouts + tune, one eval per method and setting; with the
+        # rollout-data baselines also the rollouts, one merge per augmented set, one training per baseline
+        # and their calibrations.
+        total = 4 + 2 * len(self.methods)
         if preset.rollout_baselines:
             baselines = rollout_baselines()
             total += 1 + len({m.retraining.data for m in baselines}) + len(baselines)
@@ -350,6 +378,18 @@ class Benchmark:
             merge_datasets(sources, f"local/bench_demos_plus_{which}", root)
         return {"repo_id": f"local/bench_demos_plus_{which}", "root": str(root)}
 
+    def calibrate_own_rollouts(self, checkpoint: str) -> dict[str, Any]:
+        """``lerobot-fbwm-calibrate --rollout_env``'s pass on the base checkpoint: unguided ID rollouts on
+        their own seeds refit the OOD gate and the calibrated feedback gain (the demo gain is ~0: on its
+        training demos the world model's residual is white)."""
+        from lerobot_fbwm.scripts.calibrate import calibrate_checkpoint_on_rollouts
+
+        seeds = list(range(CALIBRATION_SEED, CALIBRATION_SEED + self.preset.calibration_episodes))
+        summary = calibrate_checkpoint_on_rollouts(
+            Path(checkpoint), self.envs["id"], seeds, self.preset.eval_batch_size
+        )
+        return {k: v for k, v in summary.items() if k != "path"}
+
     def search_values(self) -> dict[str, list]:
         """The options of every guidance field the tuning sets (untuned fields take the first one)."""
         p = self.preset
@@ -426,7 +466,8 @@ class Benchmark:
                     "gate_quantile": evaluator.policy.config.guidance_gate_quantile,
                     "residual_autocorrelation": evaluator.residual_autocorrelation(),
                 }
-            controllability = evaluator.policy.expert_memory.controllability.tolist()
+            memory = evaluator.policy.expert_memory
+            controllability = memory.controllability.tolist()
             feedback_dt = evaluator.policy.config.feedback_dt
         finally:
             evaluator.close()
@@ -434,6 +475,9 @@ class Benchmark:
             "summary": success_summary(result.successes),
             "latent_mse": mean_mse(result, "rollout"),
             "latent_mse_one_step": mean_mse(result, "one_step"),
+            # Unguided: the gain does not change the actions, so the calibrated gain's one-step error
+            # follows exactly from the residuals of these very rollouts.
+            "latent_mse_one_step_calibrated": None if method.guided else calibrated_one_step(result, memory),
             "trajectory": result.trajectory,
             "controllability": controllability,
             "guidance": guidance,
@@ -459,6 +503,8 @@ class Benchmark:
             )
         )
         checkpoints = {BASE_CHECKPOINT: final}
+        # The OOD gate and the calibrated feedback gain from the base policy's own unguided rollouts.
+        calibration = run("calibrate_own_rollouts", lambda: self.calibrate_own_rollouts(final))
 
         if p.rollout_baselines:
             intermediate = [str(c) for c in checkpoint_dirs(train_dir)[:-1]] or [final]
@@ -501,7 +547,7 @@ class Benchmark:
                     f"eval_{method.name}_{setting}",
                     lambda m=method, c=checkpoint, s=setting, g=chosen: self.evaluate_method(c, m, g, s),
                 )
-        return self.assemble(demos, tuning, evaluations)
+        return self.assemble(demos, tuning, evaluations, calibration)
 
     def diagnostics(self, evaluations: dict) -> dict[str, Any]:
         """Per guided method: the ID and OOD diagnostics and the memory's residual autocorrelation."""
@@ -515,7 +561,9 @@ class Benchmark:
             entry["residual_autocorrelation"] = found.get("residual_autocorrelation")
         return {"probe": PROBE_DESCRIPTION, "test_episodes": len(self.test_seeds), "methods": methods}
 
-    def assemble(self, demos: dict, tuning: dict, evaluations: dict) -> dict[str, Any]:
+    def assemble(
+        self, demos: dict, tuning: dict, evaluations: dict, calibration: dict | None = None
+    ) -> dict[str, Any]:
         # Per method: success, and along its own test rollouts the world model's one-step error on the
         # chunks it ran and the nearest-expert distance of the states it visited (absent in stages cached
         # before it).
@@ -558,6 +606,14 @@ class Benchmark:
                     gain_dt = np.asarray(row_gain, dtype=np.float64) * evaluation["feedback_dt"]
                     entry["white_residual_reduction"] = white_residual_reduction(gain_dt, chunks)
             mse_tables[kind] = table
+        # The calibrated gain's one-step error along the same Base rollouts (unguided, so exact).
+        calibrated = {
+            setting: {**entry, "episodes": len(self.test_seeds)}
+            for setting in ("id", "ood")
+            if (entry := evaluations[(BASE_METHOD, setting)].get("latent_mse_one_step_calibrated"))
+        }
+        if calibrated:
+            mse_tables["latent_mse_one_step_calibrated"] = calibrated
         return {
             "task": self.task,
             "preset": self.preset_name,
@@ -572,6 +628,7 @@ class Benchmark:
                 "demos": demos,
             },
             "seeds": {"validation": self.validation_seeds, "test": self.test_seeds},
+            "calibration": calibration,
             "tuning": tuning,
             "methods": methods,
             **mse_tables,

@@ -6,9 +6,11 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-# Seed ranges are disjoint: demos, rollout data, hyper-parameter validation, reported test episodes.
+# Seed ranges are disjoint: demos, rollout data, calibration, hyper-parameter validation, reported test
+# episodes.
 DEMO_SEED = 0
 ROLLOUT_SEED = 30_000
+CALIBRATION_SEED = 40_000  # the base policy's own unguided rollouts for the gate and the gain
 VALIDATION_SEED = 10_000
 TEST_SEED = 20_000
 OOD_JOINT_NOISE_STD = 0.1  # rad, the paper's protocol
@@ -67,6 +69,9 @@ class BenchPreset:
     retrain_steps: int | None = None
     policy_flags: list[str] = field(default_factory=list)
     guidance_form: str = "step"
+    # Unguided ID episodes of the base policy (seeds from CALIBRATION_SEED) that refit its OOD gate and
+    # calibrated feedback gain (``lerobot-fbwm-calibrate --rollout_env``).
+    calibration_episodes: int = 20
 
     def with_overrides(self, **overrides: Any) -> BenchPreset:
         return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})
@@ -134,5 +139,6 @@ PRESETS: dict[str, BenchPreset] = {
         rollout_episodes=20,
         retrain_steps=2000,
         policy_flags=CPU_POLICY_FLAGS,
+        calibration_episodes=50,
     ),
 }

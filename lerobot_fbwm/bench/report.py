@@ -192,6 +192,24 @@ def _check_mse_reduction(results: Mapping[str, Any], methods: Mapping[str, dict]
     return _verdict(name, detail, gaps)
 
 
+def _check_calibrated_one_step(results: Mapping[str, Any], methods: Mapping[str, dict]) -> TargetCheck:
+    name = "One-step latent-MSE reduction ≥ 0 with the calibrated gain"
+    table = results.get("latent_mse_one_step_calibrated") or {}
+    reductions = {split: entry_reduction(entry) for split, entry in table.items()}
+    reductions = {split: r for split, r in reductions.items() if r is not None}
+    if not reductions:
+        return TargetCheck(name, NOT_EVALUATED, "no calibrated-gain one-step measurement in the results")
+    source = next(iter(table.values())).get("gain_source") or "unknown data"
+    parts = [f"{MSE_SPLIT_LABELS.get(k, k)} {100 * r:+.1f} %" for k, r in sorted(reductions.items())]
+    detail = f"{', '.join(parts)} along the Base test rollouts (gain fitted on {source})"
+    gaps = [
+        f"With the calibrated gain the {MSE_SPLIT_LABELS.get(k, k)} one-step latent MSE rises by {-100 * r:.1f} %."
+        for k, r in reductions.items()
+        if r < -_TOLERANCE
+    ]
+    return _verdict(name, detail, gaps)
+
+
 def _check_ood_success(results: Mapping[str, Any], methods: Mapping[str, dict]) -> TargetCheck:
     name = f"OOD success: Ours ≥ Base + {100 * OOD_GAIN_OVER_BASE:.0f} points and ≥ Std. guidance"
     missing = _require(methods, "ood", ("base", "std_guidance", "ours"))
@@ -259,6 +277,7 @@ def _check_seeds(results: Mapping[str, Any], methods: Mapping[str, dict]) -> Tar
 
 TARGET_CHECKS: tuple[Callable[[Mapping[str, Any], Mapping[str, dict]], TargetCheck], ...] = (
     _check_mse_reduction,
+    _check_calibrated_one_step,
     _check_ood_success,
     _check_id_success,
     _check_ablation,
@@ -376,6 +395,8 @@ def format_table(results: Mapping[str, Any]) -> str:
     lines += _paired_lines(methods)
     if results.get("latent_mse_one_step"):
         lines.append(_mse_line(results, "latent_mse_one_step", ", one-step"))
+    if results.get("latent_mse_one_step_calibrated"):
+        lines.append(_mse_line(results, "latent_mse_one_step_calibrated", ", one-step, calibrated gain"))
     lines.append(_mse_line(results, kind=", rollout"))
     statuses = [check.status for check in check_targets(results)]
     lines.append("Targets: " + ", ".join(f"{statuses.count(s)} {s}" for s in STATUSES))
@@ -469,6 +490,17 @@ def _section_results(
             "as the one-step residual d_t persists from one chunk to the next.",
             "",
             _markdown_table(MSE_HEADERS, _mse_rows(one_step)),
+            "",
+        ]
+    if calibrated := results.get("latent_mse_one_step_calibrated") or {}:
+        first = next(iter(calibrated.values()))
+        lines += [
+            "**One-step, calibrated gain** (`--policy.feedback_gain=calibrated`): the same Base rollouts, "
+            "corrected with the per-dimension AR(1) gain instead of L, fitted on "
+            f"{first.get('gain_source') or 'unknown data'} and fed back on {_fmt(first.get('dims_fed_back'))} "
+            f"of {_fmt(first.get('dims'))} latent dimensions.",
+            "",
+            _markdown_table(MSE_HEADERS, _mse_rows(calibrated)),
             "",
         ]
     lines += [
@@ -700,7 +732,8 @@ def _section_diagnostics(results: Mapping[str, Any]) -> list[str]:
         ]
     lines += [
         "Lag-1 autocorrelation ρ of the world model's one-step residual per latent dimension, as the "
-        "checkpoint's expert memory stores it (from the demos); feedback can help the one-step "
+        "checkpoint's expert memory stores it (from the data its calibrated gain was fitted on: the "
+        "`calibration` entry of results.json); feedback can help the one-step "
         "prediction only where the residual persists (the calibrated gain is 0 wherever ρ ≤ 1/3).",
         "",
         _markdown_table(RHO_HEADERS, _rho_rows(methods)),

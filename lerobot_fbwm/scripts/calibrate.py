@@ -2,18 +2,19 @@
 
     lerobot-fbwm-calibrate --policy.path=outputs/train/.../pretrained_model \
         --dataset.repo_id=user/demos [--dataset.root=DIR] [--output_dir=DIR] \
-        [--gate_env.type=r1lite_sim --gate_env.task=pick_place --gate_episodes=20]
+        [--rollout_env.type=r1lite_sim --rollout_env.task=pick_place --rollout_episodes=20]
 
 For a checkpoint trained elsewhere or on other demonstrations. Writes ``expert_memory.safetensors``
 into the checkpoint directory (or ``--output_dir``, which then gets a full copy of the checkpoint).
-With ``--gate_env`` (an unperturbed, in-distribution env) the OOD gate's reference distances come from
-the policy's own unguided rollouts there instead of held-out demo frames.
+With ``--rollout_env`` (an unperturbed, in-distribution env) the OOD gate's reference distances and the
+calibrated feedback gain come from the policy's own unguided rollouts there instead of the demos.
 """
 
 import logging
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from lerobot.configs import parser
 from lerobot.configs.default import DatasetConfig
@@ -31,11 +32,12 @@ class CalibrateConfig:
     # Where to write the calibrated checkpoint; defaults to the (local) policy directory itself.
     output_dir: Path | None = None
     device: str | None = None
-    # The OOD gate from the policy's own unguided rollouts in this env (in distribution: no perturbation).
-    gate_env: EnvConfig | None = None
-    gate_episodes: int = 20
-    gate_first_seed: int = 30_000
-    gate_batch_size: int = 10
+    # The OOD gate and the feedback gain from the policy's own unguided rollouts in this env (in
+    # distribution: no perturbation).
+    rollout_env: EnvConfig | None = None
+    rollout_episodes: int = 20
+    rollout_first_seed: int = 30_000
+    rollout_batch_size: int = 10
 
     def __post_init__(self) -> None:
         policy_path = parser.get_path_arg("policy")
@@ -55,8 +57,8 @@ class CalibrateConfig:
             self.output_dir = Path(policy_path)
         if self.device is not None:
             self.policy.device = self.device
-        if self.gate_env is not None and self.gate_episodes < 1:
-            raise ValueError(f"--gate_episodes must be at least 1, got {self.gate_episodes}.")
+        if self.rollout_env is not None and self.rollout_episodes < 1:
+            raise ValueError(f"--rollout_episodes must be at least 1, got {self.rollout_episodes}.")
 
     @classmethod
     def __get_path_fields__(cls) -> list[str]:
@@ -94,32 +96,61 @@ def calibrate_checkpoint(cfg: CalibrateConfig) -> Path:
         f"{cfg.dataset.repo_id}; controllability max/mean {summary['controllability_max_over_mean']:.2f}; "
         f"wrote {path}"
     )
-    if cfg.gate_env is not None:
-        calibrate_gate(cfg, output_dir)
+    if cfg.rollout_env is not None:
+        calibrate_on_own_rollouts(cfg, output_dir)
     return path
 
 
-def calibrate_gate(cfg: CalibrateConfig, checkpoint: Path) -> dict[str, float]:
-    """Roll the calibrated checkpoint out unguided in ``cfg.gate_env`` and store the gate's distances."""
+def calibrate_checkpoint_on_rollouts(
+    checkpoint: Path,
+    env_cfg: EnvConfig,
+    seeds: list[int],
+    batch_size: int,
+    config: PreTrainedConfig | None = None,
+) -> dict[str, Any]:
+    """Roll ``checkpoint`` out unguided in ``env_cfg`` on ``seeds``, refit its OOD gate and feedback gain
+    on those rollouts (``calibration.calibrate_on_rollouts``) and save its expert memory in place."""
     from lerobot_fbwm.bench.evaluate import PolicyEvaluator
-    from lerobot_fbwm.calibration import calibrate_gate_on_rollouts
+    from lerobot_fbwm.calibration import calibrate_on_rollouts
 
-    seeds = list(range(cfg.gate_first_seed, cfg.gate_first_seed + cfg.gate_episodes))
-    evaluator = PolicyEvaluator(checkpoint, {"id": cfg.gate_env}, cfg.gate_batch_size, config=cfg.policy)
+    evaluator = PolicyEvaluator(checkpoint, {"id": env_cfg}, batch_size, config=config)
     try:
-        latents = evaluator.observed_latents("id", seeds)
+        latents, chains = evaluator.observed_rollouts("id", seeds)
     finally:
         evaluator.close()
-    task = getattr(cfg.gate_env, "task", None)
-    source = f"{len(seeds)} unguided rollouts in {cfg.gate_env.type}{f'/{task}' if task else ''} from seed {seeds[0]}"
-    summary = calibrate_gate_on_rollouts(evaluator.policy, latents, source)
-    path = evaluator.policy.expert_memory.save(checkpoint)
+    task = getattr(env_cfg, "task", None)
+    source = (
+        f"{len(seeds)} unguided rollouts in {env_cfg.type}{f'/{task}' if task else ''} from seed {seeds[0]}"
+    )
+    summary = calibrate_on_rollouts(evaluator.policy, latents, chains, source)
+    summary["source"] = source
+    summary["path"] = str(evaluator.policy.expert_memory.save(checkpoint))
+    return summary
+
+
+def calibrate_on_own_rollouts(cfg: CalibrateConfig, checkpoint: Path) -> dict[str, Any]:
+    """``--rollout_env``: the gate's distances and the feedback gain from the policy's own rollouts."""
+    seeds = list(range(cfg.rollout_first_seed, cfg.rollout_first_seed + cfg.rollout_episodes))
+    summary = calibrate_checkpoint_on_rollouts(
+        checkpoint, cfg.rollout_env, seeds, cfg.rollout_batch_size, config=cfg.policy
+    )
     demo = summary["demo_q95"]
     print(
-        f"fbwm OOD gate: {summary['num_latents']} latents from {source}; 0.95 quantile of the nearest-expert "
-        f"distance {summary['rollout_q95']:.3f} (held-out demo frames: {'—' if demo is None else f'{demo:.3f}'}); "
-        f"wrote {path}"
+        f"fbwm OOD gate: {summary['num_latents']} latents from {summary['source']}; 0.95 quantile of the "
+        f"nearest-expert distance {summary['rollout_q95']:.3f} (held-out demo frames: "
+        f"{'—' if demo is None else f'{demo:.3f}'})"
     )
+    gain = summary["gain"]
+    if gain is None:
+        print("fbwm feedback gain: no episode ran two executed chunks; the demo gain stays.")
+    else:
+        demo_gain = summary["demo_gain_reduction"]
+        print(
+            f"fbwm feedback gain: fed back on {gain['dims_fed_back']}/{gain['dims']} latent dims, mean dt*L "
+            f"{gain['mean_scaled_gain']:.3f}; one-step latent MSE on these rollouts {-gain['reduction']:+.1%} "
+            f"(demo-calibrated gain: {'—' if demo_gain is None else f'{-demo_gain:+.1%}'})"
+        )
+    print(f"wrote {summary['path']}")
     return summary
 
 
@@ -134,7 +165,14 @@ def main() -> None:
     calibrate()
 
 
-__all__ = ["CalibrateConfig", "EXPERT_MEMORY_FILE", "calibrate_checkpoint", "calibrate_gate", "main"]
+__all__ = [
+    "CalibrateConfig",
+    "EXPERT_MEMORY_FILE",
+    "calibrate_checkpoint",
+    "calibrate_checkpoint_on_rollouts",
+    "calibrate_on_own_rollouts",
+    "main",
+]
 
 
 if __name__ == "__main__":
