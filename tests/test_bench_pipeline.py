@@ -170,6 +170,13 @@ def test_guidance_diagnostics_are_recorded_for_every_guided_method(bench_run):
             assert math.isfinite(entry[split]["one_step_mse"]) and entry[split]["one_step_mse"] >= 0
     # Base's row is the latent-MSE table's one-step number.
     assert own["base"]["ood"]["one_step_mse"] == saved["latent_mse_one_step"]["ood"]["open_loop"]
+    # Every episode is classified by the phase it reached; successes count as "success".
+    for key, entry in own.items():
+        for split in ("id", "ood"):
+            phases = entry[split]["phases"]
+            assert sum(phases.values()) == 2
+            assert phases.get("success", 0) == saved["methods"][key][split]["successes"]
+    assert "Where each method's test episodes stopped" in report
     assert "Along each method's own test rollouts" in report and "| Base |" in report
     # The rollout reduction comes with what white residuals would give over the same chunks.
     for split in ("id", "ood"):

@@ -603,3 +603,30 @@ def test_white_residual_reduction_refuses_unstable_gains_and_empty_episodes():
         stats.white_residual_reduction(2.0, [4])
     with pytest.raises(ValueError, match="at least one episode"):
         stats.white_residual_reduction(0.3, [0])
+
+
+def test_phase_table_lists_where_each_methods_episodes_stopped(meeting_results, tmp_path):
+    results = copy.deepcopy(meeting_results)
+    results["own_rollouts"] = {
+        "base": {
+            "label": "Base",
+            "id": {"one_step_mse": 0.01, "phases": {"success": 9, "never lifted": 1}},
+            "ood": {
+                "one_step_mse": 0.05,
+                "phases": {"success": 2, "never lifted": 7, "over its pad, not placed": 1},
+            },
+        },
+        "ours": {
+            "label": "+ Action-aware (ours)",
+            "ood": {"one_step_mse": 0.06, "phases": {"success": 3, "never lifted": 7}},
+        },
+    }
+    markdown = report.write_report(results, tmp_path)["report"].read_text()
+    assert "| Method (split) | success | never lifted | over its pad, not placed |" in markdown
+    assert "| Base (ID) | 9 | 1 | 0 |" in markdown
+    assert "| Base (OOD) | 2 | 7 | 1 |" in markdown
+    assert "| + Action-aware (ours) (OOD) | 3 | 7 | 0 |" in markdown
+    results["own_rollouts"]["base"]["id"]["phases"] = None
+    results["own_rollouts"]["base"]["ood"]["phases"] = None
+    results["own_rollouts"]["ours"]["ood"]["phases"] = None
+    assert "Method (split)" not in report.write_report(results, tmp_path)["report"].read_text()

@@ -17,7 +17,9 @@ from typing import Any
 
 import numpy as np
 import torch
+from lerobot.utils.constants import OBS_ENV_STATE
 
+from lerobot_fbwm.bench.phases import PhaseClassifier
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
@@ -63,6 +65,8 @@ class EpisodeBatchResult:
     # Per episode: the one-step residuals d_i along its executed chunks (``episode_residuals``), from which
     # the one-step error of any feedback gain follows offline (exact for an unguided method).
     residual_chains: list[torch.Tensor] = field(default_factory=list)
+    # Per episode, the task phase it reached (``phases.py``); empty without a phase classifier.
+    phases: list[str] = field(default_factory=list)
 
 
 class PolicyEvaluator:
@@ -132,18 +136,28 @@ class PolicyEvaluator:
             yield batch_seeds, data, last_step
 
     def evaluate(
-        self, setting: str, seeds: list[int], guidance: dict[str, Any], keep_trajectory: bool = False
+        self,
+        setting: str,
+        seeds: list[int],
+        guidance: dict[str, Any],
+        keep_trajectory: bool = False,
+        phase_classifier: PhaseClassifier | None = None,
     ) -> EpisodeBatchResult:
         self.policy.configure_guidance(**guidance)
         self.policy.guide.diagnostics.clear()
         result = EpisodeBatchResult()
         chunk = self.policy.config.n_action_steps
         memory = self.policy.expert_memory
-        for batch_seeds, data, last_step in self.rollout_batches(setting, seeds):
+        observe = phase_classifier is not None
+        for batch_seeds, data, last_step in self.rollout_batches(setting, seeds, return_observations=observe):
             history = self.policy.observer.history
             errors = self.policy.observer.prediction_errors()
             for b in range(len(batch_seeds)):
                 result.successes.append(bool(data["success"][b, : last_step[b] + 1].any()))
+                if observe:
+                    # Observations 0 .. last + 1: the last one follows the episode's final action.
+                    states = data["observation"][OBS_ENV_STATE][b, : last_step[b] + 2].numpy()
+                    result.phases.append(phase_classifier(states, result.successes[-1]))
                 result.residual_chains.append(episode_residuals(history, b, int(last_step[b]), chunk))
                 if not memory.is_empty:
                     visited = episode_latents(history, b, int(last_step[b]), chunk)

@@ -13,6 +13,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
@@ -41,6 +42,7 @@ from lerobot_fbwm.bench.methods import (
     rollout_baselines,
     tuned_methods,
 )
+from lerobot_fbwm.bench.phases import phase_classifier
 from lerobot_fbwm.bench.presets import (
     CALIBRATION_SEED,
     DEMO_SEED,
@@ -280,6 +282,8 @@ class Benchmark:
         self.validation_seeds = list(range(VALIDATION_SEED, VALIDATION_SEED + preset.validation_episodes))
         self.test_seeds = list(range(TEST_SEED, TEST_SEED + preset.eval_episodes))
         self.envs = {"id": make_env_config(task, 0.0), "ood": make_env_config(task, OOD_JOINT_NOISE_STD)}
+        spec = TASKS[task]
+        self.phase_classifier = phase_classifier(spec["type"], spec["task"], spec["obs_type"])
         self.methods = methods_to_run(preset.rollout_baselines)
         # collect + train + calibrate on own rollouts + tune, one eval per method and setting; with the
         # rollout-data baselines also the rollouts, one merge per augmented set, one training per baseline
@@ -457,7 +461,13 @@ class Benchmark:
             Path(checkpoint), {setting: self.envs[setting]}, self.preset.eval_batch_size
         )
         try:
-            result = evaluator.evaluate(setting, self.test_seeds, guidance, keep_trajectory=True)
+            result = evaluator.evaluate(
+                setting,
+                self.test_seeds,
+                guidance,
+                keep_trajectory=True,
+                phase_classifier=self.phase_classifier,
+            )
             diagnostics = None
             if method.guided:
                 diagnostics = {
@@ -483,6 +493,8 @@ class Benchmark:
             "guidance": guidance,
             "feedback_dt": feedback_dt,
             "diagnostics": diagnostics,
+            # Episodes per task phase reached (phases.py); None for a task without object states.
+            "phases": dict(Counter(result.phases)) if result.phases else None,
             # Mean nearest-expert distance of the latents observed inside the episodes (any method).
             "visited_distance": float(np.mean(result.visited_distances))
             if result.visited_distances
@@ -575,6 +587,7 @@ class Benchmark:
             own_rollouts.setdefault(method, {"label": label})[setting] = {
                 "one_step_mse": evaluation["latent_mse_one_step"].get("open_loop"),
                 "visited_distance": evaluation.get("visited_distance"),
+                "phases": evaluation.get("phases"),
             }
         base_ood = evaluations[(BASE_METHOD, "ood")]
         gain = base_ood["guidance"]["feedback_gain"]  # the observer's L along the base rollouts

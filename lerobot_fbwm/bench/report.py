@@ -697,6 +697,24 @@ def _own_rollout_rows(results: Mapping[str, Any]) -> list[list[str]]:
     return rows
 
 
+def _phase_table(results: Mapping[str, Any]) -> str | None:
+    """Episodes per task phase reached, one row per method and split, success first; None if unrecorded."""
+    rows, phases = [], {}
+    for key, entry in (results.get("own_rollouts") or {}).items():
+        for split in ("id", "ood"):
+            counts = (entry.get(split) or {}).get("phases")
+            if counts:
+                label = entry.get("label") or METHOD_LABELS.get(key, key)
+                rows.append((f"{label} ({split.upper()})", counts))
+                phases.update(dict.fromkeys(counts))
+    if not rows:
+        return None
+    order = sorted(phases, key=lambda p: (p != "success", p))
+    return _markdown_table(
+        ["Method (split)", *order], [[name, *(str(c.get(p, 0)) for p in order)] for name, c in rows]
+    )
+
+
 def _section_diagnostics(results: Mapping[str, Any]) -> list[str]:
     diagnostics = results.get("diagnostics") or {}
     methods = diagnostics.get("methods") or {}
@@ -728,6 +746,14 @@ def _section_diagnostics(results: Mapping[str, Any]) -> list[str]:
             "where the policy actually went.",
             "",
             _markdown_table(OWN_ROLLOUT_HEADERS, own),
+            "",
+        ]
+    if phases := _phase_table(results):
+        lines += [
+            "Where each method's test episodes stopped (`bench/phases.py`): the task phase reached, read "
+            "from the observed object states; a failed episode counts under the last phase it reached.",
+            "",
+            phases,
             "",
         ]
     lines += [
