@@ -1,14 +1,16 @@
 """Success of named guidance settings on held-out seeds, ID and OOD, on one fbwm checkpoint.
 
     python examples/guidance_settings.py --checkpoint <ckpt> --task r1lite_pick_place \
-        [--episodes 30] [--first_seed 10000] [--setting NAME=JSON ...] [--output outputs/benchmarks/guidance_settings.json]
+        [--episodes 30] [--first_seed 10000] [--ood_joint_noise_std 0.1] [--setting NAME=JSON ...] \
+        [--output outputs/benchmarks/guidance_settings.json]
 
 Every setting runs on the same seeds with the same diffusion noise (the bench's ``PolicyEvaluator``), so
 the differences between rows come from the guidance. Without ``--setting`` it compares ``off``, the
 shipped defaults with guidance switched on, and the same with the 0.95 OOD gate. A setting is a JSON
 object of ``configure_guidance`` fields; fields it leaves out keep the checkpoint's config values.
 Prints success, the gate's activation rate and the mean nearest-expert distance of the states visited
-within the episodes per setting, and writes them as JSON.
+within the episodes per setting, and writes them as JSON, with each episode's outcome and the exact
+McNemar test of every setting against the first one on the same episodes.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import torch
 from lerobot_fbwm.bench.evaluate import PolicyEvaluator
 from lerobot_fbwm.bench.pipeline import make_env_config
 from lerobot_fbwm.bench.presets import OOD_JOINT_NOISE_STD, TASKS
+from lerobot_fbwm.bench.stats import mcnemar_exact
 from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
 
 DEFAULT_SETTINGS = {
@@ -42,6 +45,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--first_seed", type=int, default=10_000, help="the bench's validation seeds")
     parser.add_argument("--batch_size", type=int, default=10)
+    parser.add_argument(
+        "--ood_joint_noise_std", type=float, default=OOD_JOINT_NOISE_STD, help="OOD start perturbation, rad"
+    )
     parser.add_argument("--setting", action="append", default=[], metavar="NAME=JSON")
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/guidance_settings.json"))
     args = parser.parse_args()
@@ -52,7 +58,10 @@ def main() -> None:
         for entry in args.setting:
             name, _, fields = entry.partition("=")
             settings[name] = json.loads(fields)
-    envs = {"id": make_env_config(args.task, 0.0), "ood": make_env_config(args.task, OOD_JOINT_NOISE_STD)}
+    envs = {
+        "id": make_env_config(args.task, 0.0),
+        "ood": make_env_config(args.task, args.ood_joint_noise_std),
+    }
     evaluator = PolicyEvaluator(args.checkpoint, envs, args.batch_size)
     # Each setting starts from the checkpoint's guidance fields, so rows do not inherit each other's.
     saved = evaluator.policy.config
@@ -70,6 +79,10 @@ def main() -> None:
             for split in ("id", "ood"):
                 result = evaluator.evaluate(split, seeds, {**baseline, **fields})
                 row[split] = float(np.mean(result.successes))
+                row[f"outcomes_{split}"] = [int(x) for x in result.successes]
+                if rows:  # paired against the first setting, same seeds and noise
+                    first = next(iter(rows.values()))[f"outcomes_{split}"]
+                    row[f"mcnemar_vs_first_{split}"] = mcnemar_exact(row[f"outcomes_{split}"], first)
                 row[f"gate_active_{split}"] = result.sampler.get("gate_active")
                 # Mean nearest-expert distance of the states visited within the episodes.
                 row[f"visited_distance_{split}"] = float(np.mean(result.visited_distances))
@@ -87,7 +100,7 @@ def main() -> None:
         "checkpoint": str(args.checkpoint),
         "task": args.task,
         "seeds": [seeds[0], seeds[-1]],
-        "ood_joint_noise_std": OOD_JOINT_NOISE_STD,
+        "ood_joint_noise_std": args.ood_joint_noise_std,
         "shipped_defaults": {f: getattr(FeedbackGuidedDiffusionConfig, f, None) for f in baseline},
         "machine": {"platform": platform.platform(), "torch": torch.__version__},
         "settings": rows,

@@ -203,13 +203,29 @@ def test_benchmark_serving_compares_the_served_and_synchronous_residuals(tmp_pat
 
 
 def test_guidance_settings_compares_off_and_the_defaults_on_shared_seeds(sim_checkpoints, tmp_path):
+    from lerobot_fbwm.bench.stats import mcnemar_exact
+
     output = tmp_path / "settings.json"
     checkpoint = sim_checkpoints[("r1lite_sim", "pick_place")]["checkpoint"]
-    args = [f"--checkpoint={checkpoint}", "--episodes=2", "--batch_size=2", f"--output={output}"]
+    args = [
+        f"--checkpoint={checkpoint}",
+        "--episodes=2",
+        "--batch_size=2",
+        "--ood_joint_noise_std=0.15",
+        f"--output={output}",
+    ]
     stdout = _run_example("guidance_settings.py", args, tmp_path)
     report = json.loads(output.read_text())
     assert list(report["settings"]) == ["off", "defaults, guidance on", "defaults, guidance on, 0.95 gate"]
     assert report["shipped_defaults"]["guidance"] == "off" and report["seeds"] == [10000, 10001]
+    assert report["ood_joint_noise_std"] == 0.15
+    off, on = report["settings"]["off"], report["settings"]["defaults, guidance on"]
+    for split in ("id", "ood"):
+        assert len(off[f"outcomes_{split}"]) == 2 and sum(off[f"outcomes_{split}"]) / 2 == off[split]
+        assert f"mcnemar_vs_first_{split}" not in off  # the first setting is the reference
+        assert on[f"mcnemar_vs_first_{split}"] == mcnemar_exact(
+            on[f"outcomes_{split}"], off[f"outcomes_{split}"]
+        )
     for row in report["settings"].values():
         assert 0.0 <= row["id"] <= 1.0 and 0.0 <= row["ood"] <= 1.0
         assert row["visited_distance_id"] > 0 and row["visited_distance_ood"] > 0  # unguided rows too
