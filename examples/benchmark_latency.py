@@ -6,7 +6,8 @@ Measures, side by side in one run (ratios are what count on noisy machines):
 - p50/p95 of the chunk-generating ``select_action`` call for every mode in ``MODES`` (off, the paper's
   score form open-loop / feedback / feedback+beta, the step form, sample-and-rank with N = 8 and 16
   alone and N = 8 with the step form), for a state-only and a two-camera (96x96) config, with DDPM 100
-  steps and DDIM 10 steps, guidance on the last 10 denoising steps, and an expert memory of 100k latents;
+  steps and DDIM 10 steps, guidance on the last ``--guidance_steps`` (10) denoising steps, and an expert
+  memory of 100k latents (the bench: ``--down_dims 32 64 128 --guidance_steps 3 --memory_size 6000``);
 - p50/p95 of the exact nearest-neighbour search over 100k expert latents.
 Targets: gradient-guided / off <= 1.25 at the bench's settings; sample-and-rank N = 16 <= 2x off;
 NN search <= 2 ms.
@@ -54,6 +55,7 @@ def make_policy(
     steps: int,
     down_dims: tuple[int, ...] = (256, 512, 1024),
     memory_size: int = MEMORY_SIZE,
+    guidance_steps: int = 10,
 ) -> FeedbackGuidedDiffusionPolicy:
     inputs = {
         "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
@@ -74,7 +76,7 @@ def make_policy(
         noise_scheduler_type=scheduler,
         num_train_timesteps=100,
         num_inference_steps=steps,
-        guidance_steps=10,
+        guidance_steps=guidance_steps,
         down_dims=down_dims,
     )
     policy = FeedbackGuidedDiffusionPolicy(config).eval()
@@ -112,13 +114,17 @@ def time_chunk_generation(policy, obs) -> float:
 
 
 def benchmark_select_action(
-    repeats: int, down_dims: tuple[int, ...], memory_size: int, schedulers: list[str]
+    repeats: int,
+    down_dims: tuple[int, ...],
+    memory_size: int,
+    schedulers: list[str],
+    guidance_steps: int = 10,
 ) -> list[dict]:
     rows = []
     for obs_name, with_cameras in (("state", False), ("2x96x96 cameras", True)):
         for sched_name in schedulers:
             scheduler, steps = SCHEDULERS[sched_name]
-            policy = make_policy(with_cameras, scheduler, steps, down_dims, memory_size)
+            policy = make_policy(with_cameras, scheduler, steps, down_dims, memory_size, guidance_steps)
             obs = observation(with_cameras)
             n = repeats if steps > 10 else 4 * repeats
             samples: dict[str, list[float]] = {mode: [] for mode in MODES}
@@ -177,9 +183,12 @@ def main() -> None:
     parser.add_argument("--down_dims", type=int, nargs="+", default=[256, 512, 1024], help="U-Net widths")
     parser.add_argument("--memory_size", type=int, default=MEMORY_SIZE, help="expert latents")
     parser.add_argument("--schedulers", nargs="+", default=list(SCHEDULERS), choices=list(SCHEDULERS))
+    parser.add_argument("--guidance_steps", type=int, default=10, help="guided denoising steps (tau_g)")
     args = parser.parse_args()
     torch.manual_seed(0)
-    rows = benchmark_select_action(args.repeats, tuple(args.down_dims), args.memory_size, args.schedulers)
+    rows = benchmark_select_action(
+        args.repeats, tuple(args.down_dims), args.memory_size, args.schedulers, args.guidance_steps
+    )
     nn_stats = benchmark_nearest_neighbour(args.memory_size)
     print(f"{'observations':<17} {'scheduler':<9} {'mode':<14} {'p50 ms':>9} {'p95 ms':>9} {'x off':>6}")
     for row in rows:
@@ -194,6 +203,7 @@ def main() -> None:
         )
     result = {
         "down_dims": args.down_dims,
+        "guidance_steps": args.guidance_steps,
         "modes": MODES,
         "machine": {
             "platform": platform.platform(),

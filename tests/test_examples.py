@@ -60,8 +60,11 @@ def test_benchmark_latency_lists_every_mode_and_writes_json(tmp_path):
 
     output = tmp_path / "latency.json"
     argv = ["--repeats=1", "--down_dims", "16", "32", "--memory_size=200", "--schedulers", "DDIM-10"]
-    stdout = _run_example("benchmark_latency.py", [*argv, f"--output={output}"], tmp_path)
+    stdout = _run_example(
+        "benchmark_latency.py", [*argv, "--guidance_steps=3", f"--output={output}"], tmp_path
+    )
     report = json.loads(output.read_text())
+    assert report["guidance_steps"] == 3
     rows = report["select_action"]
     assert {r["mode"] for r in rows} == set(MODES) >= {"off", "feedback", "step", "rank N=8", "rank N=16"}
     assert len(rows) == 2 * len(MODES)  # state and cameras
