@@ -23,7 +23,7 @@ from tqdm import tqdm
 from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
 from lerobot_fbwm.controllability import controllability_weights, uniformly_spaced_indices
 from lerobot_fbwm.expert_memory import ExpertLatentMemory
-from lerobot_fbwm.feedback_gain import calibrate_gain, one_step_errors, residual_chains
+from lerobot_fbwm.feedback_gain import calibrate_gain, one_step_reduction, residual_chains
 from lerobot_fbwm.world_model import LatentWorldModel
 
 
@@ -159,11 +159,7 @@ def calibrate_on_rollouts(
         memory.metadata["gain_source"] = f"{previous} (not refitted: {source} ran under two executed chunks)"
         return summary
     demo_gain = memory.feedback_gain_dt.detach().cpu()
-    if demo_gain.numel():
-        open_loop, corrected = one_step_errors(chains, demo_gain)
-        summary["demo_gain_reduction"] = float(1 - corrected.sum() / open_loop.sum().clamp(min=1e-12))
-    else:
-        summary["demo_gain_reduction"] = None
+    summary["demo_gain_reduction"] = one_step_reduction(chains, demo_gain) if demo_gain.numel() else None
     gain = calibrate_gain(chains)
     memory.set_calibration(feedback_gain_dt=gain["scaled_gain"], residual_autocorrelation=gain["rho"])
     memory.metadata["gain_source"] = source

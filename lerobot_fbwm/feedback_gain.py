@@ -94,6 +94,12 @@ def one_step_errors(chains: list[Tensor], scaled_gain: Tensor) -> tuple[Tensor, 
     return open_loop, corrected
 
 
+def one_step_reduction(chains: list[Tensor], scaled_gain: Tensor) -> float:
+    """Measured 1 - MSE_corrected / MSE_open-loop of the one-step prediction along ``chains``."""
+    open_loop, corrected = one_step_errors(chains, scaled_gain)
+    return float(1 - corrected.sum() / open_loop.sum().clamp(min=1e-12))
+
+
 def calibrate_gain(chains: list[Tensor]) -> dict[str, Tensor | float]:
     """rho per dimension, g*, and the one-step MSE reduction J predicts and the chains measure."""
     if not chains:
@@ -105,10 +111,9 @@ def calibrate_gain(chains: list[Tensor]) -> dict[str, Tensor | float]:
     pairs = torch.cat([c[:-1] for c in chains]), torch.cat([c[1:] for c in chains])
     rho = lag_one_autocorrelation(*pairs)
     gain = optimal_scaled_gain(rho)
-    open_loop, corrected = one_step_errors(chains, gain)
     return {
         "scaled_gain": gain.float(),
         "rho": rho.float(),
         "predicted_reduction": float(1 - ar1_one_step_error(gain, rho.clamp(0, 1 - 1e-6)).mean()),
-        "measured_reduction": float(1 - corrected.sum() / open_loop.sum().clamp(min=1e-12)),
+        "measured_reduction": one_step_reduction(chains, gain),
     }

@@ -249,13 +249,13 @@ def calibrated_one_step(result: EpisodeBatchResult, memory: Any) -> dict[str, An
         return None
     gain_dt = memory.feedback_gain_dt.detach().double().cpu()
     open_loop, corrected = one_step_errors(chains, gain_dt)
-    count = sum(len(c) for c in chains) * gain_dt.numel()
-    ol, fb = float(open_loop.sum()) / count, float(corrected.sum()) / count
+    steps = sum(len(c) for c in chains)
+    ol, fb = (float(error.sum()) / (steps * gain_dt.numel()) for error in (open_loop, corrected))
     return {
         "open_loop": ol,
         "feedback": fb,
         "reduction": mse_reduction(ol, fb),
-        "steps": sum(len(c) for c in chains),
+        "steps": steps,
         "dims_fed_back": int((gain_dt > 0).sum()),
         "dims": int(gain_dt.numel()),
         "gain_source": memory.metadata.get("gain_source"),
