@@ -112,7 +112,10 @@ PRESETS: dict[str, BenchPreset] = {
         eval_episodes=20,
         validation_episodes=10,
         eval_batch_size=10,
-        guidance_strengths=[0.0, 0.03, 0.1, 0.3],
+        # 0.01 is the step the full preset's validation picks on every task; without it the quick tuning
+        # (10 episodes) chose 0.03-0.3 and the guided rows fell to 0.15-0.55 ID against Base's 0.90
+        # (with it: 0.90-0.95 ID, 0.60-0.70 OOD; fresh clone, 2 cores).
+        guidance_strengths=[0.0, 0.01, 0.03, 0.1, 0.3],
         guidance_steps=[3],
         feedback_gains=[0.5],
         betas=[0.5],
