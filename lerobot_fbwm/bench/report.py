@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_fbwm.bench.methods import METHOD_LABELS
+from lerobot_fbwm.bench.phases import SUCCESS
 from lerobot_fbwm.bench.plots import (
     plot_controllability,
     plot_latent_mse,
@@ -709,7 +710,7 @@ def _phase_table(results: Mapping[str, Any]) -> str | None:
                 phases.update(dict.fromkeys(counts))
     if not rows:
         return None
-    order = sorted(phases, key=lambda p: (p != "success", p))
+    order = sorted(phases, key=lambda p: (p != SUCCESS, p))
     return _markdown_table(
         ["Method (split)", *order], [[name, *(str(c.get(p, 0)) for p in order)] for name, c in rows]
     )
