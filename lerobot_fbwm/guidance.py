@@ -191,8 +191,8 @@ class FeedbackGuide:
 
     def energy_gradient(
         self, sample: Tensor, x0_fn: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None
-    ) -> tuple[Tensor, Tensor | None]:
-        """grad of E_ctrl w.r.t. ``sample``; also returns the U-Net output when ``x0_fn`` is given.
+    ) -> tuple[Tensor, Tensor | None, Tensor]:
+        """grad of E_ctrl w.r.t. ``sample``, the U-Net output when ``x0_fn`` is given, and E_ctrl per row.
 
         Runs with autograd re-enabled even under ``torch.inference_mode()`` (how lerobot-eval and
         lerobot-rollout call the policy); inference tensors are cloned into normal ones first.
@@ -212,18 +212,18 @@ class FeedbackGuide:
         gate = self.gate_rows(sample.shape[0])
         if gate is not None:
             gradient = gradient * gate[:, None, None]
-        return gradient.detach(), None if model_output is None else model_output.detach()
+        return gradient.detach(), None if model_output is None else model_output.detach(), energy.detach()
 
     @torch.no_grad()
     def descent_step(self, x0: Tensor) -> Tensor:
         """The step form's shift of the x0 estimate: an RMS-``guidance_step`` move that lowers E_ctrl."""
         cfg = self.config
-        gradient, _ = self.energy_gradient(x0)
+        # The gradient pass already evaluated E_ctrl(x0): the line search's reference, not recomputed.
+        gradient, _, base_energy = self.energy_gradient(x0)
         executed = self.executed_chunk(gradient)
         rms = executed.pow(2).mean(dim=(1, 2)).sqrt()
         direction = -gradient / rms.clamp(min=1e-12)[:, None, None]
         direction = torch.where((rms > 0)[:, None, None], direction, torch.zeros_like(direction))
-        base_energy = self.energy(x0)
         shift = torch.zeros_like(x0)
         pending = rms > 0
         size = torch.full_like(rms, float(cfg.guidance_step))
@@ -409,10 +409,10 @@ class GuidedDiffusionModel(DiffusionModel):
                     return output, output
                 return output, (noisy - (1 - abar).sqrt() * output) / abar.sqrt()
 
-            gradient, model_output = guide.energy_gradient(sample, x0_fn)
+            gradient, model_output, _ = guide.energy_gradient(sample, x0_fn)
         else:
             model_output = self.unet(sample, t_batch, global_cond=global_cond)
-            gradient, _ = guide.energy_gradient(sample)
+            gradient, _, _ = guide.energy_gradient(sample)
         scale = cfg.guidance_scale
         if cfg.prediction_type == "epsilon":
             # s~ = s - lambda grad E with s = -eps / sigma  =>  eps~ = eps + lambda sigma grad E.
