@@ -1,7 +1,7 @@
 """``lerobot-eval`` throughput (episodes per minute): sync vs async vector envs, batch sizes 1 / 10 / 50.
 
     python examples/benchmark_eval_throughput.py --policy r1lite_sim:pick_place=<ckpt> \
-        --policy fetch_ood:FetchPickAndPlace-v4=<ckpt> [--env_arg r1lite_sim.action_mode=absolute] \
+        --policy fetch_ood:FetchPickAndPlace-v4=<ckpt> [--env_arg r1lite_sim.action_mode=delta] \
         [--guidance off] [--batch_sizes 1 10 50] [--episodes 50] [--output outputs/benchmarks/eval_throughput.json]
 
 Each setting runs LeRobot's own evaluation (``make_env`` with ``use_async_envs``, the checkpoint's
@@ -79,7 +79,7 @@ def main() -> None:
         action="append",
         default=[],
         metavar="ENV_TYPE.FIELD=VALUE",
-        help="an env config field, e.g. r1lite_sim.action_mode=absolute (the checkpoint's action mode)",
+        help="an env config field, e.g. r1lite_sim.action_mode=delta (the checkpoint's action mode)",
     )
     parser.add_argument("--guidance", choices=["off", "open_loop", "feedback"], default=None)
     parser.add_argument("--batch_sizes", type=int, nargs="+", default=[1, 10, 50])

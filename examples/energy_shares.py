@@ -1,7 +1,7 @@
 """Which latent dims the nearest-expert search and the guidance energy see: each dim group's share.
 
     python examples/energy_shares.py --policy_path <ckpt> --dataset_repo_id local/demos --dataset_root <dir> \
-        --env_type r1lite_sim --env_task pick_place [--env_arg action_mode=absolute] [--frames 500] \
+        --env_type r1lite_sim --env_task pick_place [--env_arg action_mode=delta] [--frames 500] \
         [--starts 50] [--output outputs/benchmarks/energy_shares.json]
 
 The latent is z = [normalised state, camera keypoints, normalised environment state]; its dims are

@@ -137,7 +137,7 @@ class _PhaseRecorder:
 
 
 def test_post_success_tail_length_content_and_flag(tmp_path) -> None:
-    cfg = R1LiteSimEnvConfig()
+    cfg = R1LiteSimEnvConfig(action_mode="delta")  # an arm at rest then records zero deltas
     with_tail = collect(
         cfg, 1, "local/tail", tmp_path / "tail", seed=2, post_success_steps=16, progress=False
     )

@@ -77,8 +77,9 @@ def test_joint_perturbation_unit() -> None:
 
 
 def test_delta_mode_keeps_the_perturbation_and_absolute_mode_erases_it() -> None:
-    """Why delta is the benchmark default: a zero delta holds the perturbed pose, while replaying the
-    in-distribution absolute home targets pulls the arm back within one step."""
+    """A zero delta holds the perturbed pose, while replaying the in-distribution absolute home targets
+    pulls the arm back within one step (so under absolute targets the shift reaches a policy through its
+    observation only)."""
     delta = R1LiteEnv(action_mode="delta", joint_noise_std=0.1)
     absolute = R1LiteEnv(action_mode="absolute", joint_noise_std=0.1)
     _, info = delta.reset(seed=3)
@@ -93,7 +94,7 @@ def test_delta_mode_keeps_the_perturbation_and_absolute_mode_erases_it() -> None
 
 
 def test_low_level_api() -> None:
-    env = R1LiteEnv(render_mode=None)
+    env = R1LiteEnv(render_mode=None, action_mode="delta")  # zero deltas hold the pose
     env.reset(seed=0)
     assert env.joint_positions().shape == (6,)
     assert env.gripper_position() == pytest.approx(100.0)
@@ -137,7 +138,7 @@ def _hold_open(env: R1LiteEnv) -> dict:
 
 
 def test_two_stage_counts_only_in_order_and_released() -> None:
-    env = R1LiteEnv(task="two_stage")
+    env = R1LiteEnv(task="two_stage", action_mode="delta")
     env.reset(seed=0)
     _place_cube(env, 1, env.pad_position(1)[:2])  # blue cube on its pad first: out of order
     assert _hold_open(env) == {"is_success": False, "stage": 0}
@@ -155,7 +156,7 @@ def test_two_stage_counts_only_in_order_and_released() -> None:
 
 
 def test_pick_place_needs_the_gripper_open() -> None:
-    env = R1LiteEnv()
+    env = R1LiteEnv(action_mode="delta")
     env.reset(seed=1)
     _place_cube(env, 0, env.pad_position(0)[:2] + np.array([0.02, 0.0]))  # within the 3 cm tolerance
     _, reward, terminated, _, info = env.step(np.append(np.zeros(6), 0.0))  # closing the gripper

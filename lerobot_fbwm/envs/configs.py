@@ -175,7 +175,7 @@ class R1LiteSimEnvConfig(SimEnvConfig):
 
     task: str | None = "pick_place"
     fps: int = R1LITE_CONTROL_HZ
-    action_mode: str = "delta"  # "delta" (benchmark default) | "absolute"
+    action_mode: str = "absolute"  # "absolute" (default, the bench's) | "delta"
 
     control_hz: ClassVar[int] = R1LITE_CONTROL_HZ
     cameras: ClassVar[tuple[str, ...]] = R1LITE_CAMERAS

@@ -23,8 +23,10 @@ Interface (mirrors the real robot's ``/motion_target/target_joint_state_arm_righ
   ``environment_state`` (obs_type ``state``): the privileged object state; ``pixels`` (obs_type
   ``pixels_agent_pos``): ``{"head": HxWx3, "wrist": HxWx3}`` uint8.
 * action (7): ``absolute`` = 6 joint targets (rad) + gripper stroke; ``delta`` = 6 targets relative to
-  the measured joints + absolute gripper stroke. ``delta`` is the benchmark default because an absolute
-  position controller erases an initial-joint perturbation on the first step.
+  the measured joints + absolute gripper stroke. ``absolute`` is the default: policies trained on it
+  succeed far more often (delta errors integrate), and the real arm takes absolute targets. Under
+  ``delta`` an initial-joint perturbation persists in the arm's pose; under ``absolute`` it reaches the
+  policy through its observation (an absolute controller replaying demo targets erases it in one step).
 * 10 Hz control. The episode terminates on success; gymnasium's TimeLimit truncates at 80 steps
   (``pick_place``) or 160 (``two_stage``).
 
@@ -271,7 +273,7 @@ class R1LiteEnv(gym.Env):
         self,
         task: str = "pick_place",
         obs_type: str = "state",
-        action_mode: str = "delta",
+        action_mode: str = "absolute",
         joint_noise_std: float = 0.0,
         image_height: int = 96,
         image_width: int = 96,
