@@ -170,6 +170,10 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     # Near-constant demo dims get their feature's typical scale (processor_fbwm.widen_degenerate_stats).
     normalization_min_range_ratio: float = 0.01
     input_clip_margin: float | None = 1.0
+    # The dataset's action names, which LeRobot's make_policy fills in at training time and the checkpoint
+    # keeps. lerobot-rollout orders the robot's actions by them, and the bench's evaluator refuses an env
+    # whose names differ: r1lite's delta and absolute modes share a shape but not a meaning.
+    action_feature_names: list[str] | None = None
 
     # Wrap an already trained LeRobot diffusion checkpoint (frozen) and train only the world model.
     base_policy_path: str | None = None

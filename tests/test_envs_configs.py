@@ -134,6 +134,19 @@ def test_config_errors() -> None:
         R1LiteSimEnvConfig(action_mode="torque")
 
 
+def test_policy_action_names_must_match_the_env_action_space() -> None:
+    absolute, delta = R1LiteSimEnvConfig(), R1LiteSimEnvConfig(action_mode="delta")
+    absolute_names = absolute.vector_names()["action"]
+    assert absolute_names[0].endswith(".pos") and delta.vector_names()["action"][0].endswith(".delta")
+    absolute.check_policy_action_names(absolute_names)
+    absolute.check_policy_action_names(None)  # a checkpoint from before the names were kept
+    with pytest.raises(ValueError, match=r"trained on the actions .*\.delta.*--env\.action_mode"):
+        absolute.check_policy_action_names(delta.vector_names()["action"])
+    fetch = FetchOODEnvConfig()
+    with pytest.raises(ValueError, match="fetch_ood task 'FetchPickAndPlace-v4' takes"):
+        fetch.check_policy_action_names(absolute_names)
+
+
 def _run_python(code: str, env_update: dict[str, str | None]) -> subprocess.CompletedProcess:
     env = dict(os.environ)
     for key, value in env_update.items():

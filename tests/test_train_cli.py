@@ -72,6 +72,8 @@ def test_train_state_logs_losses_and_writes_ready_checkpoint(state_dataset, tmp_
     assert policy.expert_memory.metadata["train_step"] == str(STEPS)
     assert int(policy.train_step) == STEPS
     assert policy.config.guidance == "off"  # the shipped default (configuration_fbwm.py says why)
+    dataset_actions = read_json(Path(state_dataset[1]) / "meta" / "info.json")["features"]["action"]["names"]
+    assert policy.config.action_feature_names == dataset_actions  # kept for lerobot-rollout and eval checks
     policy.record_evaluation()
     chunk = _select_chunk(policy, observation(batch_size=2))
     assert chunk.shape == (2, 4, 4) and torch.isfinite(chunk).all()

@@ -80,6 +80,8 @@ class PolicyEvaluator:
 
         # config: the checkpoint's config with overrides (device, ...); None loads it as saved.
         self.policy = FeedbackGuidedDiffusionPolicy.from_pretrained(checkpoint, config=config)
+        for env_config in env_configs.values():
+            env_config.check_policy_action_names(self.policy.config.action_feature_names)
         self.policy.eval()
         self.policy.record_evaluation()
         self.preprocessor, self.postprocessor = make_pre_post_processors(

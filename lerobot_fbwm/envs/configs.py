@@ -88,6 +88,17 @@ class SimEnvConfig(EnvConfig):
         """Entry names of the vector features: ``agent_pos``, ``environment_state``, ``action``."""
         raise NotImplementedError
 
+    def check_policy_action_names(self, names: list[str] | None) -> None:
+        """Raise if a policy trained on the actions ``names`` (its config's ``action_feature_names``; None:
+        unknown, not checked) does not act in this env's action space."""
+        expected = self.vector_names()[ACTION]
+        if names is not None and list(names) != expected:
+            raise ValueError(
+                f"the policy was trained on the actions {list(names)}, but {self.type} task {self.task!r} "
+                f"takes {expected}; evaluate it in the action space it was trained in"
+                + (" (--env.action_mode)" if hasattr(self, "action_mode") else "")
+            )
+
     # -- shared
     @property
     def gym_id(self) -> str:
