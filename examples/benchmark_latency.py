@@ -5,12 +5,13 @@
 Measures, side by side in one run (ratios are what count on noisy machines):
 - p50/p95 of the chunk-generating ``select_action`` call for every mode in ``MODES`` (off, the paper's
   score form open-loop / feedback / feedback+beta, the step form, sample-and-rank with N = 8 and 16
-  alone and N = 8 with the step form), for a state-only and a two-camera (96x96) config, with DDPM 100
+  alone, over one denoised chunk and N - 1 noisy copies (``candidate_noise`` = 0.1, N = 8 and 16) and
+  N = 8 with the step form), for a state-only and a two-camera (96x96) config, with DDPM 100
   steps and DDIM 10 steps, guidance on the last ``--guidance_steps`` (10) denoising steps, and an expert
   memory of 100k latents (the bench: ``--down_dims 32 64 128 --guidance_steps 3 --memory_size 6000``);
 - p50/p95 of the exact nearest-neighbour search over 100k expert latents.
 Targets: gradient-guided / off <= 1.25 at the bench's settings; sample-and-rank N = 16 <= 2x off;
-NN search <= 2 ms.
+noisy-copy proposals N = 16 <= 1.3x off; NN search <= 2 ms.
 """
 
 from __future__ import annotations
@@ -29,7 +30,15 @@ from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
 MEMORY_SIZE = 100_000
 # Every mode sets every field it depends on, so the order of the modes does not matter.
-_SCORE = {"guidance_form": "score", "guidance_scale": 1.0, "num_candidates": 1, "action_aware_beta": 0.0}
+_SCORE = {
+    "guidance_form": "score",
+    "guidance_scale": 1.0,
+    "num_candidates": 1,
+    "candidate_noise": 0.0,
+    "action_aware_beta": 0.0,
+}
+# Sample-and-rank over one denoised chunk and N - 1 noisy copies of it (``candidate_noise``).
+_NOISY = {**_SCORE, "guidance": "feedback", "guidance_scale": 0.0, "candidate_noise": 0.1}
 MODES = {
     "off": {**_SCORE, "guidance": "off"},
     "open_loop": {**_SCORE, "guidance": "open_loop"},
@@ -38,6 +47,8 @@ MODES = {
     "step": {**_SCORE, "guidance": "feedback", "guidance_form": "step", "guidance_step": 0.1},
     "rank N=8": {**_SCORE, "guidance": "feedback", "guidance_scale": 0.0, "num_candidates": 8},
     "rank N=16": {**_SCORE, "guidance": "feedback", "guidance_scale": 0.0, "num_candidates": 16},
+    "noisy N=8": {**_NOISY, "num_candidates": 8},
+    "noisy N=16": {**_NOISY, "num_candidates": 16},
     "rank N=8+step": {
         **_SCORE,
         "guidance": "feedback",

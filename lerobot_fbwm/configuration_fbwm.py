@@ -6,6 +6,7 @@ them (``--policy.guidance``, ``--policy.action_aware_beta``, ``--policy.feedback
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
@@ -32,6 +33,7 @@ GUIDANCE_FIELDS = (
     "feedback_source",
     "guidance_grad",
     "num_candidates",
+    "candidate_noise",
     "guidance_gate_quantile",
 )
 # `feedback_gain` value that selects the gain stored by calibration (feedback_gain.py).
@@ -67,6 +69,9 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
             f(z_t, A) - (I - dt L) e_t).
         num_candidates: N > 1 samples N chunks per observation in one batch and executes the one with
             the lowest energy (sample-and-rank; combines with gradient guidance, whose strength may be 0).
+        candidate_noise: sigma > 0 (normalised action units) makes sample-and-rank's candidates cheap and
+            diverse: one chunk is denoised and N - 1 copies of it get N(0, sigma^2) noise (clipped to the
+            sampler's clip range), instead of denoising N chunks; 0 ranks the policy's own N samples.
         guidance_gate_quantile: guide only observations whose latent is farther from the expert memory
             than this quantile of held-out demo distances (e.g. 0.95); None guides always.
         guidance_grad: ``noisy_action`` (gradient w.r.t. the noisy sample, as in the paper; costs world
@@ -140,6 +145,7 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     feedback_source: str = "observation"
     guidance_grad: str = "noisy_action"
     num_candidates: int = 1
+    candidate_noise: float = 0.0
     guidance_gate_quantile: float | None = None
 
     # Latent world model.
@@ -205,6 +211,13 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
             raise ValueError(f"`guidance_step` (eta) must be >= 0, got {self.guidance_step}.")
         if self.num_candidates < 1:
             raise ValueError(f"`num_candidates` must be >= 1, got {self.num_candidates}.")
+        if not (math.isfinite(self.candidate_noise) and self.candidate_noise >= 0):
+            raise ValueError(f"`candidate_noise` must be a finite value >= 0, got {self.candidate_noise}.")
+        if self.candidate_noise > 0 and self.num_candidates < 2:
+            raise ValueError(
+                f"`candidate_noise` ({self.candidate_noise}) makes the N - 1 noisy copies of sample-and-rank; "
+                "it needs `num_candidates` >= 2."
+            )
         if self.guidance_gate_quantile is not None and not 0.0 < self.guidance_gate_quantile < 1.0:
             raise ValueError(
                 f"`guidance_gate_quantile` must lie in (0, 1) or be None, got {self.guidance_gate_quantile}."

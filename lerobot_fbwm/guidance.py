@@ -25,13 +25,15 @@ that lowers the energy, and is re-noised to the next level by the sampler's own 
 
 Sample-and-rank (``num_candidates`` = N > 1, project choice after Generative Predictive Control): N
 chunks are denoised in one batch per observation and the one with the lowest E_ctrl of its executed
-chunk is returned. The OOD gate (``guidance_gate_quantile``): guidance acts only on observations whose
+chunk is returned. With ``candidate_noise`` = sigma > 0 the candidates are one denoised chunk and N - 1
+copies of it with N(0, sigma^2) noise (one U-Net pass per step instead of N). The OOD gate (``guidance_gate_quantile``): guidance acts only on observations whose
 latent lies farther from the expert memory than that quantile of held-out demo distances.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Protocol
 
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
@@ -43,6 +45,17 @@ from lerobot_fbwm.controllability import action_aware_weights
 from lerobot_fbwm.expert_memory import CALIBRATE_HINT, ExpertLatentMemory
 from lerobot_fbwm.observer import FeedbackObserver
 from lerobot_fbwm.world_model import LatentWorldModel
+
+
+class CandidateRanker(Protocol):
+    """Scores sample-and-rank's candidates instead of the learned energy (an evaluation hook)."""
+
+    def __call__(self, guide: FeedbackGuide, candidates: Tensor, energies: Tensor) -> Tensor:
+        """candidates (B, N, horizon, A), learned energies (B, N) -> scores (B, N); the lowest runs."""
+
+    def reset(self) -> None:
+        """A new batch of episodes starts."""
+
 
 # Halvings tried by the step form's backtracking line search before the step is dropped.
 STEP_BACKTRACKS = 6
@@ -108,6 +121,10 @@ class FeedbackGuide:
         self.record = False
         self.last_chunk_energy: Tensor | None = None
         self.last_candidate_energies: Tensor | None = None  # (B, N) with sample-and-rank
+        # Evaluation hook (the bench's simulator oracle, bench/oracle.py): called as
+        # ranker(guide, candidates (B, N, horizon, A), learned energies (B, N)) -> (B, N) scores that
+        # replace the learned energy as sample-and-rank's criterion; ``reset()`` at every episode start.
+        self.candidate_ranker: CandidateRanker | None = None
         self.diagnostics = GuidanceDiagnostics()
         # Served (async inference): the robot runs a merge of overlapping chunks, so the belief update
         # waits for the next observation and the actions the robot really executed (``report_executed``).
@@ -128,6 +145,31 @@ class FeedbackGuide:
     @property
     def num_candidates(self) -> int:
         return self.config.num_candidates if self.config.guidance != "off" else 1
+
+    @property
+    def noisy_copies(self) -> bool:
+        """Sample-and-rank's candidates are noisy copies of one denoised chunk (``candidate_noise`` > 0)."""
+        return self.num_candidates > 1 and self.config.candidate_noise > 0
+
+    @property
+    def denoised_per_observation(self) -> int:
+        """Chunks the U-Net denoises per observation: N, or 1 with noisy copies."""
+        return 1 if self.noisy_copies else self.num_candidates
+
+    def noisy_candidates(self, samples: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """(B, horizon, A) denoised chunks -> (B * N, horizon, A): each chunk, then N - 1 copies of it
+        with N(0, sigma^2) noise, clipped like the sampler's x0 (candidate-major per row)."""
+        cfg, num = self.config, self.num_candidates
+        noise = torch.randn(
+            (samples.shape[0], num - 1, *samples.shape[1:]),
+            generator=generator,
+            device=samples.device,
+            dtype=samples.dtype,
+        )
+        copies = samples[:, None] + cfg.candidate_noise * noise
+        if cfg.clip_sample:
+            copies = copies.clamp(-cfg.clip_sample_range, cfg.clip_sample_range)
+        return torch.cat([samples[:, None], copies], dim=1).reshape(-1, *samples.shape[1:])
 
     def weights(self) -> Tensor:
         return action_aware_weights(self.memory.controllability, self.config.action_aware_beta)
@@ -248,8 +290,10 @@ class FeedbackGuide:
         num = self.num_candidates
         energies = self.energy(samples).reshape(-1, num)
         self.last_candidate_energies = energies
-        best = energies.argmin(dim=1)
-        return samples.reshape(-1, num, *samples.shape[1:])[torch.arange(len(best)), best]
+        candidates = samples.reshape(-1, num, *samples.shape[1:])
+        scores = energies if self.candidate_ranker is None else self.candidate_ranker(self, candidates, energies)
+        best = scores.argmin(dim=1)
+        return candidates[torch.arange(len(best)), best]
 
     @torch.no_grad()
     def end_chunk(self, actions: Tensor) -> None:
@@ -266,6 +310,8 @@ class FeedbackGuide:
     def reset(self) -> None:
         self._pending = None
         self._executed = None
+        if self.candidate_ranker is not None:
+            self.candidate_ranker.reset()
 
     def report_executed(self, executed: Tensor, upcoming: Tensor) -> None:
         """The actions (B, k, A) the robot ran since the last chunk and the ones it holds next (B, m, A)."""
@@ -335,19 +381,22 @@ class GuidedDiffusionModel(DiffusionModel):
         if guide is None:
             return super().conditional_sample(batch_size, global_cond, generator, noise)
         guide.begin_chunk(global_cond)
-        num = guide.num_candidates
-        rows = batch_size * num
-        if num > 1:
-            global_cond = global_cond.repeat_interleave(num, dim=0)
-            if noise is not None and noise.shape[0] != rows:
-                raise ValueError(
-                    f"With num_candidates={num} the noise must hold batch_size * num_candidates = {rows} "
-                    f"rows, got {noise.shape[0]}."
-                )
+        num, denoised = guide.num_candidates, guide.denoised_per_observation
+        rows = batch_size * denoised
+        if noise is not None and noise.shape[0] != rows:
+            raise ValueError(
+                f"With num_candidates={num} and candidate_noise={guide.config.candidate_noise} the sampler "
+                f"denoises {denoised} chunk(s) per observation: the noise must hold batch_size * {denoised} "
+                f"= {rows} rows, got {noise.shape[0]}."
+            )
+        if denoised > 1:
+            global_cond = global_cond.repeat_interleave(denoised, dim=0)
         if guide.active:
             sample = self._guided_sample(rows, global_cond, generator, noise)
         else:
             sample = super().conditional_sample(rows, global_cond, generator, noise)
+        if guide.noisy_copies:
+            sample = guide.noisy_candidates(sample, generator)
         if num > 1:
             sample = guide.pick_candidates(sample)
         guide.end_chunk(sample)

@@ -147,8 +147,92 @@ def test_sample_and_rank_picks_the_lowest_energy_candidate():
     best = candidates.reshape(BATCH, num, *candidates.shape[1:])[torch.arange(BATCH), recomputed.argmin(1)]
     assert torch.allclose(picked, best)
     assert (energies.min(1).values < energies.max(1).values).all()  # the ranking had a choice
-    with pytest.raises(ValueError, match="batch_size \\* num_candidates"):
+    with pytest.raises(ValueError, match="the noise must hold batch_size \\* 5 = 20 rows"):
         policy.diffusion.conditional_sample(BATCH, cond, noise=noise[:BATCH])
+
+
+def _conditioning(policy, batch_size: int = BATCH) -> torch.Tensor:
+    obs = observation(batch_size=batch_size)
+    batch = {k: torch.stack([v, v], dim=1) for k, v in obs.items()}
+    return policy.diffusion._prepare_global_conditioning(batch)
+
+
+def test_candidate_noise_zero_with_one_candidate_is_off_bit_for_bit():
+    policy = tiny_policy(seed=6, **DDIM)
+    noise = torch.randn(BATCH, policy.config.horizon, 4, generator=torch.Generator().manual_seed(2))
+    chunks = {}
+    for name, fields in {
+        "off": {"guidance": "off"},
+        "rank": {
+            "guidance": "feedback",
+            "guidance_step": 0.0,
+            "guidance_scale": 0.0,
+            "num_candidates": 1,
+            "candidate_noise": 0.0,
+        },
+    }.items():
+        policy.configure_guidance(**fields)
+        with torch.inference_mode():
+            chunks[name] = policy.diffusion.conditional_sample(
+                BATCH, _conditioning(policy), noise=noise.clone()
+            )
+    assert torch.equal(chunks["off"], chunks["rank"])
+
+
+def test_noisy_copies_denoise_one_chunk_and_rank_it_with_its_copies():
+    num, sigma = 6, 0.3
+    policy = tiny_policy(seed=6, **DDIM)
+    noise = torch.randn(BATCH, policy.config.horizon, 4, generator=torch.Generator().manual_seed(3))
+    rows_denoised = []
+    hook = policy.diffusion.unet.register_forward_hook(
+        lambda m, args, out: rows_denoised.append(out.shape[0])
+    )
+    with torch.inference_mode():
+        cond = _conditioning(policy)
+        policy.configure_guidance(guidance="off")
+        clean = policy.diffusion.conditional_sample(BATCH, cond, noise=noise.clone())
+        policy.configure_guidance(
+            guidance="feedback",
+            guidance_step=0.0,
+            guidance_scale=0.0,
+            num_candidates=num,
+            candidate_noise=sigma,
+        )
+        rows_denoised.clear()
+        picked = policy.diffusion.conditional_sample(
+            BATCH, cond, generator=torch.Generator().manual_seed(9), noise=noise.clone()
+        )
+        energies = policy.guide.last_candidate_energies
+        candidates = policy.guide.noisy_candidates(clean, torch.Generator().manual_seed(9))
+        recomputed = policy.guide.energy(candidates).reshape(BATCH, num)
+    hook.remove()
+    assert set(rows_denoised) == {BATCH}  # one U-Net row per observation, not N
+    candidates = candidates.reshape(BATCH, num, *clean.shape[1:])
+    assert torch.equal(candidates[:, 0], clean)  # the policy's own sample is candidate 0
+    copies = candidates[:, 1:] - clean[:, None]
+    clip = policy.config.clip_sample_range
+    unclipped = candidates[:, 1:].abs() < clip
+    assert 0.2 < copies[unclipped].std().item() < 0.4  # N(0, sigma^2) where not clipped
+    assert candidates.abs().max() <= clip
+    assert torch.allclose(energies, recomputed, atol=1e-5)
+    assert torch.equal(picked, candidates[torch.arange(BATCH), recomputed.argmin(1)])
+    assert (recomputed.argmin(1) > 0).any()  # a copy won somewhere: the proposals widened the choice
+    with pytest.raises(ValueError, match="denoises 1 chunk\\(s\\) per observation"):
+        policy.diffusion.conditional_sample(BATCH, cond, noise=noise.repeat(num, 1, 1))
+
+
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ({"candidate_noise": 0.1, "num_candidates": 1}, "num_candidates` >= 2"),
+        ({"candidate_noise": -0.1, "num_candidates": 4}, "finite value >= 0"),
+        ({"candidate_noise": float("nan"), "num_candidates": 4}, "finite value >= 0"),
+    ],
+)
+def test_candidate_noise_refuses_bad_settings(fields, message):
+    policy = tiny_policy(seed=6)
+    with pytest.raises(ValueError, match=message):
+        policy.configure_guidance(guidance="feedback", **fields)
 
 
 def _episodes(num: int, frames: int, dim: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -267,7 +267,7 @@ class PolicyEvaluator:
             padded = batch_seeds + [batch_seeds[-1]] * (self.batch_size - len(batch_seeds))
             observation = self.first_observations(setting, padded)
             cfg = self.policy.config
-            rows = len(padded) * self.policy.guide.num_candidates
+            rows = len(padded) * self.policy.guide.denoised_per_observation
             noise = torch.randn(
                 (rows, cfg.horizon, cfg.action_feature.shape[0]),
                 generator=torch.Generator().manual_seed(batch_seeds[0]),
