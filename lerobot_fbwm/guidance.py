@@ -291,7 +291,9 @@ class FeedbackGuide:
         energies = self.energy(samples).reshape(-1, num)
         self.last_candidate_energies = energies
         candidates = samples.reshape(-1, num, *samples.shape[1:])
-        scores = energies if self.candidate_ranker is None else self.candidate_ranker(self, candidates, energies)
+        scores = (
+            energies if self.candidate_ranker is None else self.candidate_ranker(self, candidates, energies)
+        )
         best = scores.argmin(dim=1)
         return candidates[torch.arange(len(best)), best]
 

@@ -25,6 +25,7 @@ TINY = [
     "--rollout_episodes=2",
     "--retrain_steps=2",
     "--calibration_episodes=2",
+    "--oracle_candidates=3",
 ]
 PLOTS = (
     "latent_mse.png",
@@ -115,6 +116,41 @@ def test_latent_mse_and_residual_are_consistent(bench_run):
     )
     latent_dim = len(results["controllability"]["weights"])
     assert all(len(z) == latent_dim for z in trajectory["ground_truth"])
+
+
+def test_oracle_rows_have_success_paired_tests_and_diagnostics(bench_run):
+    from lerobot_fbwm.bench.oracle import ORACLE_ROWS, STATE_COPY_TOLERANCE
+
+    output_dir, results = bench_run
+    setup = results["oracle_config"]
+    assert setup["candidates"] == 3 and setup["episodes"] == 2
+    assert setup["state_copy_max_deviation"] < STATE_COPY_TOLERANCE
+    base = results["methods"]["base"]
+    for split in ("id", "ood"):
+        assert setup["base"][split]["outcomes"] == base[split]["outcomes"][:2]
+    assert set(results["oracle"]) == set(ORACLE_ROWS)
+    for name, row in results["oracle"].items():
+        assert row["oracle"] == (ORACLE_ROWS[name].rank_by == "true")
+        for split in ("id", "ood"):
+            entry = row[split]
+            assert entry["episodes"] == 2 and 0 <= entry["successes"] <= 2
+            assert entry["rate"] == entry["successes"] / 2
+            assert 0 <= entry["mcnemar_p_vs_base"] <= 1
+            assert entry["won_vs_base"] + entry["lost_vs_base"] <= 2
+        diagnostics = row["diagnostics"]
+        assert diagnostics["decisions"] > 0
+        # An untrained policy's 3 samples, or its sample and 2 noisy copies, always differ.
+        assert diagnostics["candidate_spread"] > 0 and diagnostics["true_energy_spread"] >= 0
+        assert diagnostics["spearman_within"] is None or -1 <= diagnostics["spearman_within"] <= 1
+        assert 0 <= diagnostics["top1"] <= 1 and diagnostics["regret"] >= 0
+        assert diagnostics["wm_error_policy"] > 0
+        assert (diagnostics["wm_error_wide"] is not None) == ORACLE_ROWS[name].wide
+        assert set(diagnostics["auroc_failure_energy"]) == {"mean_along_episode", "start"}
+        assert "diagnostics_id" in row
+    report = (output_dir / "report.md").read_text()
+    assert "## Where can guidance win? The simulator as a perfect world model" in report
+    for row in ORACLE_ROWS.values():
+        assert row.label in report
 
 
 def test_report_and_plots_written(bench_run):

@@ -6,7 +6,8 @@
 
 Stages: collect in-distribution expert demos -> train fbwm (diffusion policy + world model) ->
 [rollout-data baselines] -> tune guidance on validation seeds -> evaluate every method ID and OOD
-(sigma = 0.1 rad) on the same seeded test starts -> results.json, report.md and plots. Finished
+(sigma = 0.1 rad) on the same seeded test starts -> the decomposition (oracle) rows -> results.json,
+report.md and plots. Finished
 stages are skipped when the command is re-run with the same --output_dir. Every preset value
 (``BenchPreset``) can be overridden by its flag (lists as ``'[a,b]'``), or from a JSON file
 (``--config``); flags win over the file.
@@ -57,6 +58,11 @@ class PresetOverrides:
     guidance_form: str | None = None
     # Unguided ID episodes of the base policy that refit its OOD gate and calibrated feedback gain.
     calibration_episodes: int | None = None
+    # Decomposition rows (bench/oracle.py): N candidates, the noise sigma of the widened set (normalised
+    # action units), and how many of the test seeds of each split they run on (the preset's None: all).
+    oracle_candidates: int | None = None
+    oracle_candidate_noise: float | None = None
+    oracle_episodes: int | None = None
 
     def overrides(self) -> dict[str, Any]:
         return {

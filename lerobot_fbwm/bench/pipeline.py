@@ -42,6 +42,12 @@ from lerobot_fbwm.bench.methods import (
     rollout_baselines,
     tuned_methods,
 )
+from lerobot_fbwm.bench.oracle import (
+    ORACLE_ROWS,
+    STATE_COPY_TOLERANCE,
+    evaluate_oracle_rows,
+    verify_state_copy,
+)
 from lerobot_fbwm.bench.phases import phase_classifier
 from lerobot_fbwm.bench.presets import (
     CALIBRATION_SEED,
@@ -53,7 +59,13 @@ from lerobot_fbwm.bench.presets import (
     VALIDATION_SEED,
     BenchPreset,
 )
-from lerobot_fbwm.bench.stats import mse_reduction, residual_bound, success_summary, white_residual_reduction
+from lerobot_fbwm.bench.stats import (
+    mcnemar_exact,
+    mse_reduction,
+    residual_bound,
+    success_summary,
+    white_residual_reduction,
+)
 from lerobot_fbwm.bench.tuning import coordinate_search, search_size
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 
@@ -281,14 +293,15 @@ class Benchmark:
         self.progress = progress
         self.validation_seeds = list(range(VALIDATION_SEED, VALIDATION_SEED + preset.validation_episodes))
         self.test_seeds = list(range(TEST_SEED, TEST_SEED + preset.eval_episodes))
+        self.oracle_seeds = self.test_seeds[: preset.oracle_episodes or preset.eval_episodes]
         self.envs = {"id": make_env_config(task, 0.0), "ood": make_env_config(task, OOD_JOINT_NOISE_STD)}
         spec = TASKS[task]
         self.phase_classifier = phase_classifier(spec["type"], spec["task"], spec["obs_type"])
         self.methods = methods_to_run(preset.rollout_baselines)
-        # collect + train + calibrate on own rollouts + tune, one eval per method and setting; with the
-        # rollout-data baselines also the rollouts, one merge per augmented set, one training per baseline
-        # and their calibrations.
-        total = 4 + 2 * len(self.methods)
+        # collect + train + calibrate on own rollouts + tune, one eval per method and setting, the oracle
+        # rows per setting; with the rollout-data baselines also the rollouts, one merge per augmented
+        # set, one training per baseline and their calibrations.
+        total = 4 + 2 * len(self.methods) + 2
         if preset.rollout_baselines:
             baselines = rollout_baselines()
             total += 1 + len({m.retraining.data for m in baselines}) + len(baselines)
@@ -501,6 +514,26 @@ class Benchmark:
             else None,
         }
 
+    def evaluate_oracle(self, checkpoint: str, settings: dict, setting: str) -> dict[str, Any]:
+        """The decomposition rows (bench/oracle.py) on the oracle seeds of ``setting``, after the state
+        copy's self-check on this task (the rows are meaningless unless the copy is exact)."""
+        env_config = self.envs[setting]
+        deviation = verify_state_copy(env_config.make_env, seed=self.oracle_seeds[0])
+        if deviation >= STATE_COPY_TOLERANCE:
+            raise RuntimeError(
+                f"The simulator-state copy of {self.task} is not exact (max |obs difference| {deviation:.3g}): "
+                "the oracle rows would not measure the true energy."
+            )
+        p = self.preset
+        evaluator = PolicyEvaluator(Path(checkpoint), {setting: env_config}, p.eval_batch_size)
+        try:
+            rows = evaluate_oracle_rows(
+                evaluator, setting, self.oracle_seeds, settings, p.oracle_candidates, p.oracle_candidate_noise
+            )
+        finally:
+            evaluator.close()
+        return {"rows": rows, "state_copy_max_deviation": deviation}
+
     # ---------------------------------------------------------------- the whole run
     def run(self) -> dict[str, Any]:
         p, run = self.preset, self.stages.run
@@ -559,7 +592,15 @@ class Benchmark:
                     f"eval_{method.name}_{setting}",
                     lambda m=method, c=checkpoint, s=setting, g=chosen: self.evaluate_method(c, m, g, s),
                 )
-        return self.assemble(demos, tuning, evaluations, calibration)
+        # Ranked with the settings tuned for Ours (its beta and gain shape the learned energy).
+        oracle_settings = tuning["methods"]["ours"]["chosen"]
+        oracle = {
+            setting: run(
+                f"oracle_{setting}", lambda s=setting: self.evaluate_oracle(final, oracle_settings, s)
+            )
+            for setting in ("id", "ood")
+        }
+        return self.assemble(demos, tuning, evaluations, calibration, oracle)
 
     def diagnostics(self, evaluations: dict) -> dict[str, Any]:
         """Per guided method: the ID and OOD diagnostics and the memory's residual autocorrelation."""
@@ -573,8 +614,34 @@ class Benchmark:
             entry["residual_autocorrelation"] = found.get("residual_autocorrelation")
         return {"probe": PROBE_DESCRIPTION, "test_episodes": len(self.test_seeds), "methods": methods}
 
+    def oracle_results(self, oracle: dict[str, dict], evaluations: dict) -> dict[str, Any]:
+        """``oracle.<row>.<id|ood>`` success with McNemar against Base on the same episodes, and
+        ``oracle.<row>.diagnostics`` (OOD; ``diagnostics_id`` in distribution)."""
+        rows: dict[str, Any] = {}
+        for setting, found in oracle.items():
+            base = evaluations[(BASE_METHOD, setting)]["summary"]["outcomes"]
+            for name, row in found["rows"].items():
+                summary = success_summary(row["successes"])
+                paired = mcnemar_exact(summary["outcomes"], base[: len(summary["outcomes"])])
+                entry = rows.setdefault(
+                    name, {"label": ORACLE_ROWS[name].label, "oracle": ORACLE_ROWS[name].rank_by == "true"}
+                )
+                entry[setting] = {
+                    **summary,
+                    "mcnemar_p_vs_base": paired["p_value"],
+                    "won_vs_base": paired["a_only"],
+                    "lost_vs_base": paired["b_only"],
+                }
+                entry["diagnostics" if setting == "ood" else f"diagnostics_{setting}"] = row["diagnostics"]
+        return rows
+
     def assemble(
-        self, demos: dict, tuning: dict, evaluations: dict, calibration: dict | None = None
+        self,
+        demos: dict,
+        tuning: dict,
+        evaluations: dict,
+        calibration: dict | None = None,
+        oracle: dict[str, dict] | None = None,
     ) -> dict[str, Any]:
         # Per method: success, and along its own test rollouts the world model's one-step error on the
         # chunks it ran and the nearest-expert distance of the states it visited (absent in stages cached
@@ -652,5 +719,22 @@ class Benchmark:
             "residual": residual,
             "diagnostics": self.diagnostics(evaluations),
             "own_rollouts": own_rollouts,
+            "oracle": self.oracle_results(oracle, evaluations) if oracle else None,
+            "oracle_config": {
+                "candidates": self.preset.oracle_candidates,
+                "candidate_noise": self.preset.oracle_candidate_noise,
+                "episodes": len(self.oracle_seeds),
+                "settings_from": "ours",
+                # Base on the same (first) test episodes as the oracle rows, per split.
+                "base": {
+                    s: success_summary(
+                        evaluations[(BASE_METHOD, s)]["summary"]["outcomes"][: len(self.oracle_seeds)]
+                    )
+                    for s in oracle
+                },
+                "state_copy_max_deviation": max(o["state_copy_max_deviation"] for o in oracle.values()),
+            }
+            if oracle
+            else None,
             "stage_seconds": self.stages.durations,
         }

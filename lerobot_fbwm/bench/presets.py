@@ -72,6 +72,12 @@ class BenchPreset:
     # Unguided ID episodes of the base policy (seeds from CALIBRATION_SEED) that refit its OOD gate and
     # calibrated feedback gain (``lerobot-fbwm-calibrate --rollout_env``).
     calibration_episodes: int = 20
+    # The decomposition rows (bench/oracle.py): sample-and-rank over N candidates, the policy's own or one
+    # sample and N - 1 copies with N(0, sigma^2) noise, ranked by the simulator's true energy or by the
+    # learned one, on the first ``oracle_episodes`` test seeds of each split (None: all of them).
+    oracle_candidates: int = 16
+    oracle_candidate_noise: float = 0.1
+    oracle_episodes: int | None = None
 
     def with_overrides(self, **overrides: Any) -> BenchPreset:
         return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})
