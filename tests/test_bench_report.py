@@ -630,3 +630,58 @@ def test_phase_table_lists_where_each_methods_episodes_stopped(meeting_results, 
     results["own_rollouts"]["base"]["ood"]["phases"] = None
     results["own_rollouts"]["ours"]["ood"]["phases"] = None
     assert "Method (split)" not in report.write_report(results, tmp_path)["report"].read_text()
+
+
+def _oracle_row(label: str, is_oracle: bool, ood: int, won: int, lost: int, rho: float) -> dict:
+    return {
+        "label": label,
+        "oracle": is_oracle,
+        "ood": {**_split(ood), "mcnemar_p_vs_base": 0.5, "won_vs_base": won, "lost_vs_base": lost},
+        "id": {**_split(8), "mcnemar_p_vs_base": 1.0, "won_vs_base": 0, "lost_vs_base": 0},
+        "diagnostics": {
+            "decisions": 70,
+            "candidate_spread": 0.1,
+            "true_energy_spread": 0.2,
+            "true_outcome_variance": 0.04,
+            "spearman_within": rho,
+            "top1": 0.25,
+            "regret": 0.3,
+            "wm_error_policy": 0.03,
+            "wm_error_wide": 0.08,
+            "auroc_failure_energy": {"mean_along_episode": 0.7, "start": 0.6},
+        },
+    }
+
+
+def test_decomposition_table_and_headroom_come_from_the_oracle_rows(meeting_results, tmp_path):
+    from lerobot_fbwm.bench.targets import oracle_headroom
+
+    results = copy.deepcopy(meeting_results)
+    assert oracle_headroom(results) is None  # no oracle rows: nothing to read
+    results["oracle_config"] = {
+        "candidates": 16,
+        "candidate_noise": 0.1,
+        "episodes": 10,
+        "settings_from": "ours",
+        "state_copy_max_deviation": 0.0,
+        "base": {"id": _split(8), "ood": _split(3)},
+    }
+    results["oracle"] = {
+        "rank_oracle": _oracle_row("own samples, true", True, 4, 1, 0, 0.1),
+        "rank_oracle_wide": _oracle_row("widened, true", True, 7, 5, 1, 0.2),
+        "rank_wm": _oracle_row("own samples, learned", False, 3, 0, 0, 0.1),
+        "rank_wm_wide": _oracle_row("widened, learned", False, 5, 3, 1, 0.65),
+    }
+    found = oracle_headroom(results)
+    assert found["base"] == 0.3 and found["oracle"]["row"] == "rank_oracle_wide"
+    assert found["headroom"] == pytest.approx(0.4)
+    assert found["learned"]["row"] == "rank_wm_wide" and found["realised"] == pytest.approx(0.5)
+    markdown = report.write_report(results, tmp_path)["report"].read_text()
+    assert "## Where can guidance win?" in markdown
+    row = _table_row(markdown, "widened, true")
+    assert "0.70 (7/10)" in row and "5 / 1, p = 0.5" in row
+    assert "a headroom of +40 points" in markdown and "50 % of the headroom" in markdown
+    assert "ρ = 0.65" in markdown and "2.00× the variance of their true outcomes" in markdown
+    assert "Oracle headroom (OOD, 10 episodes): Base 0.30, best oracle row 0.70" in report.format_table(
+        results
+    )
