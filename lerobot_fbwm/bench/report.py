@@ -60,6 +60,8 @@ from lerobot_fbwm.bench.targets import (
 )
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 
+# Paired differences below this exact McNemar p count as significant in the report's reading.
+SIGNIFICANCE = 0.05
 # What the tests and callers read from here besides write_report / format_table.
 __all__ = [
     "METHOD_LABELS",
@@ -222,6 +224,11 @@ def _points_text(delta: float) -> str:
     return f"{100 * delta:+.0f} points"
 
 
+def _significance(entry: Mapping[str, Any]) -> str:
+    p = entry.get("mcnemar_p_vs_base")
+    return "" if p is None or p < SIGNIFICANCE else ", not significant"
+
+
 def _headroom_lines(results: Mapping[str, Any]) -> list[str]:
     """One paragraph per split: the headroom (best oracle row - Base) and how much of it the learned rows realise."""
     lines = []
@@ -231,13 +238,15 @@ def _headroom_lines(results: Mapping[str, Any]) -> list[str]:
             continue
         best, base = found["oracle"], found["base"]
         text = (
-            f"**{split.upper()}**: Base {base:.2f}; the best oracle row ({best['label']}) {best['rate']:.2f}, "
-            f"a headroom of {_points_text(found['headroom'])} (McNemar p = {fmt(best.get('mcnemar_p_vs_base'))})."
+            f"**{split.upper()}** ({fmt(best.get('episodes'))} episodes): Base {base:.2f}; the best oracle row "
+            f"({best['label']}) {best['rate']:.2f}, a headroom of {_points_text(found['headroom'])} "
+            f"(McNemar p = {fmt(best.get('mcnemar_p_vs_base'))}{_significance(best)})."
         )
         if learned := found.get("learned"):
             text += (
                 f" The best learned-energy row ({learned['label']}) reaches {learned['rate']:.2f} "
-                f"({_points_text(learned['rate'] - base)}, p = {fmt(learned.get('mcnemar_p_vs_base'))})"
+                f"({_points_text(learned['rate'] - base)}, p = {fmt(learned.get('mcnemar_p_vs_base'))}"
+                f"{_significance(learned)})"
             )
             realised = found.get("realised")
             text += (
