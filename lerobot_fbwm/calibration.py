@@ -184,6 +184,16 @@ def calibrate_policy(
         latents, chunks, valid, episodes = encode_demonstrations(
             policy, dataset, preprocessor, cfg.calibration_batch_size
         )
+        if cfg.world_model_only_from_episode is not None:
+            # Perturbed-execution episodes are not demonstrations: guidance pulls towards expert states.
+            demo = episodes < cfg.world_model_only_from_episode
+            if not demo.any():
+                raise ValueError(
+                    f"Every episode of {dataset.repo_id} has an index >= world_model_only_from_episode = "
+                    f"{cfg.world_model_only_from_episode}: there is no demonstration to build the memory from."
+                )
+            latents, chunks = latents[demo.to(latents.device)], chunks[demo.to(chunks.device)]
+            valid, episodes = valid[demo], episodes[demo]
         if cfg.memory_max_frames is not None:
             keep = uniformly_spaced_indices(len(latents), cfg.memory_max_frames).to(latents.device)
             memory_latents, memory_episodes = latents[keep], episodes[keep.cpu()]

@@ -83,6 +83,10 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
         wm_lr, wm_weight_decay: its own optimizer parameter group.
         wm_loss_weight: weight of ``wm_loss`` in the training loss.
         wm_start_step: training step from which the world model is trained (its loss is 0 before).
+        world_model_only_from_episode: episodes of the training dataset with this index or higher train
+            the world model only: the diffusion loss and the expert memory never see them. For
+            perturbed-execution data (``lerobot-fbwm-collect --action_noise_std``) appended after the
+            demos; None trains both on every episode.
 
     Expert memory and controllability weights (computed with the final encoder when training saves a
     checkpoint, or by ``lerobot-fbwm-calibrate``):
@@ -157,6 +161,7 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     wm_weight_decay: float = 1e-5
     wm_loss_weight: float = 1.0
     wm_start_step: int = 0
+    world_model_only_from_episode: int | None = None
 
     # Expert latent memory and action-aware (controllability) weights.
     memory_max_frames: int | None = None
@@ -246,6 +251,11 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
             )
         if self.input_clip_margin is not None and not self.input_clip_margin >= 0:
             raise ValueError(f"`input_clip_margin` must be >= 0 or None, got {self.input_clip_margin}.")
+        if self.world_model_only_from_episode is not None and self.world_model_only_from_episode < 1:
+            raise ValueError(
+                "`world_model_only_from_episode` must be >= 1 (the demos come first), got "
+                f"{self.world_model_only_from_episode}."
+            )
         if self.wm_dim % self.wm_heads != 0:
             raise ValueError(f"`wm_dim` ({self.wm_dim}) must be divisible by `wm_heads` ({self.wm_heads}).")
         self._check_gain()

@@ -164,9 +164,31 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
             # A frozen policy gets no gradient: running its U-Net only to log dp_loss cost a quarter of
             # every world-model-only step.
             return self.config.wm_loss_weight * wm_loss, {"wm_loss": float(wm_loss.detach())}
-        dp_loss, _ = super().forward(policy_batch)
+        rows = self.policy_rows(batch)
+        if rows is not None:
+            policy_batch = {
+                k: v[rows.to(v.device)] if isinstance(v, Tensor) and v.ndim and v.shape[0] == len(rows) else v
+                for k, v in policy_batch.items()
+            }
+        if rows is None or rows.any():
+            dp_loss, _ = super().forward(policy_batch)
+        else:  # a batch of world-model-only frames: nothing for the diffusion loss
+            dp_loss = torch.zeros((), device=wm_loss.device)
         loss = dp_loss + self.config.wm_loss_weight * wm_loss
         return loss, {"dp_loss": float(dp_loss.detach()), "wm_loss": float(wm_loss.detach())}
+
+    def policy_rows(self, batch: dict[str, Tensor]) -> Tensor | None:
+        """(B,) True for the samples the diffusion loss may see: not from the world-model-only episodes
+        (``world_model_only_from_episode``); None when every sample trains both."""
+        start = self.config.world_model_only_from_episode
+        if start is None:
+            return None
+        if "episode_index" not in batch:
+            raise ValueError(
+                "`world_model_only_from_episode` needs each sample's `episode_index` in the training batch "
+                "(LeRobot datasets provide it)."
+            )
+        return torch.as_tensor(batch["episode_index"]).reshape(-1) < start
 
     def _world_model_loss(self, batch: dict[str, Tensor]) -> Tensor:
         n_obs = self.config.n_obs_steps

@@ -188,3 +188,50 @@ def test_every_expert_phase_is_a_training_sample_with_the_tail(post_success_step
     sampled_phases = {recorder.phases[i] for i in starts if i < steps}
     assert task_phases >= {0, 1, 2, 3, 4, 5, 6}  # hover ... release all occur before success
     assert (sampled_phases == task_phases) is all_reachable
+
+
+def test_perturbed_execution_records_the_executed_actions(tmp_path) -> None:
+    """--action_noise_std: the recorded actions are the noisy ones the env executed (replaying them from
+    the same seed reproduces every recorded observation), seeded per episode, and they leave the expert's."""
+    cfg = FetchOODEnvConfig(task="FetchPickAndPlace-v4")
+    datasets = {}
+    for name, std in (("clean", None), ("noisy", [0.3]), ("noisy_again", [0.3])):
+        summary = collect(
+            cfg,
+            2,
+            f"local/{name}",
+            tmp_path / name,
+            seed=7,
+            use_videos=False,
+            keep_failed=True,
+            progress=False,
+            post_success_steps=0,
+            action_noise_std=std,
+        )
+        assert summary.episodes_kept == 2
+        datasets[name] = LeRobotDataset(f"local/{name}", root=tmp_path / name)
+
+    def episode(dataset: LeRobotDataset, index: int, key: str) -> np.ndarray:
+        start, end = (dataset.meta.episodes[index][k] for k in ("dataset_from_index", "dataset_to_index"))
+        return np.stack([dataset.hf_dataset[i][key].numpy() for i in range(start, end)])
+
+    clean, noisy = (episode(datasets[n], 0, "action") for n in ("clean", "noisy"))
+    steps = min(len(clean), len(noisy))
+    assert np.abs(noisy[:steps] - clean[:steps]).mean() > 0.1  # the executed actions left the expert's
+    assert np.all(np.abs(noisy) <= 1.0)  # clipped to Fetch's action space
+    np.testing.assert_array_equal(noisy, episode(datasets["noisy_again"], 0, "action"))  # seeded
+    assert not np.array_equal(episode(datasets["noisy"], 1, "action")[:5], noisy[:5])  # per episode
+    # Replaying the recorded actions open loop from the same seed reproduces the recorded observations.
+    env = cfg.make_env()
+    try:
+        observation, _ = env.reset(seed=7)
+        states = episode(datasets["noisy"], 0, "observation.state")
+        for t, action in enumerate(noisy):
+            np.testing.assert_allclose(observation["agent_pos"], states[t], atol=1e-6)
+            observation, *_ = env.step(action)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        collect(
+            cfg, 1, "local/bad", tmp_path / "bad", use_videos=False, progress=False, action_noise_std=[-1.0]
+        )

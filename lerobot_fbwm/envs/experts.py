@@ -13,7 +13,7 @@ robot plugin's sim transport.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from enum import IntEnum
 from typing import Any, Protocol
 
@@ -45,6 +45,35 @@ def make_expert(env: gym.Env) -> Expert:
     if isinstance(base, FetchOODEnv):
         return FetchPushExpert(base) if base.task_name == "push" else FetchPickAndPlaceExpert(base)
     raise TypeError(f"no scripted expert for {type(base).__name__}")
+
+
+class PerturbedExpert:
+    """An expert whose executed action is its own plus N(0, diag(std^2)) noise, clipped to the action
+    space: what follows an action off the demonstrations (off-manifold world-model data). The expert
+    keeps planning from the state it reaches, so the episode stays near the task while its actions
+    leave the demonstrated ones. ``seed(s)`` starts the noise of one episode."""
+
+    def __init__(self, expert: Expert, std: Sequence[float] | float, action_space: gym.spaces.Box):
+        self.expert = expert
+        self.action_names = expert.action_names
+        self.std = np.broadcast_to(np.asarray(std, dtype=np.float64), action_space.shape).copy()
+        if not np.all(np.isfinite(self.std)) or np.any(self.std < 0):
+            raise ValueError(
+                f"action noise std must be finite and >= 0 per dimension, got {self.std.tolist()}"
+            )
+        self.low, self.high = action_space.low, action_space.high
+        self.rng = np.random.default_rng(0)
+
+    def seed(self, seed: int | None) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        self.expert.reset()
+
+    def act(self, observation: Any = None) -> np.ndarray:
+        action = np.asarray(self.expert.act(observation))
+        noisy = action + self.std * self.rng.standard_normal(action.shape)
+        return np.clip(noisy, self.low, self.high).astype(action.dtype)
 
 
 def rollout_expert(

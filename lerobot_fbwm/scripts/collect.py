@@ -5,7 +5,7 @@ Example::
     lerobot-fbwm-collect --env.type=r1lite_sim --env.task=pick_place --num_episodes=50 \\
         --dataset.repo_id=local/r1lite_pick --dataset.root=DIR \\
         [--env.joint_noise_std=0] [--env.obs_type=pixels_agent_pos] [--keep_failed=true] [--seed=0] \\
-        [--post_success_steps=16]
+        [--post_success_steps=16] [--action_noise_std='[0.05]']
 
 ``--env.*`` flags are the ones ``lerobot-eval`` takes (same ``EnvConfig`` registry). Episode ``i`` is
 reset with seed ``seed + i``; only successful episodes are written unless ``--keep_failed=true``, and
@@ -16,11 +16,21 @@ holds still; the env's termination is ignored there): LeRobot's diffusion sample
 the task (lower, release) would never be the current frame of a training sample. Keep it at least the
 policy's ``horizon``; 0 ends episodes at the success step. The loop runs as fast as the
 simulator allows (not paced to real time). Python use: :func:`collect`.
+
+``--action_noise_std`` (one value, or one per action dimension, in the env's action units) records
+*perturbed-execution* episodes instead of demonstrations: every step executes the expert's action plus
+Gaussian noise of that std (clipped to the action space), and the frame records the action that was
+executed, so the data says what follows an action off the demonstrations. Such episodes are training
+data for the world model only: append them after the demos (``lerobot_fbwm.bench`` merges them) and
+train with ``--policy.world_model_only_from_episode=<number of demo episodes>``, which keeps them out of
+the diffusion loss and out of the expert memory. Failed episodes are kept like successful ones when
+``--keep_failed=true`` (their dynamics are as true).
 """
 
 # No `from __future__ import annotations`: lerobot's parser.wrap and draccus read real annotation types.
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,7 +42,7 @@ from lerobot.envs.configs import EnvConfig
 from tqdm import tqdm
 
 from lerobot_fbwm.envs.configs import R1LiteSimEnvConfig, SimEnvConfig
-from lerobot_fbwm.envs.experts import make_expert, rollout_expert
+from lerobot_fbwm.envs.experts import PerturbedExpert, make_expert, rollout_expert
 
 logger = logging.getLogger(__name__)
 
@@ -63,6 +73,9 @@ class CollectConfig:
     max_attempts: int | None = None
     # Frames recorded after the success step (expert retreats / holds); >= the policy's horizon.
     post_success_steps: int = DEFAULT_POST_SUCCESS_STEPS
+    # Perturbed execution (world-model-only data): Gaussian noise std added to every executed action,
+    # one value or one per action dimension, in the env's action units; None records clean demos.
+    action_noise_std: list[float] | None = None
 
 
 @dataclass
@@ -123,8 +136,13 @@ def collect(
     max_attempts: int | None = None,
     progress: bool = True,
     post_success_steps: int = DEFAULT_POST_SUCCESS_STEPS,
+    action_noise_std: Sequence[float] | float | None = None,
 ) -> CollectSummary:
-    """Roll out the scripted expert of ``env_cfg``'s task and write the kept episodes to a new dataset."""
+    """Roll out the scripted expert of ``env_cfg``'s task and write the kept episodes to a new dataset.
+
+    ``action_noise_std``: record perturbed-execution episodes (see the module docstring); the noise of
+    episode ``i`` is seeded with ``seed + i``, like its scene.
+    """
     if not isinstance(env_cfg, SimEnvConfig):
         raise TypeError(f"--env.type={env_cfg.type} has no scripted expert; use r1lite_sim or fetch_ood")
     if num_episodes < 1:
@@ -133,6 +151,8 @@ def collect(
     env = env_cfg.make_env()
     try:
         expert = make_expert(env)
+        if action_noise_std is not None:
+            expert = PerturbedExpert(expert, action_noise_std, env.action_space)
         dataset = LeRobotDataset.create(
             repo_id=repo_id,
             fps=env_cfg.fps,
@@ -149,6 +169,8 @@ def collect(
             total=num_episodes, desc=f"collecting {env_cfg.type}/{env_cfg.task}", disable=not progress
         ) as bar:
             while kept < num_episodes and attempted < max_attempts:
+                if isinstance(expert, PerturbedExpert):
+                    expert.seed(seed + attempted)
                 frames, success = _rollout(
                     env, expert, seed + attempted, observation_keys, post_success_steps
                 )
@@ -182,6 +204,7 @@ def collect_cli(cfg: CollectConfig) -> CollectSummary:
         use_videos=cfg.dataset.video,
         max_attempts=cfg.max_attempts,
         post_success_steps=cfg.post_success_steps,
+        action_noise_std=cfg.action_noise_std,
     )
     print(summary.line())
     return summary
