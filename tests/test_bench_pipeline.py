@@ -26,6 +26,7 @@ TINY = [
     "--retrain_steps=2",
     "--calibration_episodes=2",
     "--oracle_candidates=3",
+    "--wm_data_episodes=2",
 ]
 PLOTS = (
     "latent_mse.png",
@@ -151,6 +152,28 @@ def test_oracle_rows_have_success_paired_tests_and_diagnostics(bench_run):
     assert "## Where can guidance win? The simulator as a perfect world model" in report
     for row in ORACLE_ROWS.values():
         assert row.label in report
+
+
+def test_world_model_data_is_appended_and_kept_from_the_policy(bench_run):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+
+    output_dir, _ = bench_run
+    stages = output_dir / "stages"
+    demos = json.loads((stages / "collect_demos.json").read_text())["result"]
+    world_model = json.loads((stages / "collect_wm_data.json").read_text())["result"]
+    merged = json.loads((stages / "merge_wm_data.json").read_text())["result"]
+    assert world_model["episodes"] == 2 and len(world_model["action_noise_std"]) == 7
+    assert all(s > 0 for s in world_model["action_noise_std"])
+    assert merged["world_model_only_from_episode"] == demos["kept"] == 2
+    dataset = LeRobotDataset(merged["repo_id"], root=merged["root"])
+    assert dataset.num_episodes == 4
+    checkpoint = json.loads((stages / "train_fbwm.json").read_text())["result"]
+    policy = FeedbackGuidedDiffusionPolicy.from_pretrained(checkpoint)
+    assert policy.config.world_model_only_from_episode == 2
+    demo_frames = sum(dataset.meta.episodes[i]["length"] for i in range(2))
+    assert len(policy.expert_memory) == demo_frames < dataset.num_frames
 
 
 def test_report_and_plots_written(bench_run):

@@ -63,6 +63,9 @@ class PresetOverrides:
     oracle_candidates: int | None = None
     oracle_candidate_noise: float | None = None
     oracle_episodes: int | None = None
+    # Perturbed-execution episodes that train the world model only, and their action noise (normalised).
+    wm_data_episodes: int | None = None
+    wm_data_noise: float | None = None
 
     def overrides(self) -> dict[str, Any]:
         return {

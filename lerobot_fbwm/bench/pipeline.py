@@ -57,6 +57,7 @@ from lerobot_fbwm.bench.presets import (
     TASKS,
     TEST_SEED,
     VALIDATION_SEED,
+    WORLD_MODEL_DATA_SEED,
     BenchPreset,
 )
 from lerobot_fbwm.bench.stats import (
@@ -301,7 +302,7 @@ class Benchmark:
         # collect + train + calibrate on own rollouts + tune, one eval per method and setting, the oracle
         # rows per setting; with the rollout-data baselines also the rollouts, one merge per augmented
         # set, one training per baseline and their calibrations.
-        total = 4 + 2 * len(self.methods) + 2
+        total = 4 + 2 * len(self.methods) + 2 + (2 if preset.wm_data_episodes else 0)
         if preset.rollout_baselines:
             baselines = rollout_baselines()
             total += 1 + len({m.retraining.data for m in baselines}) + len(baselines)
@@ -330,6 +331,55 @@ class Benchmark:
             "kept": summary.episodes_kept,
             "attempted": summary.episodes_attempted,
             "expert_success_rate": summary.success_rate,
+        }
+
+    def collect_world_model_data(self, demos: dict[str, Any]) -> dict[str, Any]:
+        """Perturbed-execution episodes for the world model: the expert's actions plus N(0, sigma^2)
+        noise, sigma = ``wm_data_noise`` times the demos' half action range per dimension (the policy's
+        MIN_MAX units), failures kept."""
+        from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+        from lerobot_fbwm.scripts.collect import collect
+
+        stats = LeRobotDatasetMetadata(demos["repo_id"], root=demos["root"]).stats["action"]
+        half_range = (np.asarray(stats["max"], np.float64) - np.asarray(stats["min"], np.float64)) / 2
+        std = (self.preset.wm_data_noise * half_range).tolist()
+        root = self.output_dir / "data" / "world_model"
+        if root.exists():
+            shutil.rmtree(root)
+        summary = collect(
+            self.envs["id"],
+            self.preset.wm_data_episodes,
+            "local/bench_world_model",
+            root,
+            keep_failed=True,
+            seed=WORLD_MODEL_DATA_SEED,
+            use_videos=False,
+            progress=self.progress,
+            action_noise_std=std,
+        )
+        return {
+            "repo_id": "local/bench_world_model",
+            "root": str(root),
+            "episodes": summary.episodes_kept,
+            "success_rate": summary.success_rate,
+            "action_noise_std": std,
+        }
+
+    def merge_world_model_data(self, demos: dict[str, Any], world_model: dict[str, Any]) -> dict[str, Any]:
+        """Demos first, then the world-model-only episodes (their indices start at the demo count)."""
+        from lerobot.datasets.dataset_tools import merge_datasets
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        root = self.output_dir / "data" / "demos_plus_world_model"
+        if root.exists():
+            shutil.rmtree(root)
+        sources = [LeRobotDataset(d["repo_id"], root=d["root"]) for d in (demos, world_model)]
+        merge_datasets(sources, "local/bench_demos_plus_world_model", root)
+        return {
+            "repo_id": "local/bench_demos_plus_world_model",
+            "root": str(root),
+            "world_model_only_from_episode": demos["kept"],
         }
 
     def record_rollouts(self, checkpoints: list[str]) -> dict[str, Any]:
@@ -538,12 +588,25 @@ class Benchmark:
     def run(self) -> dict[str, Any]:
         p, run = self.preset, self.stages.run
         demos = run("collect_demos", self.collect_demos)
+        training_data, training_flags = demos, []
+        if p.wm_data_episodes:
+            world_model = run("collect_wm_data", lambda: self.collect_world_model_data(demos))
+            training_data = run("merge_wm_data", lambda: self.merge_world_model_data(demos, world_model))
+            training_flags = [
+                f"--policy.world_model_only_from_episode={training_data['world_model_only_from_episode']}"
+            ]
         train_dir = self.output_dir / "train" / "fbwm"
         final = str(
             run(
                 "train_fbwm",
                 lambda: str(
-                    train_policy((demos["repo_id"], Path(demos["root"])), train_dir, p.train_steps, p)
+                    train_policy(
+                        (training_data["repo_id"], Path(training_data["root"])),
+                        train_dir,
+                        p.train_steps,
+                        p,
+                        training_flags,
+                    )
                 ),
             )
         )

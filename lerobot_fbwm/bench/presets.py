@@ -11,6 +11,7 @@ from typing import Any
 DEMO_SEED = 0
 ROLLOUT_SEED = 30_000
 CALIBRATION_SEED = 40_000  # the base policy's own unguided rollouts for the gate and the gain
+WORLD_MODEL_DATA_SEED = 50_000  # perturbed-execution episodes (world-model-only training data)
 VALIDATION_SEED = 10_000
 TEST_SEED = 20_000
 OOD_JOINT_NOISE_STD = 0.1  # rad, the paper's protocol
@@ -78,6 +79,11 @@ class BenchPreset:
     oracle_candidates: int = 16
     oracle_candidate_noise: float = 0.1
     oracle_episodes: int | None = None
+    # Off-manifold world-model data: this many perturbed-execution episodes (the expert's actions plus
+    # N(0, sigma^2) noise, sigma = ``wm_data_noise`` in the demos' normalised action units, failures kept)
+    # are appended to the demos and train the world model only (--policy.world_model_only_from_episode).
+    wm_data_episodes: int = 0
+    wm_data_noise: float = 0.1
 
     def with_overrides(self, **overrides: Any) -> BenchPreset:
         return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})
