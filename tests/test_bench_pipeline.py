@@ -297,7 +297,7 @@ def test_rerun_skips_finished_stages(bench_run, capsys):
     output_dir, results = bench_run
     again = run_bench([*TINY, f"--output_dir={output_dir}"])
     out = capsys.readouterr().out
-    assert "running" not in out and out.count("done earlier, skipped") == 25
+    assert "running" not in out and out.count("done earlier, skipped") == 29
     assert again["methods"] == results["methods"]
 
 
