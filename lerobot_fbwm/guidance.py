@@ -26,8 +26,9 @@ that lowers the energy, and is re-noised to the next level by the sampler's own 
 Sample-and-rank (``num_candidates`` = N > 1, project choice after Generative Predictive Control): N
 chunks are denoised in one batch per observation and the one with the lowest E_ctrl of its executed
 chunk is returned. With ``candidate_noise`` = sigma > 0 the candidates are one denoised chunk and N - 1
-copies of it with N(0, sigma^2) noise (one U-Net pass per step instead of N). The OOD gate (``guidance_gate_quantile``): guidance acts only on observations whose
-latent lies farther from the expert memory than that quantile of held-out demo distances.
+copies of it with N(0, sigma^2) noise (one U-Net pass per step instead of N). The OOD gate
+(``guidance_gate_quantile``): guidance acts only on observations whose latent lies farther from the
+expert memory than that quantile of held-out demo distances.
 """
 
 from __future__ import annotations
@@ -121,9 +122,8 @@ class FeedbackGuide:
         self.record = False
         self.last_chunk_energy: Tensor | None = None
         self.last_candidate_energies: Tensor | None = None  # (B, N) with sample-and-rank
-        # Evaluation hook (the bench's simulator oracle, bench/oracle.py): called as
-        # ranker(guide, candidates (B, N, horizon, A), learned energies (B, N)) -> (B, N) scores that
-        # replace the learned energy as sample-and-rank's criterion; ``reset()`` at every episode start.
+        # Evaluation hook (the bench's simulator oracle, bench/oracle.py): its scores replace the learned
+        # energy as sample-and-rank's criterion.
         self.candidate_ranker: CandidateRanker | None = None
         self.diagnostics = GuidanceDiagnostics()
         # Served (async inference): the robot runs a merge of overlapping chunks, so the belief update

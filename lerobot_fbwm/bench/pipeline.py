@@ -310,23 +310,30 @@ class Benchmark:
         self.stages = StageRunner(self.output_dir, total=total)
 
     # ---------------------------------------------------------------- stages
-    def collect_demos(self) -> dict[str, Any]:
+    def _collect(self, name: str, episodes: int, seed: int, **options: Any) -> tuple[str, Path, Any]:
+        """One scripted-expert collection in the ID env into ``data/<name>`` (replaced if it exists)."""
         from lerobot_fbwm.scripts.collect import collect
 
-        root = self.output_dir / "data" / "demos"
+        root = self.output_dir / "data" / name
         if root.exists():
             shutil.rmtree(root)
+        repo_id = f"local/bench_{name}"
         summary = collect(
             self.envs["id"],
-            self.preset.num_demos,
-            "local/bench_demos",
+            episodes,
+            repo_id,
             root,
-            seed=DEMO_SEED,
+            seed=seed,
             use_videos=False,
             progress=self.progress,
+            **options,
         )
+        return repo_id, root, summary
+
+    def collect_demos(self) -> dict[str, Any]:
+        repo_id, root, summary = self._collect("demos", self.preset.num_demos, DEMO_SEED)
         return {
-            "repo_id": "local/bench_demos",
+            "repo_id": repo_id,
             "root": str(root),
             "kept": summary.episodes_kept,
             "attempted": summary.episodes_attempted,
@@ -339,27 +346,18 @@ class Benchmark:
         MIN_MAX units), failures kept."""
         from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-        from lerobot_fbwm.scripts.collect import collect
-
         stats = LeRobotDatasetMetadata(demos["repo_id"], root=demos["root"]).stats["action"]
         half_range = (np.asarray(stats["max"], np.float64) - np.asarray(stats["min"], np.float64)) / 2
         std = (self.preset.wm_data_noise * half_range).tolist()
-        root = self.output_dir / "data" / "world_model"
-        if root.exists():
-            shutil.rmtree(root)
-        summary = collect(
-            self.envs["id"],
+        repo_id, root, summary = self._collect(
+            "world_model",
             self.preset.wm_data_episodes,
-            "local/bench_world_model",
-            root,
+            WORLD_MODEL_DATA_SEED,
             keep_failed=True,
-            seed=WORLD_MODEL_DATA_SEED,
-            use_videos=False,
-            progress=self.progress,
             action_noise_std=std,
         )
         return {
-            "repo_id": "local/bench_world_model",
+            "repo_id": repo_id,
             "root": str(root),
             "episodes": summary.episodes_kept,
             "success_rate": summary.success_rate,
