@@ -83,6 +83,12 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
         wm_lr, wm_weight_decay: its own optimizer parameter group.
         wm_loss_weight: weight of ``wm_loss`` in the training loss.
         wm_start_step: training step from which the world model is trained (its loss is 0 before).
+        wm_adversarial_latent_factor, wm_adversarial_action_factor: > 0 trains the world model
+            adversarially (Adversarial World Modeling, Parthasarathy et al. 2025): each sample's z_t and
+            executed chunk take one FGSM step of the one-step loss inside a ball whose radius is that
+            factor times the batch's typical per-sample standard deviation (the anchor: 0.02 for
+            proprioception and actions), and the loss is taken there against the unperturbed target.
+            0 and 0 train on the data as it is.
         world_model_only_from_episode: episodes of the training dataset with this index or higher train
             the world model only: the diffusion loss and the expert memory never see them. For
             perturbed-execution data (``lerobot-fbwm-collect --action_noise_std``) appended after the
@@ -161,6 +167,8 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     wm_weight_decay: float = 1e-5
     wm_loss_weight: float = 1.0
     wm_start_step: int = 0
+    wm_adversarial_latent_factor: float = 0.0
+    wm_adversarial_action_factor: float = 0.0
     world_model_only_from_episode: int | None = None
 
     # Expert latent memory and action-aware (controllability) weights.
@@ -251,6 +259,10 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
             )
         if self.input_clip_margin is not None and not self.input_clip_margin >= 0:
             raise ValueError(f"`input_clip_margin` must be >= 0 or None, got {self.input_clip_margin}.")
+        for name in ("wm_adversarial_latent_factor", "wm_adversarial_action_factor"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"`{name}` must be a finite value >= 0, got {value}.")
         if self.world_model_only_from_episode is not None and self.world_model_only_from_episode < 1:
             raise ValueError(
                 "`world_model_only_from_episode` must be >= 1 (the demos come first), got "

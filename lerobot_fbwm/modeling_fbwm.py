@@ -35,7 +35,7 @@ from lerobot_fbwm.expert_memory import CALIBRATE_HINT, EXPERT_MEMORY_FILE, Exper
 from lerobot_fbwm.guidance import FeedbackGuide, GuidedDiffusionModel
 from lerobot_fbwm.observer import FeedbackObserver
 from lerobot_fbwm.processor_fbwm import check_inputs, make_fbwm_pre_post_processors
-from lerobot_fbwm.world_model import LatentWorldModel
+from lerobot_fbwm.world_model import LatentWorldModel, adversarial_inputs, masked_mean, per_sample_loss
 
 # Set while ``from_pretrained`` builds the instance: its weights come from the checkpoint, so the
 # wrapped base diffusion checkpoint must not be (re)loaded.
@@ -159,10 +159,10 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         policy_batch = dict(batch)
         policy_batch.update({k: batch[k][:, :n_obs] for k in observation_keys})
 
-        wm_loss = self._world_model_loss(batch)
         if self.policy_frozen:
             # A frozen policy gets no gradient: running its U-Net only to log dp_loss cost a quarter of
             # every world-model-only step.
+            wm_loss = self._world_model_loss(batch)
             return self.config.wm_loss_weight * wm_loss, {"wm_loss": float(wm_loss.detach())}
         rows = self.policy_rows(batch)
         if rows is not None:
@@ -173,7 +173,9 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         if rows is None or rows.any():
             dp_loss, _ = super().forward(policy_batch)
         else:  # a batch of world-model-only frames: nothing for the diffusion loss
-            dp_loss = torch.zeros((), device=wm_loss.device)
+            dp_loss = torch.zeros((), device=state.device)
+        # After the diffusion loss, so that the adversarial option's random start leaves its noise as it is.
+        wm_loss = self._world_model_loss(batch)
         loss = dp_loss + self.config.wm_loss_weight * wm_loss
         return loss, {"dp_loss": float(dp_loss.detach()), "wm_loss": float(wm_loss.detach())}
 
@@ -196,14 +198,23 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
             return torch.zeros((), device=batch[OBS_STATE].device)
         frames = {k: batch[k][:, n_obs - 1 : n_obs + 1] for k in self.config.input_features}
         latents = self.encode_frames(frames)  # (B, 2, D): z_t and z_{t+T_a}, both stop-gradient
+        latent, target = latents[:, 0], latents[:, 1]
         executed = batch[ACTION][:, n_obs - 1 : n_obs - 1 + self.config.n_action_steps]
-        prediction = self.world_model(latents[:, 0], executed)
-        per_sample = ((prediction - latents[:, 1]) ** 2).mean(-1)
         pad = batch.get(f"{OBS_STATE}_is_pad")
-        if pad is None:
-            return per_sample.mean()
-        valid = (~pad[:, n_obs]).to(per_sample.dtype)  # the look-ahead frame lies past the episode end
-        return (per_sample * valid).sum() / valid.sum().clamp(min=1.0)
+        # The look-ahead frame may lie past the episode end.
+        valid = None if pad is None else (~pad[:, n_obs]).to(latent.dtype)
+        cfg = self.config
+        if cfg.wm_adversarial_latent_factor > 0 or cfg.wm_adversarial_action_factor > 0:
+            latent, executed = adversarial_inputs(
+                self.world_model,
+                latent,
+                executed,
+                target,
+                cfg.wm_adversarial_latent_factor,
+                cfg.wm_adversarial_action_factor,
+                valid,
+            )
+        return masked_mean(per_sample_loss(self.world_model(latent, executed), target), valid)
 
     def update(self) -> None:
         """Called by lerobot-train after every optimizer step."""

@@ -78,3 +78,62 @@ class LatentWorldModel(nn.Module):
         hidden = self.norm(self.encoder(tokens + self.position))
         prediction = flat_latent + self.delta_out(hidden[:, 0])
         return prediction.reshape(*lead, self.latent_dim)
+
+
+# FGSM step of Adversarial World Modeling (Parthasarathy et al. 2025, ``fgsm_step`` of
+# qw3rtman/robust-world-model-planning): a step of 1.25 epsilon from a uniform start, clamped to the ball.
+ADVERSARIAL_STEP = 1.25
+
+
+def per_sample_loss(prediction: Tensor, target: Tensor) -> Tensor:
+    """(1/D) ||prediction - target||^2 per sample: the one-step latent MSE of ``wm_loss``."""
+    return ((prediction - target) ** 2).mean(-1)
+
+
+def masked_mean(per_sample: Tensor, valid: Tensor | None) -> Tensor:
+    if valid is None:
+        return per_sample.mean()
+    return (per_sample * valid).sum() / valid.sum().clamp(min=1.0)
+
+
+def adversarial_radii(
+    latent: Tensor, actions: Tensor, latent_factor: float, action_factor: float
+) -> tuple[Tensor, Tensor]:
+    """The anchor's adaptive radii: the batch mean of each sample's standard deviation over its latent
+    (resp. executed-chunk) entries, times the factor."""
+    latent_eps = latent.detach().reshape(latent.shape[0], -1).std(dim=-1).mean() * latent_factor
+    action_eps = actions.detach().reshape(actions.shape[0], -1).std(dim=-1).mean() * action_factor
+    return latent_eps, action_eps
+
+
+def adversarial_inputs(
+    world_model: LatentWorldModel,
+    latent: Tensor,
+    actions: Tensor,
+    target: Tensor,
+    latent_factor: float,
+    action_factor: float,
+    valid: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Adversarial World Modeling's worst case in a small ball around (z_t, A_t): one FGSM ascent step on
+    the one-step loss, from a uniform start, clamped to the radii of ``adversarial_radii``.
+
+        delta ~ U(-eps, eps);  delta <- clip(delta + 1.25 eps sign(grad_delta L(z + delta_z, A + delta_A)), -eps, eps)
+
+    Returns the perturbed (z_t, A_t), detached; the world model then trains on them against the
+    unperturbed target z_{t+T_a}.
+    """
+    radii = adversarial_radii(latent, actions, latent_factor, action_factor)
+    with torch.enable_grad():
+        deltas = [
+            (torch.rand_like(x) * 2 - 1).mul_(eps).requires_grad_(True)
+            for x, eps in zip((latent, actions), radii, strict=True)
+        ]
+        prediction = world_model(latent.detach() + deltas[0], actions.detach() + deltas[1])
+        loss = masked_mean(per_sample_loss(prediction, target.detach()), valid)
+        gradients = torch.autograd.grad(loss, deltas)
+    perturbed = []
+    for x, delta, gradient, eps in zip((latent, actions), deltas, gradients, radii, strict=True):
+        step = (delta.detach() + ADVERSARIAL_STEP * eps * gradient.sign()).clamp(-eps, eps)
+        perturbed.append((x.detach() + step).detach())
+    return perturbed[0], perturbed[1]

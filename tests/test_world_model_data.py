@@ -91,3 +91,56 @@ def test_lerobot_train_keeps_world_model_only_episodes_apart(state_dataset, tmp_
     policy = FeedbackGuidedDiffusionPolicy.from_pretrained(checkpoint)
     assert policy.config.world_model_only_from_episode == 3
     assert len(policy.expert_memory) == 90
+
+
+def test_adversarial_inputs_follow_the_fgsm_definition():
+    """One FGSM step from a uniform start, inside the adaptive radii, that raises the one-step loss above
+    the clean loss and above a random perturbation of the same size."""
+    from lerobot_fbwm.world_model import (
+        LatentWorldModel,
+        adversarial_inputs,
+        adversarial_radii,
+        masked_mean,
+        per_sample_loss,
+    )
+
+    torch.manual_seed(0)
+    model = LatentWorldModel(latent_dim=6, action_dim=3, chunk_length=4, width=32, depth=1, heads=2)
+    torch.nn.init.normal_(model.delta_out.weight, std=0.3)
+    latent, actions = torch.randn(64, 6), torch.rand(64, 4, 3) * 2 - 1
+    target = latent + 0.1 * torch.randn(64, 6)
+    latent_eps, action_eps = adversarial_radii(latent, actions, 0.05, 0.1)
+    assert latent_eps == pytest.approx(0.05 * latent.std(dim=-1).mean().item())
+    assert action_eps == pytest.approx(0.1 * actions.reshape(64, -1).std(dim=-1).mean().item())
+    adv_latent, adv_actions = adversarial_inputs(model, latent, actions, target, 0.05, 0.1)
+    assert not adv_latent.requires_grad and not adv_actions.requires_grad
+    assert (adv_latent - latent).abs().max() <= latent_eps + 1e-6
+    assert (adv_actions - actions).abs().max() <= action_eps + 1e-6
+    # From a uniform start, a step of 1.25 eps along the gradient's sign ends on the ball's surface unless
+    # it started more than eps / 4 on the other side: in 5/8 of the entries.
+    on_surface = ((adv_latent - latent).abs() > latent_eps - 1e-6).float().mean().item()
+    assert 0.5 < on_surface < 0.75
+
+    def loss(z, a):
+        return masked_mean(per_sample_loss(model(z, a), target), None).item()
+
+    random_latent = latent + latent_eps * torch.randint(0, 2, latent.shape).mul(2).sub(1)
+    random_actions = actions + action_eps * torch.randint(0, 2, actions.shape).mul(2).sub(1)
+    assert loss(adv_latent, adv_actions) > loss(random_latent, random_actions) > 0
+    assert loss(adv_latent, adv_actions) > loss(latent, actions)
+
+
+def test_adversarial_option_changes_the_world_model_loss_and_zero_keeps_it():
+    batch_policy = tiny_policy().train()
+    batch = _training_batch(batch_policy, 0.0)
+    losses = {}
+    for factors in ((0.0, 0.0), (0.05, 0.05)):
+        policy = tiny_policy(wm_adversarial_latent_factor=factors[0], wm_adversarial_action_factor=factors[1])
+        policy.load_state_dict(batch_policy.state_dict())
+        policy.train()
+        losses[factors] = _losses(policy, batch)
+    assert losses[(0.0, 0.0)] == _losses(batch_policy, batch)  # factors 0: the plain loss, bit for bit
+    assert losses[(0.05, 0.05)][1] > losses[(0.0, 0.0)][1]  # the worst case in the ball costs more
+    assert losses[(0.05, 0.05)][0] == losses[(0.0, 0.0)][0]  # and the diffusion loss is untouched
+    with pytest.raises(ValueError, match="wm_adversarial_action_factor"):
+        tiny_policy(wm_adversarial_action_factor=-0.1)
