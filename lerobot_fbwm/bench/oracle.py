@@ -38,6 +38,7 @@ from torch import Tensor
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 from lerobot_fbwm.envs._render import import_mujoco
 from lerobot_fbwm.guidance import FeedbackGuide, control_energy
+from lerobot_fbwm.world_model import per_sample_loss
 
 mujoco = import_mujoco()
 
@@ -255,7 +256,7 @@ class SimulatorRanker:
         weights = guide.weights()
         true_energy = control_energy(truth, guide.memory, weights).reshape(len(active), num)
         predicted = guide.predict(guide.latent[rows], guide.guidance_correction()[rows], flat)
-        wm_error = ((predicted - truth) ** 2).mean(-1).reshape(len(active), num)
+        wm_error = per_sample_loss(predicted, truth).reshape(len(active), num)
         if self.rank_by == "true":
             scores[rows] = true_energy
         chosen = scores[rows].argmin(1)

@@ -366,19 +366,11 @@ class Benchmark:
 
     def merge_world_model_data(self, demos: dict[str, Any], world_model: dict[str, Any]) -> dict[str, Any]:
         """Demos first, then the world-model-only episodes (their indices start at the demo count)."""
-        from lerobot.datasets.dataset_tools import merge_datasets
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-        root = self.output_dir / "data" / "demos_plus_world_model"
-        if root.exists():
-            shutil.rmtree(root)
         sources = [LeRobotDataset(d["repo_id"], root=d["root"]) for d in (demos, world_model)]
-        merge_datasets(sources, "local/bench_demos_plus_world_model", root)
-        return {
-            "repo_id": "local/bench_demos_plus_world_model",
-            "root": str(root),
-            "world_model_only_from_episode": demos["kept"],
-        }
+        merged = self._merged("demos_plus_world_model", sources)
+        return {**merged, "world_model_only_from_episode": demos["kept"]}
 
     def record_rollouts(self, checkpoints: list[str]) -> dict[str, Any]:
         """In-distribution rollouts of intermediate base-policy checkpoints (paper appendix)."""
@@ -427,21 +419,29 @@ class Benchmark:
         }
 
     def merge(self, demos: dict, rollouts: dict, which: str) -> dict[str, str]:
-        from lerobot.datasets.dataset_tools import merge_datasets
+        """Demos plus the rollouts of that kind; the demo set alone where there are none."""
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         sources = [LeRobotDataset(demos["repo_id"], root=demos["root"])]
         rollout_root = rollouts["roots"][which]
         if (which == "all" and rollouts["episodes"]) or (which == "success" and rollouts["successes"]):
             sources.append(LeRobotDataset(f"local/bench_rollouts_{which}", root=rollout_root))
-        root = self.output_dir / "data" / f"demos_plus_{which}"
+        return self._merged(f"demos_plus_{which}", sources)
+
+    def _merged(self, name: str, sources: list[Any]) -> dict[str, str]:
+        """``sources`` (LeRobotDatasets) merged in order into ``data/<name>`` (replaced if it exists); a
+        single source is copied as it is."""
+        from lerobot.datasets.dataset_tools import merge_datasets
+
+        root = self.output_dir / "data" / name
         if root.exists():
             shutil.rmtree(root)
-        if len(sources) == 1:  # no rollouts of that kind: the augmented set is the demo set
-            shutil.copytree(demos["root"], root)
+        repo_id = f"local/bench_{name}"
+        if len(sources) == 1:
+            shutil.copytree(sources[0].root, root)
         else:
-            merge_datasets(sources, f"local/bench_demos_plus_{which}", root)
-        return {"repo_id": f"local/bench_demos_plus_{which}", "root": str(root)}
+            merge_datasets(sources, repo_id, root)
+        return {"repo_id": repo_id, "root": str(root)}
 
     def calibrate_own_rollouts(self, checkpoint: str) -> dict[str, Any]:
         """``lerobot-fbwm-calibrate --rollout_env``'s pass on the base checkpoint: unguided ID rollouts on
