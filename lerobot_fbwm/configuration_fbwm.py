@@ -35,6 +35,8 @@ GUIDANCE_FIELDS = (
     "num_candidates",
     "candidate_noise",
     "guidance_gate_quantile",
+    "disagreement_penalty",
+    "disagreement_gate",
 )
 # `feedback_gain` value that selects the gain stored by calibration (feedback_gain.py).
 CALIBRATED_GAIN = "calibrated"
@@ -74,6 +76,13 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
             sampler's clip range), instead of denoising N chunks; 0 ranks the policy's own N samples.
         guidance_gate_quantile: guide only observations whose latent is farther from the expert memory
             than this quantile of held-out demo distances (e.g. 0.95); None guides always.
+        disagreement_penalty: lambda_U >= 0, the weight of the world-model ensemble's disagreement U(A) in
+            the energy, E = E_ctrl + lambda_U U (a trust-region penalty: chunks the members disagree on are
+            chunks the model was not trained on). Needs ``wm_ensemble_size`` >= 2.
+        disagreement_gate: kappa > 0 (or None): a candidate of sample-and-rank, or a step of the step
+            form, is allowed only if its disagreement is at most kappa times that of the unguided chunk
+            (the first candidate, the x0 estimate before the step). Needs ``wm_ensemble_size`` >= 2; not
+            with the score form.
         guidance_grad: ``noisy_action`` (gradient w.r.t. the noisy sample, as in the paper; costs world
             model backward passes only) or ``x0`` (gradient of the energy of the Tweedie estimate
             x0(A_tau), back-propagated through the U-Net: one extra U-Net backward per guided step).
@@ -89,6 +98,9 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
             factor times the batch's typical per-sample standard deviation (the anchor: 0.02 for
             proprioception and actions), and the loss is taken there against the unperturbed target.
             0 and 0 train on the data as it is.
+        wm_ensemble_size: K, the number of independently initialised world models (1: one model). The
+            prediction is their mean; their disagreement feeds ``disagreement_penalty`` and
+            ``disagreement_gate``. Costs K world-model passes per energy evaluation.
         world_model_only_from_episode: episodes of the training dataset with this index or higher train
             the world model only: the diffusion loss and the expert memory never see them. For
             perturbed-execution data (``lerobot-fbwm-collect --action_noise_std``) appended after the
@@ -157,6 +169,8 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     num_candidates: int = 1
     candidate_noise: float = 0.0
     guidance_gate_quantile: float | None = None
+    disagreement_penalty: float = 0.0
+    disagreement_gate: float | None = None
 
     # Latent world model.
     wm_dim: int = 128
@@ -169,6 +183,7 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     wm_start_step: int = 0
     wm_adversarial_latent_factor: float = 0.0
     wm_adversarial_action_factor: float = 0.0
+    wm_ensemble_size: int = 1
     world_model_only_from_episode: int | None = None
 
     # Expert latent memory and action-aware (controllability) weights.
@@ -263,6 +278,30 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"`{name}` must be a finite value >= 0, got {value}.")
+        if self.wm_ensemble_size < 1:
+            raise ValueError(f"`wm_ensemble_size` must be >= 1, got {self.wm_ensemble_size}.")
+        if not (math.isfinite(self.disagreement_penalty) and self.disagreement_penalty >= 0):
+            raise ValueError(
+                f"`disagreement_penalty` must be a finite value >= 0, got {self.disagreement_penalty}."
+            )
+        if self.disagreement_gate is not None and not (
+            math.isfinite(self.disagreement_gate) and self.disagreement_gate > 0
+        ):
+            raise ValueError(
+                f"`disagreement_gate` must be a finite value > 0 or None, got {self.disagreement_gate}."
+            )
+        uses_disagreement = self.disagreement_penalty > 0 or self.disagreement_gate is not None
+        if uses_disagreement and self.wm_ensemble_size < 2:
+            raise ValueError(
+                "`disagreement_penalty` and `disagreement_gate` read the disagreement of a world-model "
+                f"ensemble; this policy has wm_ensemble_size={self.wm_ensemble_size} (train with "
+                "--policy.wm_ensemble_size=5, for example)."
+            )
+        if self.disagreement_gate is not None and self.guidance_form == "score":
+            raise ValueError(
+                "`disagreement_gate` gates sample-and-rank's candidates and the step form's steps; the score "
+                "form has no step to refuse. Use --policy.guidance_form=step or disagreement_penalty."
+            )
         if self.world_model_only_from_episode is not None and self.world_model_only_from_episode < 1:
             raise ValueError(
                 "`world_model_only_from_episode` must be >= 1 (the demos come first), got "

@@ -3,7 +3,13 @@
     E_ctrl(A) = sum_j w_j^(beta) ( z_pred_j(A) - z^E_{i*, j} )^2      energy of a candidate chunk
 
 z_pred is the corrected prediction (``guidance=feedback``, see ``observer.FeedbackObserver.correction``)
-or the open-loop f(z_t, A) (``guidance=open_loop``). Only the last ``guidance_steps`` denoising steps
+or the open-loop f(z_t, A) (``guidance=open_loop``). With a world-model ensemble (``wm_ensemble_size``
+= K >= 2) f is the members' mean and guidance minimises
+
+    E(A) = E_ctrl(A) + lambda_U U(A),   U(A) = sum_j w_j^(beta) Var_k f_k(z_t, A)_j     (world_model.disagreement)
+
+with lambda_U = ``disagreement_penalty``; ``disagreement_gate`` = kappa admits a candidate or a step only
+where U <= kappa U(unguided chunk). Only the last ``guidance_steps`` denoising steps
 are guided, in one of two forms:
 
 ``guidance_form=score`` (the paper): lambda = ``guidance_scale``,
@@ -45,7 +51,7 @@ from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD, FeedbackGuidedDiffus
 from lerobot_fbwm.controllability import action_aware_weights
 from lerobot_fbwm.expert_memory import CALIBRATE_HINT, ExpertLatentMemory
 from lerobot_fbwm.observer import FeedbackObserver
-from lerobot_fbwm.world_model import LatentWorldModel
+from lerobot_fbwm.world_model import LatentWorldModel, WorldModelEnsemble, disagreement
 
 
 class CandidateRanker(Protocol):
@@ -74,7 +80,15 @@ class GuidanceDiagnostics:
     Constant memory, so a long deployment does not grow it. ``pop()`` returns the means.
     """
 
-    KEYS = ("guidance_to_eps_ratio", "clip_fraction", "gate_active", "nearest_distance", "step_size")
+    KEYS = (
+        "guidance_to_eps_ratio",
+        "clip_fraction",
+        "gate_active",
+        "nearest_distance",
+        "step_size",
+        "disagreement",  # U of the executed chunk (an ensemble only)
+        "disagreement_refused",  # share of candidates / steps the disagreement gate refused
+    )
 
     def __init__(self) -> None:
         self.clear()
@@ -105,7 +119,7 @@ class FeedbackGuide:
     def __init__(
         self,
         config: FeedbackGuidedDiffusionConfig,
-        world_model: LatentWorldModel,
+        world_model: LatentWorldModel | WorldModelEnsemble,
         memory: ExpertLatentMemory,
         observer: FeedbackObserver,
     ):
@@ -218,18 +232,43 @@ class FeedbackGuide:
             return self.observer.correction(self.config.feedback_source)
         return torch.zeros_like(self.latent)
 
-    def predict(self, latent: Tensor, correction: Tensor, actions: Tensor) -> Tensor:
-        """z_pred(A) for full sampled sequences ``actions`` (R, horizon, A), R = B or B * N."""
+    def member_predictions(self, latent: Tensor, correction: Tensor, actions: Tensor) -> Tensor:
+        """Each world model's z_pred(A), (K, R, D), for full sampled sequences ``actions`` (R, horizon, A),
+        R = B or B * N (K = 1 without an ensemble)."""
         rows = actions.shape[0]
-        return self.world_model(self.rows(latent, rows), self.executed_chunk(actions)) + self.rows(
-            correction, rows
-        )
+        members = self.world_model.member_predictions(self.rows(latent, rows), self.executed_chunk(actions))
+        return members + self.rows(correction, rows)
+
+    def predict(self, latent: Tensor, correction: Tensor, actions: Tensor) -> Tensor:
+        """z_pred(A): the (members' mean) prediction, (R, D)."""
+        return self.member_predictions(latent, correction, actions).mean(0)
+
+    def scored(
+        self, latent: Tensor, correction: Tensor, actions: Tensor, weights: Tensor
+    ) -> tuple[Tensor, Tensor | None]:
+        """E(A) = E_ctrl(A) + lambda_U U(A) per row, and U(A) (None for a single world model)."""
+        members = self.member_predictions(latent, correction, actions)
+        energy = control_energy(members.mean(0), self.memory, weights)
+        if members.shape[0] == 1:
+            return energy, None
+        spread = disagreement(members, weights)
+        return energy + self.config.disagreement_penalty * spread, spread
 
     def energy(self, actions: Tensor) -> Tensor:
-        """E_ctrl of every row's executed chunk, with this step's prediction."""
-        return control_energy(
-            self.predict(self.latent, self.guidance_correction(), actions), self.memory, self.weights()
-        )
+        """E of every row's executed chunk, with this step's prediction."""
+        return self.scored(self.latent, self.guidance_correction(), actions, self.weights())[0]
+
+    def disagreement(self, actions: Tensor) -> Tensor:
+        """U(A) of every row's executed chunk (zeros for a single world model)."""
+        _, spread = self.scored(self.latent, self.guidance_correction(), actions, self.weights())
+        return torch.zeros(actions.shape[0], device=actions.device) if spread is None else spread
+
+    def trusted(self, spread: Tensor, reference: Tensor) -> Tensor:
+        """The disagreement gate: True where U <= kappa * U(reference) (everywhere without a gate)."""
+        kappa = self.config.disagreement_gate
+        if kappa is None:
+            return torch.ones_like(spread, dtype=torch.bool)
+        return spread <= kappa * reference
 
     def energy_gradient(
         self, sample: Tensor, x0_fn: Callable[[Tensor], tuple[Tensor, Tensor]] | None = None
@@ -249,7 +288,7 @@ class FeedbackGuide:
                 actions = noisy
             else:
                 model_output, actions = x0_fn(noisy)
-            energy = control_energy(self.predict(latent, correction, actions), self.memory, weights.clone())
+            energy, _ = self.scored(latent, correction, actions, weights.clone())
             (gradient,) = torch.autograd.grad(energy.sum(), noisy)
         gate = self.gate_rows(sample.shape[0])
         if gate is not None:
@@ -270,37 +309,58 @@ class FeedbackGuide:
         pending = rms > 0
         size = torch.full_like(rms, float(cfg.guidance_step))
         accepted_size = torch.zeros_like(rms)
+        gated = cfg.disagreement_gate is not None
+        reference = self.disagreement(x0) if gated else None
+        refused = torch.zeros_like(rms, dtype=torch.bool)
         for _ in range(STEP_BACKTRACKS + 1):
             if not pending.any():
                 break
             trial = x0 + size[:, None, None] * direction
             if cfg.clip_sample:
                 trial = trial.clamp(-cfg.clip_sample_range, cfg.clip_sample_range)
-            better = pending & (self.energy(trial) < base_energy)
+            energy, spread = self.scored(self.latent, self.guidance_correction(), trial, self.weights())
+            better = pending & (energy < base_energy)
+            if gated:
+                trusted = self.trusted(spread, reference)
+                refused |= better & ~trusted
+                better = better & trusted
             shift[better] = (trial - x0)[better]
             accepted_size[better] = size[better]
             pending = pending & ~better
             size = size / 2
         self.diagnostics.add("step_size", accepted_size)
+        if gated:  # rows whose lower-energy trials were all untrusted: no step
+            self.diagnostics.add("disagreement_refused", refused & (accepted_size == 0))
         return shift
 
     @torch.no_grad()
     def pick_candidates(self, samples: Tensor) -> Tensor:
         """Sample-and-rank: (B * N, horizon, A) candidates -> (B, horizon, A), the lowest E_ctrl each."""
         num = self.num_candidates
-        energies = self.energy(samples).reshape(-1, num)
+        energies, spread = self.scored(self.latent, self.guidance_correction(), samples, self.weights())
+        energies = energies.reshape(-1, num)
         self.last_candidate_energies = energies
         candidates = samples.reshape(-1, num, *samples.shape[1:])
         scores = (
             energies if self.candidate_ranker is None else self.candidate_ranker(self, candidates, energies)
         )
+        if self.config.disagreement_gate is not None:
+            # The first candidate (the denoised chunk, or the first sample) is the unguided reference.
+            spread = spread.reshape(-1, num)
+            trusted = self.trusted(spread, spread[:, :1])
+            trusted[:, 0] = True  # the reference itself always runs
+            self.diagnostics.add("disagreement_refused", ~trusted[:, 1:])
+            scores = torch.where(trusted, scores, torch.full_like(scores, float("inf")))
         best = scores.argmin(dim=1)
         return candidates[torch.arange(len(best)), best]
 
     @torch.no_grad()
     def end_chunk(self, actions: Tensor) -> None:
         executed = self.executed_chunk(actions)
-        open_loop = self.world_model(self.latent, executed)
+        members = self.world_model.member_predictions(self.latent, executed)
+        open_loop = members.mean(0)
+        if members.shape[0] > 1 and not self.memory.is_empty:
+            self.diagnostics.add("disagreement", disagreement(members, self.weights()))
         if self.record and not self.memory.is_empty:
             prediction = open_loop + self.guidance_correction()
             self.last_chunk_energy = control_energy(prediction, self.memory, self.weights())

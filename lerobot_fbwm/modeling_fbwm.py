@@ -35,7 +35,7 @@ from lerobot_fbwm.expert_memory import CALIBRATE_HINT, EXPERT_MEMORY_FILE, Exper
 from lerobot_fbwm.guidance import FeedbackGuide, GuidedDiffusionModel
 from lerobot_fbwm.observer import FeedbackObserver
 from lerobot_fbwm.processor_fbwm import check_inputs, make_fbwm_pre_post_processors
-from lerobot_fbwm.world_model import LatentWorldModel, adversarial_inputs, masked_mean, per_sample_loss
+from lerobot_fbwm.world_model import adversarial_inputs, ensemble_loss, make_world_model, masked_mean
 
 # Set while ``from_pretrained`` builds the instance: its weights come from the checkpoint, so the
 # wrapped base diffusion checkpoint must not be (re)loaded.
@@ -58,7 +58,8 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         # the module, its weights and its state-dict keys, and avoids building the U-Net twice.
         self.diffusion.__class__ = GuidedDiffusionModel
         latent_dim = config.latent_dim
-        self.world_model = LatentWorldModel(
+        self.world_model = make_world_model(
+            config.wm_ensemble_size,
             latent_dim=latent_dim,
             action_dim=config.action_feature.shape[0],
             chunk_length=config.n_action_steps,
@@ -214,7 +215,7 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
                 cfg.wm_adversarial_action_factor,
                 valid,
             )
-        return masked_mean(per_sample_loss(self.world_model(latent, executed), target), valid)
+        return masked_mean(ensemble_loss(self.world_model, latent, executed, target), valid)
 
     def update(self) -> None:
         """Called by lerobot-train after every optimizer step."""

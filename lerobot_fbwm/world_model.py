@@ -4,6 +4,10 @@ z_t is the policy encoder's per-frame latent psi(o_t) and A_t the executed actio
 action space). The model predicts the latent after the chunk; it never reconstructs pixels. Its
 velocity form v_t(A) = (f(z_t, A) - z_t) / dt is formed by the feedback observer
 (``observer.FeedbackObserver.advance``).
+
+``WorldModelEnsemble`` holds K independently initialised members (``wm_ensemble_size``); its prediction
+is the members' mean and ``disagreement`` their weighted variance, the uncertainty that guidance's
+energy may penalise and gate on (guidance.py).
 """
 
 from __future__ import annotations
@@ -79,6 +83,54 @@ class LatentWorldModel(nn.Module):
         prediction = flat_latent + self.delta_out(hidden[:, 0])
         return prediction.reshape(*lead, self.latent_dim)
 
+    def member_predictions(self, latent: Tensor, actions: Tensor) -> Tensor:
+        """The prediction as the only member of an ensemble: shape (1, ..., D)."""
+        return self(latent, actions)[None]
+
+
+class WorldModelEnsemble(nn.Module):
+    """K ``LatentWorldModel`` members with their own initialisation, trained on the same batches (a deep
+    ensemble, as in PETS / MOPO). ``forward`` is the members' mean prediction, so the ensemble drops in
+    wherever a single world model is used."""
+
+    def __init__(self, size: int, **member_kwargs: int | float):
+        super().__init__()
+        if size < 2:
+            raise ValueError(f"A world-model ensemble needs >= 2 members, got {size}.")
+        self.members = nn.ModuleList(LatentWorldModel(**member_kwargs) for _ in range(size))
+        first = self.members[0]
+        self.latent_dim, self.action_dim, self.chunk_length = (
+            first.latent_dim,
+            first.action_dim,
+            first.chunk_length,
+        )
+
+    def member_predictions(self, latent: Tensor, actions: Tensor) -> Tensor:
+        """Every member's prediction, shape (K, ..., D)."""
+        return torch.stack([member(latent, actions) for member in self.members])
+
+    def forward(self, latent: Tensor, actions: Tensor) -> Tensor:
+        return self.member_predictions(latent, actions).mean(0)
+
+
+def make_world_model(
+    ensemble_size: int, **member_kwargs: int | float
+) -> LatentWorldModel | WorldModelEnsemble:
+    """One world model, or an ensemble of ``ensemble_size`` >= 2 (a single model keeps the checkpoint's
+    ``world_model.*`` keys of the one-model policies)."""
+    if ensemble_size == 1:
+        return LatentWorldModel(**member_kwargs)
+    return WorldModelEnsemble(ensemble_size, **member_kwargs)
+
+
+def disagreement(members: Tensor, weights: Tensor) -> Tensor:
+    """U = sum_j w_j Var_k f_k,j: the weighted variance over the members' predictions (K, ..., D) -> (...).
+
+    With the energy's weights w, E_ctrl(mean) + U is the members' mean squared weighted distance to
+    the same expert latent (bias plus variance), so U is in the energy's units. 0 for one member.
+    """
+    return (weights * members.var(dim=0, unbiased=False)).sum(-1)
+
 
 # FGSM step of Adversarial World Modeling (Parthasarathy et al. 2025, ``fgsm_step`` of
 # qw3rtman/robust-world-model-planning): a step of 1.25 epsilon from a uniform start, clamped to the ball.
@@ -86,8 +138,17 @@ ADVERSARIAL_STEP = 1.25
 
 
 def per_sample_loss(prediction: Tensor, target: Tensor) -> Tensor:
-    """(1/D) ||prediction - target||^2 per sample: the one-step latent MSE of ``wm_loss``."""
+    """(1/D) ||prediction - target||^2 per sample: the one-step latent MSE of ``wm_loss`` (an
+    ensemble's loss is its members' mean of it, ``ensemble_loss``)."""
     return ((prediction - target) ** 2).mean(-1)
+
+
+def ensemble_loss(
+    world_model: LatentWorldModel | WorldModelEnsemble, latent: Tensor, actions: Tensor, target: Tensor
+) -> Tensor:
+    """Per-sample one-step loss, averaged over the members: each member fits the target on its own
+    (the loss of the mean prediction would let members err in opposite directions)."""
+    return per_sample_loss(world_model.member_predictions(latent, actions), target).mean(0)
 
 
 def masked_mean(per_sample: Tensor, valid: Tensor | None) -> Tensor:
@@ -107,7 +168,7 @@ def adversarial_radii(
 
 
 def adversarial_inputs(
-    world_model: LatentWorldModel,
+    world_model: LatentWorldModel | WorldModelEnsemble,
     latent: Tensor,
     actions: Tensor,
     target: Tensor,
@@ -129,8 +190,12 @@ def adversarial_inputs(
             (torch.rand_like(x) * 2 - 1).mul_(eps).requires_grad_(True)
             for x, eps in zip((latent, actions), radii, strict=True)
         ]
-        prediction = world_model(latent.detach() + deltas[0], actions.detach() + deltas[1])
-        loss = masked_mean(per_sample_loss(prediction, target.detach()), valid)
+        loss = masked_mean(
+            ensemble_loss(
+                world_model, latent.detach() + deltas[0], actions.detach() + deltas[1], target.detach()
+            ),
+            valid,
+        )
         gradients = torch.autograd.grad(loss, deltas)
     perturbed = []
     for x, delta, gradient, eps in zip((latent, actions), deltas, gradients, radii, strict=True):
