@@ -6,12 +6,15 @@ Measures, side by side in one run (ratios are what count on noisy machines):
 - p50/p95 of the chunk-generating ``select_action`` call for every mode in ``MODES`` (off, the paper's
   score form open-loop / feedback / feedback+beta, the step form, sample-and-rank with N = 8 and 16
   alone, over one denoised chunk and N - 1 noisy copies (``candidate_noise`` = 0.1, N = 8 and 16) and
-  N = 8 with the step form), for a state-only and a two-camera (96x96) config, with DDPM 100
+  N = 8 with the step form; with ``--wm_ensemble_size`` K > 1 also the step form and the noisy-copy
+  N = 16 on a policy with a K-member world-model ensemble, its disagreement penalised and gated), for a
+  state-only and a two-camera (96x96) config, with DDPM 100
   steps and DDIM 10 steps, guidance on the last ``--guidance_steps`` (10) denoising steps, and an expert
   memory of 100k latents (the bench: ``--down_dims 32 64 128 --guidance_steps 3 --memory_size 6000``);
 - p50/p95 of the exact nearest-neighbour search over 100k expert latents.
 Targets: gradient-guided / off <= 1.25 at the bench's settings; sample-and-rank N = 16 <= 2x off;
-noisy-copy proposals N = 16 <= 1.3x off; NN search <= 2 ms.
+noisy-copy proposals N = 16 <= 1.3x off; NN search <= 2 ms. Every ratio is against ``off`` on the
+one-model policy.
 """
 
 from __future__ import annotations
@@ -57,6 +60,13 @@ MODES = {
         "num_candidates": 8,
     },
 }
+# Timed on the ensemble policy (``--wm_ensemble_size``): the step form and noisy copies (step form at
+# strength 0: the gate does not combine with the score form), with the disagreement penalty and gate.
+_ENSEMBLE = {"disagreement_penalty": 1.0, "disagreement_gate": 2.0}
+ENSEMBLE_MODES = {
+    "step+ens": {**MODES["step"], **_ENSEMBLE},
+    "noisy N=16+ens": {**MODES["noisy N=16"], "guidance_form": "step", "guidance_step": 0.0, **_ENSEMBLE},
+}
 SCHEDULERS = {"DDPM-100": ("DDPM", 100), "DDIM-10": ("DDIM", 10)}
 
 
@@ -67,6 +77,7 @@ def make_policy(
     down_dims: tuple[int, ...] = (256, 512, 1024),
     memory_size: int = MEMORY_SIZE,
     guidance_steps: int = 10,
+    wm_ensemble_size: int = 1,
 ) -> FeedbackGuidedDiffusionPolicy:
     inputs = {
         "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
@@ -89,9 +100,11 @@ def make_policy(
         num_inference_steps=steps,
         guidance_steps=guidance_steps,
         down_dims=down_dims,
+        wm_ensemble_size=wm_ensemble_size,
     )
     policy = FeedbackGuidedDiffusionPolicy(config).eval()
-    torch.nn.init.normal_(policy.world_model.delta_out.weight, std=0.1)
+    for member in getattr(policy.world_model, "members", [policy.world_model]):
+        torch.nn.init.normal_(member.delta_out.weight, std=0.1)
     dim = config.latent_dim
     policy.expert_memory.set(torch.randn(memory_size, dim), torch.rand(dim) + 0.1)
     return policy
@@ -130,24 +143,32 @@ def benchmark_select_action(
     memory_size: int,
     schedulers: list[str],
     guidance_steps: int = 10,
+    wm_ensemble_size: int = 1,
 ) -> list[dict]:
     rows = []
     for obs_name, with_cameras in (("state", False), ("2x96x96 cameras", True)):
         for sched_name in schedulers:
             scheduler, steps = SCHEDULERS[sched_name]
             policy = make_policy(with_cameras, scheduler, steps, down_dims, memory_size, guidance_steps)
+            modes = {mode: (policy, overrides) for mode, overrides in MODES.items()}
+            if wm_ensemble_size > 1:
+                ensemble = make_policy(
+                    with_cameras, scheduler, steps, down_dims, memory_size, guidance_steps, wm_ensemble_size
+                )
+                modes.update({mode: (ensemble, overrides) for mode, overrides in ENSEMBLE_MODES.items()})
             obs = observation(with_cameras)
             n = repeats if steps > 10 else 4 * repeats
-            samples: dict[str, list[float]] = {mode: [] for mode in MODES}
-            time_chunk_generation(policy, obs)  # warm-up
+            samples: dict[str, list[float]] = {mode: [] for mode in modes}
+            for warm_up in {id(p): p for p, _ in modes.values()}.values():
+                time_chunk_generation(warm_up, obs)
             # Interleave modes round by round so drifting machine load hits every mode alike.
             for _ in range(n):
-                for mode, overrides in MODES.items():
+                for mode, (timed, overrides) in modes.items():
                     for key, value in overrides.items():
-                        setattr(policy.config, key, value)
-                    samples[mode].append(time_chunk_generation(policy, obs))
+                        setattr(timed.config, key, value)
+                    samples[mode].append(time_chunk_generation(timed, obs))
             off = percentiles(samples["off"])
-            for mode in MODES:
+            for mode in modes:
                 stats = percentiles(samples[mode])
                 rows.append(
                     {
@@ -155,6 +176,7 @@ def benchmark_select_action(
                         "scheduler": sched_name,
                         "guidance_steps": policy.config.guidance_steps,
                         "mode": mode,
+                        "wm_ensemble_size": modes[mode][0].config.wm_ensemble_size,
                         **stats,
                         "ratio_vs_off_p50": stats["p50_ms"] / off["p50_ms"],
                     }
@@ -195,10 +217,21 @@ def main() -> None:
     parser.add_argument("--memory_size", type=int, default=MEMORY_SIZE, help="expert latents")
     parser.add_argument("--schedulers", nargs="+", default=list(SCHEDULERS), choices=list(SCHEDULERS))
     parser.add_argument("--guidance_steps", type=int, default=10, help="guided denoising steps (tau_g)")
+    parser.add_argument(
+        "--wm_ensemble_size",
+        type=int,
+        default=1,
+        help="K > 1 also times the ENSEMBLE_MODES on a K-member ensemble",
+    )
     args = parser.parse_args()
     torch.manual_seed(0)
     rows = benchmark_select_action(
-        args.repeats, tuple(args.down_dims), args.memory_size, args.schedulers, args.guidance_steps
+        args.repeats,
+        tuple(args.down_dims),
+        args.memory_size,
+        args.schedulers,
+        args.guidance_steps,
+        args.wm_ensemble_size,
     )
     nn_stats = benchmark_nearest_neighbour(args.memory_size)
     print(f"{'observations':<17} {'scheduler':<9} {'mode':<14} {'p50 ms':>9} {'p95 ms':>9} {'x off':>6}")
@@ -215,7 +248,8 @@ def main() -> None:
     result = {
         "down_dims": args.down_dims,
         "guidance_steps": args.guidance_steps,
-        "modes": MODES,
+        "wm_ensemble_size": args.wm_ensemble_size,
+        "modes": {**MODES, **(ENSEMBLE_MODES if args.wm_ensemble_size > 1 else {})},
         "machine": {
             "platform": platform.platform(),
             "torch": torch.__version__,

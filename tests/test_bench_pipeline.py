@@ -27,6 +27,12 @@ TINY = [
     "--calibration_episodes=2",
     "--oracle_candidates=3",
     "--wm_data_episodes=2",
+    "--online_rounds=1",
+    "--online_episodes=2",
+    "--online_steps=2",
+    "--ensemble_members=2",
+    "--ensemble_steps=2",
+    "--ensemble_gate=2.0",
 ]
 PLOTS = (
     "latent_mse.png",
@@ -129,8 +135,12 @@ def test_oracle_rows_have_success_paired_tests_and_diagnostics(bench_run):
     base = results["methods"]["base"]
     for split in ("id", "ood"):
         assert setup["base"][split]["outcomes"] == base[split]["outcomes"][:2]
-    assert set(results["oracle"]) == set(ORACLE_ROWS)
+    variant_rows = {
+        f"{row}@{variant}" for row in ("rank_wm", "rank_wm_wide") for variant in ("online", "ensemble")
+    }
+    assert set(results["oracle"]) == set(ORACLE_ROWS) | variant_rows
     for name, row in results["oracle"].items():
+        name = name.partition("@")[0]
         assert row["oracle"] == (ORACLE_ROWS[name].rank_by == "true")
         for split in ("id", "ood"):
             entry = row[split]
@@ -152,6 +162,25 @@ def test_oracle_rows_have_success_paired_tests_and_diagnostics(bench_run):
     assert "## Where can guidance win? The simulator as a perfect world model" in report
     for row in ORACLE_ROWS.values():
         assert row.label in report
+    assert "[online-WM rounds]" in report and "[WM ensemble" in report
+
+
+def test_world_model_variants_have_their_own_checkpoints(bench_run):
+    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+
+    output_dir, results = bench_run
+    variants = results["wm_variants"]
+    online, ensemble = variants["online"], variants["ensemble"]
+    (round_one,) = online["rounds"]
+    assert round_one["rollouts"]["episodes"] == 2 and round_one["wm_error_before"] > 0
+    assert online["guidance"]["num_candidates"] == 3 and online["guidance"]["candidate_noise"] > 0
+    tuned = FeedbackGuidedDiffusionPolicy.from_pretrained(online["checkpoint"])
+    members = FeedbackGuidedDiffusionPolicy.from_pretrained(ensemble["checkpoint"])
+    assert tuned.config.wm_ensemble_size == 1 and members.config.wm_ensemble_size == 2
+    assert ensemble["disagreement_gate"] == 2.0 and ensemble["calibration"]["num_latents"] > 0
+    # Their rows ran with their own checkpoint and the ensemble's penalty and gate.
+    stage = json.loads((output_dir / "stages" / "oracle_ensemble_ood.json").read_text())["result"]
+    assert set(stage["rows"]) == {"rank_wm", "rank_wm_wide"}
 
 
 def test_world_model_data_is_appended_and_kept_from_the_policy(bench_run):
@@ -297,7 +326,7 @@ def test_rerun_skips_finished_stages(bench_run, capsys):
     output_dir, results = bench_run
     again = run_bench([*TINY, f"--output_dir={output_dir}"])
     out = capsys.readouterr().out
-    assert "running" not in out and out.count("done earlier, skipped") == 29
+    assert "running" not in out and out.count("done earlier, skipped") == 36
     assert again["methods"] == results["methods"]
 
 

@@ -56,18 +56,22 @@ def _run_example(name: str, args: list[str], cwd: Path, timeout: int = 600) -> s
 
 
 def test_benchmark_latency_lists_every_mode_and_writes_json(tmp_path):
-    from examples.benchmark_latency import MODES
+    from examples.benchmark_latency import ENSEMBLE_MODES, MODES
 
     output = tmp_path / "latency.json"
     argv = ["--repeats=1", "--down_dims", "16", "32", "--memory_size=200", "--schedulers", "DDIM-10"]
     stdout = _run_example(
-        "benchmark_latency.py", [*argv, "--guidance_steps=3", f"--output={output}"], tmp_path
+        "benchmark_latency.py",
+        [*argv, "--guidance_steps=3", "--wm_ensemble_size=3", f"--output={output}"],
+        tmp_path,
     )
     report = json.loads(output.read_text())
-    assert report["guidance_steps"] == 3
+    assert report["guidance_steps"] == 3 and report["wm_ensemble_size"] == 3
     rows = report["select_action"]
-    assert {r["mode"] for r in rows} == set(MODES) >= {"off", "feedback", "step", "rank N=8", "rank N=16"}
-    assert len(rows) == 2 * len(MODES)  # state and cameras
+    timed = set(MODES) | set(ENSEMBLE_MODES)
+    assert {r["mode"] for r in rows} == timed >= {"off", "feedback", "step", "rank N=8", "step+ens"}
+    assert len(rows) == 2 * len(timed)  # state and cameras
+    assert {r["wm_ensemble_size"] for r in rows if r["mode"] in ENSEMBLE_MODES} == {3}
     for row in rows:
         assert row["p50_ms"] > 0 and row["ratio_vs_off_p50"] > 0
         assert row["mode"] in stdout

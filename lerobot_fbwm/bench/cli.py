@@ -66,6 +66,15 @@ class PresetOverrides:
     # Perturbed-execution episodes that train the world model only, and their action noise (normalised).
     wm_data_episodes: int | None = None
     wm_data_noise: float | None = None
+    # World-model variant rows: online world-modelling rounds (guided rollouts + frozen-policy fine-tune),
+    # their episodes and steps per round; a K-member ensemble (0: none), its steps, penalty and gate.
+    online_rounds: int | None = None
+    online_episodes: int | None = None
+    online_steps: int | None = None
+    ensemble_members: int | None = None
+    ensemble_steps: int | None = None
+    ensemble_penalty: float | None = None
+    ensemble_gate: float | None = None
 
     def overrides(self) -> dict[str, Any]:
         return {

@@ -4,8 +4,8 @@ Episodes run through LeRobot's own ``lerobot_eval.rollout`` (same preprocessing,
 ``policy.reset()`` per batch as ``lerobot-eval``); after each batch the feedback observer's history
 gives the open-loop and feedback-corrected one-step latent errors along the executed chunks. An
 evaluation also returns the sampler's guidance diagnostics over its rollouts and, on request, the
-first-chunk probe (``PolicyEvaluator.first_chunk_probe``). ``RolloutRecorder`` records unguided
-rollouts as dataset frames for the rollout-data baselines.
+first-chunk probe (``PolicyEvaluator.first_chunk_probe``). ``RolloutRecorder`` records rollouts as
+dataset frames (unguided for the rollout-data baselines, guided for online world modelling).
 """
 
 from __future__ import annotations
@@ -319,17 +319,21 @@ class PolicyEvaluator:
 
 
 class RolloutRecorder(PolicyEvaluator):
-    """Base-policy rollouts (guidance off) returned as dataset frames, for the rollout-data baselines."""
+    """Policy rollouts in one env returned as dataset frames: unguided for the rollout-data baselines,
+    guided for online world modelling (``scripts/online_wm.py``)."""
 
     def __init__(self, checkpoint: Path, env_cfg: Any, batch_size: int):
-        super().__init__(checkpoint, {"id": env_cfg}, batch_size)
+        super().__init__(checkpoint, {"record": env_cfg}, batch_size)
         self.env_cfg = env_cfg
 
-    def record(self, seeds: list[int]) -> Iterator[tuple[list[dict[str, Any]], bool]]:
-        """Yield (frames, success) per episode of ``seeds``, frames as ``LeRobotDataset.add_frame`` takes them."""
-        self.policy.configure_guidance(guidance="off")
+    def record(
+        self, seeds: list[int], guidance: dict[str, Any] | None = None
+    ) -> Iterator[tuple[list[dict[str, Any]], bool]]:
+        """Yield (frames, success) per episode of ``seeds``, frames as ``LeRobotDataset.add_frame`` takes
+        them; the actions are the executed ones. ``guidance``: the method's fields (None: off)."""
+        self.policy.configure_guidance(**(guidance or {"guidance": "off"}))
         features = self.env_cfg.dataset_features(False)
-        for batch, data, last in self.rollout_batches("id", seeds, return_observations=True):
+        for batch, data, last in self.rollout_batches("record", seeds, return_observations=True):
             for b in range(len(batch)):
                 frames = []
                 for t in range(last[b] + 1):

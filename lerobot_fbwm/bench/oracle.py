@@ -393,6 +393,20 @@ ORACLE_ROWS: dict[str, OracleRow] = {
 }
 
 
+# The world-model variants whose learned rows the bench adds as ``<row>@<variant>`` (bench/pipeline.py).
+WM_VARIANT_LABELS = {
+    "online": "online-WM rounds",
+    "ensemble": "WM ensemble, disagreement penalty / gate",
+}
+
+
+def oracle_row_label(name: str) -> str:
+    """``rank_wm_wide`` or ``rank_wm_wide@online`` -> the table's label."""
+    row, _, variant = name.partition("@")
+    label = ORACLE_ROWS[row].label
+    return f"{label} [{WM_VARIANT_LABELS[variant]}]" if variant else label
+
+
 def oracle_guidance(
     row: OracleRow, settings: Mapping[str, Any], num_candidates: int, candidate_noise: float
 ) -> dict[str, Any]:

@@ -46,12 +46,15 @@ from lerobot_fbwm.bench.oracle import (
     ORACLE_ROWS,
     STATE_COPY_TOLERANCE,
     evaluate_oracle_rows,
+    oracle_guidance,
+    oracle_row_label,
     verify_state_copy,
 )
 from lerobot_fbwm.bench.phases import phase_classifier
 from lerobot_fbwm.bench.presets import (
     CALIBRATION_SEED,
     DEMO_SEED,
+    ONLINE_SEED,
     OOD_JOINT_NOISE_STD,
     ROLLOUT_SEED,
     TASKS,
@@ -69,6 +72,11 @@ from lerobot_fbwm.bench.stats import (
 )
 from lerobot_fbwm.bench.tuning import coordinate_search, search_size
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
+
+# The decomposition rows each world-model variant (``<row>@<variant>``) runs with its own checkpoint.
+VARIANT_ROWS = ("rank_wm", "rank_wm_wide")
+# Its guided rollouts in an online round: this share ID, the rest OOD.
+ONLINE_UNPERTURBED_SHARE = 0.5
 
 # Augmented data set of the rollout-data baselines (``Retraining.data``) -> the stage that builds it.
 MERGE_STAGES = {"all": "merge_mixed", "success": "merge_filtered"}
@@ -171,7 +179,15 @@ def loader_workers(steps: int) -> int:
 def train_policy(
     dataset: tuple[str, Path], output_dir: Path, steps: int, preset: BenchPreset, extra: list[str] = ()
 ) -> Path:
-    """One ``lerobot-train --policy.type=fbwm`` run, in process: the config parsed from the flags."""
+    """One bench ``lerobot-train --policy.type=fbwm`` run (``train_args``)."""
+    return run_lerobot_train(
+        train_args(dataset, output_dir, steps, preset, extra), output_dir, loader_workers(steps)
+    )
+
+
+def run_lerobot_train(args: list[str], output_dir: Path, workers: int) -> Path:
+    """``lerobot-train <args>`` in process (the config parsed from the flags, ``--output_dir`` among them);
+    ``workers``: its ``--num_workers``. Returns the last checkpoint's ``pretrained_model``."""
     import draccus
     from lerobot.configs.train import TrainPipelineConfig
     from lerobot.scripts.lerobot_train import train
@@ -181,12 +197,12 @@ def train_policy(
     register_third_party_plugins()
     if output_dir.exists():  # a run interrupted before its stage finished: lerobot-train refuses to reuse it
         shutil.rmtree(output_dir)
-    cfg = draccus.parse(TrainPipelineConfig, args=train_args(dataset, output_dir, steps, preset, extra))
+    cfg = draccus.parse(TrainPipelineConfig, args=args)
     # The loader worker takes a core: with torch's default one thread per core the two fight, and
     # OpenMP's spinning made the update 2x slower (2 cores, 1 worker: 0.41-0.46 s vs 0.19 s per update,
     # 200 steps in 130 s vs 91 s).
     threads = torch.get_num_threads()
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) - loader_workers(steps)))
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) - workers))
     try:
         # parser.wrap passes a parsed config through; validate() still reads --policy.path from sys.argv,
         # which the bench's own command line never holds.
@@ -303,6 +319,8 @@ class Benchmark:
         # rows per setting; with the rollout-data baselines also the rollouts, one merge per augmented
         # set, one training per baseline and their calibrations.
         total = 4 + 2 * len(self.methods) + 2 + (2 if preset.wm_data_episodes else 0)
+        # Per world-model variant: its training (the ensemble also its calibration) and two oracle stages.
+        total += 3 * bool(preset.online_rounds) + 4 * (preset.ensemble_members > 1)
         if preset.rollout_baselines:
             baselines = rollout_baselines()
             total += 1 + len({m.retraining.data for m in baselines}) + len(baselines)
@@ -562,8 +580,10 @@ class Benchmark:
             else None,
         }
 
-    def evaluate_oracle(self, checkpoint: str, settings: dict, setting: str) -> dict[str, Any]:
-        """The decomposition rows (bench/oracle.py) on the oracle seeds of ``setting``, after the state
+    def evaluate_oracle(
+        self, checkpoint: str, settings: dict, setting: str, rows: tuple[str, ...] = tuple(ORACLE_ROWS)
+    ) -> dict[str, Any]:
+        """The decomposition ``rows`` (bench/oracle.py) on the oracle seeds of ``setting``, after the state
         copy's self-check on this task (the rows are meaningless unless the copy is exact)."""
         env_config = self.envs[setting]
         deviation = verify_state_copy(env_config.make_env, seed=self.oracle_seeds[0])
@@ -575,12 +595,95 @@ class Benchmark:
         p = self.preset
         evaluator = PolicyEvaluator(Path(checkpoint), {setting: env_config}, p.eval_batch_size)
         try:
-            rows = evaluate_oracle_rows(
-                evaluator, setting, self.oracle_seeds, settings, p.oracle_candidates, p.oracle_candidate_noise
+            found = evaluate_oracle_rows(
+                evaluator,
+                setting,
+                self.oracle_seeds,
+                settings,
+                p.oracle_candidates,
+                p.oracle_candidate_noise,
+                [ORACLE_ROWS[name] for name in rows],
             )
         finally:
             evaluator.close()
-        return {"rows": rows, "state_copy_max_deviation": deviation}
+        return {"rows": found, "state_copy_max_deviation": deviation}
+
+    # ---------------------------------------------------------------- world-model variants
+    def world_model_variants(
+        self, final: str, training_data: dict[str, Any], settings: dict
+    ) -> tuple[dict[str, tuple[str, dict]], dict[str, Any]]:
+        """The variants' checkpoints and the guidance fields their rows add, and what their stages
+        measured (``wm_variants`` in results.json)."""
+        p, run = self.preset, self.stages.run
+        variants: dict[str, tuple[str, dict]] = {}
+        summaries: dict[str, Any] = {}
+        if p.online_rounds:
+            guidance = oracle_guidance(
+                ORACLE_ROWS["rank_wm_wide"], settings, p.oracle_candidates, p.oracle_candidate_noise
+            )
+            online = run("online_wm", lambda: self.online_world_model(final, training_data, guidance))
+            variants["online"] = (online["checkpoint"], {})
+            summaries["online"] = online
+        if p.ensemble_members > 1:
+            ensemble = run("train_wm_ensemble", lambda: self.train_ensemble(final, training_data))
+            calibration = run("calibrate_wm_ensemble", lambda: self.calibrate_own_rollouts(ensemble))
+            fields = {"disagreement_penalty": p.ensemble_penalty, "disagreement_gate": p.ensemble_gate}
+            variants["ensemble"] = (ensemble, fields)
+            summaries["ensemble"] = {
+                "checkpoint": ensemble,
+                "members": p.ensemble_members,
+                "steps": p.ensemble_steps or p.train_steps,
+                **fields,
+                "calibration": calibration,
+            }
+        return variants, summaries
+
+    def online_world_model(self, checkpoint: str, training_data: dict[str, Any], guidance: dict) -> dict:
+        """``lerobot-fbwm-online-wm``'s rounds: rank_wm_wide's guided rollouts on their own seeds (half ID,
+        half OOD), each followed by a frozen-policy fine-tune of the world model and the refit of the
+        gate and gain on unguided ID rollouts."""
+        from lerobot_fbwm.scripts.online_wm import run_online_rounds
+
+        p = self.preset
+        return run_online_rounds(
+            Path(checkpoint),
+            (training_data["repo_id"], Path(training_data["root"])),
+            self.envs["ood"],
+            guidance,
+            self.output_dir / "online_wm",
+            rounds=p.online_rounds,
+            episodes=p.online_episodes,
+            steps=p.online_steps,
+            batch_size=p.batch_size,
+            first_seed=ONLINE_SEED,
+            unperturbed_share=ONLINE_UNPERTURBED_SHARE,
+            rollout_batch_size=p.eval_batch_size,
+            calibration_episodes=p.calibration_episodes,
+            progress=self.progress,
+        )
+
+    def train_ensemble(self, checkpoint: str, training_data: dict[str, Any]) -> str:
+        """A ``ensemble_members``-member world model trained from scratch with the base policy frozen, on
+        the base policy's own training data."""
+        from lerobot.configs.policies import PreTrainedConfig
+        from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+        from lerobot_fbwm.scripts.online_wm import demo_episode_count, train_world_model
+
+        p = self.preset
+        episodes = LeRobotDatasetMetadata(training_data["repo_id"], root=training_data["root"]).total_episodes
+        demo_episodes = demo_episode_count(PreTrainedConfig.from_pretrained(checkpoint), episodes)
+        tuned = train_world_model(
+            Path(checkpoint),
+            (training_data["repo_id"], Path(training_data["root"])),
+            self.output_dir / "train" / "wm_ensemble",
+            p.ensemble_steps or p.train_steps,
+            p.batch_size,
+            demo_episodes,
+            load_world_model=False,
+            overrides={"wm_ensemble_size": p.ensemble_members},
+        )
+        return str(tuned)
 
     # ---------------------------------------------------------------- the whole run
     def run(self) -> dict[str, Any]:
@@ -661,7 +764,21 @@ class Benchmark:
             )
             for setting in ("id", "ood")
         }
-        return self.assemble(demos, tuning, evaluations, calibration, oracle)
+        variants, variant_summaries = self.world_model_variants(final, training_data, oracle_settings)
+        for variant, (checkpoint, fields) in variants.items():
+            for setting in ("id", "ood"):
+                found = run(
+                    f"oracle_{variant}_{setting}",
+                    lambda c=checkpoint, f=fields, s=setting: self.evaluate_oracle(
+                        c, {**oracle_settings, **f}, s, VARIANT_ROWS
+                    ),
+                )
+                oracle[setting]["rows"].update(
+                    {f"{name}@{variant}": row for name, row in found["rows"].items()}
+                )
+        results = self.assemble(demos, tuning, evaluations, calibration, oracle)
+        results["wm_variants"] = variant_summaries or None
+        return results
 
     def diagnostics(self, evaluations: dict) -> dict[str, Any]:
         """Per guided method: the ID and OOD diagnostics and the memory's residual autocorrelation."""
@@ -685,7 +802,11 @@ class Benchmark:
                 summary = success_summary(row["successes"])
                 paired = mcnemar_exact(summary["outcomes"], base[: len(summary["outcomes"])])
                 entry = rows.setdefault(
-                    name, {"label": ORACLE_ROWS[name].label, "oracle": ORACLE_ROWS[name].rank_by == "true"}
+                    name,
+                    {
+                        "label": oracle_row_label(name),
+                        "oracle": ORACLE_ROWS[name.partition("@")[0]].rank_by == "true",
+                    },
                 )
                 entry[setting] = {
                     **summary,

@@ -12,6 +12,7 @@ DEMO_SEED = 0
 ROLLOUT_SEED = 30_000
 CALIBRATION_SEED = 40_000  # the base policy's own unguided rollouts for the gate and the gain
 WORLD_MODEL_DATA_SEED = 50_000  # perturbed-execution episodes (world-model-only training data)
+ONLINE_SEED = 60_000  # online world modelling: the guided rollouts of each round (1000 seeds per round)
 VALIDATION_SEED = 10_000
 TEST_SEED = 20_000
 OOD_JOINT_NOISE_STD = 0.1  # rad, the paper's protocol
@@ -84,6 +85,19 @@ class BenchPreset:
     # are appended to the demos and train the world model only (--policy.world_model_only_from_episode).
     wm_data_episodes: int = 0
     wm_data_noise: float = 0.1
+    # World-model variants; each adds the learned decomposition rows (rank_wm, rank_wm_wide) with its own
+    # checkpoint, as ``<row>@<variant>``. ``online``: ``online_rounds`` rounds of ``online_episodes``
+    # guided rollouts (rank_wm_wide's guidance; half ID, half OOD) and ``online_steps`` of frozen-policy
+    # world-model fine-tuning on them (scripts/online_wm.py). ``ensemble``: a world model of
+    # ``ensemble_members`` members trained from scratch for ``ensemble_steps`` (None: train_steps) with
+    # the policy frozen, ranked with ``ensemble_penalty`` (lambda_U) and ``ensemble_gate`` (kappa).
+    online_rounds: int = 0
+    online_episodes: int = 40
+    online_steps: int = 1000
+    ensemble_members: int = 0
+    ensemble_steps: int | None = None
+    ensemble_penalty: float = 1.0
+    ensemble_gate: float | None = None
 
     def with_overrides(self, **overrides: Any) -> BenchPreset:
         return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})

@@ -275,6 +275,39 @@ def _model_vs_truth_lines(oracle: Mapping[str, Any]) -> list[str]:
     ]
 
 
+def _variant_lines(results: Mapping[str, Any]) -> list[str]:
+    """What the world-model variants' stages did (``wm_variants``); their rows are in the tables above."""
+    variants = results.get("wm_variants") or {}
+    lines = []
+    if online := variants.get("online"):
+        lines += [
+            "**[online-WM rounds]** (`lerobot-fbwm-online-wm`): each round records the guided policy "
+            "(1 sample + N − 1 noisy copies, learned energy) on its own seeds, half ID and half OOD, then "
+            "fine-tunes the world model with the policy frozen on the training data plus every round's "
+            "rollouts so far, and refits the gate and the gain. One-step error on the round's own rollouts:",
+            "",
+            "| round | rollouts | their success | WM error before | after |",
+            "|---|---|---|---|---|",
+        ]
+        for index, summary in enumerate(online.get("rounds") or [], start=1):
+            rollouts = summary.get("rollouts") or {}
+            lines.append(
+                f"| {index} | {fmt(rollouts.get('episodes'))} | {fmt(rollouts.get('success_rate'))} | "
+                f"{fmt(summary.get('wm_error_before'))} | {fmt(summary.get('wm_error_after'))} |"
+            )
+        lines.append("")
+    if ensemble := variants.get("ensemble"):
+        lines += [
+            f"**[WM ensemble]**: {fmt(ensemble.get('members'))} world models trained from scratch for "
+            f"{fmt(ensemble.get('steps'))} steps with the policy frozen; ranked by E_ctrl + λ_U U with "
+            f"λ_U = {fmt(ensemble.get('disagreement_penalty'))} and the gate κ = "
+            f"{fmt(ensemble.get('disagreement_gate'))} (`--policy.disagreement_penalty`, "
+            "`--policy.disagreement_gate`).",
+            "",
+        ]
+    return lines
+
+
 def _section_decomposition(results: Mapping[str, Any]) -> list[str]:
     oracle = results.get("oracle") or {}
     setup = results.get("oracle_config") or {}
@@ -298,6 +331,7 @@ def _section_decomposition(results: Mapping[str, Any]) -> list[str]:
         "",
         render(DECOMPOSITION_COLUMNS, entries),
         "",
+        *_variant_lines(results),
         *_headroom_lines(results),
         "Per row, along its OOD rollouts: the candidates' mean pairwise RMS difference (normalised action "
         "units), the standard deviation of their true energy and the variance of their true outcomes "
