@@ -8,8 +8,10 @@ Every setting runs on the same seeds with the same diffusion noise (the bench's 
 the differences between rows come from the guidance. Without ``--setting`` it compares ``off``, the
 shipped defaults with guidance switched on, and the same with the 0.95 OOD gate. A setting is a JSON
 object of ``configure_guidance`` fields; fields it leaves out keep the checkpoint's config values.
-Prints success, the gate's activation rate and the mean nearest-expert distance of the states visited
-within the episodes per setting, and writes them as JSON, with each episode's outcome and the exact
+Prints success, the gate's activation rate, the mean nearest-expert distance of the states visited
+within the episodes and the world model's one-step error along the chunks each setting executed
+(``wm error``; its ratio to the first setting's tells whether guidance drives the model off its data) per
+setting, and writes them as JSON, with each episode's outcome and the exact
 McNemar test of every setting against the first one on the same episodes.
 """
 
@@ -24,7 +26,7 @@ import numpy as np
 import torch
 
 from lerobot_fbwm.bench.evaluate import PolicyEvaluator
-from lerobot_fbwm.bench.pipeline import make_env_config
+from lerobot_fbwm.bench.pipeline import make_env_config, mean_mse
 from lerobot_fbwm.bench.presets import OOD_JOINT_NOISE_STD, TASKS
 from lerobot_fbwm.bench.stats import mcnemar_exact
 from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
@@ -72,7 +74,7 @@ def main() -> None:
     seeds = list(range(args.first_seed, args.first_seed + args.episodes))
     rows = {}
     header = f"{'setting':<40} {'ID':>6} {'OOD':>6} {'gate ID':>8} {'gate OOD':>9}"
-    print(f"{header} {'visited dist. ID':>17} {'OOD':>6}")
+    print(f"{header} {'visited dist. ID':>17} {'OOD':>6} {'wm error ID':>12} {'OOD':>7}")
     try:
         for name, fields in settings.items():
             row = {"fields": fields}
@@ -86,12 +88,15 @@ def main() -> None:
                 row[f"gate_active_{split}"] = result.sampler.get("gate_active")
                 # Mean nearest-expert distance of the states visited within the episodes.
                 row[f"visited_distance_{split}"] = float(np.mean(result.visited_distances))
+                # One-step world-model error f(z_t, A_exec) vs z_{t+1} along the executed chunks.
+                row[f"wm_error_{split}"] = mean_mse(result, "one_step").get("open_loop")
             rows[name] = row
             gate = [row[f"gate_active_{s}"] for s in ("id", "ood")]
             gate_text = ["—" if g is None else f"{g:.2f}" for g in gate]
             print(
                 f"{name:<40} {row['id']:>6.2f} {row['ood']:>6.2f} {gate_text[0]:>8} {gate_text[1]:>9} "
-                f"{row['visited_distance_id']:>17.3f} {row['visited_distance_ood']:>6.3f}"
+                f"{row['visited_distance_id']:>17.3f} {row['visited_distance_ood']:>6.3f} "
+                f"{row['wm_error_id']:>12.4f} {row['wm_error_ood']:>7.4f}"
             )
     finally:
         evaluator.close()

@@ -110,7 +110,7 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
             self.diffusion.requires_grad_(False)
         logging.info(
             "fbwm: %s the diffusion policy of %s; world model %s.",
-            "wrapped the frozen" if self.policy_frozen else "fine-tuning",
+            "wrapped (frozen)" if self.policy_frozen else "fine-tuning",
             path,
             "fine-tuned from it" if self.config.load_base_world_model else "trained from scratch",
         )

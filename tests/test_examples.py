@@ -236,6 +236,7 @@ def test_guidance_settings_compares_off_and_the_defaults_on_shared_seeds(sim_che
     for row in report["settings"].values():
         assert 0.0 <= row["id"] <= 1.0 and 0.0 <= row["ood"] <= 1.0
         assert row["visited_distance_id"] > 0 and row["visited_distance_ood"] > 0  # unguided rows too
+        assert row["wm_error_id"] > 0 and row["wm_error_ood"] > 0
     gated = report["settings"]["defaults, guidance on, 0.95 gate"]
     assert 0.0 <= gated["gate_active_id"] <= 1.0 and report["settings"]["off"]["gate_active_id"] is None
     assert "defaults, guidance on" in stdout
