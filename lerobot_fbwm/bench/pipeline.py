@@ -7,7 +7,6 @@ finished stages, so an interrupted benchmark resumes where it stopped.
 from __future__ import annotations
 
 import json
-import os
 import platform
 import shutil
 import subprocess
@@ -20,7 +19,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from lerobot_fbwm.bench.evaluate import (
@@ -72,6 +70,7 @@ from lerobot_fbwm.bench.stats import (
 )
 from lerobot_fbwm.bench.tuning import coordinate_search, search_size
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
+from lerobot_fbwm.training import loader_workers, run_lerobot_train
 
 # The decomposition rows each world-model variant (``<row>@<variant>``) runs with its own checkpoint.
 VARIANT_ROWS = ("rank_wm", "rank_wm_wide")
@@ -171,11 +170,6 @@ def train_args(
     ]
 
 
-def loader_workers(steps: int) -> int:
-    """One loader worker overlaps data loading with compute; tiny runs skip its start-up."""
-    return 1 if steps >= 500 else 0
-
-
 def train_policy(
     dataset: tuple[str, Path], output_dir: Path, steps: int, preset: BenchPreset, extra: list[str] = ()
 ) -> Path:
@@ -183,33 +177,6 @@ def train_policy(
     return run_lerobot_train(
         train_args(dataset, output_dir, steps, preset, extra), output_dir, loader_workers(steps)
     )
-
-
-def run_lerobot_train(args: list[str], output_dir: Path, workers: int) -> Path:
-    """``lerobot-train <args>`` in process (the config parsed from the flags, ``--output_dir`` among them);
-    ``workers``: its ``--num_workers``. Returns the last checkpoint's ``pretrained_model``."""
-    import draccus
-    from lerobot.configs.train import TrainPipelineConfig
-    from lerobot.scripts.lerobot_train import train
-    from lerobot.utils.import_utils import register_third_party_plugins
-
-    # What lerobot-train's main() does first: plugin discovery, so --policy.type=fbwm resolves.
-    register_third_party_plugins()
-    if output_dir.exists():  # a run interrupted before its stage finished: lerobot-train refuses to reuse it
-        shutil.rmtree(output_dir)
-    cfg = draccus.parse(TrainPipelineConfig, args=args)
-    # The loader worker takes a core: with torch's default one thread per core the two fight, and
-    # OpenMP's spinning made the update 2x slower (2 cores, 1 worker: 0.41-0.46 s vs 0.19 s per update,
-    # 200 steps in 130 s vs 91 s).
-    threads = torch.get_num_threads()
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) - workers))
-    try:
-        # parser.wrap passes a parsed config through; validate() still reads --policy.path from sys.argv,
-        # which the bench's own command line never holds.
-        train(cfg)
-    finally:
-        torch.set_num_threads(threads)
-    return output_dir / "checkpoints" / "last" / "pretrained_model"
 
 
 def calibrate_on_demos(checkpoint: str, demos: dict[str, Any]) -> str:

@@ -207,7 +207,7 @@ def train_world_model(
 ) -> Path:
     """One frozen-policy ``lerobot-train`` run of ``checkpoint``'s world model on ``dataset`` (its first
     ``demo_episodes`` build the expert memory); returns the new checkpoint."""
-    from lerobot_fbwm.bench.pipeline import loader_workers, run_lerobot_train
+    from lerobot_fbwm.training import loader_workers, run_lerobot_train
 
     config = PreTrainedConfig.from_pretrained(str(checkpoint))
     flags = [
