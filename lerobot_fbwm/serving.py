@@ -16,6 +16,13 @@ policy's deferred belief update takes them, in pieces of ``n_action_steps`` with
 the next action; with more latency the first actions of a chunk are off by the merge they missed.
 The policy and its observer are reset whenever a client connects.
 
+One robot client at a time: LeRobot's server keeps one observation queue and one policy for whoever calls,
+so two clients would get chunks computed from each other's observations, and an old client whose server
+restarted keeps streaming into a server that holds no policy for it. The fbwm server gives the session to
+the client that connected last (``Ready``) and refuses every request from another peer with
+``FAILED_PRECONDITION`` and what to do (a replaced client, or one from before a restart: restart it). Each
+observation carries the session it arrived in, and one from an earlier session never reaches a chunk.
+
 LeRobot stamps a chunk's first action with the observation's own timestep, an action the client has already
 executed, so the client drops it and runs actions 2.. of every chunk. For fbwm the server repeats the first
 action in front of the chunk whenever the client will drop that timestep (``align_chunk_to_client``): the
@@ -24,9 +31,15 @@ robot then runs the chunk the policy sampled, the window its world model was tra
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import logging
+import pickle  # nosec: LeRobot's wire format for policy instructions (read the same way as its server)
+import threading
+import time
 from concurrent import futures
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from pprint import pformat
 from typing import Any
 
@@ -99,41 +112,174 @@ def _fbwm(policy: Any) -> bool:
     return getattr(policy, "name", None) == POLICY_TYPE
 
 
+class StaleSessionError(RuntimeError):
+    """An observation from a client session that has since been replaced reached the policy."""
+
+
+# How long a refused request is held before its error, so a refused client does not spin.
+REFUSED_OBSERVATION_WAIT_S = 0.2
+
+
+def policy_identity(specs: Any) -> tuple:
+    """What makes two clients' policy instructions load the same policy: type, checkpoint (for a local
+    directory also its files' sizes and modification times, so a retrained checkpoint is reloaded),
+    device, chunk length, features and renames."""
+    path = Path(str(specs.pretrained_name_or_path))
+    files = ()
+    if path.is_dir():
+        files = tuple(
+            sorted((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in path.iterdir() if f.is_file())
+        )
+    return (
+        specs.policy_type,
+        str(specs.pretrained_name_or_path),
+        files,
+        str(specs.device),
+        specs.actions_per_chunk,
+        repr(specs.lerobot_features),
+        repr(sorted(getattr(specs, "rename_map", {}).items())),
+    )
+
+
+def release_free_heap() -> None:
+    """Hand heap that was freed back to the OS (glibc ``malloc_trim``; a no-op elsewhere), around a policy
+    swap. Reloading the policy at every connection raised the server's resident memory by 19 % over 23
+    connections although the old policies were freed (examples/soak_serving.py); identical policies are now
+    reused instead, and this keeps the rarer real reloads from accumulating freed but resident memory."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+
+
 def make_server_class() -> type:
     """``FeedbackPolicyServer``, built on first use: importing LeRobot's server module creates ./logs."""
+    import grpc
     from lerobot.async_inference.policy_server import PolicyServer
+    from lerobot.transport import services_pb2
 
     class FeedbackPolicyServer(PolicyServer):
-        """LeRobot's ``PolicyServer``; for fbwm policies it resets the observer at every connection and
-        reports the executed actions (``ClientQueueReplay``) before each chunk."""
+        """LeRobot's ``PolicyServer``, serving one client session at a time (the last to call ``Ready``);
+        for fbwm policies it resets the observer at every connection and reports the executed actions
+        (``ClientQueueReplay``) before each chunk."""
 
         def __init__(self, config: FeedbackPolicyServerConfig):
             super().__init__(config)
             self.replay = ClientQueueReplay(config.aggregate_fn_name)
             self._observation_timestep = 0
             self.connections = 0
+            # The session: the peer that called Ready last. The lock orders session switches, policy
+            # loads, enqueued observations and inference, so none straddles two sessions.
+            self._session_lock = threading.RLock()
+            self._session_peer: str | None = None
+            self._session_since = 0.0
+            self._caller = threading.local()
+            self.refused: dict[str, int] = {}
+            self._last_refusal_log = 0.0
+            self._loaded: tuple | None = None  # policy_identity of the loaded policy
+            self.policy_loads = 0
+
+        # ---- one client session at a time ----
+        def _refusal(self, peer: str) -> str | None:
+            """Why a request from ``peer`` is not served (None: it is the session's client)."""
+            with self._session_lock:
+                session, since = self._session_peer, self._session_since
+            if session is None:
+                return (
+                    "this policy server has no client session: it was restarted after this robot client "
+                    "connected (LeRobot's robot client does not reconnect by itself). Restart the robot client."
+                )
+            if peer != session:
+                return (
+                    f"this policy server now serves the robot client at {session}, which connected "
+                    f"{time.time() - since:.0f} s ago and replaced this one; this client gets no more actions. "
+                    "Restart it to take the server back (one robot client per server)."
+                )
+            return None
+
+        def _refuse_unless_session(self, method: str, context, wait_s: float) -> None:
+            reason = self._refusal(context.peer())
+            if reason is None:
+                return
+            self.refused[method] = self.refused.get(method, 0) + 1
+            if time.monotonic() - self._last_refusal_log > 5.0:
+                self._last_refusal_log = time.monotonic()
+                self.logger.warning(
+                    f"fbwm: refusing {method} from {context.peer()} ({sum(self.refused.values())} refused "
+                    f"so far): {reason}"
+                )
+            time.sleep(wait_s)  # a refused client retries at once: do not let it spin
+            context.abort(grpc.StatusCode.FAILED_PRECONDITION, f"fbwm policy server: {reason}")
 
         def Ready(self, request, context):  # noqa: N802  (gRPC method name)
-            response = super().Ready(request, context)
-            self.connections += 1
-            self.replay.reset()
-            if self.policy is not None:
-                self.policy.reset()
+            peer = context.peer()
+            with self._session_lock:
+                previous = self._session_peer
+                if previous is not None and previous != peer:
+                    self.logger.warning(
+                        f"fbwm: client {peer} replaces client {previous}, whose requests are refused from now on"
+                    )
+                self._session_peer, self._session_since = peer, time.time()
+                response = super().Ready(request, context)
+                self.connections += 1
+                self.replay.reset()
+                if self.policy is not None:
+                    self.policy.reset()
             return response
 
         def SendPolicyInstructions(self, request, context):  # noqa: N802
-            response = super().SendPolicyInstructions(request, context)
-            if _fbwm(self.policy):
-                self.policy.serve_async(repeat_current_frame=self.config.repeat_current_frame)
-                self.logger.info(
-                    f"fbwm: observer reset for connection #{self.connections} "
-                    f"(observations seen: {self.policy.observer.num_observed})"
-                )
+            self._refuse_unless_session("SendPolicyInstructions", context, 0.0)
+            with self._session_lock:
+                identity = policy_identity(pickle.loads(request.data))  # nosec: as LeRobot's server reads it
+                if self.policy is not None and self.running and identity == self._loaded:
+                    # The same policy again (a reconnect, the other arm): reset it instead of reloading.
+                    self.policy.reset()
+                    for pipeline in (self.preprocessor, self.postprocessor):
+                        pipeline.reset()
+                    self.logger.info(f"fbwm: reusing the loaded policy for connection #{self.connections}")
+                    response = services_pb2.Empty()
+                else:
+                    self.policy, self._loaded = None, None  # free the old one before loading the new one
+                    release_free_heap()
+                    response = super().SendPolicyInstructions(request, context)
+                    if self.policy is not None:
+                        self._loaded, self.policy_loads = identity, self.policy_loads + 1
+                    release_free_heap()
+                if _fbwm(self.policy):
+                    self.policy.serve_async(repeat_current_frame=self.config.repeat_current_frame)
+                    self.logger.info(
+                        f"fbwm: observer reset for connection #{self.connections} "
+                        f"(observations seen: {self.policy.observer.num_observed})"
+                    )
             return response
 
+        def SendObservations(self, request_iterator, context):  # noqa: N802
+            self._refuse_unless_session("SendObservations", context, REFUSED_OBSERVATION_WAIT_S)
+            self._caller.peer = context.peer()
+            try:
+                return super().SendObservations(request_iterator, context)
+            finally:
+                self._caller.peer = None
+
+        def GetActions(self, request, context):  # noqa: N802
+            self._refuse_unless_session("GetActions", context, self.config.obs_queue_timeout)
+            return super().GetActions(request, context)
+
+        def _enqueue_observation(self, obs) -> bool:
+            with self._session_lock:
+                if getattr(self._caller, "peer", None) != self._session_peer:
+                    return False  # its client was replaced while the observation was uploading
+                obs.fbwm_session = self.connections
+                return super()._enqueue_observation(obs)
+
         def _predict_action_chunk(self, observation_t):
-            self._observation_timestep = observation_t.get_timestep()
-            return super()._predict_action_chunk(observation_t)
+            with self._session_lock:
+                session = getattr(observation_t, "fbwm_session", self.connections)
+                if session != self.connections:
+                    raise StaleSessionError(
+                        f"observation #{observation_t.get_timestep()} of connection #{session} dropped: "
+                        f"connection #{self.connections} has replaced it"
+                    )
+                self._observation_timestep = observation_t.get_timestep()
+                return super()._predict_action_chunk(observation_t)
 
         def _get_action_chunk(self, observation: dict[str, Tensor]) -> Tensor:
             timestep = self._observation_timestep

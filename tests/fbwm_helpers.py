@@ -13,27 +13,13 @@ import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
+from lerobot_fbwm.soak.checkpoint import TINY_POLICY
+
 STATE_DIM, GOAL_DIM = 4, 2
 FPS = 10
 
-# Flags that make lerobot-train tiny, offline and CPU-only.
-TINY_POLICY_FLAGS = [
-    "--policy.device=cpu",
-    "--policy.push_to_hub=false",
-    "--policy.down_dims=[16,32]",
-    "--policy.horizon=8",
-    "--policy.n_obs_steps=2",
-    "--policy.n_action_steps=4",
-    "--policy.num_train_timesteps=10",
-    "--policy.guidance_steps=3",
-    "--policy.wm_dim=32",
-    "--policy.wm_heads=2",
-    "--policy.wm_depth=1",
-    "--policy.spatial_softmax_num_keypoints=8",
-    "--policy.drop_n_last_frames=0",
-    "--policy.controllability_num_states=20",
-    "--policy.controllability_num_actions=8",
-]
+# Flags that make lerobot-train tiny, offline and CPU-only (shared with the soak scripts' checkpoint).
+TINY_POLICY_FLAGS = TINY_POLICY
 
 
 def diffusion_flags() -> list[str]:

@@ -8,6 +8,7 @@ on both ends.
 from __future__ import annotations
 
 import io
+import json
 import re
 import threading
 import time
@@ -24,6 +25,7 @@ from lerobot_fbwm.robots.links import (
     BridgeClient,
     BridgeConnectionError,
     BridgeRejectedError,
+    CommandNotDeliveredError,
     StateStream,
     WatchdogError,
 )
@@ -340,3 +342,115 @@ def test_check_client_reports_what_the_bridge_serves(bridge):
     assert report["last_state"]["q"] == pytest.approx(list(HOME))
     with pytest.raises(TimeoutError, match="is the bridge running"):
         check_bridge("127.0.0.1", free_port(), free_port(), P.MODE_COMMAND, seconds=0.3)
+
+
+# ---- faults: a lost link, a stalled network, a latched watchdog (found by examples/soak_*.py) ----------
+
+
+def test_a_command_that_cannot_be_delivered_raises_and_latches():
+    """A bridge that is gone: send_action refuses at once (so no frame is recorded for an action the arm
+    never got), well before the state watchdog would notice, and the robot stays faulted."""
+    server = ServerThread(FakeBackend())
+    robot = R1LiteFollower(server.robot_config(cameras={}, watchdog_timeout_s=30.0))
+    robot.connect()
+    robot.send_action(target_to_action(HOME, 50.0))
+    assert _wait_until(lambda: server.backend.targets)
+    server.stop()  # the bridge closes its sockets: the plugin's connection goes away
+    with pytest.raises(CommandNotDeliveredError, match="is not connected") as err:
+        _poll_until_raises(lambda: robot.send_action(target_to_action(HOME, 50.0)))
+    assert "--resume=true" in str(err.value)
+    with pytest.raises(CommandNotDeliveredError):  # latched: the next observation raises it too
+        robot.get_observation()
+    robot.disconnect()
+
+
+def _command_frames(encoder: P.Encoder, q, sent_at: float | None = None) -> list[bytes]:
+    """A command as the plugin encodes it, optionally as if it had been sent at wall time ``sent_at``."""
+    frames = encoder.encode(P.COMMAND, {"q": list(q), "gripper": 10.0})
+    if sent_at is None:
+        return frames
+    head = json.loads(frames[0])
+    head["t"] = sent_at
+    return [json.dumps(head).encode(), *frames[1:]]
+
+
+def test_a_stale_command_backlog_is_dropped_and_the_arm_holds():
+    backend = FakeBackend()
+    server = ServerThread(backend, command_timeout_s=5.0)
+    try:
+        with zmq.Context() as ctx:
+            sock = ctx.socket(zmq.DEALER)
+            sock.connect(f"tcp://127.0.0.1:{server.cmd_port}")
+            enc = P.Encoder()
+            # The plugin announces its watchdog window: the bridge's limit for this session (< 5 s).
+            sock.send_multipart(
+                enc.encode(P.HELLO, {"client": "t", "mode": "command", "max_command_age_s": 0.3})
+            )
+            assert sock.poll(2000) and P.decode(sock.recv_multipart()).type == P.WELCOME
+            fresh = _command_frames(enc, HOME + 0.1)
+            sent = json.loads(fresh[0])["t"]
+            sock.send_multipart(fresh)  # executed
+            assert _wait_until(lambda: len(backend.targets) == 1)
+            # A stalled network: the next command, sent right after, arrives a second late.
+            time.sleep(1.0)
+            sock.send_multipart(_command_frames(enc, HOME + 0.5, sent_at=sent + 0.01))
+            assert sock.poll(2000)
+            reply = P.decode(sock.recv_multipart()).body
+            assert reply["code"] == P.ERR_STALE and "not executed" in reply["message"], reply
+            assert _wait_until(lambda: len(backend.targets) >= 2)
+            np.testing.assert_allclose(backend.targets[-1][0], HOME + 0.1)  # a hold, never HOME + 0.5
+            assert not any(np.allclose(q, HOME + 0.5) for q, _ in backend.targets)
+            sock.close(linger=0)
+    finally:
+        server.stop()
+
+
+def test_command_age_ignores_a_constant_clock_offset():
+    """A PC whose clock is minutes off the robot's: ages are relative to the session's fastest message."""
+    clock = P.CommandClock()
+    enc = P.Encoder()
+
+    def message(sent: float) -> P.Message:
+        msg = P.decode(enc.encode(P.HOLD))
+        msg.t = sent
+        return msg
+
+    offset = -300.0  # the sender's clock is 5 min behind
+    now = 1000.0
+    assert clock.age(message(now + offset - 0.002), now) == 0.0  # the hello sets the baseline
+    assert clock.age(message(now + offset + 0.1 - 0.001), now + 0.1) == pytest.approx(0.0, abs=1e-9)
+    assert clock.age(message(now + offset + 0.2), now + 1.7) == pytest.approx(1.499)  # 1.5 s late
+    other = P.Encoder()  # another sender has its own baseline
+    late = P.decode(other.encode(P.HOLD))
+    late.t = now + 10.0
+    assert clock.age(late, now + 2.0) == 0.0
+
+
+def test_the_bridge_holds_once_the_target_is_older_than_the_plugins_window():
+    backend = FakeBackend()
+    server = ServerThread(backend, command_timeout_s=5.0)  # the bridge alone would wait 5 s
+    try:
+        robot = R1LiteFollower(server.robot_config(cameras={}, watchdog_timeout_s=0.3))
+        robot.connect()
+        robot.send_action(target_to_action(HOME + 0.05, 30.0))
+        sent = time.monotonic()
+        assert _wait_until(lambda: len(backend.targets) >= 2, timeout_s=3.0), backend.targets
+        held_after = time.monotonic() - sent
+        assert 0.25 < held_after < 2.0, held_after  # the plugin's 0.3 s window, not the bridge's 5 s
+        robot.disconnect()
+    finally:
+        server.stop()
+
+
+def test_a_latched_watchdog_reports_the_staleness_it_tripped_on(bridge):
+    robot = R1LiteFollower(bridge.robot_config(cameras={}, watchdog_timeout_s=0.3))
+    robot.connect()
+    robot.get_observation()
+    bridge.backend.alive = False
+    assert _wait_until(lambda: robot.link._stream.tripped_at is not None)
+    bridge.backend.alive = True  # data resumes: the state is fresh again, the trip stays latched
+    assert _wait_until(lambda: time.monotonic() - robot.link.latest_state().received < 0.05)
+    with pytest.raises(WatchdogError, match="latched") as err:
+        robot.get_observation()
+    assert _reported_age(err.value) >= 0.3  # the staleness at the trip, not the fresh state's age
+    robot.disconnect()

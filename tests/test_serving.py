@@ -410,3 +410,118 @@ class _ListHandler(logging.Handler):
 
     def emit(self, record: logging.LogRecord) -> None:
         self.lines.append(record.getMessage())
+
+
+# ---------------------------------------------------------------------------------- one session at a time
+class FakeContext:
+    """The two things the servicer methods use of a gRPC context: the peer, and abort (which raises)."""
+
+    def __init__(self, peer: str):
+        self._peer = peer
+        self.aborted: tuple | None = None
+
+    def peer(self) -> str:
+        return self._peer
+
+    def abort(self, code, details):
+        self.aborted = (code, details)
+        raise RuntimeError(f"aborted: {details}")
+
+
+def _server(tmp_path, monkeypatch, **config):
+    from lerobot_fbwm.serving import FeedbackPolicyServerConfig, make_server_class
+
+    monkeypatch.chdir(tmp_path)  # LeRobot's server module writes ./logs
+    register_async_inference()
+    cfg = FeedbackPolicyServerConfig(host="127.0.0.1", port=_free_port(), obs_queue_timeout=0.01, **config)
+    return make_server_class()(cfg)
+
+
+def _refused(call, context: FakeContext) -> str:
+    import grpc
+
+    with pytest.raises(RuntimeError, match="aborted"):
+        call(context)
+    code, details = context.aborted
+    assert code == grpc.StatusCode.FAILED_PRECONDITION
+    return details
+
+
+def test_the_server_serves_only_the_client_that_connected_last(tmp_path, monkeypatch):
+    """LeRobot's server shares one queue and one policy among all callers: a second client got chunks
+    computed from the first client's observations (examples/soak_serving.py found 6 in 150 chunks)."""
+    from lerobot.async_inference.helpers import TimedObservation
+    from lerobot.transport import services_pb2
+
+    from lerobot_fbwm.serving import StaleSessionError
+
+    server = _server(tmp_path, monkeypatch)
+    empty = services_pb2.Empty()
+    # A server that restarted has no session: an old client is told to restart, not silently ignored.
+    details = _refused(lambda c: server.GetActions(empty, c), FakeContext("ipv4:10.0.0.1:4000"))
+    assert "restarted after this robot client connected" in details and "Restart the robot client" in details
+    server.Ready(empty, FakeContext("ipv4:10.0.0.1:4000"))
+    server.Ready(empty, FakeContext("ipv4:10.0.0.2:5000"))  # a second robot: it takes the session
+    for call in (
+        lambda c: server.SendObservations(iter(()), c),
+        lambda c: server.GetActions(empty, c),
+        lambda c: server.SendPolicyInstructions(services_pb2.PolicySetup(data=b""), c),
+    ):
+        details = _refused(call, FakeContext("ipv4:10.0.0.1:4000"))
+        assert "ipv4:10.0.0.2:5000" in details and "replaced this one" in details
+    assert server.refused == {"GetActions": 2, "SendObservations": 1, "SendPolicyInstructions": 1}
+    # An observation still uploading when its client was replaced never enters the queue ...
+    obs = TimedObservation(timestamp=time.time(), observation={}, timestep=0, must_go=True)
+    server._caller.peer = "ipv4:10.0.0.1:4000"
+    assert not server._enqueue_observation(obs) and server.observation_queue.empty()
+    server._caller.peer = "ipv4:10.0.0.2:5000"
+    assert server._enqueue_observation(obs) and obs.fbwm_session == server.connections
+    # ... and one queued before a new Ready never reaches the new session's policy and observer.
+    server.Ready(empty, FakeContext("ipv4:10.0.0.2:5001"))
+    with pytest.raises(StaleSessionError, match="has replaced it"):
+        server._predict_action_chunk(obs)
+
+
+@pytest.mark.slow
+def test_a_reconnecting_client_reuses_the_loaded_policy_with_a_fresh_observer(
+    robot_checkpoint, tmp_path, monkeypatch
+):
+    """Reloading the policy at every connection grew the server's memory by ~19 % over 23 connections
+    (examples/soak_serving.py); the same policy is now reset instead, and reloaded when its files change."""
+    import pickle
+
+    from lerobot.async_inference.helpers import RemotePolicyConfig, map_robot_keys_to_lerobot_features
+    from lerobot.transport import services_pb2
+
+    from lerobot_fbwm.robots.r1lite_follower import R1LiteFollower
+
+    server = _server(tmp_path, monkeypatch)
+    features = map_robot_keys_to_lerobot_features(R1LiteFollower(_robot_config()))
+    specs = RemotePolicyConfig("fbwm", str(robot_checkpoint), features, 4, "cpu")
+    setup = services_pb2.PolicySetup(data=pickle.dumps(specs))
+    empty = services_pb2.Empty()
+    policies = []
+    for peer in ("ipv4:10.0.0.1:4000", "ipv4:10.0.0.2:5000"):
+        context = FakeContext(peer)
+        server.Ready(empty, context)
+        server.SendPolicyInstructions(setup, context)
+        policies.append(server.policy)
+        assert server.policy.observer.num_observed == 0 and not server.policy.observer.initialized
+        server.policy.predict_action_chunk(observation_for(server))  # the connection observes once
+        assert server.policy.observer.num_observed == 1
+    assert policies[0] is policies[1] and server.policy_loads == 1
+    weights = robot_checkpoint / "model.safetensors"
+    os.utime(weights, ns=(weights.stat().st_atime_ns, weights.stat().st_mtime_ns + 1_000_000_000))
+    context = FakeContext("ipv4:10.0.0.2:5000")
+    server.Ready(empty, context)
+    server.SendPolicyInstructions(setup, context)  # the checkpoint changed on disk: loaded again
+    assert server.policy is not policies[0] and server.policy_loads == 2
+
+
+def observation_for(server) -> dict[str, torch.Tensor]:
+    """A normalised batch of one observation for the loaded policy (state + the head camera)."""
+    policy = server.policy
+    batch = {"observation.state": torch.zeros(1, 7)}
+    for key in policy.config.image_features:
+        batch[key] = torch.rand(1, 3, IMAGE, IMAGE)
+    return batch

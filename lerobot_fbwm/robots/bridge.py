@@ -32,7 +32,9 @@ import abc
 import argparse
 import contextlib
 import importlib
+import json
 import logging
+import os
 import signal
 import threading
 import time
@@ -488,8 +490,35 @@ class RosBackend(Backend):
 # ---- the server ------------------------------------------------------------------------------------
 
 
+class EventLog:
+    """``--event-log PATH``: one JSON object per line for every session, command, drop and hold, with the
+    bridge's wall-clock time ``t``, for finding out after a fault what the arm was told and when.
+
+    Lines are written as they happen (line-buffered), so a killed bridge loses nothing already logged.
+    """
+
+    def __init__(self, path: str | None) -> None:
+        self._file = open(path, "a", buffering=1, encoding="utf-8") if path else None  # noqa: SIM115
+
+    def write(self, event: str, **fields: Any) -> None:
+        if self._file is not None:
+            self._file.write(json.dumps({"event": event, "t": time.time(), **fields}) + "\n")
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
 class BridgeServer:
-    """Serves one backend over ZMQ: publishes state/images, executes commands and requests."""
+    """Serves one backend over ZMQ: publishes state/images, executes commands and requests.
+
+    Stale commands: ``command_timeout_s`` (``--command-timeout``), lowered per client session to the
+    ``max_command_age_s`` its ``hello`` announces (the plugin's watchdog window), is both the oldest a
+    command may be when it arrives (older ones, e.g. a backlog delivered after a network stall, are
+    dropped and the arm holds) and the oldest the tracked target may get before the bridge holds the
+    measured position. Ages are measured with ``protocol.CommandClock``, so the two clocks need not agree.
+    """
 
     def __init__(
         self,
@@ -500,12 +529,18 @@ class BridgeServer:
         cmd_port: int = P.DEFAULT_CMD_PORT,
         command_timeout_s: float = 1.0,
         image_rate_hz: float = 30.0,
+        event_log: str | None = None,
     ) -> None:
         if mode not in P.MODES:
             raise ValueError(f"mode must be one of {P.MODES}, got {mode!r}")
+        if not command_timeout_s > 0:
+            raise ValueError(f"--command-timeout must be > 0 s, got {command_timeout_s}")
         self.backend = backend
         self.mode = mode
         self.command_timeout_s = command_timeout_s
+        self._clock = P.CommandClock()
+        self._max_age: dict[str, float] = {}  # sender session -> its maximum command age
+        self.events = EventLog(event_log)
         self.image_period_s = 1.0 / image_rate_hz if image_rate_hz > 0 else 0.0
         self._encoder = P.Encoder()
         self._order = P.OrderChecker()
@@ -521,8 +556,11 @@ class BridgeServer:
         self._published_state = 0
         self._published_frames: dict[str, tuple[int, float]] = {}
         self._published_teleop = 0
-        self._last_command_time: float | None = None
+        # The tracked target: when it was sent (monotonic, on this clock) and how old it may get.
+        self._target_sent: float | None = None
+        self._target_max_age = command_timeout_s
         self._held = True  # nothing to hold before the first command
+        self.events.write("start", pid=os.getpid(), backend=backend.name, mode=mode)
 
     # ---- replies ----
     def _reply(self, identity: bytes, msg_type: str, body: dict[str, Any]) -> None:
@@ -533,6 +571,7 @@ class BridgeServer:
         self._reply(identity, P.ERROR, {"reply_to": reply_to, "code": code, "message": message})
 
     def _handle(self, identity: bytes, frames: list[bytes]) -> None:
+        received, received_mono = time.time(), time.monotonic()
         try:
             msg = P.decode(frames)
             if self._order.check(msg):
@@ -540,6 +579,7 @@ class BridgeServer:
         except P.ProtocolError as e:
             self._error(identity, None, P.ERR_BAD_REQUEST, f"{type(e).__name__}: {e}")
             return
+        age = self._clock.age(msg, received)
         body = msg.body
         if msg.type == P.HELLO:
             if body["mode"] != self.mode:
@@ -552,6 +592,11 @@ class BridgeServer:
                 )
                 return
             state = self.backend.latest_state()
+            max_age = min(self.command_timeout_s, body.get("max_command_age_s", self.command_timeout_s))
+            self._max_age[msg.sid] = max_age
+            while len(self._max_age) > P.CommandClock.MAX_SENDERS:
+                self._max_age.pop(next(iter(self._max_age)))
+            self.events.write("hello", sid=msg.sid, client=body["client"], max_command_age_s=max_age)
             self._reply(
                 identity,
                 P.WELCOME,
@@ -576,9 +621,7 @@ class BridgeServer:
                 )
                 return
             if msg.type == P.COMMAND:
-                self.backend.send_targets(body["q"], body["gripper"], msg.seq)
-                self._last_command_time = time.monotonic()
-                self._held = False
+                self._command(identity, msg, age, received_mono)
             else:
                 self._hold("client asked to hold")
         elif msg.type == P.EXPERT:
@@ -601,9 +644,29 @@ class BridgeServer:
                 identity, msg.seq, P.ERR_BAD_REQUEST, f"{msg.type!r} is not a request a bridge serves"
             )
 
+    def _command(self, identity: bytes, msg: P.Message, age: float, received_mono: float) -> None:
+        max_age = self._max_age.get(msg.sid, self.command_timeout_s)
+        if age > max_age:
+            # A backlog after a stall: the plugin computed this target from a state that is long gone.
+            self.events.write("command", sid=msg.sid, seq=msg.seq, age=age, applied=False)
+            self._hold(f"dropped a command {age:.2f} s old")
+            self._error(
+                identity,
+                msg.seq,
+                P.ERR_STALE,
+                f"command seq {msg.seq} arrived {age:.2f} s after it was sent (more than {max_age:.2f} s): "
+                "not executed, the arm holds its measured position. The network or the bridge stalled.",
+            )
+            return
+        self.backend.send_targets(msg.body["q"], msg.body["gripper"], msg.seq)
+        self._target_sent, self._target_max_age = received_mono - age, max_age
+        self._held = False
+        self.events.write("command", sid=msg.sid, seq=msg.seq, age=age, applied=True)
+
     def _hold(self, why: str) -> None:
         if self.backend.hold():
             logger.info("holding the measured position (%s)", why)
+            self.events.write("hold", why=why)
         self._held = True
 
     # ---- publishing ----
@@ -639,14 +702,17 @@ class BridgeServer:
         with contextlib.suppress(zmq.Again):
             self._pub.send_multipart(self._encoder.encode(msg_type, body, blobs), zmq.NOBLOCK)
 
+    def _target_expires_in(self) -> float | None:
+        """Seconds until the tracked target is too old to track (None: nothing is tracked)."""
+        if self._held or self._target_sent is None:
+            return None
+        return self._target_sent + self._target_max_age - time.monotonic()
+
     def _check_command_watchdog(self) -> None:
         # The plugin stopped commanding (crashed, network cut): hold instead of tracking a stale target.
-        if (
-            not self._held
-            and self._last_command_time is not None
-            and time.monotonic() - self._last_command_time > self.command_timeout_s
-        ):
-            self._hold(f"no command for {self.command_timeout_s:.2f} s")
+        expires_in = self._target_expires_in()
+        if expires_in is not None and expires_in < 0:
+            self._hold(f"no fresh command: the target is older than {self._target_max_age:.2f} s")
 
     def serve(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """Run until ``stop`` is set (or ``duration_s`` has passed)."""
@@ -655,10 +721,15 @@ class BridgeServer:
         deadline = None if duration_s is None else time.monotonic() + duration_s
         logger.info("bridge (%s backend, %s mode) serving on %s", self.backend.name, self.mode, self.endpoint)
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            # Before the tick: after a stall the backend must not advance once more on a stale target.
+            self._check_command_watchdog()
             wait_s = self.backend.tick()
             self._publish()
-            self._check_command_watchdog()
-            # Sleep until the backend's next tick (ROS: 5 ms, to pick up callbacks' fresh data) or a request.
+            # Sleep until the backend's next tick (ROS: 5 ms, to pick up callbacks' fresh data), a request,
+            # or the moment the tracked target gets too old.
+            expires_in = self._target_expires_in()
+            if expires_in is not None:
+                wait_s = min(wait_s, expires_in + 0.001)
             events = dict(poller.poll(timeout=max(0.0, wait_s) * 1000.0))
             while self._router in events:
                 self._handle(*self._split(self._router.recv_multipart()))
@@ -671,6 +742,8 @@ class BridgeServer:
     def close(self) -> None:
         if self.mode == P.MODE_COMMAND and not self._held:
             self._hold("bridge shutting down")
+        self.events.write("stop")
+        self.events.close()
         self._pub.close()
         self._router.close()
         self._ctx.term()
@@ -752,7 +825,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bind", default="0.0.0.0", help="interface to bind (127.0.0.1 for loopback only)")
     p.add_argument("--state-port", type=int, default=P.DEFAULT_STATE_PORT)
     p.add_argument("--cmd-port", type=int, default=P.DEFAULT_CMD_PORT)
-    p.add_argument("--command-timeout", type=float, default=1.0, help="hold if no command for this long (s)")
+    p.add_argument(
+        "--command-timeout",
+        type=float,
+        default=1.0,
+        help="hold once the target is this old (s), and drop commands that arrive older; the plugin's\n"
+        "--robot.watchdog_timeout_s lowers it for its session",
+    )
+    p.add_argument(
+        "--event-log", metavar="PATH", help="append every session, command and hold to PATH (JSON lines)"
+    )
     p.add_argument(
         "--image-rate", type=float, default=30.0, help="max images/s forwarded per camera (0: all)"
     )
@@ -816,6 +898,7 @@ def main(argv: list[str] | None = None) -> int:
             args.cmd_port,
             args.command_timeout,
             args.image_rate,
+            args.event_log,
         )
         server.serve(stop, args.duration)
     finally:

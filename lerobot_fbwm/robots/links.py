@@ -47,6 +47,19 @@ class BridgeRejectedError(LinkError):
     """The bridge answered with an ``error`` message (wrong mode, unsupported request, ...)."""
 
 
+class CommandNotDeliveredError(LinkError):
+    """A command could not be handed to the bridge (no connection: bridge gone, network down).
+
+    Raised by ``send_action`` instead of pretending the arm got the target, so LeRobot records no frame
+    for an action the arm never received; the robot stays faulted until it reconnects. ``detected_at``
+    (``time.monotonic()``) as for :class:`WatchdogError`: whichever notices a dead bridge first ends the run.
+    """
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.detected_at = time.monotonic()
+
+
 @dataclass
 class TeleopSample:
     q: np.ndarray
@@ -189,8 +202,13 @@ class BridgeClient:
             f"no reply to {msg_type!r} from the bridge at {self.endpoint} within {timeout_s:.1f} s"
         )
 
-    def hello(self, timeout_s: float) -> dict[str, Any]:
-        reply = self.request(P.HELLO, {"client": self.client, "mode": self.mode}, timeout_s)
+    def hello(self, timeout_s: float, max_command_age_s: float | None = None) -> dict[str, Any]:
+        """``max_command_age_s``: the bridge drops this session's commands that arrive older than that,
+        and holds once its target is older (see ``protocol.CommandClock``)."""
+        body: dict[str, Any] = {"client": self.client, "mode": self.mode}
+        if max_command_age_s is not None:
+            body["max_command_age_s"] = float(max_command_age_s)
+        reply = self.request(P.HELLO, body, timeout_s)
         if reply.type != P.WELCOME:
             raise BridgeRejectedError(f"unexpected reply {reply.type!r} to hello from {self.endpoint}")
         self.welcome = reply.body
@@ -358,7 +376,9 @@ class ZmqLink(Link):
         self._stream = StateStream(self._ctx, self.host, self.state_port, self.watchdog_timeout_s)
         deadline = time.monotonic() + self.connect_timeout_s
         try:
-            welcome = self._client.hello(self.connect_timeout_s)
+            # The watchdog window doubles as the bridge's limit on command age: no command older than the
+            # window is executed, and the arm holds once its target is older than that.
+            welcome = self._client.hello(self.connect_timeout_s, max_command_age_s=self.watchdog_timeout_s)
             missing = [c for c in self.cameras if c not in welcome["cameras"]]
             if missing:
                 raise BridgeConnectionError(
@@ -407,8 +427,17 @@ class ZmqLink(Link):
         age = float("inf") if state is None else now - state.received
         if stream.tripped_at is not None or age > self.watchdog_timeout_s:
             detected_at = stream.tripped_at if stream.tripped_at is not None else now
+            if stream.tripped_at is not None:
+                # Latched by the receiver thread, maybe while this loop was busy: report that staleness,
+                # not the age of whatever arrived since.
+                stale = (
+                    f"for {stream.tripped_age:.2f} s, {now - stream.tripped_at:.2f} s ago "
+                    "(latched: nothing is sent until the robot reconnects)"
+                )
+            else:
+                stale = f"for {age:.2f} s"
             raise WatchdogError(
-                f"no fresh arm state from {self.describe()} for {age:.2f} s "
+                f"no fresh arm state from {self.describe()} {stale} "
                 f"(watchdog_timeout_s={self.watchdog_timeout_s}); stopped commanding the arm. Check that the "
                 f"bridge process is still running, the network link to {self.host}, and that HDAS still "
                 "publishes /hdas/feedback_arm_right on the robot.",
@@ -440,8 +469,12 @@ class ZmqLink(Link):
         client.drain()
         seq = client.send_oneway(P.COMMAND, {"q": [float(x) for x in q], "gripper": float(gripper)})
         if seq is None:
-            logger.warning("command not sent: %s is not connected", self.describe())
-            return -1
+            raise CommandNotDeliveredError(
+                f"could not send the command: {self.describe()} is not connected (the bridge stopped or the "
+                f"network to {self.host} is down); stopped commanding the arm. Check that the bridge process "
+                "is still running, then reconnect (restart the LeRobot command, with --resume=true to keep "
+                "recording into the same dataset)."
+            )
         return seq
 
     def request(self, msg_type: str, body: dict[str, Any] | None = None, timeout_s: float = 2.0) -> P.Message:

@@ -28,7 +28,14 @@ def free_port() -> int:
 class SimBridgeProcess:
     """``bridge.py --backend=sim`` as a child process; a context manager that always reaps it."""
 
-    def __init__(self, *extra_args: str, mode: str = P.MODE_COMMAND, log_path: Path | None = None) -> None:
+    def __init__(
+        self,
+        *extra_args: str,
+        mode: str = P.MODE_COMMAND,
+        log_path: Path | None = None,
+        event_log: Path | None = None,
+    ) -> None:
+        """``event_log``: the bridge's ``--event-log`` (commands, drops and holds; appended across restarts)."""
         self.state_port, self.cmd_port = free_port(), free_port()
         self.mode = mode
         self.args = [
@@ -39,15 +46,29 @@ class SimBridgeProcess:
             f"--state-port={self.state_port}",
             f"--cmd-port={self.cmd_port}",
             f"--mode={mode}",
+            *([f"--event-log={event_log}"] if event_log else []),
             *extra_args,
         ]
         self.log_path = log_path
         self.proc: subprocess.Popen | None = None
+        self.starts = 0
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc is not None else None
+
+    def is_running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
 
     def start(self, ready_timeout_s: float = 90.0) -> SimBridgeProcess:
+        """Start the bridge (again, on the same ports after ``kill``) and wait until it answers."""
+        if self.is_running():
+            raise RuntimeError(f"the sim bridge (pid {self.pid}) is already running")
         env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LP_NUM_THREADS": "1"}
-        log = open(self.log_path, "wb") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
+        # Appended: the log of a restarted bridge follows the one of the process it replaces.
+        log = open(self.log_path, "ab" if self.starts else "wb") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
         self.proc = subprocess.Popen(self.args, env=env, stdout=log, stderr=subprocess.STDOUT)
+        self.starts += 1
         if self.log_path:
             log.close()
         self._wait_ready(ready_timeout_s)
@@ -85,8 +106,20 @@ class SimBridgeProcess:
             self.proc.send_signal(signal.SIGKILL)
             self.proc.wait(timeout=10)
 
+    def pause(self) -> None:
+        """SIGSTOP: the bridge freezes with its sockets open, as on a stalled network (nothing answers,
+        nothing is refused, whatever the plugin sends queues up)."""
+        if self.is_running():
+            self.proc.send_signal(signal.SIGSTOP)
+
+    def resume(self) -> None:
+        """SIGCONT after ``pause``: the bridge runs on and receives the backlog."""
+        if self.is_running():
+            self.proc.send_signal(signal.SIGCONT)
+
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
+            self.resume()  # a paused process would not act on SIGTERM
             self.proc.terminate()
             try:
                 self.proc.wait(timeout=10)

@@ -34,7 +34,9 @@ source time of the data, e.g. the ROS header stamp):
   optionally ``teleop`` = ``{"q": [6], "gripper": float, "stamp": float}`` (passthrough mode: the
   targets the robot's own teleoperation published on ``/motion_target/*``).
 * ``image``: ``camera`` (str), ``format`` (str, e.g. ``"jpeg"``), ``stamp`` (float); 1 blob.
-* ``hello``: ``client`` (str), ``mode`` (str: ``"command"`` or ``"passthrough"``).
+* ``hello``: ``client`` (str), ``mode`` (str: ``"command"`` or ``"passthrough"``), optionally
+  ``max_command_age_s`` (float > 0: the plugin's state-watchdog window; the bridge then drops commands
+  that arrive older than that and holds once its target is older than that, see ``CommandClock``).
 * ``welcome`` (reply to ``hello``): ``backend`` (str), ``mode`` (str), ``cameras`` (list of str),
   ``joint_names`` (list of str), ``rate_hz`` (float, nominal state rate).
 * ``command``: ``q`` (6 floats), ``gripper`` (float): absolute targets.
@@ -44,7 +46,9 @@ source time of the data, e.g. the ROS header stamp):
 * ``reset`` (sim backend only): ``seed`` (int or null); reply ``ack``.
 * ``ack``: ``reply_to`` (int). ``error``: ``reply_to`` (int or null), ``code`` (str), ``message`` (str).
 
-Replies carry ``reply_to`` = the request's ``seq``. ``NaN``/``inf`` can never be encoded (JSON is
+Replies carry ``reply_to`` = the request's ``seq``. A ``command`` that arrives later than the session's
+maximum command age (a stalled network delivering a backlog) is not executed: the bridge holds and answers
+``error`` with code ``stale``. ``NaN``/``inf`` can never be encoded (JSON is
 written with ``allow_nan=False``) so a non-finite target cannot reach the robot by accident.
 """
 
@@ -84,6 +88,7 @@ MODES = (MODE_COMMAND, MODE_PASSTHROUGH)
 ERR_MODE = "mode"  # command sent to a bridge in passthrough mode (or mode mismatch at hello)
 ERR_UNSUPPORTED = "unsupported"  # e.g. ``expert`` on the ROS backend
 ERR_BAD_REQUEST = "bad_request"  # malformed / invalid message
+ERR_STALE = "stale"  # a command that arrived older than the maximum command age: dropped
 
 
 class ProtocolError(ValueError):
@@ -137,6 +142,10 @@ def _mode(x: Any) -> bool:
     return x in MODES
 
 
+def _positive_number(x: Any) -> bool:
+    return _finite_number(x) and x > 0
+
+
 def _teleop(x: Any) -> bool:
     return (
         isinstance(x, dict)
@@ -160,7 +169,7 @@ _SCHEMAS: dict[str, tuple[dict[str, Any], dict[str, Any], int]] = {
         0,
     ),
     IMAGE: ({"camera": _str, "format": _str, "stamp": _finite_number}, {}, 1),
-    HELLO: ({"client": _str, "mode": _mode}, {}, 0),
+    HELLO: ({"client": _str, "mode": _mode}, {"max_command_age_s": _positive_number}, 0),
     WELCOME: (
         {
             "reply_to": _int,
@@ -325,3 +334,32 @@ class OrderChecker:
         while len(self._last) > self.MAX_SENDERS:
             self._last.pop(next(iter(self._last)))
         return last is None
+
+
+class CommandClock:
+    """How long ago a sender sent a message, on the receiver's clock, whatever the offset of the two clocks.
+
+    ``t`` is the sender's wall clock, so ``received - t`` is the transit time plus the (unknown) clock
+    offset between the two machines. Per sender session the smallest value seen stands for the offset plus
+    the fastest transit; a message's age is how much later than that it arrived. A network or process
+    stall that delivers a backlog therefore shows as an age of about the stall's length, even when the
+    robot's and the PC's clocks differ by minutes. The first messages of a session set the baseline, so a
+    backlog that arrives before anything else from a new sender is not recognised (a sender always starts
+    with ``hello``, a request it waits for).
+    """
+
+    MAX_SENDERS = 64
+
+    def __init__(self) -> None:
+        self._baseline: dict[str, float] = {}
+
+    def age(self, msg: Message, received: float) -> float:
+        """Seconds between the sending of ``msg`` and ``received`` (receiver wall clock), >= 0."""
+        lag = received - msg.t
+        baseline = self._baseline.pop(msg.sid, None)
+        if baseline is None or lag < baseline:
+            baseline = lag
+        self._baseline[msg.sid] = baseline  # re-inserted last: the dict stays in recency order
+        while len(self._baseline) > self.MAX_SENDERS:
+            self._baseline.pop(next(iter(self._baseline)))
+        return lag - baseline

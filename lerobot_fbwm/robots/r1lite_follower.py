@@ -132,9 +132,13 @@ class R1LiteFollower(Robot):
         safe = make_safe_target(q, gripper, state.q, self.config.max_relative_target)
         if safe.capped_by_max_relative_target:
             logger.debug("action capped by max_relative_target=%s", self.config.max_relative_target)
-        self.link.send_targets(
-            safe.q, gripper_to_raw(safe.gripper, self.config.gripper_raw_max, self.config.gripper_invert)
-        )
+        try:
+            self.link.send_targets(
+                safe.q, gripper_to_raw(safe.gripper, self.config.gripper_raw_max, self.config.gripper_invert)
+            )
+        except LinkError as e:
+            self._fault = e  # latch: a link that lost a command (or was told it was stale) sends no more
+            raise
         self.last_sent = target_to_action(safe.q, safe.gripper)
         return self.last_sent
 

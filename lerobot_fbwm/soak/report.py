@@ -1,0 +1,189 @@
+"""The numbers a record or rollout soak reports, and the table it prints."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from lerobot_fbwm.soak import checks
+from lerobot_fbwm.soak.runner import SoakRun
+
+
+def parse_range(text: str) -> tuple[float, float]:
+    """``"LOW,HIGH"`` seconds, for argparse."""
+    try:
+        low, high = (float(x) for x in text.split(","))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected LOW,HIGH seconds, got {text!r}") from e
+    if not 0 <= low <= high:
+        raise argparse.ArgumentTypeError(f"need 0 <= LOW <= HIGH, got {text!r}")
+    return low, high
+
+
+def summarize_rss(samples: list[float]) -> dict[str, Any] | None:
+    """First, last and largest of a series of RSS samples (MiB) and the drift last / first - 1."""
+    if not samples:
+        return None
+    first = samples[0]
+    return {
+        "first_mb": first,
+        "last_mb": samples[-1],
+        "max_mb": max(samples),
+        "drift": samples[-1] / first - 1,
+    }
+
+
+def rss_text(rss: dict[str, Any] | None) -> str:
+    if not rss:
+        return "-"
+    return f"{rss['first_mb']:.0f} -> {rss['last_mb']:.0f} MiB ({100 * rss['drift']:+.1f} %)"
+
+
+def summarize_recording(
+    repo_id: str,
+    root: Path,
+    logs: Path,
+    watchdog_s: float,
+    soak: SoakRun,
+    load_frames: bool = True,
+) -> tuple[dict[str, Any], list[checks.Session]]:
+    """The dataset, frame, command and session numbers common to the record and rollout soaks.
+
+    ``logs`` holds ``probe.jsonl``, ``bridge_events.jsonl`` and ``faults.jsonl``.
+    """
+    sessions = checks.parse_probe(checks.read_jsonl(logs / "probe.jsonl"))
+    saved = checks.saved_episodes(sessions)
+    faults = checks.read_jsonl(logs / "faults.jsonl")
+    if (root / "meta" / "info.json").exists():
+        dataset = checks.check_dataset(repo_id, root, saved, load_frames=load_frames)
+    else:
+        dataset = {"total_episodes": 0, "lost": list(range(len(saved)))}
+    bridge_view = checks.bridge_report(checks.read_jsonl(logs / "bridge_events.jsonl"), faults, watchdog_s)
+    frames = checks.unanswered_frames(saved, bridge_view.pop("applied"), faults)
+    gaps = [
+        b.obs_t - a.obs_t
+        for episode in saved
+        for a, b in zip(episode.frames, episode.frames[1:], strict=False)
+        if a.obs_t is not None and b.obs_t is not None
+    ]
+    complete = [e for e in saved if not e.interrupted]
+    lengths = [len(e.frames) for e in complete]
+    errors: dict[str, int] = {}
+    for session in sessions:
+        if session.error:
+            key = session.error.split(":")[0]
+            errors[key] = errors.get(key, 0) + 1
+    summary = {
+        "episodes_on_disk": dataset.get("total_episodes", 0),
+        "episodes_saved_by_recorder": len(saved),
+        "episodes_complete": len(complete),
+        "episodes_interrupted_kept": len(saved) - len(complete),
+        "episodes_lost": len(dataset.get("lost", [])),
+        "episodes_corrupted": len(dataset.get("corrupted", [])),
+        "episodes_unexpected": len(dataset.get("unexpected", [])),
+        "dataset_problems": dataset.get("dataset_problems", []),
+        "leftover_temp_files": dataset.get("leftover_temp_files", 0),
+        "episode_length_min": min(lengths) if lengths else None,
+        "episode_length_max": max(lengths) if lengths else None,
+        "faults_planned": soak.faults_planned,
+        "faults_done": soak.faults_done,
+        "fault_kinds": {k: sum(f["kind"] == k for f in faults) for k in ("kill", "stall")},
+        "fault_errors": [f["error"] for f in faults if f.get("error")],
+        "faults": faults,
+        "sessions": len(soak.sessions),
+        "sessions_hung": sum(s.hung for s in soak.sessions),
+        "session_errors": errors,
+        "unplanned_bridge_exits": soak.unplanned_bridge_exits,
+        "episode_attempts": soak.attempts,
+        "frames_saved": sum(len(e.frames) for e in saved),
+        "frames_discarded": sum(s.discarded_frames for s in sessions),
+        "frames_never_executed": len(frames["never_executed"]),
+        "frames_captured_during_fault": len(frames["captured_during_fault"]),
+        "frame_details": frames,
+        "max_frame_gap_s": max(gaps) if gaps else None,
+        "commands": bridge_view,
+        "watchdog_s": watchdog_s,
+        "recorder_rss_per_session": [summarize_rss(s.rss_mb) for s in sessions if s.rss_mb],
+        "bridge_rss_mb": summarize_rss([v for _, _, v in soak.bridge_rss]),
+        "episode_checks": dataset.get("episodes", []),
+        "session_results": [vars(s) for s in soak.sessions],
+    }
+    return summary, sessions
+
+
+def recording_rows(report: dict[str, Any]) -> list[tuple[str, Any]]:
+    """The table rows shared by the record and rollout soaks."""
+    c = report["commands"]
+    age_max = c["command_age_max_ms"]
+    gap = report["max_frame_gap_s"]
+    return [
+        ("episodes on disk / target", f"{report['episodes_on_disk']} / {report['episodes_target']}"),
+        (
+            "complete / interrupted (kept by LeRobot)",
+            f"{report['episodes_complete']} / {report['episodes_interrupted_kept']}",
+        ),
+        ("episodes lost", report["episodes_lost"]),
+        ("episodes corrupted", report["episodes_corrupted"]),
+        (
+            "half-written / unexpected episodes",
+            report["episodes_unexpected"] + len(report["dataset_problems"]),
+        ),
+        ("leftover temp files", report["leftover_temp_files"]),
+        (
+            "complete episode length (frames)",
+            f"{report['episode_length_min']}..{report['episode_length_max']}",
+        ),
+        (
+            "faults done / planned (kill, stall)",
+            f"{report['faults_done']} / {report['faults_planned']} ({report['fault_kinds']['kill']}, {report['fault_kinds']['stall']})",
+        ),
+        ("sessions (hung)", f"{report['sessions']} ({report['sessions_hung']})"),
+        ("session errors", ", ".join(f"{k} x{v}" for k, v in report["session_errors"].items()) or "-"),
+        (
+            "frames saved / discarded with their episode",
+            f"{report['frames_saved']} / {report['frames_discarded']}",
+        ),
+        ("saved frames whose command never reached the arm", report["frames_never_executed"]),
+        ("saved frames captured while the bridge was down/frozen", report["frames_captured_during_fault"]),
+        ("longest wall-clock gap between saved frames", "-" if gap is None else f"{gap * 1000:.0f} ms"),
+        ("commands executed (dropped as stale)", f"{c['commands_executed']} ({c['commands_dropped_stale']})"),
+        ("oldest command executed", "-" if age_max is None else f"{age_max:.1f} ms"),
+        ("longest time on a target older than the watchdog", f"{c['stale_acting_max_s'] * 1000:.1f} ms"),
+        ("watchdog window", f"{report['watchdog_s'] * 1000:.0f} ms"),
+        ("bridge RSS first -> last", rss_text(report["bridge_rss_mb"])),
+    ]
+
+
+def print_rows(title: str, rows: list[tuple[str, Any]]) -> None:
+    width = max(len(k) for k, _ in rows)
+    print(title)
+    for key, value in rows:
+        print(f"  {key:<{width}}  {value}")
+
+
+def run_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``settings`` (the script's arguments) and ``machine`` entries every soak report starts with."""
+    return {
+        "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+        "machine": {"platform": platform.platform(), "python": platform.python_version()},
+    }
+
+
+def run_soak_script(
+    argv: list[str] | None,
+    build_parser: Callable[[], argparse.ArgumentParser],
+    run: Callable[[argparse.Namespace], dict[str, Any]],
+    print_table: Callable[[dict[str, Any]], None],
+) -> dict[str, Any]:
+    """A soak script's ``main``: parse, run, print the table, write the JSON report to ``--output``."""
+    args = build_parser().parse_args(argv)
+    report = run(args)
+    print_table(report)
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(report, indent=1))
+    print(f"wrote {args.output}")
+    return report

@@ -1,0 +1,206 @@
+"""Run a LeRobot recording CLI session after session against the sim bridge while faults strike it.
+
+Each session is one process (``python -m lerobot_fbwm.soak.probe -- lerobot-record|lerobot-rollout ...``),
+as a person runs it: it records until a fault ends it (LeRobot's record and rollout loops stop at the
+first robot error), and the next session resumes the same dataset with ``--resume=true``, once the bridge
+answers again, asking for the episodes still missing. Faults strike at the planned offsets after the
+planned episode attempts (:func:`lerobot_fbwm.soak.faults.make_plan`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from lerobot_fbwm.robots.loopback import SimBridgeProcess
+from lerobot_fbwm.soak.faults import FaultInjector, FaultSpec
+from lerobot_fbwm.soak.probe import rss_mb
+
+
+class EventTail:
+    """Reads the JSON lines appended to a file since the last call."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._offset = self.path.stat().st_size if self.path.exists() else 0
+        self._partial = ""
+
+    def read(self) -> list[dict[str, Any]]:
+        if not self.path.exists():
+            return []
+        with open(self.path, encoding="utf-8") as f:
+            f.seek(self._offset)
+            text = f.read()
+            self._offset = f.tell()
+        lines = (self._partial + text).split("\n")
+        self._partial = lines.pop()  # an incomplete last line waits for the rest
+        out = []
+        for line in lines:
+            if line.strip():
+                try:
+                    out.append(json.loads(line))
+                except json.JSONDecodeError:
+                    continue
+        return out
+
+
+class RssSampler:
+    """Samples a process's resident memory every ``period_s`` in a thread (``pid`` may change)."""
+
+    def __init__(self, pid: Callable[[], int | None], period_s: float = 1.0) -> None:
+        self._pid, self.period_s = pid, period_s
+        self.samples: list[tuple[float, int, float]] = []  # (t, pid, MiB)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            pid = self._pid()
+            value = rss_mb(pid) if pid is not None else None
+            if value is not None:
+                self.samples.append((time.time(), pid, value))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+
+@dataclass
+class SessionResult:
+    index: int
+    resume: bool
+    episodes_asked: int
+    returncode: int | None
+    seconds: float
+    hung: bool = False
+    error_tail: str = ""
+
+
+@dataclass
+class SoakRun:
+    """What the loop did; the checks read the logs it names."""
+
+    sessions: list[SessionResult] = field(default_factory=list)
+    attempts: int = 0
+    faults_planned: int = 0
+    faults_done: int = 0
+    unplanned_bridge_exits: int = 0
+    bridge_rss: list[tuple[float, int, float]] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "bridge_rss": None}
+
+
+def _error_tail(log: Path, n: int = 1500) -> str:
+    text = log.read_text(errors="replace") if log.exists() else ""
+    lines = [line for line in text.splitlines() if "Error" in line or "Traceback" in line or "raise" in line]
+    return "\n".join(lines[-6:])[-n:]
+
+
+def run_soak(
+    bridge: SimBridgeProcess,
+    injector: FaultInjector,
+    plan: list[FaultSpec],
+    events_path: Path,
+    make_argv: Callable[[bool, int], list[str]],
+    remaining: Callable[[], int],
+    resume_possible: Callable[[], bool],
+    log_dir: Path,
+    session_timeout_s: Callable[[int], float],
+    max_sessions: int,
+    nice: int = 0,
+    on_session_end: Callable[[SessionResult], None] | None = None,
+    env: dict[str, str] | None = None,
+) -> SoakRun:
+    """Run sessions until ``remaining()`` is 0 (or ``max_sessions``), injecting ``plan`` on the way.
+
+    ``make_argv(resume, episodes)`` builds the CLI's argv (starting with ``lerobot-record`` or
+    ``lerobot-rollout``); ``resume_possible()`` says whether the dataset exists yet; ``env`` is added to
+    the sessions' environment.
+    """
+    run = SoakRun(faults_planned=len(plan))
+    pending = sorted(plan, key=lambda s: s.attempt)
+    due: list[tuple[float, FaultSpec]] = []
+    started = time.monotonic()
+    sampler = RssSampler(lambda: bridge.pid if bridge.is_running() else None)
+    tail = EventTail(events_path)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+
+    def poll_events() -> None:
+        for ev in tail.read():
+            if ev["event"] == "frame" and ev["index"] == 0:  # a new episode attempt starts recording
+                while pending and pending[0].attempt == run.attempts:
+                    spec = pending.pop(0)
+                    due.append((time.monotonic() + spec.offset_s, spec))
+                run.attempts += 1
+
+    def fire_due() -> None:
+        if due and not injector.busy and time.monotonic() >= due[0][0]:
+            _, spec = due.pop(0)
+            injector.inject(spec)
+            run.faults_done += 1
+
+    try:
+        for index in range(max_sessions):
+            left = remaining()
+            if left <= 0:
+                break
+            injector.wait()  # the bridge answers again before a person restarts the recording
+            if not bridge.is_running():
+                run.unplanned_bridge_exits += 1
+                bridge.start()
+            resume = resume_possible()
+            argv = make_argv(resume, left)
+            log = log_dir / f"session_{index:03d}.log"
+            cmd = [sys.executable, "-m", "lerobot_fbwm.soak.probe", f"--events={events_path}", "--", *argv]
+            if nice:
+                cmd = ["nice", "-n", str(nice), *cmd]
+            t0 = time.monotonic()
+            with open(log, "wb") as out:
+                proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
+            hung = False
+            deadline = t0 + session_timeout_s(left)
+            while proc.poll() is None:
+                poll_events()
+                fire_due()
+                if time.monotonic() > deadline:
+                    hung = True
+                    proc.send_signal(signal.SIGINT)  # what a person does first: Ctrl-C
+                    try:
+                        proc.wait(timeout=30)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+                        proc.wait()
+                    break
+                time.sleep(0.05)
+            poll_events()
+            result = SessionResult(index, resume, left, proc.returncode, time.monotonic() - t0, hung)
+            if proc.returncode != 0:
+                result.error_tail = _error_tail(log)
+            run.sessions.append(result)
+            if on_session_end is not None:
+                on_session_end(result)
+            # Faults due while no session runs (e.g. the last one ended early) still strike: the next
+            # session then connects to a bridge that is down or frozen.
+            while due and remaining() > 0:
+                fire_due()
+                if not due:
+                    break
+                time.sleep(0.05)
+        injector.wait()
+    finally:
+        sampler.stop()
+        run.bridge_rss = sampler.samples
+        run.seconds = time.monotonic() - started
+    return run
