@@ -38,16 +38,16 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
 
 from lerobot_fbwm.robots.loopback import SimBridgeProcess  # noqa: E402
 from lerobot_fbwm.soak.checkpoint import torch_threads_env  # noqa: E402
-from lerobot_fbwm.soak.faults import FaultInjector, make_plan  # noqa: E402
 from lerobot_fbwm.soak.report import (  # noqa: E402
-    parse_range,
+    add_bridge_soak_arguments,
+    bridge_soak_problems,
     print_rows,
     recording_rows,
     run_settings,
     run_soak_script,
     summarize_recording,
 )
-from lerobot_fbwm.soak.runner import run_soak  # noqa: E402
+from lerobot_fbwm.soak.runner import bridge_soak  # noqa: E402
 
 REPO_ID = "local/soak_record"
 TASK = "Pick up the red cube and place it on the green pad."
@@ -55,40 +55,15 @@ TASK = "Pick up the red cube and place it on the green pad."
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--episodes", type=int, default=200, help="episodes to end up with in the dataset")
-    p.add_argument("--faults", type=int, default=20, help="bridge faults over the run")
-    p.add_argument("--episode_time_s", type=float, default=2.0)
-    p.add_argument("--fps", type=int, default=10)
-    p.add_argument("--image_size", type=int, default=32, help="two cameras (head, wrist) of this size")
+    add_bridge_soak_arguments(p, 200, 20, "episodes to end up with in the dataset", "recording")
     p.add_argument("--video", action="store_true", help="store the cameras as video (LeRobot's default)")
-    p.add_argument("--watchdog_s", type=float, default=0.5, help="--robot.watchdog_timeout_s")
-    p.add_argument("--stall_s", type=parse_range, default=(0.2, 2.0), help="LOW,HIGH length of a stall")
-    p.add_argument(
-        "--downtime_s", type=parse_range, default=(0.2, 1.5), help="LOW,HIGH bridge downtime after a kill"
-    )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--torch_threads", type=int, default=1, help="torch threads of the child processes (OMP_NUM_THREADS)"
-    )
-    p.add_argument("--nice", type=int, default=0, help="run the recording sessions under nice -n N")
-    p.add_argument("--skip_frame_loading", action="store_true", help="check the tables, decode no frame")
     p.add_argument("--work_dir", type=Path, default=None, help="dataset and logs (default: a temp dir)")
     p.add_argument("--output", type=Path, default=Path("outputs/soak/soak_record.json"))
     return p
 
 
 def check_args(args: argparse.Namespace) -> None:
-    problems = []
-    if args.episodes < 2:
-        problems.append(f"--episodes must be >= 2, got {args.episodes}")
-    if args.faults < 0:
-        problems.append(f"--faults must be >= 0, got {args.faults}")
-    if args.episode_time_s <= 0 or args.fps <= 0 or args.watchdog_s <= 0:
-        problems.append("--episode_time_s, --fps and --watchdog_s must be > 0")
-    if args.image_size < 8:
-        problems.append(f"--image_size must be >= 8, got {args.image_size}")
-    if args.torch_threads < 1:
-        problems.append(f"--torch_threads must be >= 1, got {args.torch_threads}")
+    problems = bridge_soak_problems(args, 8)
     if problems:
         raise SystemExit("soak_record: " + "; ".join(problems))
 
@@ -134,41 +109,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     work.mkdir(parents=True, exist_ok=True)
     root, logs = work / "dataset", work / "logs"
     logs.mkdir(exist_ok=True)
-    events, bridge_events, fault_log = (
-        logs / "probe.jsonl",
-        logs / "bridge_events.jsonl",
-        logs / "faults.jsonl",
-    )
-    bridge = SimBridgeProcess(
-        f"--sim-image-size={args.image_size}x{args.image_size}",
-        f"--sim-seed={args.seed}",
-        log_path=logs / "bridge.log",
-        event_log=bridge_events,
-    )
-    plan = make_plan(
-        args.seed, args.faults, max(1, args.episodes - 1), args.episode_time_s, args.stall_s, args.downtime_s
-    )
-    injector = FaultInjector(bridge, fault_log)
-    per_episode_s = args.episode_time_s * 3 + 10  # a loaded 2-core machine saves slowly
     started = time.time()
-    bridge.start()
-    try:
-        soak = run_soak(
-            bridge,
-            injector,
-            plan,
-            events,
-            lambda resume, n: record_argv(args, bridge, root, resume, n),
-            remaining=lambda: args.episodes - episodes_on_disk(root),
-            resume_possible=lambda: (root / "meta" / "info.json").exists(),
-            log_dir=logs,
-            session_timeout_s=lambda n: 90 + n * per_episode_s,
-            max_sessions=args.faults + 10,
-            nice=args.nice,
-            env=torch_threads_env(args.torch_threads),
-        )
-    finally:
-        bridge.stop()
+    soak, plan = bridge_soak(
+        args,
+        logs,
+        lambda bridge, resume, n: record_argv(args, bridge, root, resume, n),
+        remaining=lambda: args.episodes - episodes_on_disk(root),
+        resume_possible=lambda: (root / "meta" / "info.json").exists(),
+        base_timeout_s=90,
+        threads_env=torch_threads_env(args.torch_threads),
+    )
     wall_s = time.time() - started
     summary, _ = summarize_recording(
         REPO_ID, root, logs, args.watchdog_s, soak, load_frames=not args.skip_frame_loading

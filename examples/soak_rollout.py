@@ -34,44 +34,29 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
 from lerobot_fbwm.robots.loopback import SimBridgeProcess  # noqa: E402
 from lerobot_fbwm.soak import checks  # noqa: E402
 from lerobot_fbwm.soak.checkpoint import TASK, build_checkpoint, cameras, torch_threads_env  # noqa: E402
-from lerobot_fbwm.soak.faults import FaultInjector, make_plan  # noqa: E402
 from lerobot_fbwm.soak.report import (  # noqa: E402
-    parse_range,
+    add_bridge_soak_arguments,
+    bridge_soak_problems,
     print_rows,
     recording_rows,
     run_settings,
     run_soak_script,
     summarize_recording,
 )
-from lerobot_fbwm.soak.runner import run_soak  # noqa: E402
+from lerobot_fbwm.soak.runner import bridge_soak  # noqa: E402
 
 REPO_ID = "local/rollout_soak"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--episodes", type=int, default=50, help="complete episodes to end up with")
-    p.add_argument("--faults", type=int, default=5)
-    p.add_argument("--episode_time_s", type=float, default=2.0)
-    p.add_argument("--fps", type=int, default=10)
-    p.add_argument("--image_size", type=int, default=32)
-    p.add_argument("--watchdog_s", type=float, default=0.5, help="--robot.watchdog_timeout_s")
-    p.add_argument("--stall_s", type=parse_range, default=(0.2, 2.0), help="LOW,HIGH length of a stall")
-    p.add_argument(
-        "--downtime_s", type=parse_range, default=(0.2, 1.5), help="LOW,HIGH downtime after a kill"
-    )
+    add_bridge_soak_arguments(p, 50, 5, "complete episodes to end up with", "rollout")
     p.add_argument("--guidance", default="feedback", help="--policy.guidance of the rollout")
     p.add_argument("--checkpoint", type=Path, default=None, help="an fbwm pretrained_model directory")
     p.add_argument("--demos", type=Path, default=None, help="train on this r1lite_follower dataset (root)")
     p.add_argument("--demos_repo_id", default="local/soak_demos")
     p.add_argument("--demo_episodes", type=int, default=2)
     p.add_argument("--train_steps", type=int, default=2)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--torch_threads", type=int, default=1, help="torch threads of the child processes (OMP_NUM_THREADS)"
-    )
-    p.add_argument("--nice", type=int, default=0, help="run the rollout sessions under nice -n N")
-    p.add_argument("--skip_frame_loading", action="store_true", help="check the tables, decode no frame")
     p.add_argument(
         "--work_dir", type=Path, default=None, help="datasets, checkpoint and logs (default: temp)"
     )
@@ -80,23 +65,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def check_args(args: argparse.Namespace) -> None:
-    problems = []
-    if args.episodes < 2:
-        problems.append(f"--episodes must be >= 2, got {args.episodes}")
-    if args.faults < 0:
-        problems.append(f"--faults must be >= 0, got {args.faults}")
-    if args.episode_time_s <= 0 or args.fps <= 0 or args.watchdog_s <= 0:
-        problems.append("--episode_time_s, --fps and --watchdog_s must be > 0")
-    if args.image_size < 32:
-        problems.append(f"--image_size must be >= 32 (the policy's ResNet), got {args.image_size}")
+    problems = bridge_soak_problems(args, 32, " (the policy's ResNet)")
     if args.checkpoint is not None and not (args.checkpoint / "config.json").is_file():
         problems.append(
             f"--checkpoint {args.checkpoint} has no config.json: pass a pretrained_model directory"
         )
     if args.demos is not None and not (args.demos / "meta" / "info.json").is_file():
         problems.append(f"--demos {args.demos} is not a LeRobot dataset (no meta/info.json)")
-    if args.torch_threads < 1:
-        problems.append(f"--torch_threads must be >= 1, got {args.torch_threads}")
     if problems:
         raise SystemExit("soak_rollout: " + "; ".join(problems))
 
@@ -166,36 +141,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         torch_threads=args.torch_threads,
     )
     events = logs / "probe.jsonl"
-    bridge = SimBridgeProcess(
-        f"--sim-image-size={args.image_size}x{args.image_size}",
-        f"--sim-seed={args.seed}",
-        log_path=logs / "bridge.log",
-        event_log=logs / "bridge_events.jsonl",
-    )
-    plan = make_plan(
-        args.seed, args.faults, max(1, args.episodes - 1), args.episode_time_s, args.stall_s, args.downtime_s
-    )
-    injector = FaultInjector(bridge, logs / "faults.jsonl")
-    per_episode_s = args.episode_time_s * 3 + 10
     soak_started = time.time()
-    bridge.start()
-    try:
-        soak = run_soak(
-            bridge,
-            injector,
-            plan,
-            events,
-            lambda resume, n: rollout_argv(args, checkpoint, bridge, root, resume, n),
-            remaining=lambda: args.episodes - complete_episodes(events),
-            resume_possible=lambda: (root / "meta" / "info.json").exists(),
-            log_dir=logs,
-            session_timeout_s=lambda n: 120 + n * per_episode_s,
-            max_sessions=args.faults + 10,
-            nice=args.nice,
-            env=torch_threads_env(args.torch_threads),
-        )
-    finally:
-        bridge.stop()
+    soak, plan = bridge_soak(
+        args,
+        logs,
+        lambda bridge, resume, n: rollout_argv(args, checkpoint, bridge, root, resume, n),
+        remaining=lambda: args.episodes - complete_episodes(events),
+        resume_possible=lambda: (root / "meta" / "info.json").exists(),
+        base_timeout_s=120,
+        threads_env=torch_threads_env(args.torch_threads),
+    )
     soak_s = time.time() - soak_started
     summary, sessions = summarize_recording(
         REPO_ID, root, logs, args.watchdog_s, soak, load_frames=not args.skip_frame_loading

@@ -24,6 +24,45 @@ def parse_range(text: str) -> tuple[float, float]:
     return low, high
 
 
+def add_bridge_soak_arguments(
+    p: argparse.ArgumentParser, episodes: int, faults: int, episodes_help: str, sessions: str
+) -> None:
+    """The options a record and a rollout soak share: length, cameras, watchdog, the fault plan, the
+    child processes' threads and niceness."""
+    p.add_argument("--episodes", type=int, default=episodes, help=episodes_help)
+    p.add_argument("--faults", type=int, default=faults, help="bridge faults over the run")
+    p.add_argument("--episode_time_s", type=float, default=2.0)
+    p.add_argument("--fps", type=int, default=10)
+    p.add_argument("--image_size", type=int, default=32, help="two cameras (head, wrist) of this size")
+    p.add_argument("--watchdog_s", type=float, default=0.5, help="--robot.watchdog_timeout_s")
+    p.add_argument("--stall_s", type=parse_range, default=(0.2, 2.0), help="LOW,HIGH length of a stall")
+    p.add_argument(
+        "--downtime_s", type=parse_range, default=(0.2, 1.5), help="LOW,HIGH bridge downtime after a kill"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--torch_threads", type=int, default=1, help="torch threads of the child processes (OMP_NUM_THREADS)"
+    )
+    p.add_argument("--nice", type=int, default=0, help=f"run the {sessions} sessions under nice -n N")
+    p.add_argument("--skip_frame_loading", action="store_true", help="check the tables, decode no frame")
+
+
+def bridge_soak_problems(args: argparse.Namespace, min_image_size: int, why: str = "") -> list[str]:
+    """What is wrong with the shared options (``add_bridge_soak_arguments``)."""
+    problems = []
+    if args.episodes < 2:
+        problems.append(f"--episodes must be >= 2, got {args.episodes}")
+    if args.faults < 0:
+        problems.append(f"--faults must be >= 0, got {args.faults}")
+    if args.episode_time_s <= 0 or args.fps <= 0 or args.watchdog_s <= 0:
+        problems.append("--episode_time_s, --fps and --watchdog_s must be > 0")
+    if args.image_size < min_image_size:
+        problems.append(f"--image_size must be >= {min_image_size}{why}, got {args.image_size}")
+    if args.torch_threads < 1:
+        problems.append(f"--torch_threads must be >= 1, got {args.torch_threads}")
+    return problems
+
+
 def summarize_rss(samples: list[float]) -> dict[str, Any] | None:
     """First, last and largest of a series of RSS samples (MiB) and the drift last / first - 1."""
     if not samples:

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_fbwm.robots.loopback import SimBridgeProcess
-from lerobot_fbwm.soak.faults import FaultInjector, FaultSpec
+from lerobot_fbwm.soak.faults import FaultInjector, FaultSpec, make_plan
 from lerobot_fbwm.soak.probe import rss_mb
 
 
@@ -204,3 +204,47 @@ def run_soak(
         run.bridge_rss = sampler.samples
         run.seconds = time.monotonic() - started
     return run
+
+
+def bridge_soak(
+    args: Any,
+    logs: Path,
+    make_argv: Callable[[SimBridgeProcess, bool, int], list[str]],
+    remaining: Callable[[], int],
+    resume_possible: Callable[[], bool],
+    base_timeout_s: float,
+    threads_env: dict[str, str] | None = None,
+) -> tuple[SoakRun, list[FaultSpec]]:
+    """A record or rollout soak: the sim bridge, the seeded fault plan of ``args`` (``seed``, ``faults``,
+    ``episodes``, ``episode_time_s``, ``stall_s``, ``downtime_s``, ``image_size``, ``nice``) and the
+    sessions of ``make_argv(bridge, resume, episodes)`` until ``remaining()`` is 0."""
+    bridge = SimBridgeProcess(
+        f"--sim-image-size={args.image_size}x{args.image_size}",
+        f"--sim-seed={args.seed}",
+        log_path=logs / "bridge.log",
+        event_log=logs / "bridge_events.jsonl",
+    )
+    plan = make_plan(
+        args.seed, args.faults, max(1, args.episodes - 1), args.episode_time_s, args.stall_s, args.downtime_s
+    )
+    injector = FaultInjector(bridge, logs / "faults.jsonl")
+    per_episode_s = args.episode_time_s * 3 + 10  # a loaded 2-core machine saves slowly
+    bridge.start()
+    try:
+        soak = run_soak(
+            bridge,
+            injector,
+            plan,
+            logs / "probe.jsonl",
+            lambda resume, n: make_argv(bridge, resume, n),
+            remaining=remaining,
+            resume_possible=resume_possible,
+            log_dir=logs,
+            session_timeout_s=lambda n: base_timeout_s + n * per_episode_s,
+            max_sessions=args.faults + 10,
+            nice=args.nice,
+            env=threads_env,
+        )
+    finally:
+        bridge.stop()
+    return soak, plan
