@@ -259,9 +259,9 @@ class FeedbackGuide:
         return self.scored(self.latent, self.guidance_correction(), actions, self.weights())[0]
 
     def disagreement(self, actions: Tensor) -> Tensor:
-        """U(A) of every row's executed chunk (zeros for a single world model)."""
-        _, spread = self.scored(self.latent, self.guidance_correction(), actions, self.weights())
-        return torch.zeros(actions.shape[0], device=actions.device) if spread is None else spread
+        """U(A) of every row's executed chunk (zeros for a single world model); no expert search."""
+        members = self.member_predictions(self.latent, self.guidance_correction(), actions)
+        return disagreement(members, self.weights())
 
     def trusted(self, spread: Tensor, reference: Tensor) -> Tensor:
         """The disagreement gate: True where U <= kappa * U(reference) (everywhere without a gate)."""

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from lerobot_fbwm.soak.checkpoint import TINY_POLICY
+from lerobot_fbwm.soak.checkpoint import TINY_POLICY, TINY_TRAIN
 
 STATE_DIM, GOAL_DIM = 4, 2
 FPS = 10
@@ -34,14 +34,7 @@ def diffusion_flags() -> list[str]:
     ]
 
 
-TINY_TRAIN_FLAGS = [
-    "--dataset.video_backend=pyav",
-    "--batch_size=8",
-    "--num_workers=0",
-    "--log_freq=1",
-    "--wandb.enable=false",
-    "--env_eval_freq=0",
-]
+TINY_TRAIN_FLAGS = TINY_TRAIN
 
 
 def make_synthetic_dataset(

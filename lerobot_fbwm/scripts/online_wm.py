@@ -356,6 +356,11 @@ def online_round(
     }
 
 
+def unperturbed(env: EnvConfig) -> EnvConfig:
+    """``env`` without the initial-joint perturbation (as it is, for an env that has none)."""
+    return dataclasses.replace(env, joint_noise_std=0.0) if hasattr(env, "joint_noise_std") else env
+
+
 def rollout_envs(
     env: EnvConfig, seeds: list[int], unperturbed_share: float
 ) -> list[tuple[EnvConfig, list[int]]]:
@@ -365,7 +370,7 @@ def rollout_envs(
         raise ValueError(f"--unperturbed_share needs an env with `joint_noise_std`; {env.type} has none.")
     parts = []
     if count:
-        parts.append((dataclasses.replace(env, joint_noise_std=0.0), seeds[:count]))
+        parts.append((unperturbed(env), seeds[:count]))
     if count < len(seeds):
         parts.append((env, seeds[count:]))
     return parts
@@ -411,9 +416,7 @@ def run_online_rounds(
         summary = online_round(current, training_data, rollouts, round_dir, steps, batch_size, train_flags)
         current = Path(summary["checkpoint"])
         if calibration_episodes:
-            calibration_env = (
-                dataclasses.replace(env, joint_noise_std=0.0) if hasattr(env, "joint_noise_std") else env
-            )
+            calibration_env = unperturbed(env)
             calibration_seeds = list(range(start + 500, start + 500 + calibration_episodes))
             calibrated = calibrate_checkpoint_on_rollouts(
                 current, calibration_env, calibration_seeds, rollout_batch_size

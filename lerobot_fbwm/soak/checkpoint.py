@@ -26,6 +26,15 @@ TINY_POLICY = [
     "--policy.controllability_num_states=20",
     "--policy.controllability_num_actions=8",
 ]
+# Offline, CPU-sized lerobot-train settings of that tiny policy's runs.
+TINY_TRAIN = [
+    "--dataset.video_backend=pyav",
+    "--batch_size=8",
+    "--num_workers=0",
+    "--log_freq=1",
+    "--wandb.enable=false",
+    "--env_eval_freq=0",
+]
 
 
 def cameras(size: int, names: tuple[str, ...] = ("head", "wrist")) -> str:
@@ -109,12 +118,7 @@ def build_checkpoint(
             f"--dataset.repo_id={repo_id}",
             f"--dataset.root={demos}",
             *TINY_POLICY,
-            "--dataset.video_backend=pyav",
-            "--batch_size=8",
-            "--num_workers=0",
-            "--log_freq=1",
-            "--wandb.enable=false",
-            "--env_eval_freq=0",
+            *TINY_TRAIN,
             f"--steps={train_steps}",
             f"--save_freq={train_steps}",
             f"--output_dir={out}",
