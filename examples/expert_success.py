@@ -1,9 +1,10 @@
 """Success of the scripted experts over N seeded episodes per task, in-distribution and at sigma = 0.1.
 
-    python examples/expert_success.py [--episodes 100] [--output expert_success.json]
+    python examples/expert_success.py [--episodes 100] [--output expert_success.json] [--demo_style varied]
 
 Episode ``i`` uses seed ``seed0 + i`` for both sigmas, so the two rows of a task share their scenes and
-differ only in the initial-joint perturbation. Success = ``info["is_success"]`` when the episode ends
+differ only in the initial-joint perturbation. ``--demo_style varied`` draws each episode's variation
+from its seed (FetchPickAndPlace and the R1-Lite tasks; FetchPush has the scripted style only). Success = ``info["is_success"]`` when the episode ends
 (the envs terminate on success; gymnasium's TimeLimit truncates at the task's cap).
 """
 
@@ -27,11 +28,14 @@ from lerobot_fbwm.envs.spec import FETCH_TASKS, R1LITE_TASKS  # noqa: E402
 GYM_IDS = [t.gym_id for t in R1LITE_TASKS.values()] + [t.gym_id for t in FETCH_TASKS.values()]
 
 
-def evaluate(gym_id: str, sigma: float, episodes: int, seed0: int) -> dict:
+def evaluate(gym_id: str, sigma: float, episodes: int, seed0: int, style: str = "scripted") -> dict:
     env = gym.make(gym_id, joint_noise_std=sigma)
-    expert = make_expert(env)
+    expert = make_expert(env, style)
     start = time.perf_counter()
-    results = [rollout_expert(env, expert, seed0 + i) for i in range(episodes)]
+    results = []
+    for i in range(episodes):
+        expert.seed(seed0 + i)
+        results.append(rollout_expert(env, expert, seed0 + i))
     elapsed = time.perf_counter() - start
     env.close()
     successes = [ok for ok, _ in results]
@@ -42,7 +46,9 @@ def evaluate(gym_id: str, sigma: float, episodes: int, seed0: int) -> dict:
         "episodes": episodes,
         "success_rate": float(np.mean(successes)),
         "failed_seeds": [seed0 + i for i, ok in enumerate(successes) if not ok],
+        "demo_style": style,
         "mean_steps_to_success": float(np.mean(steps)) if steps else None,
+        "std_steps_to_success": float(np.std(steps)) if steps else None,
         "max_episode_steps": env.spec.max_episode_steps,
         "sec_per_episode": elapsed / episodes,
     }
@@ -54,12 +60,14 @@ def main() -> None:
     parser.add_argument("--seed0", type=int, default=1000)
     parser.add_argument("--sigmas", type=float, nargs="+", default=[0.0, 0.1])
     parser.add_argument("--output", default="expert_success.json")
+    parser.add_argument("--demo_style", default="scripted", choices=["scripted", "varied"])
     args = parser.parse_args()
+    gym_ids = [g for g in GYM_IDS if args.demo_style == "scripted" or "Push" not in g]
     rows = []
     print(f"{'env':38s} {'sigma':>5s} {'success':>8s} {'steps':>6s} {'s/ep':>6s}")
-    for gym_id in GYM_IDS:
+    for gym_id in gym_ids:
         for sigma in args.sigmas:
-            row = evaluate(gym_id, sigma, args.episodes, args.seed0)
+            row = evaluate(gym_id, sigma, args.episodes, args.seed0, args.demo_style)
             rows.append(row)
             steps = row["mean_steps_to_success"]
             print(

@@ -14,6 +14,7 @@ robot plugin's sim transport.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any, Protocol
 
@@ -28,22 +29,43 @@ class Expert(Protocol):
 
     action_names: tuple[str, ...]
 
+    def seed(self, seed: int | None) -> None: ...  # the next reset's draw (varied style)
+
     def reset(self) -> None: ...
+
+    @property
+    def phase_name(self) -> str: ...
 
     def act(self, observation: Any = None) -> np.ndarray: ...
 
 
-def make_expert(env: gym.Env) -> Expert:
-    """The scripted expert for ``env`` (any of this package's envs, wrapped or not)."""
+# Demo styles: "scripted" (deterministic, the existing rows) and "varied" (what a proficient human
+# teleoperator varies, drawn per episode from the seed given to ``expert.seed``).
+DEMO_STYLES = ("scripted", "varied")
+
+
+def check_demo_style(style: str) -> str:
+    if style not in DEMO_STYLES:
+        raise ValueError(f"unknown demo style {style!r}; choose one of {list(DEMO_STYLES)}")
+    return style
+
+
+def make_expert(env: gym.Env, style: str = "scripted") -> Expert:
+    """The scripted expert for ``env`` (any of this package's envs, wrapped or not), in demo ``style``."""
     from lerobot_fbwm.envs.r1lite import R1LiteEnv
 
+    check_demo_style(style)
     base = env.unwrapped
     if isinstance(base, R1LiteEnv):
-        return R1LiteExpert(base)
+        return R1LiteExpert(base, style)
     from lerobot_fbwm.envs.fetch import FetchOODEnv
 
     if isinstance(base, FetchOODEnv):
-        return FetchPushExpert(base) if base.task_name == "push" else FetchPickAndPlaceExpert(base)
+        if base.task_name == "push":
+            if style != "scripted":
+                raise ValueError("FetchPush has only the scripted demo style")
+            return FetchPushExpert(base)
+        return FetchPickAndPlaceExpert(base, style)
     raise TypeError(f"no scripted expert for {type(base).__name__}")
 
 
@@ -66,9 +88,14 @@ class PerturbedExpert:
 
     def seed(self, seed: int | None) -> None:
         self.rng = np.random.default_rng(seed)
+        self.expert.seed(seed)
 
     def reset(self) -> None:
         self.expert.reset()
+
+    @property
+    def phase_name(self) -> str:
+        return self.expert.phase_name
 
     def act(self, observation: Any = None) -> np.ndarray:
         action = np.asarray(self.expert.act(observation))
@@ -132,26 +159,84 @@ class _Phase(IntEnum):
     DONE = 7  # every cube placed: hold still
 
 
+@dataclass(frozen=True)
+class R1LiteVariation:
+    """What one R1-Lite demo varies; the defaults are the scripted style's constants.
+
+    ``step_m``: the Cartesian step cap (the speed), scaled per phase by ``phase_speed``. ``via_point``:
+    offset (m) from the first hover point of a point visited first (approach direction and height).
+    ``grasp_offset``: grasp point relative to the cube centre, along x, y (within what the 10 cm open
+    fingers still close on). ``pause_share``: the chance of a 1-3 step pause at each phase change.
+    ``reapproach``: the first descent aims ``miss`` (m) beside the cube, stops half-way down and goes back
+    to the hover point.
+    """
+
+    step_m: float = 0.04
+    phase_speed: tuple[float, ...] = (1.0,) * 8
+    hover_height: float = 0.10
+    carry_height: float = 0.12
+    via_point: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    grasp_offset: tuple[float, float] = (0.0, 0.0)
+    close_steps: int = 4
+    pause_share: float = 0.0
+    reapproach: bool = False
+    miss: tuple[float, float] = (0.0, 0.0)
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator) -> R1LiteVariation:
+        """A proficient teleoperator's episode (measured: >= 95 % success ID and at sigma = 0.1)."""
+        angle, miss_angle = rng.uniform(0.0, 2 * np.pi, 2)
+        radius = rng.uniform(0.0, 0.08) if rng.random() < 0.7 else 0.0
+        return cls(
+            step_m=float(rng.uniform(0.025, 0.05)),
+            phase_speed=tuple(float(v) for v in rng.uniform(0.7, 1.0, 8)),
+            hover_height=float(rng.uniform(0.07, 0.14)),
+            carry_height=float(rng.uniform(0.09, 0.16)),
+            via_point=(radius * np.cos(angle), radius * np.sin(angle), float(rng.uniform(0.0, 0.06))),
+            grasp_offset=tuple(float(v) for v in rng.uniform(-0.006, 0.006, 2)),
+            close_steps=int(rng.integers(3, 7)),
+            pause_share=0.25,
+            reapproach=bool(rng.random() < 0.15),
+            miss=(0.025 * np.cos(miss_angle), 0.025 * np.sin(miss_angle)),
+        )
+
+
 class R1LiteExpert:
     """Closed-loop Cartesian waypoints (hover, descend, close, lift, carry, lower, release) per cube, in
-    task order, turned into joint targets by damped-least-squares IK. Steps are capped at 4 cm."""
+    task order, turned into joint targets by damped-least-squares IK. Steps are capped at 4 cm.
 
-    STEP_M = 0.04
-    HOVER_HEIGHT, CARRY_HEIGHT = 0.10, 0.12
-    CLOSE_STEPS, RELEASE_STEPS = 4, 3
+    ``style="varied"`` draws an :class:`R1LiteVariation` per episode from the seed given to
+    :meth:`seed` (call it before :meth:`reset`); ``"scripted"`` always uses the defaults.
+    """
+
+    RELEASE_STEPS = 3
     WAYPOINT_TIMEOUT = 25  # steps before accepting the closest reachable hover/carry waypoint
 
-    def __init__(self, env: Any) -> None:
+    def __init__(self, env: Any, style: str = "scripted") -> None:
         from lerobot_fbwm.envs import r1lite
 
         self._r1 = r1lite
         self.env = env.unwrapped
         self.action_names = self.env.action_names
+        self.style = check_demo_style(style)
+        self._rng = np.random.default_rng(0)
+        self.variation = R1LiteVariation()
         self.reset()
 
+    def seed(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+
     def reset(self) -> None:
-        self.phase, self.object_index, self._phase_steps = _Phase.HOVER, 0, 0
+        if self.style == "varied":
+            self.variation = R1LiteVariation.draw(self._rng)
+        self.phase, self.object_index, self._phase_steps, self._pause = _Phase.HOVER, 0, 0, 0
+        self._via_pending = any(self.variation.via_point)
+        self._reapproach_pending = self.variation.reapproach
         self._q_cmd: np.ndarray | None = None
+
+    @property
+    def phase_name(self) -> str:
+        return self.phase.name.lower()
 
     def act(self, observation: Any = None) -> np.ndarray:
         """Action in the env's action mode (``delta``: targets minus the measured joints)."""
@@ -169,11 +254,15 @@ class R1LiteExpert:
             return np.append(self._q_cmd, r1.GRIPPER_OPEN)
         cube = env.cube_position(self.object_index)
         pad = env.pad_position(self.object_index)
-        grip = env.grip_position()
         waypoint, gripper = self._waypoint(cube, pad)
+        if self._pause:  # hold the last joint targets
+            self._pause -= 1
+            return np.append(self._q_cmd, gripper)
+        grip = env.grip_position()
         delta = waypoint - grip
         distance = float(np.linalg.norm(delta))
-        next_point = grip + delta * min(1.0, self.STEP_M / max(distance, 1e-9))
+        step = self.variation.step_m * self.variation.phase_speed[self.phase]
+        next_point = grip + delta * min(1.0, step / max(distance, 1e-9))
         yaw = (env.cube_yaw(self.object_index) + np.pi / 4) % (np.pi / 2) - np.pi / 4
         self._q_cmd = env.kinematics.solve(
             next_point,
@@ -187,40 +276,59 @@ class R1LiteExpert:
         return np.append(self._q_cmd, gripper)
 
     def _waypoint(self, cube: np.ndarray, pad: np.ndarray) -> tuple[np.ndarray, float]:
-        r1, phase = self._r1, self.phase
+        r1, phase, v = self._r1, self.phase, self.variation
         grasp_z = r1.CUBE_HALF - 0.004
         place_z = r1.CUBE_HALF + 0.01
         closed = r1.GRIPPER_CLOSED
+        grasp = cube + np.array([*v.grasp_offset, 0.0])
+        if self._reapproach_pending:
+            grasp[:2] += v.miss
         table = {
-            _Phase.HOVER: (cube, self.HOVER_HEIGHT, r1.GRIPPER_OPEN),
-            _Phase.DESCEND: (cube, grasp_z, r1.GRIPPER_OPEN),
-            _Phase.CLOSE: (cube, grasp_z, closed),
-            _Phase.LIFT: (cube, self.CARRY_HEIGHT, closed),
-            _Phase.CARRY: (pad, self.CARRY_HEIGHT, closed),
+            _Phase.HOVER: (grasp, v.hover_height, r1.GRIPPER_OPEN),
+            _Phase.DESCEND: (grasp, grasp_z, r1.GRIPPER_OPEN),
+            _Phase.CLOSE: (grasp, grasp_z, closed),
+            _Phase.LIFT: (cube, v.carry_height, closed),
+            _Phase.CARRY: (pad, v.carry_height, closed),
             _Phase.LOWER: (pad, place_z, closed),
         }
         if phase == _Phase.RELEASE:  # open in place first, then back off upwards
-            height = place_z if self._phase_steps < self.RELEASE_STEPS else self.CARRY_HEIGHT
+            height = place_z if self._phase_steps < self.RELEASE_STEPS else v.carry_height
             return np.array([pad[0], pad[1], height]), r1.GRIPPER_OPEN
         anchor, height, gripper = table[phase]
-        return np.array([anchor[0], anchor[1], height]), gripper
+        point = np.array([anchor[0], anchor[1], height])
+        if phase == _Phase.HOVER and self._via_pending:
+            point += np.asarray(v.via_point)
+        return point, gripper
 
     def _next(self, phase: _Phase) -> None:
         self.phase, self._phase_steps = phase, 0
+        share = self.variation.pause_share
+        if share and self._rng.random() < share:
+            self._pause = int(self._rng.integers(1, 4))
 
     def _advance(self, distance: float, cube: np.ndarray) -> None:
         phase, k, dropped = self.phase, self._phase_steps, cube[2] < self._r1.CUBE_HALF + 0.005
         if phase in (_Phase.HOVER, _Phase.CARRY) and k > self.WAYPOINT_TIMEOUT:
             distance = 0.0
         tolerance = 0.012 if phase in (_Phase.DESCEND, _Phase.LOWER) else 0.02
-        if phase == _Phase.CLOSE:
-            if k >= self.CLOSE_STEPS:
+        if phase == _Phase.HOVER and self._via_pending and distance < 0.03:
+            self._via_pending, self._phase_steps = False, 0  # via-point passed: now the hover point
+        elif (
+            phase == _Phase.DESCEND
+            and self._reapproach_pending
+            and (self.env.grip_position()[2] < (self.variation.hover_height + self._r1.CUBE_HALF) / 2)
+        ):
+            self._reapproach_pending = False  # misaligned: back up and line up again
+            self._next(_Phase.HOVER)
+        elif phase == _Phase.CLOSE:
+            if k >= self.variation.close_steps:
                 self._next(_Phase.LIFT)
         elif phase in (_Phase.LIFT, _Phase.CARRY) and dropped and k > 6:
             self._next(_Phase.HOVER)  # the cube slipped out: grasp it again
         elif phase == _Phase.RELEASE:
             if k > self.RELEASE_STEPS and distance < 0.02:
                 self.object_index += 1
+                self._via_pending = False
                 self._next(
                     _Phase.HOVER if self.object_index < self.env.task_spec.num_objects else _Phase.DONE
                 )
@@ -241,6 +349,9 @@ class _FetchExpert:
         self.env = env.unwrapped
         self.reset()
 
+    def seed(self, seed: int | None) -> None:
+        """Scripted style: nothing to draw."""
+
     def reset(self) -> None:
         raise NotImplementedError
 
@@ -252,33 +363,136 @@ class _FetchExpert:
         raise NotImplementedError
 
 
+@dataclass(frozen=True)
+class FetchPickVariation:
+    """What one Fetch pick-and-place demo varies; the defaults are the scripted style's constants.
+
+    ``via_point``: offset (m) from the hover point of a point visited first (approach direction and
+    height; zero: straight to the hover point). ``grasp_offset``: grasp point relative to the block
+    centre. ``gain`` / ``speed_cap``: the proportional gain and the saturation of each displacement
+    command (the speed profile); each phase also scales the cap by its own ``phase_speed`` factor.
+    ``lift_height``: lift this far above the grasp before carrying (0: carry straight). ``pause_share``:
+    the chance of a 1-3 step pause at each phase change. ``reapproach``: the first descent aims
+    ``miss`` (m) beside the block, stops half-way down and goes back to the hover point (a correction).
+    """
+
+    hover_height: float = 0.06
+    via_point: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    grasp_offset: tuple[float, float, float] = (0.0, 0.0, -0.005)
+    gain: float = 10.0
+    speed_cap: float = 1.0
+    phase_speed: tuple[float, ...] = (1.0,) * 6
+    close_steps: int = 3
+    lift_height: float = 0.0
+    pause_share: float = 0.0
+    reapproach: bool = False
+    miss: tuple[float, float] = (0.0, 0.0)
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator) -> FetchPickVariation:
+        """A proficient teleoperator's episode (measured: >= 95 % success ID and at sigma = 0.1)."""
+        angle = rng.uniform(0.0, 2 * np.pi)
+        radius = rng.uniform(0.0, 0.06) if rng.random() < 0.7 else 0.0
+        miss_angle = rng.uniform(0.0, 2 * np.pi)
+        return cls(
+            hover_height=float(rng.uniform(0.04, 0.10)),
+            via_point=(radius * np.cos(angle), radius * np.sin(angle), float(rng.uniform(0.01, 0.06))),
+            grasp_offset=(*rng.uniform(-0.008, 0.008, 2), float(rng.uniform(-0.012, 0.0))),
+            gain=float(rng.uniform(8.0, 16.0)),
+            speed_cap=float(rng.uniform(0.7, 1.0)),
+            phase_speed=tuple(float(v) for v in rng.uniform(0.8, 1.0, 6)),
+            close_steps=int(rng.integers(2, 5)),
+            lift_height=float(rng.uniform(0.0, 0.06)) if rng.random() < 0.5 else 0.0,
+            pause_share=0.25,
+            reapproach=bool(rng.random() < 0.15),
+            miss=(0.015 * np.cos(miss_angle), 0.015 * np.sin(miss_angle)),
+        )
+
+
 class FetchPickAndPlaceExpert(_FetchExpert):
-    """Hover over the block, descend, close for 3 steps, carry to the goal; retry if the block drops."""
+    """Hover over the block, descend, close, carry to the goal; retry if the block drops.
+
+    ``style="varied"`` draws a :class:`FetchPickVariation` per episode from the seed given to
+    :meth:`seed` (call it before :meth:`reset`); ``"scripted"`` always uses the defaults.
+    """
+
+    VIA, HOVER, DESCEND, CLOSE, LIFT, CARRY = range(6)
+    VIA_TIMEOUT = 8  # steps: a via-point is a passing point, not a target to settle on
+    PHASE_NAMES = ("via", "hover", "descend", "close", "lift", "carry")
+
+    def __init__(self, env: Any, style: str = "scripted") -> None:
+        self.style = check_demo_style(style)
+        self._rng = np.random.default_rng(0)
+        self.variation = FetchPickVariation()
+        super().__init__(env)
+
+    def seed(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
 
     def reset(self) -> None:
-        self.phase, self._close_steps = 0, 0
+        if self.style == "varied":
+            self.variation = FetchPickVariation.draw(self._rng)
+        self._reapproach_pending = self.variation.reapproach
+        self._start(self.VIA if any(self.variation.via_point) else self.HOVER, pause=False)
+        self._gripper = 1.0
+
+    @property
+    def phase_name(self) -> str:
+        return self.PHASE_NAMES[self.phase]
+
+    def _start(self, phase: int, pause: bool = True) -> None:
+        self.phase, self._phase_steps = phase, 0
+        share = self.variation.pause_share
+        self._pause = int(self._rng.integers(1, 4)) if pause and share and self._rng.random() < share else 0
+
+    def _move(self, target: np.ndarray, grip: np.ndarray) -> np.ndarray:
+        v = self.variation
+        cap = v.speed_cap * v.phase_speed[self.phase]
+        return np.clip((target - grip) * v.gain, -cap, cap)
 
     def _act(self, grip: np.ndarray, obj: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        action = np.zeros(4)
-        if self.phase == 0:  # hover
-            target = obj + np.array([0.0, 0.0, 0.06])
-            action[:3], action[3] = _toward(target, grip), 1.0
-            if np.linalg.norm((target - grip)[:2]) < 0.01 and abs(target[2] - grip[2]) < 0.02:
-                self.phase = 1
-        elif self.phase == 1:  # descend
-            target = obj + np.array([0.0, 0.0, -0.005])
-            action[:3], action[3] = _toward(target, grip), 1.0
-            if np.linalg.norm(target - grip) < 0.01:
-                self.phase = 2
-        elif self.phase == 2:  # close
-            action[:3], action[3] = _toward(obj, grip), -1.0
-            self._close_steps += 1
-            if self._close_steps >= 3:
-                self.phase = 3
+        v, action = self.variation, np.zeros(4)
+        if self._pause:  # hold still, gripper as it was
+            self._pause -= 1
+            action[3] = self._gripper
+            return action
+        hover = obj + np.array([0.0, 0.0, v.hover_height])
+        self._phase_steps += 1
+        if self.phase == self.VIA:
+            target = hover + np.asarray(v.via_point)
+            action[:3], action[3] = self._move(target, grip), 1.0
+            if np.linalg.norm(target - grip) < 0.02 or self._phase_steps >= self.VIA_TIMEOUT:
+                self._start(self.HOVER)
+        elif self.phase == self.HOVER:
+            action[:3], action[3] = self._move(hover, grip), 1.0
+            if np.linalg.norm((hover - grip)[:2]) < 0.01 and abs(hover[2] - grip[2]) < 0.02:
+                self._start(self.DESCEND)
+        elif self.phase == self.DESCEND:
+            target = obj + np.asarray(v.grasp_offset)
+            if self._reapproach_pending:
+                target[:2] += v.miss
+            action[:3], action[3] = self._move(target, grip), 1.0
+            if self._reapproach_pending and grip[2] - obj[2] < v.hover_height / 2:
+                self._reapproach_pending = False  # misaligned: back up and line up again
+                self._start(self.HOVER)
+            elif np.linalg.norm(target - grip) < 0.01:
+                self._start(self.CLOSE, pause=False)
+        elif self.phase == self.CLOSE:
+            action[:3], action[3] = self._move(obj, grip), -1.0
+            if self._phase_steps >= v.close_steps:
+                self._lift_z = obj[2] + v.lift_height  # fixed: the block rises with the gripper
+                self._start(self.LIFT if v.lift_height else self.CARRY)
+        elif self.phase == self.LIFT:
+            target = np.array([grip[0], grip[1], self._lift_z])
+            action[:3], action[3] = self._move(target, grip), -1.0
+            if abs(target[2] - grip[2]) < 0.02:
+                self._start(self.CARRY)
         else:  # carry: move the block (not the gripper) onto the goal
-            action[:3], action[3] = _toward(goal + (grip - obj), grip), -1.0
-            if np.linalg.norm(obj - grip) > 0.04:
-                self.reset()
+            action[:3], action[3] = self._move(goal + (grip - obj), grip), -1.0
+        if self.phase >= self.LIFT and np.linalg.norm(obj - grip) > 0.04:
+            self._reapproach_pending = False
+            self._start(self.VIA if any(v.via_point) else self.HOVER, pause=False)  # dropped: again
+        self._gripper = action[3]
         return action
 
 
@@ -293,6 +507,10 @@ class FetchPushExpert(_FetchExpert):
 
     def reset(self) -> None:
         self.mode = "approach"
+
+    @property
+    def phase_name(self) -> str:
+        return self.mode
 
     def _act(self, grip: np.ndarray, obj: np.ndarray, goal: np.ndarray) -> np.ndarray:
         to_goal = (goal - obj)[:2]

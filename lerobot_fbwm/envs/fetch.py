@@ -173,6 +173,10 @@ class FetchOODEnv(gym.Env):
         observation = self._raw["observation"]
         return observation[_GRIP_POS].copy(), observation[_OBJ_POS].copy(), self._raw["desired_goal"].copy()
 
+    def grip_position(self) -> np.ndarray:
+        """The gripper's position (m), as :meth:`R1LiteEnv.grip_position`."""
+        return self._raw["observation"][_GRIP_POS].copy()
+
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
         self._raw, _ = self.fetch.reset(seed=seed)

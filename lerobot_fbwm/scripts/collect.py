@@ -17,6 +17,13 @@ the task (lower, release) would never be the current frame of a training sample.
 policy's ``horizon``; 0 ends episodes at the success step. The loop runs as fast as the
 simulator allows (not paced to real time). Python use: :func:`collect`.
 
+``--demo_style=varied`` draws, per episode from its seed, what a proficient teleoperator varies: the
+approach direction and height (a via-point), the speed profile, the grasp offset, short pauses and an
+occasional corrective re-approach (``envs/experts.py``: ``FetchPickVariation``, ``R1LiteVariation``).
+The default ``scripted`` style is deterministic. The summary's ``variety()`` measures the spread: per
+phase of the expert, the std of its duration over the kept episodes, and the std / mean of the episode
+length and of the gripper's path length.
+
 ``--action_noise_std`` (one value, or one per action dimension, in the env's action units) records
 *perturbed-execution* episodes instead of demonstrations: every step executes the expert's action plus
 Gaussian noise of that std (clipped to the action space), and the frame records the action that was
@@ -30,6 +37,7 @@ the diffusion loss and out of the expert memory. Failed episodes are kept like s
 # No `from __future__ import annotations`: lerobot's parser.wrap and draccus read real annotation types.
 import logging
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,6 +84,23 @@ class CollectConfig:
     # Perturbed execution (world-model-only data): Gaussian noise std added to every executed action,
     # one value or one per action dimension, in the env's action units; None records clean demos.
     action_noise_std: list[float] | None = None
+    # Demo style: scripted (deterministic) or varied (seeded per episode; see the module docstring).
+    demo_style: str = "scripted"
+
+
+@dataclass
+class EpisodeTrace:
+    """What the variety measures need from one kept episode (up to its success step)."""
+
+    steps: int
+    phase_steps: dict[str, int]
+    path_length_m: float
+
+
+def _spread(values: Sequence[float]) -> dict[str, float]:
+    array = np.asarray(values, dtype=np.float64)
+    mean = float(array.mean())
+    return {"mean": mean, "std": float(array.std()), "cv": float(array.std() / mean) if mean else 0.0}
 
 
 @dataclass
@@ -85,6 +110,20 @@ class CollectSummary:
     episodes_attempted: int
     successes: int
     elapsed_s: float
+    traces: list[EpisodeTrace] = field(default_factory=list)
+
+    def variety(self) -> dict[str, Any]:
+        """Spread of the kept episodes: their length and gripper path length (mean, std, cv = std /
+        mean), and per expert phase the spread of its duration (episodes without the phase count 0)."""
+        if not self.traces:
+            return {}
+        phases = sorted({name for trace in self.traces for name in trace.phase_steps})
+        return {
+            "episodes": len(self.traces),
+            "steps": _spread([t.steps for t in self.traces]),
+            "path_length_m": _spread([t.path_length_m for t in self.traces]),
+            "phase_steps": {n: _spread([t.phase_steps.get(n, 0) for t in self.traces]) for n in phases},
+        }
 
     @property
     def success_rate(self) -> float:
@@ -112,16 +151,24 @@ def _observation_value(observation: dict[str, Any], env_key: str) -> np.ndarray:
 
 def _rollout(
     env: Any, expert: Any, seed: int, observation_keys: dict[str, str], post_success_steps: int
-) -> tuple[list[dict], bool]:
-    """One expert episode as dataset frames (observation before each action), and whether it succeeded."""
+) -> tuple[list[dict], bool, EpisodeTrace]:
+    """One expert episode as dataset frames (observation before each action), whether it succeeded,
+    and its trace."""
     frames: list[dict[str, Any]] = []
+    phases: list[str] = []
+    grips: list[np.ndarray] = []
 
     def record(observation: dict[str, Any], action: np.ndarray) -> None:
         frame = {key: _observation_value(observation, env_key) for env_key, key in observation_keys.items()}
         frames.append({**frame, "action": np.asarray(action, dtype=np.float32)})
+        # The phase the action was chosen in, the gripper where it was chosen.
+        phases.append(expert.phase_name)
+        grips.append(env.unwrapped.grip_position())
 
-    success, _ = rollout_expert(env, expert, seed, on_step=record, post_success_steps=post_success_steps)
-    return frames, success
+    success, steps = rollout_expert(env, expert, seed, on_step=record, post_success_steps=post_success_steps)
+    path = np.linalg.norm(np.diff(np.asarray(grips[: steps + 1]), axis=0), axis=-1).sum()
+    trace = EpisodeTrace(steps, dict(Counter(phases[:steps])), float(path))
+    return frames, success, trace
 
 
 def collect(
@@ -137,11 +184,13 @@ def collect(
     progress: bool = True,
     post_success_steps: int = DEFAULT_POST_SUCCESS_STEPS,
     action_noise_std: Sequence[float] | float | None = None,
+    demo_style: str = "scripted",
 ) -> CollectSummary:
     """Roll out the scripted expert of ``env_cfg``'s task and write the kept episodes to a new dataset.
 
     ``action_noise_std``: record perturbed-execution episodes (see the module docstring); the noise of
-    episode ``i`` is seeded with ``seed + i``, like its scene.
+    episode ``i`` is seeded with ``seed + i``, like its scene. ``demo_style``: ``scripted`` or ``varied``
+    (each episode's variation is drawn from the same seed).
     """
     if not isinstance(env_cfg, SimEnvConfig):
         raise TypeError(f"--env.type={env_cfg.type} has no scripted expert; use r1lite_sim or fetch_ood")
@@ -150,7 +199,7 @@ def collect(
     max_attempts = max_attempts if max_attempts is not None else 2 * num_episodes + 10
     env = env_cfg.make_env()
     try:
-        expert = make_expert(env)
+        expert = make_expert(env, demo_style)
         if action_noise_std is not None:
             expert = PerturbedExpert(expert, action_noise_std, env.action_space)
         dataset = LeRobotDataset.create(
@@ -164,14 +213,14 @@ def collect(
         observation_keys = {k: v for k, v in env_cfg.features_map.items() if k != "action"}
         task = env_cfg.task_description
         kept = attempted = successes = 0
+        traces: list[EpisodeTrace] = []
         start = time.perf_counter()
         with tqdm(
             total=num_episodes, desc=f"collecting {env_cfg.type}/{env_cfg.task}", disable=not progress
         ) as bar:
             while kept < num_episodes and attempted < max_attempts:
-                if isinstance(expert, PerturbedExpert):
-                    expert.seed(seed + attempted)
-                frames, success = _rollout(
+                expert.seed(seed + attempted)
+                frames, success, trace = _rollout(
                     env, expert, seed + attempted, observation_keys, post_success_steps
                 )
                 attempted += 1
@@ -180,6 +229,7 @@ def collect(
                     for frame in frames:
                         dataset.add_frame({**frame, "task": task})
                     dataset.save_episode()
+                    traces.append(trace)
                     kept += 1
                     bar.update(1)
                 bar.set_postfix(attempted=attempted, success=f"{successes / attempted:.0%}")
@@ -189,7 +239,7 @@ def collect(
         env.close()
     if kept < num_episodes:
         logger.warning("only %d of %d episodes kept after %d attempts", kept, num_episodes, attempted)
-    return CollectSummary(dataset, kept, attempted, successes, elapsed)
+    return CollectSummary(dataset, kept, attempted, successes, elapsed, traces)
 
 
 @parser.wrap()
@@ -205,6 +255,7 @@ def collect_cli(cfg: CollectConfig) -> CollectSummary:
         max_attempts=cfg.max_attempts,
         post_success_steps=cfg.post_success_steps,
         action_noise_std=cfg.action_noise_std,
+        demo_style=cfg.demo_style,
     )
     print(summary.line())
     return summary
