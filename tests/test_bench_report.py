@@ -195,7 +195,8 @@ def meeting_results() -> dict:
         "mixed_bc": 7,
         "filtered_bc": 8,
     }
-    return _results(ood, id_, (0.012, 0.003))
+    # 91.7 % on the rollout metric: 82 % beyond the 52.8 % that white residuals give.
+    return _results(ood, id_, (0.012, 0.001))
 
 
 @pytest.fixture
@@ -338,7 +339,7 @@ def test_write_report_writes_real_pngs_and_tables_from_the_numbers(meeting_resul
     assert _table_row(markdown, "Base") == "| Base | 0.90 (9/10) [0.60, 0.98] | 0.20 (2/10) [0.06, 0.51] |"
     assert "0.30 (3/10) [0.11, 0.60]" in _table_row(markdown, "+ Action-aware (ours)")
     rollout = markdown.split("**Rollout**", 1)[1]
-    assert _table_row(rollout, "OOD") == "| OOD | 10 | 0.012 | 0.003 | 75.0 % | 52.8 % |"
+    assert _table_row(rollout, "OOD") == "| OOD | 10 | 0.012 | 0.001 | 91.7 % | 52.8 % |"
     assert "Not run" not in markdown
     # Tuning: the chosen configuration is the marked row.
     # Tuning: one section per guided method; its chosen configuration is the marked row.
@@ -371,7 +372,7 @@ def test_targets_missed_case_names_the_gaps(missing_results, tmp_path):
     markdown = report.write_report(missing_results, tmp_path)["report"].read_text()
     statuses = _target_statuses(markdown)
     assert statuses == {
-        "OOD latent-MSE reduction ≥ 70 %": "MISSED",
+        "OOD latent-MSE reduction ≥ 70 % beyond white residuals": "MISSED",
         "One-step latent-MSE reduction ≥ 0 with the calibrated gain": "MISSED",
         "OOD success: Ours ≥ Base + 10 points and ≥ Std. guidance": "MISSED",
         "ID success: Ours ≥ Base − 3 points": "MISSED",
@@ -379,7 +380,7 @@ def test_targets_missed_case_names_the_gaps(missing_results, tmp_path):
         "Guidance tuned on validation seeds disjoint from the test seeds": "MISSED",
     }
     analysis = markdown.split("### Why targets were missed", 1)[1]
-    assert "50.0 %, 20.0 points short of the 70 % target" in analysis
+    assert "by -5.9 %, 75.9 points short of the 70 % target" in analysis
     assert "(0.50) is 10.0 points below Std. guidance (0.60)" in analysis  # Base + 10 points itself is met
     assert "40.0 points below Base (0.90)" in analysis
     assert "+ Feedback WM (0.30) is 10.0 points below Base (0.40)" in analysis
@@ -415,7 +416,7 @@ def test_missing_methods_and_optional_parts_are_left_out(meeting_results, tmp_pa
         == "| OOD, rollout-enhanced WM | — | 0.02 | 0.004 | 80.0 % | — |"
     )
     statuses = _target_statuses(markdown)
-    assert statuses["OOD latent-MSE reduction ≥ 70 %"] == "MET"
+    assert statuses["OOD latent-MSE reduction ≥ 70 % beyond white residuals"] == "MET"
     assert statuses["OOD success: Ours ≥ Base + 10 points and ≥ Std. guidance"] == "NOT EVALUATED"
     assert statuses["ID success: Ours ≥ Base − 3 points"] == "NOT EVALUATED"
     assert "Std. guidance" in _table_row(markdown, "OOD success: Ours ≥ Base + 10 points and ≥ Std. guidance")
@@ -457,7 +458,7 @@ def test_success_targets_are_inconclusive_without_a_working_base_policy(meeting_
     assert checks["ID success: Ours ≥ Base − 3 points"].status == "INCONCLUSIVE"
     assert "Base ID success 0.45 < 0.50" in checks["ID success: Ours ≥ Base − 3 points"].detail
     # Targets that do not compare success rates keep their verdict.
-    assert checks["OOD latent-MSE reduction ≥ 70 %"].status == "MET"
+    assert checks["OOD latent-MSE reduction ≥ 70 % beyond white residuals"].status == "MET"
 
 
 def test_plot_latent_mse_accepts_several_tasks(tmp_path):
@@ -480,12 +481,12 @@ def test_report_leads_with_one_step_and_gives_the_white_residual_reference(meeti
         "**One-step**" in one_step
         and _table_row(one_step, "OOD") == "| OOD | 10 | 0.002 | 0.0025 | -25.0 % |"
     )
-    assert _table_row(rollout, "OOD") == "| OOD | 10 | 0.012 | 0.003 | 75.0 % | 52.8 % |"
+    assert _table_row(rollout, "OOD") == "| OOD | 10 | 0.012 | 0.001 | 91.7 % | 52.8 % |"
     assert _table_row(rollout, "ID") == "| ID | 10 | 0.004 | 0.002 | 50.0 % | — |"  # no reference stored
     # The target is checked on the rollout numbers; the one-step reduction leads, the reference follows.
-    target = _table_row(markdown, "OOD latent-MSE reduction ≥ 70 %")
-    assert "one-step reduction -25.0 %; rollout reduction 75.0 %" in target
-    assert "white-residual reference 52.8 %" in target
+    target = _table_row(markdown, "OOD latent-MSE reduction ≥ 70 % beyond white residuals")
+    assert "one-step reduction -25.0 %; rollout reduction 91.7 %" in target
+    assert "white-residual reference 52.8 %, beyond it 82.3 %" in target
     table = report.format_table(meeting_results)
     assert (
         "Latent MSE, one-step (OOD, 10 episodes): open-loop 0.002, feedback 0.0025, reduction -25.0 %"
@@ -685,3 +686,18 @@ def test_decomposition_table_and_headroom_come_from_the_oracle_rows(meeting_resu
     assert "Oracle headroom (OOD, 10 episodes): Base 0.30, best oracle row 0.70" in report.format_table(
         results
     )
+
+
+def test_rollout_reduction_counts_only_beyond_the_white_residual_reference(meeting_results):
+    # The FetchPickAndPlace report's numbers: 85.2 % on the rollout metric, 66.9 % from white residuals
+    # alone; beyond them 1 - 0.148 / 0.331 = 55 %, short of 70 %.
+    entry = meeting_results["latent_mse"]["ood"]
+    entry.update(open_loop=1.0, feedback=0.148, reduction=0.852, white_residual_reduction=0.669)
+    check = {c.name: c for c in report.check_targets(meeting_results)}[
+        "OOD latent-MSE reduction ≥ 70 % beyond white residuals"
+    ]
+    assert check.status == "MISSED"
+    assert "beyond it 55.3 %" in check.detail
+    entry.update(feedback=0.05, reduction=0.95)  # 1 - 0.05 / 0.331 = 84.9 %
+    check = {c.name: c for c in report.check_targets(meeting_results)}[check.name]
+    assert check.status == "MET" and "beyond it 84.9 %" in check.detail

@@ -197,3 +197,30 @@ def test_import_is_light_and_pixels_default_to_egl_when_mujoco_gl_is_unset() -> 
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split()[-4:] == ["egl", "(32,", "32,", "3)"]
+
+
+@pytest.mark.parametrize("task", ["fetch_pick_place_images", "r1lite_pick_place_images"])
+def test_image_bench_tasks_observe_no_privileged_state(task: str) -> None:
+    """Cameras plus proprioception: no object, cube, pad or goal entry reaches the policy, and what the
+    state vector holds does not move when only the scene does."""
+    from lerobot_fbwm.bench.pipeline import make_env_config
+    from lerobot_fbwm.bench.presets import task_observations
+
+    assert task_observations(task) == "images"
+    cfg = make_env_config(task, 0.0, image_size=64)
+    assert cfg.image_size == 64
+    assert set(cfg.features) == {"action", "agent_pos", *(f"pixels/{cam}" for cam in cfg.cameras)}
+    assert "observation.environment_state" not in cfg.features_map.values()
+    state_names = cfg.vector_names()["agent_pos"]
+    assert not [n for n in state_names if any(w in n for w in ("object", "cube", "pad", "goal", "stage"))]
+    env = cfg.make_env()
+    try:
+        first, _ = env.reset(seed=1)
+        second, _ = env.reset(seed=2)  # another scene, the same (unperturbed) robot start
+    finally:
+        env.close()
+    assert set(first) == {"agent_pos", "pixels"}
+    np.testing.assert_allclose(first["agent_pos"], second["agent_pos"], atol=1e-6)
+    cam = cfg.cameras[0]
+    assert first["pixels"][cam].shape == (64, 64, 3)
+    assert np.abs(first["pixels"][cam].astype(int) - second["pixels"][cam]).mean() > 0.5

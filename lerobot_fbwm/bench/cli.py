@@ -75,6 +75,10 @@ class PresetOverrides:
     ensemble_steps: int | None = None
     ensemble_penalty: float | None = None
     ensemble_gate: float | None = None
+    # Expert demo style (scripted or varied), camera size of image tasks, and their extra policy flags.
+    demo_style: str | None = None
+    image_size: int | None = None
+    image_policy_flags: list[str] | None = None
 
     def overrides(self) -> dict[str, Any]:
         return {
@@ -88,9 +92,10 @@ class PresetOverrides:
 class BenchConfig(PresetOverrides):
     # Where stages, data, checkpoints, results.json, report.md and the plots go (required).
     output_dir: Path | None = None
-    # Preset: quick or full.
+    # Preset: quick, full or regime (40 varied demos, every method row, CPU-sized images).
     preset: str = "quick"
-    # Task: r1lite_pick_place, r1lite_two_stage, fetch_pick_place, r1lite_pick_place_images.
+    # Task: r1lite_pick_place, r1lite_two_stage, fetch_pick_place, r1lite_pick_place_images,
+    # fetch_pick_place_images.
     task: str = "r1lite_pick_place"
     # JSON file with preset overrides (the flags above win).
     config: Path | None = None

@@ -60,6 +60,7 @@ from lerobot_fbwm.bench.presets import (
     VALIDATION_SEED,
     WORLD_MODEL_DATA_SEED,
     BenchPreset,
+    task_observations,
 )
 from lerobot_fbwm.bench.stats import (
     mcnemar_exact,
@@ -90,11 +91,14 @@ PROBE_DESCRIPTION = (
 )
 
 
-def make_env_config(task: str, joint_noise_std: float):
+def make_env_config(task: str, joint_noise_std: float, image_size: int | None = None):
+    """The env config of a bench task; ``image_size`` replaces an image task's camera size."""
     from lerobot.envs.configs import EnvConfig
 
     spec = dict(TASKS[task])
     env_cls = EnvConfig.get_choice_class(spec.pop("type"))
+    if image_size is not None and task_observations(task) == "images":
+        spec["image_size"] = image_size
     return env_cls(**spec, joint_noise_std=joint_noise_std)
 
 
@@ -270,6 +274,8 @@ class Benchmark:
     ):
         if task not in TASKS:
             raise ValueError(f"Unknown task {task!r}; choose one of {sorted(TASKS)}.")
+        if task_observations(task) == "images" and preset.image_policy_flags:
+            preset = preset.with_overrides(policy_flags=[*preset.policy_flags, *preset.image_policy_flags])
         self.task, self.preset_name, self.preset = task, preset_name, preset
         self.output_dir = Path(output_dir)
         self.output_dir.mkdir(parents=True, exist_ok=True)
@@ -278,7 +284,10 @@ class Benchmark:
         self.validation_seeds = list(range(VALIDATION_SEED, VALIDATION_SEED + preset.validation_episodes))
         self.test_seeds = list(range(TEST_SEED, TEST_SEED + preset.eval_episodes))
         self.oracle_seeds = self.test_seeds[: preset.oracle_episodes or preset.eval_episodes]
-        self.envs = {"id": make_env_config(task, 0.0), "ood": make_env_config(task, OOD_JOINT_NOISE_STD)}
+        self.envs = {
+            setting: make_env_config(task, noise, preset.image_size)
+            for setting, noise in (("id", 0.0), ("ood", OOD_JOINT_NOISE_STD))
+        }
         spec = TASKS[task]
         self.phase_classifier = phase_classifier(spec["type"], spec["task"], spec["obs_type"])
         self.methods = methods_to_run(preset.rollout_baselines)
@@ -316,13 +325,26 @@ class Benchmark:
         return repo_id, root, summary
 
     def collect_demos(self) -> dict[str, Any]:
-        repo_id, root, summary = self._collect("demos", self.preset.num_demos, DEMO_SEED)
+        repo_id, root, summary = self._collect(
+            "demos", self.preset.num_demos, DEMO_SEED, demo_style=self.preset.demo_style
+        )
         return {
             "repo_id": repo_id,
             "root": str(root),
             "kept": summary.episodes_kept,
             "attempted": summary.episodes_attempted,
             "expert_success_rate": summary.success_rate,
+            "demo_style": self.preset.demo_style,
+            "variety": summary.variety(),
+        }
+
+    def regime(self, demos: dict[str, Any]) -> dict[str, Any]:
+        """What the policy observes, from how many demos of which style (the paper: images, 20 % of
+        the proficient-human demos)."""
+        return {
+            "observations": task_observations(self.task),
+            "num_demos": demos["kept"],
+            "demo_style": demos.get("demo_style", "scripted"),
         }
 
     def collect_world_model_data(self, demos: dict[str, Any]) -> dict[str, Any]:
@@ -846,6 +868,7 @@ class Benchmark:
         return {
             "task": self.task,
             "preset": self.preset_name,
+            "regime": self.regime(demos),
             "command": self.command,
             "versions": package_versions(),
             "config": {

@@ -43,7 +43,20 @@ TASKS: dict[str, dict[str, Any]] = {
         "action_mode": "absolute",
         "image_size": 96,
     },
+    # One 96x96 close-up camera + proprioception (gripper position, fingers, velocities); no object or
+    # goal state. The regime preset shrinks it to CPU size (image_size, crop).
+    "fetch_pick_place_images": {
+        "type": "fetch_ood",
+        "task": "FetchPickAndPlace-v4",
+        "obs_type": "pixels_agent_pos",
+        "image_size": 96,
+    },
 }
+
+
+def task_observations(task: str) -> str:
+    """``images`` or ``state``: what a bench task's policy observes besides proprioception."""
+    return "state" if TASKS[task]["obs_type"] == "state" else "images"
 
 
 @dataclass
@@ -98,6 +111,13 @@ class BenchPreset:
     ensemble_steps: int | None = None
     ensemble_penalty: float = 1.0
     ensemble_gate: float | None = None
+    # Demo style of the expert demos: "scripted" (deterministic) or "varied" (what a proficient human
+    # teleoperator varies, seeded per episode; envs/experts.py).
+    demo_style: str = "scripted"
+    # Camera size of image tasks (None: the task's own); state tasks ignore it.
+    image_size: int | None = None
+    # lerobot-train --policy.* flags added on image tasks only (the vision encoder's size).
+    image_policy_flags: list[str] = field(default_factory=list)
 
     def with_overrides(self, **overrides: Any) -> BenchPreset:
         return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})
@@ -127,6 +147,12 @@ CPU_POLICY_FLAGS = [
     "--policy.wm_heads=4",
     "--policy.wm_depth=2",
 ]
+
+# The paper's regime on CPU: 40 varied demos (the paper trains on 20 % of Robomimic's 200 proficient-human
+# demos) and every method row. Image tasks run at CPU size: one 64 px camera, a 56 px random crop and
+# LeRobot's ResNet-18 (fbwm's defaults: no pretrained weights, group norm); 96 px with two cameras costs
+# 3.6-3.9 s per step.
+REGIME_IMAGE_FLAGS = ["--policy.crop_shape=[56,56]"]
 
 PRESETS: dict[str, BenchPreset] = {
     # Quick: 100 demos x 4000 steps (r1lite pick_place, test seeds, guidance off: ID / OOD 0.50 / 0.45 at
@@ -169,5 +195,26 @@ PRESETS: dict[str, BenchPreset] = {
         retrain_steps=2000,
         policy_flags=CPU_POLICY_FLAGS,
         calibration_episodes=50,
+    ),
+    "regime": BenchPreset(
+        num_demos=40,
+        demo_style="varied",
+        train_steps=4000,
+        batch_size=32,
+        eval_episodes=100,
+        validation_episodes=20,
+        eval_batch_size=50,
+        guidance_strengths=[0.0, 0.01, 0.03, 0.1, 0.3],
+        guidance_steps=[3],
+        feedback_gains=[0.5],
+        betas=[0.5],
+        rollout_baselines=True,
+        rollout_checkpoints=2,
+        rollout_episodes=20,
+        retrain_steps=1000,
+        policy_flags=CPU_POLICY_FLAGS,
+        oracle_candidate_noise=0.2,
+        image_size=64,
+        image_policy_flags=REGIME_IMAGE_FLAGS,
     ),
 }

@@ -141,6 +141,7 @@ def _section_header(results: Mapping[str, Any]) -> list[str]:
         json.dumps(results.get("config", {}), indent=2, default=str),
         "```",
         "",
+        *_regime_lines(results),
         "## Seeds",
         "",
         f"- Validation (guidance tuning only), {len(seeds.get('validation') or [])} seeds: "
@@ -148,6 +149,32 @@ def _section_header(results: Mapping[str, Any]) -> list[str]:
         f"- Test (every reported number), {len(seeds.get('test') or [])} seeds: `{seeds.get('test', 'not recorded')}`",
         "",
     ]
+
+
+def _regime_lines(results: Mapping[str, Any]) -> list[str]:
+    """What the policy observes, from how many demos of which style, and how varied the demos are."""
+    regime = results.get("regime")
+    if not regime:
+        return []
+    lines = [
+        "## Regime",
+        "",
+        f"- Observations: {regime['observations']} (+ proprioception); "
+        f"{regime['num_demos']} demos, {regime['demo_style']} style.",
+    ]
+    variety = ((results.get("config") or {}).get("demos") or {}).get("variety")
+    if variety:
+        steps, path = variety["steps"], variety["path_length_m"]
+        phases = ", ".join(
+            f"{name} {spread['mean']:.1f} ± {spread['std']:.1f}"
+            for name, spread in variety["phase_steps"].items()
+        )
+        lines += [
+            f"- Demo variety ({variety['episodes']} episodes, mean ± std): length {steps['mean']:.1f} ± "
+            f"{steps['std']:.1f} steps, gripper path {path['mean']:.3f} ± {path['std']:.3f} m; "
+            f"steps per phase: {phases}.",
+        ]
+    return [*lines, ""]
 
 
 def _section_results(

@@ -120,22 +120,31 @@ def _require(methods: Mapping[str, dict], split: str, keys: tuple[str, ...]) -> 
 
 
 def _check_mse_reduction(results: Mapping[str, Any], methods: Mapping[str, dict]) -> TargetCheck:
-    name = f"OOD latent-MSE reduction ≥ {100 * MSE_REDUCTION_TARGET:.0f} %"
+    """The rollout reduction counts beyond what white residuals give by construction: with gain L, a
+    feedback observer whose one-step residuals are white already removes ``white_residual_reduction``
+    of the rollout MSE (stats.white_residual_reduction). The target is on the rest: the feedback MSE is
+    at most 30 % of what white residuals would leave, 1 - (1 - r) / (1 - r_white) >= 70 %."""
+    name = f"OOD latent-MSE reduction ≥ {100 * MSE_REDUCTION_TARGET:.0f} % beyond white residuals"
     entry = (results.get("latent_mse") or {}).get("ood")
     reduction = entry_reduction(entry) if entry else None
     if reduction is None:
         return TargetCheck(name, NOT_EVALUATED, "no OOD latent-MSE measurement in the results")
+    white = entry.get("white_residual_reduction")
+    excess = reduction if white is None or white >= 1 else 1 - (1 - reduction) / (1 - white)
     detail = f"rollout reduction {100 * reduction:.1f} % (open-loop {fmt(entry.get('open_loop'))}, feedback {fmt(entry.get('feedback'))})"
-    if entry.get("white_residual_reduction") is not None:
-        detail += f", white-residual reference {percent(entry['white_residual_reduction'])}"
+    if white is not None:
+        detail += f", white-residual reference {percent(white)}, beyond it {100 * excess:.1f} %"
+    else:
+        detail += " (no white-residual reference: the raw rollout reduction counts)"
     one_step = (results.get("latent_mse_one_step") or {}).get("ood")
     if one_step and entry_reduction(one_step) is not None:
         detail = f"one-step reduction {100 * entry_reduction(one_step):.1f} %; {detail}"
     gaps = []
-    if reduction < MSE_REDUCTION_TARGET - _TOLERANCE:
+    if excess < MSE_REDUCTION_TARGET - _TOLERANCE:
         gaps.append(
-            f"The feedback world model reduces the OOD latent prediction MSE by {100 * reduction:.1f} %, "
-            f"{100 * (MSE_REDUCTION_TARGET - reduction):.1f} points short of the {100 * MSE_REDUCTION_TARGET:.0f} % target."
+            f"Beyond what white residuals give, the feedback world model reduces the OOD latent rollout MSE "
+            f"by {100 * excess:.1f} %, {100 * (MSE_REDUCTION_TARGET - excess):.1f} points short of the "
+            f"{100 * MSE_REDUCTION_TARGET:.0f} % target."
         )
     return _verdict(name, detail, gaps)
 
