@@ -1,4 +1,4 @@
-"""Task phases of test episodes, from observed object states (bench/phases.py)."""
+"""Task phases of test episodes, from their replayed object states (bench/phases.py)."""
 
 from __future__ import annotations
 
@@ -67,10 +67,9 @@ def test_fetch_phases():
 
 
 def test_classifier_per_bench_task():
-    assert phase_classifier("r1lite_sim", "pick_place", "state") is not None
-    assert phase_classifier("fetch_ood", "FetchPickAndPlace-v4", "state") is fetch_phase
-    assert phase_classifier("r1lite_sim", "pick_place", "pixels_agent_pos") is None  # no object state
-    assert phase_classifier("fetch_ood", "FetchPush-v4", "state") is None
+    assert phase_classifier("r1lite_sim", "pick_place") is not None
+    assert phase_classifier("fetch_ood", "FetchPickAndPlace-v4") is fetch_phase
+    assert phase_classifier("fetch_ood", "FetchPush-v4") is None
 
 
 @pytest.mark.parametrize("num_objects", [1, 2])
@@ -79,3 +78,33 @@ def test_r1lite_classifier_reads_the_env_state_columns_it_claims(num_objects):
     path = [(0.3, 0.1, REST), (0.3, 0.1, UP), (0.3, 0.1, REST)]
     phase = r1lite_phase(num_objects)(_r1lite(path, num_objects=num_objects), False)
     assert phase.endswith("on its pad, not released")
+
+
+@pytest.mark.parametrize("task", ["fetch_pick_place_images", "r1lite_pick_place_images"])
+def test_image_episodes_replay_to_their_own_states(task: str) -> None:
+    """The phases of an image task come from replaying its seed and executed actions: exactly the
+    states the episode went through, although its observations never held them."""
+    from lerobot_fbwm.bench.phases import replayed_environment_states
+    from lerobot_fbwm.bench.pipeline import make_env_config
+
+    images = make_env_config(task, 0.1, image_size=32)
+    env = images.make_env()
+    space = env.action_space
+    rng = np.random.default_rng(0)
+    actions = np.clip(
+        np.cumsum(0.2 * rng.standard_normal((12, *space.shape)), axis=0) + space.sample(),
+        space.low,
+        space.high,
+    ).astype(np.float32)
+    observation, _ = env.reset(seed=7)
+    assert "environment_state" not in observation
+    states, arm = [env.unwrapped.environment_state()], [observation["agent_pos"]]
+    for action in actions:
+        observation, *_ = env.step(action)
+        states.append(env.unwrapped.environment_state())
+        arm.append(observation["agent_pos"])
+    env.close()
+    assert np.abs(arm[-1] - arm[0]).max() > 1e-3  # the arm moved
+    replayed = replayed_environment_states(images, 7, actions)
+    assert replayed.shape == (13, len(states[0]))
+    np.testing.assert_array_equal(replayed, np.stack(states))

@@ -149,7 +149,7 @@ def test_two_stage_counts_only_in_order_and_released() -> None:
     _place_cube(env, 0, env.pad_position(0)[:2])
     assert _hold_open(env) == {"is_success": False, "stage": 1}
     _, reward, terminated, _, info = env.step(np.append(np.zeros(6), 100.0))
-    assert not info["is_success"] and env._environment_state()[-1] == 1.0  # stage flag in the state
+    assert not info["is_success"] and env.environment_state()[-1] == 1.0  # stage flag in the state
     _place_cube(env, 1, env.pad_position(1)[:2])
     _, reward, terminated, _, info = env.step(np.append(np.zeros(6), 100.0))
     assert info == {"is_success": True, "stage": 2} and terminated and reward == 1.0

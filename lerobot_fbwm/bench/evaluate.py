@@ -17,9 +17,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from lerobot.utils.constants import OBS_ENV_STATE
 
-from lerobot_fbwm.bench.phases import PhaseClassifier
+from lerobot_fbwm.bench.phases import PhaseClassifier, replayed_environment_states
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
@@ -150,15 +149,17 @@ class PolicyEvaluator:
         result = EpisodeBatchResult()
         chunk = self.policy.config.n_action_steps
         memory = self.policy.expert_memory
-        observe = phase_classifier is not None
-        for batch_seeds, data, last_step in self.rollout_batches(setting, seeds, return_observations=observe):
+        for batch_seeds, data, last_step in self.rollout_batches(setting, seeds):
             history = self.policy.observer.history
             errors = self.policy.observer.prediction_errors()
             for b in range(len(batch_seeds)):
                 result.successes.append(bool(data["success"][b, : last_step[b] + 1].any()))
-                if observe:
-                    # Observations 0 .. last + 1: the last one follows the episode's final action.
-                    states = data["observation"][OBS_ENV_STATE][b, : last_step[b] + 2].numpy()
+                if phase_classifier is not None:
+                    # States 0 .. last + 1, replayed rather than observed: the vector env resets on the
+                    # step that ends an episode (SAME_STEP autoreset), so the observation after its final
+                    # action shows the next scene, and image tasks observe no object state at all.
+                    actions = data["action"][b, : last_step[b] + 1].numpy()
+                    states = replayed_environment_states(self.env_configs[setting], batch_seeds[b], actions)
                     result.phases.append(phase_classifier(states, result.successes[-1]))
                 result.residual_chains.append(episode_residuals(history, b, int(last_step[b]), chunk))
                 if not memory.is_empty:

@@ -3,12 +3,16 @@
 A diagnostic for the analysis of a missed success target: a perturbed start that spoils the grasp
 calls for a different fix than one that drops the object on the way. Each classifier takes one
 episode's ``observation.environment_state`` in physical units, (T, S) up to its last observation, and
-whether it succeeded. Image-only tasks observe no object state and get no classifier.
+whether it succeeded. The states are replayed from the episode's seed and executed actions in the same
+env (:func:`replayed_environment_states`; the simulators are deterministic), which reports them through
+``environment_state()``: on image tasks the policy never observes them, and on every task the vector
+env's observation after an episode's final action is already the next scene's reset.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -66,10 +70,24 @@ def fetch_phase(states: np.ndarray, success: bool) -> str:
     return "block moved, goal missed"
 
 
-def phase_classifier(env_type: str, task: str, obs_type: str) -> PhaseClassifier | None:
-    """The classifier of a bench task's env, or None where its observations hold no object state."""
-    if obs_type != "state":
-        return None
+def replayed_environment_states(env_config: Any, seed: int, actions: np.ndarray) -> np.ndarray:
+    """The privileged state of an episode, (T + 1, S), replayed from its ``seed`` and its T executed
+    ``actions`` (env units) in ``env_config``'s env. The very same env, cameras included: rendering runs
+    ``mj_forward``, which changes the solver's warm start, so a camera-less twin drifts by millimetres."""
+    env = env_config.make_env()
+    try:
+        env.reset(seed=seed)
+        states = [env.unwrapped.environment_state()]
+        for action in np.asarray(actions):
+            env.step(action)
+            states.append(env.unwrapped.environment_state())
+    finally:
+        env.close()
+    return np.stack(states)
+
+
+def phase_classifier(env_type: str, task: str) -> PhaseClassifier | None:
+    """The classifier of a bench task's env (state or image observations alike), or None."""
     if env_type == "r1lite_sim":
         return r1lite_phase(2 if task == "two_stage" else 1)
     if env_type == "fetch_ood" and "PickAndPlace" in task:

@@ -289,7 +289,7 @@ class Benchmark:
             for setting, noise in (("id", 0.0), ("ood", OOD_JOINT_NOISE_STD))
         }
         spec = TASKS[task]
-        self.phase_classifier = phase_classifier(spec["type"], spec["task"], spec["obs_type"])
+        self.phase_classifier = phase_classifier(spec["type"], spec["task"])
         self.methods = methods_to_run(preset.rollout_baselines)
         # collect + train + calibrate on own rollouts + tune, one eval per method and setting, the oracle
         # rows per setting; with the rollout-data baselines also the rollouts, one merge per augmented

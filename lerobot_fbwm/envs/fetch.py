@@ -195,11 +195,17 @@ class FetchOODEnv(gym.Env):
         agent_pos = np.concatenate([raw[_GRIP_POS], raw[_GRIPPER_STATE], raw[_GRIP_VELP], raw[_GRIPPER_VEL]])
         obs: dict[str, Any] = {"agent_pos": agent_pos.astype(np.float32)}
         if self.obs_type == "state":
-            parts = [raw[_OBJ_POS], raw[_OBJ_ROT], raw[_OBJ_VELP], raw[_OBJ_VELR], self._raw["desired_goal"]]
-            obs["environment_state"] = np.concatenate(parts).astype(np.float32)
+            obs["environment_state"] = self.environment_state()
         else:
             obs["pixels"] = {FETCH_CAMERAS[0]: self._render_frame()}
         return obs
+
+    def environment_state(self) -> np.ndarray:
+        """The privileged object and goal state (``FETCH_ENVIRONMENT_STATE_NAMES``), whatever the
+        observation type: the ``state`` observation, and the bench's failure phases on image tasks."""
+        raw = self._raw["observation"]
+        parts = [raw[_OBJ_POS], raw[_OBJ_ROT], raw[_OBJ_VELP], raw[_OBJ_VELR], self._raw["desired_goal"]]
+        return np.concatenate(parts).astype(np.float32)
 
     def _render_frame(self) -> np.ndarray:
         try:

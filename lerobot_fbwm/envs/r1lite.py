@@ -473,12 +473,14 @@ class R1LiteEnv(gym.Env):
             "agent_pos": np.append(self.joint_positions(), self.gripper_position()).astype(np.float32)
         }
         if self.obs_type == "state":
-            obs["environment_state"] = self._environment_state()
+            obs["environment_state"] = self.environment_state()
         else:
             obs["pixels"] = self.render_cameras(self.image_size)
         return obs
 
-    def _environment_state(self) -> np.ndarray:
+    def environment_state(self) -> np.ndarray:
+        """The privileged object state (``environment_state_names``), whatever the observation type:
+        the ``state`` observation, and the bench's failure phases on image tasks."""
         n = self.task_spec.num_objects
         values: list[float] = []
         for i in range(n):
