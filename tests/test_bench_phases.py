@@ -105,6 +105,10 @@ def test_image_episodes_replay_to_their_own_states(task: str) -> None:
         arm.append(observation["agent_pos"])
     env.close()
     assert np.abs(arm[-1] - arm[0]).max() > 1e-3  # the arm moved
-    replayed = replayed_environment_states(images, 7, actions)
+    replay_env = images.make_env()
+    other = replayed_environment_states(replay_env, 8, actions[::-1])  # the env is reused across episodes
+    replayed = replayed_environment_states(replay_env, 7, actions)
+    replay_env.close()
     assert replayed.shape == (13, len(states[0]))
     np.testing.assert_array_equal(replayed, np.stack(states))
+    assert np.abs(other - replayed).max() > 0

@@ -149,6 +149,8 @@ class PolicyEvaluator:
         result = EpisodeBatchResult()
         chunk = self.policy.config.n_action_steps
         memory = self.policy.expert_memory
+        # One replay env for the phases, reused across the episodes of this call (closed below).
+        replay_env = self.env_configs[setting].make_env() if phase_classifier is not None else None
         for batch_seeds, data, last_step in self.rollout_batches(setting, seeds):
             history = self.policy.observer.history
             errors = self.policy.observer.prediction_errors()
@@ -159,7 +161,7 @@ class PolicyEvaluator:
                     # step that ends an episode (SAME_STEP autoreset), so the observation after its final
                     # action shows the next scene, and image tasks observe no object state at all.
                     actions = data["action"][b, : last_step[b] + 1].numpy()
-                    states = replayed_environment_states(self.env_configs[setting], batch_seeds[b], actions)
+                    states = replayed_environment_states(replay_env, batch_seeds[b], actions)
                     result.phases.append(phase_classifier(states, result.successes[-1]))
                 result.residual_chains.append(episode_residuals(history, b, int(last_step[b]), chunk))
                 if not memory.is_empty:
@@ -184,6 +186,8 @@ class PolicyEvaluator:
                         },
                         "residual_norms": [float(e[b]) for e in history["residual_norm"][:steps]],
                     }
+        if replay_env is not None:
+            replay_env.close()
         # Padded episodes of a partial last batch are in these means too; they repeat a real seed.
         result.sampler = self.policy.guide.diagnostics.pop()
         # A batch samples chunks until its last episode ends, so the sampler's running means also count

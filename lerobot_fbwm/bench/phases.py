@@ -70,19 +70,17 @@ def fetch_phase(states: np.ndarray, success: bool) -> str:
     return "block moved, goal missed"
 
 
-def replayed_environment_states(env_config: Any, seed: int, actions: np.ndarray) -> np.ndarray:
+def replayed_environment_states(env: Any, seed: int, actions: np.ndarray) -> np.ndarray:
     """The privileged state of an episode, (T + 1, S), replayed from its ``seed`` and its T executed
-    ``actions`` (env units) in ``env_config``'s env. The very same env, cameras included: rendering runs
-    ``mj_forward``, which changes the solver's warm start, so a camera-less twin drifts by millimetres."""
-    env = env_config.make_env()
-    try:
-        env.reset(seed=seed)
-        states = [env.unwrapped.environment_state()]
-        for action in np.asarray(actions):
-            env.step(action)
-            states.append(env.unwrapped.environment_state())
-    finally:
-        env.close()
+    ``actions`` (env units) in ``env``, one env of the episode's own config (``make_env()``), reused
+    across episodes: ``reset(seed)`` restores the whole simulation. The very same config, cameras
+    included: rendering runs ``mj_forward``, which changes the solver's warm start, so a camera-less
+    twin drifts by millimetres."""
+    env.reset(seed=seed)
+    states = [env.unwrapped.environment_state()]
+    for action in np.asarray(actions):
+        env.step(action)
+        states.append(env.unwrapped.environment_state())
     return np.stack(states)
 
 
