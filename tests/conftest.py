@@ -1,9 +1,15 @@
-"""Test-wide setup: offline Hub, private LeRobot home, CPU rendering, tiny datasets."""
+"""Test-wide setup: offline Hub, private LeRobot home, CPU rendering, tiny datasets, and the `slow`
+marker on every test that trains (the developer's `pytest` deselects them, `-m ""` runs them)."""
 
 from __future__ import annotations
 
+import functools
+import inspect
 import os
 import tempfile
+import types
+from collections.abc import Callable
+from pathlib import Path
 
 # Must happen before huggingface_hub / lerobot are imported (both read these at import time).
 _HOME = tempfile.mkdtemp(prefix="fbwm_tests_home_")
@@ -17,6 +23,126 @@ os.environ.setdefault("WANDB_MODE", "disabled")
 import pytest  # noqa: E402
 
 from tests.fbwm_helpers import make_synthetic_dataset  # noqa: E402
+
+# ---------------------------------------------------------------------------------------------------
+# Tests that train are `slow`, found from the code rather than by hand, so a new test cannot forget it.
+# A test is slow when its function, a fixture it uses (transitively) or a helper either of them calls
+# (a function of the tests package, followed recursively) names a training entry point, or holds a
+# string that launches one in a subprocess.
+SLOW_FIXTURES = frozenset({"sim_checkpoints"})
+TRAINING_NAMES = frozenset(
+    {
+        "train_tiny",  # tests/fbwm_helpers.py
+        "run_lerobot_train",  # tests/fbwm_helpers.py and lerobot_fbwm/training.py
+        "lerobot_train",  # `from lerobot.scripts import lerobot_train`
+        "build_checkpoint",  # the soak's tiny checkpoint (records demos, then lerobot-train)
+        "train_world_model",  # the online world-model rounds
+        "run_online_rounds",
+        "online_round",
+    }
+)
+# A subprocess's command: the console script (possibly a path to it) or `python -m` its module.
+TRAINING_COMMANDS = ("lerobot-train", "lerobot.scripts.lerobot_train")
+
+
+def launches_training(text: str) -> bool:
+    return text in TRAINING_COMMANDS or text.endswith("/lerobot-train")
+
+
+# Scripts a test may run by file name (``"benchmark_serving.py"``): one that trains makes the test slow.
+SCRIPT_DIRS = [Path(__file__).resolve().parents[1] / folder for folder in ("examples", "tools")]
+
+
+@functools.cache
+def script_trains(name: str) -> bool:
+    for folder in SCRIPT_DIRS:
+        script = folder / Path(name).name
+        if script.is_file():
+            text = script.read_text()
+            return any(marker in text for marker in (*TRAINING_NAMES, *TRAINING_COMMANDS))
+    return False
+
+
+def _code_objects(code: types.CodeType):
+    yield code
+    for const in code.co_consts:
+        if isinstance(const, types.CodeType):
+            yield from _code_objects(const)
+
+
+def trains(function: Callable, seen: set[int] | None = None) -> bool:
+    """Whether ``function`` (or a tests-package function it names) names a training entry point."""
+    seen = set() if seen is None else seen
+    function = inspect.unwrap(function)
+    code = getattr(function, "__code__", None)
+    if code is None or id(code) in seen:
+        return False
+    seen.add(id(code))
+    module_globals = getattr(function, "__globals__", {})
+    for block in _code_objects(code):
+        if TRAINING_NAMES.intersection(block.co_names):
+            return True
+        strings = [c for c in block.co_consts if isinstance(c, str)]
+        if any(launches_training(text) for text in strings):
+            return True
+        if any(script_trains(text) for text in strings if text.endswith(".py") and "\n" not in text):
+            return True
+        for name in block.co_names:
+            helper = module_globals.get(name)
+            module = getattr(helper, "__module__", "") or ""
+            if inspect.isfunction(helper) and module.split(".")[0] == "tests" and trains(helper, seen):
+                return True
+    return False
+
+
+def item_trains(item: pytest.Item) -> bool:
+    if SLOW_FIXTURES.intersection(getattr(item, "fixturenames", ())):
+        return True
+    test_function = getattr(item, "function", None)
+    if test_function is not None and trains(test_function):
+        return True
+    definitions = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {})
+    return any(trains(defs[-1].func) for defs in definitions.values() if defs)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.get_closest_marker("slow") is None and item_trains(item):
+            item.add_marker(pytest.mark.slow)
+
+
+# A runtime guard for what the code scan cannot see (a training call reached through a library): an
+# in-process lerobot-train run inside a test that is not `slow` fails and says so.
+_CURRENT_ITEM: list[pytest.Item] = []
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    _CURRENT_ITEM[:] = [item]
+
+
+def _guard_training() -> None:
+    from lerobot.scripts import lerobot_train
+
+    original = lerobot_train.train
+    if getattr(original, "_fbwm_guarded", False):
+        return
+
+    def guarded_train(*args, **kwargs):
+        item = _CURRENT_ITEM[0] if _CURRENT_ITEM else None
+        if item is not None and item.get_closest_marker("slow") is None:
+            pytest.fail(
+                f"{item.nodeid} runs lerobot-train but is not marked slow: add the entry point it trains "
+                "through to TRAINING_NAMES in tests/conftest.py (or mark the test slow).",
+                pytrace=False,
+            )
+        return original(*args, **kwargs)
+
+    guarded_train._fbwm_guarded = True
+    lerobot_train.train = guarded_train
+
+
+_guard_training()
 
 
 @pytest.fixture(scope="session")
