@@ -116,11 +116,20 @@ class FakeBackend(Backend):
 
 
 class ServerThread:
-    def __init__(self, backend: Backend, mode: str = P.MODE_COMMAND, command_timeout_s: float = 5.0) -> None:
+    def __init__(
+        self, backend: Backend, mode: str = P.MODE_COMMAND, command_timeout_s: float = 5.0, **server_kwargs
+    ) -> None:
+        """``server_kwargs``: more ``BridgeServer`` arguments (``curve``, ``event_log``, ...)."""
         self.backend = backend
         self.state_port, self.cmd_port = free_port(), free_port()
         self.server = BridgeServer(
-            backend, mode, "127.0.0.1", self.state_port, self.cmd_port, command_timeout_s=command_timeout_s
+            backend,
+            mode,
+            "127.0.0.1",
+            self.state_port,
+            self.cmd_port,
+            command_timeout_s=command_timeout_s,
+            **server_kwargs,
         )
         self.stop_event = threading.Event()
         self.thread = threading.Thread(target=self._serve, daemon=True)

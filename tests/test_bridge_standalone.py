@@ -110,3 +110,35 @@ def test_plain_script_bridge_serves_the_sim_backend(tmp_path):
         )
     assert report["welcome"]["backend"] == "sim" and report["welcome"]["cameras"] == []
     assert len(report["last_state"]["q"]) == P.N_ARM_JOINTS
+
+
+def test_key_tool_and_bind_check_run_standalone(robot_copy, tmp_path_factory):
+    # `python3 bridge.py keys --out DIR` and the loopback-unless-keys check on the robot: pyzmq only.
+    hook = tmp_path_factory.mktemp("hook")
+    (hook / "sitecustomize.py").write_text(BLOCKER)
+    env = {"PYTHONPATH": str(hook), "PATH": "/usr/bin:/bin"}
+    out = tmp_path_factory.mktemp("keys")
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "bridge.py", *args],
+            cwd=robot_copy,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+
+    made = run("keys", "--out", str(out))
+    assert made.returncode == 0, made.stderr
+    assert (out / "robot" / "server.key_secret").is_file() and (out / "pc" / "client.key_secret").is_file()
+    refused = run("--backend=ros2", "--bind=0.0.0.0")
+    assert refused.returncode == 2 and "refusing to bind '0.0.0.0'" in refused.stderr, refused.stderr
+    # With keys, the arguments pass the check and the bridge goes on to start ROS (absent here).
+    keyed = run(
+        "--backend=ros2",
+        "--bind=0.0.0.0",
+        f"--server-key={out / 'robot' / 'server.key_secret'}",
+        f"--allowed-clients={out / 'robot' / 'allowed_clients'}",
+    )
+    assert keyed.returncode != 0 and "source /opt/ros/humble/setup.bash" in keyed.stderr, keyed.stderr

@@ -95,3 +95,40 @@ def test_order_checker_tracks_senders_separately_and_accepts_a_restart():
             checker.check(P.decode(_frames(seq=seq, t=float(seq), sid=sid)))
     # A restarted sender has a new session id and starts counting again.
     assert checker.check(P.decode(_frames(seq=1, t=0.5, sid="robot-restarted"))) is True
+
+
+def test_bye_and_the_hello_control_flag_round_trip():
+    enc = P.Encoder()
+    assert P.decode(enc.encode(P.BYE)).type == P.BYE
+    hello = P.decode(enc.encode(P.HELLO, {"client": "c", "mode": "command", "control": False}))
+    assert hello.body["control"] is False
+    with pytest.raises(P.MalformedMessageError, match="invalid 'control'"):
+        enc.encode(P.HELLO, {"client": "c", "mode": "command", "control": "yes"})
+
+
+@pytest.mark.parametrize("number", ["NaN", "Infinity", "-Infinity", "1e999"])
+def test_a_hand_made_non_finite_command_is_refused_on_decoding(number):
+    head = (
+        f'{{"v": {P.PROTOCOL_VERSION}, "type": "command", "t": 1.0, "seq": 1, "sid": "x", '
+        f'"q": [0, 0, {number}, 0, 0, 0], "gripper": 1.0}}'
+    )
+    with pytest.raises(P.NonFiniteValueError, match="invalid 'q'"):
+        P.decode([head.encode()])
+    with pytest.raises(P.MalformedMessageError) as err:  # a short vector is malformed, not non-finite
+        P.decode([head.replace(f", {number}", "").encode()])
+    assert not isinstance(err.value, P.NonFiniteValueError)
+
+
+def test_clamp_target_limits_then_caps_relative_to_the_measured_position():
+    mid = [(lo + hi) / 2 for lo, hi in zip(P.JOINT_LOWER, P.JOINT_UPPER, strict=True)]
+    out = P.clamp_target([hi + 1 for hi in P.JOINT_UPPER], 120.0, None, None)
+    assert out.q == list(P.JOINT_UPPER) and out.gripper == P.GRIPPER_MAX and out.clipped_to_limits
+    out = P.clamp_target([m + 1 for m in mid], 50.0, mid, 0.25)
+    assert out.q == pytest.approx([m + 0.25 for m in mid]) and out.capped_by_max_relative_target
+    assert not out.clipped_to_limits
+    # Measured far outside the limits: the nearest limit, never outside it.
+    low = [lo - 1 for lo in P.JOINT_LOWER]
+    assert P.clamp_target(mid, 50.0, low, 0.2).q == list(P.JOINT_LOWER)
+    assert P.clamp_target(mid, 150.0, None, None, gripper_max=80.0).gripper == 80.0
+    with pytest.raises(ValueError, match="max_relative_target must be > 0"):
+        P.clamp_target(mid, 50.0, mid, 0.0)

@@ -22,8 +22,14 @@ Backends (``--backend``):
   teleoperator. It lives in ``sim_backend.py`` (imported only for ``--backend=sim``), so this file
   stays standard library + pyzmq.
 
-``--check HOST`` instead runs a small client that prints what a bridge at HOST serves.
-The wire protocol is documented in ``protocol.py``.
+Security (docs/real_robot.md, Security): the bridge binds 127.0.0.1 unless ``--bind`` says otherwise,
+and any other interface needs CURVE keys (``--server-key``, ``--allowed-clients``; made by
+``keys --out DIR``) or an explicit ``--insecure``. One client session holds the arm at a time, and every
+target is refused when non-finite and clamped to the joint limits and ``--max-relative-target`` of the
+measured position here too, with the numbers of ``safety.py`` (both read them from ``protocol.py``).
+
+``--check HOST`` instead runs a small client that prints what a bridge at HOST serves;
+``keys --out DIR`` writes the key files. The wire protocol is documented in ``protocol.py``.
 """
 
 from __future__ import annotations
@@ -32,10 +38,12 @@ import abc
 import argparse
 import contextlib
 import importlib
+import ipaddress
 import json
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -510,6 +518,59 @@ class EventLog:
             self._file = None
 
 
+class InsecureBindError(ValueError):
+    """A non-loopback bind without CURVE keys and without ``--insecure``."""
+
+
+def is_loopback(host: str) -> bool:
+    """Whether binding ``host`` exposes the sockets to this machine only."""
+    if host in ("localhost", "lo"):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:  # "*", an interface name or a host name: reachable from elsewhere
+        return False
+
+
+def check_bind_security(bind: str, have_keys: bool, insecure: bool) -> None:
+    """Refuse to expose an unauthenticated command socket to the network (raises ``InsecureBindError``)."""
+    if is_loopback(bind) or have_keys or insecure:
+        return
+    raise InsecureBindError(
+        f"refusing to bind {bind!r} without CURVE keys: anyone who can reach this robot's ports could then "
+        "move the arm and read its cameras. Make keys with `lerobot-fbwm-bridge keys --out DIR` and start "
+        "the bridge with --server-key DIR/robot/server.key_secret --allowed-clients DIR/robot/allowed_clients "
+        "(docs/real_robot.md, Security); or keep the default --bind 127.0.0.1 (e.g. behind an SSH tunnel); "
+        "or pass --insecure to accept an open arm on this network."
+    )
+
+
+@dataclass
+class Session:
+    """A client session (``sid``) on the command channel, from its ``hello``."""
+
+    client: str
+    control: bool  # whether it claims the arm (a LeRobot robot in command mode)
+    max_age: float  # its maximum command age = its silence limit as the arm's holder
+    last_seen: float  # monotonic time of its last message
+    key: str | None = None  # its CURVE public key (z85), when authenticated
+
+
+# What each failed handshake on the server side means (socket monitor events).
+_MECHANISM_MISMATCH = getattr(zmq, "PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH", 0x11000002)
+_CRYPTOGRAPHIC = getattr(zmq, "PROTOCOL_ERROR_ZMTP_CRYPTOGRAPHIC", 0x11000001)
+
+
+def _refused_connection_reason(event: int, value: int, curve: bool) -> str:
+    if event == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+        return "client key not in --allowed-clients"
+    if event == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL and value == _MECHANISM_MISMATCH:
+        return "client without CURVE keys" if curve else "client uses CURVE keys, this bridge does not"
+    if event == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL and value == _CRYPTOGRAPHIC:
+        return "client has a wrong server public key"
+    return f"handshake failed (event {event}, value {value})"
+
+
 class BridgeServer:
     """Serves one backend over ZMQ: publishes state/images, executes commands and requests.
 
@@ -518,38 +579,80 @@ class BridgeServer:
     command may be when it arrives (older ones, e.g. a backlog delivered after a network stall, are
     dropped and the arm holds) and the oldest the tracked target may get before the bridge holds the
     measured position. Ages are measured with ``protocol.CommandClock``, so the two clocks need not agree.
+
+    Security: ``curve`` (``--server-key`` / ``--allowed-clients``) puts both sockets behind CURVE with a
+    ``zmq.auth`` authenticator; without keys only a loopback ``bind`` is allowed, unless ``insecure``.
+    One session holds the arm at a time (see ``protocol``); every target is refused when non-finite and
+    clamped to the joint limits and ``max_relative_target`` of the measured position, as in the plugin.
+    ``counts`` counts every refusal and clamp; each is written to the event log.
     """
 
     def __init__(
         self,
         backend: Backend,
         mode: str = P.MODE_COMMAND,
-        bind: str = "0.0.0.0",
+        bind: str = "127.0.0.1",
         state_port: int = P.DEFAULT_STATE_PORT,
         cmd_port: int = P.DEFAULT_CMD_PORT,
         command_timeout_s: float = 1.0,
         image_rate_hz: float = 30.0,
         event_log: str | None = None,
+        curve: P.ServerKeys | None = None,
+        insecure: bool = False,
+        max_relative_target: float = P.DEFAULT_MAX_RELATIVE_TARGET,
+        gripper_max: float = P.GRIPPER_MAX,
     ) -> None:
         if mode not in P.MODES:
             raise ValueError(f"mode must be one of {P.MODES}, got {mode!r}")
         if not command_timeout_s > 0:
             raise ValueError(f"--command-timeout must be > 0 s, got {command_timeout_s}")
+        if not max_relative_target > 0 or not gripper_max > 0:
+            raise ValueError("--max-relative-target and --gripper-max must be > 0")
+        check_bind_security(bind, curve is not None, insecure)
         self.backend = backend
         self.mode = mode
         self.command_timeout_s = command_timeout_s
+        self.max_relative_target = max_relative_target
+        self.gripper_max = gripper_max
+        self.curve = curve
         self._clock = P.CommandClock()
-        self._max_age: dict[str, float] = {}  # sender session -> its maximum command age
+        self._sessions: dict[str, Session] = {}  # sender session -> what its hello said
+        self._holder: str | None = None  # the session that holds the arm
+        self.counts: dict[str, int] = {}
         self.events = EventLog(event_log)
         self.image_period_s = 1.0 / image_rate_hz if image_rate_hz > 0 else 0.0
         self._encoder = P.Encoder()
         self._order = P.OrderChecker()
         self._ctx = zmq.Context()
+        self._auth: Any = None
         self._pub = self._ctx.socket(zmq.PUB)
         self._pub.setsockopt(zmq.SNDHWM, 10)  # a slow subscriber gets dropped frames, not a backlog
         self._pub.setsockopt(zmq.LINGER, 0)
         self._router = self._ctx.socket(zmq.ROUTER)
         self._router.setsockopt(zmq.LINGER, 0)
+        if curve is not None:
+            from zmq.auth.thread import ThreadAuthenticator
+
+            # The authenticator answers the ZAP requests of both sockets: a client whose public key is not
+            # in the directory completes no handshake, so it never gets a state nor has a message read.
+            self._auth = ThreadAuthenticator(self._ctx, log=logging.getLogger("fbwm_bridge.auth"))
+            self._auth.start()
+            self._auth.configure_curve(domain="*", location=str(curve.allowed_clients))
+            for sock in (self._pub, self._router):
+                sock.curve_secretkey = curve.secret
+                sock.curve_publickey = curve.public
+                sock.curve_server = True
+        # Refused connections (wrong or missing keys) are only visible to a socket monitor.
+        failed = (
+            zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+            | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+            | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+        )
+        self._monitors = {
+            self._pub.get_monitor_socket(failed): "state",
+            self._router.get_monitor_socket(failed): "command",
+        }
+        self._refusal_logged: dict[tuple[str, str], tuple[float, int]] = {}
         self._pub.bind(f"tcp://{bind}:{state_port}")
         self._router.bind(f"tcp://{bind}:{cmd_port}")
         self.endpoint = f"tcp://{bind}:{state_port}/{cmd_port}"
@@ -560,7 +663,32 @@ class BridgeServer:
         self._target_sent: float | None = None
         self._target_max_age = command_timeout_s
         self._held = True  # nothing to hold before the first command
-        self.events.write("start", pid=os.getpid(), backend=backend.name, mode=mode)
+        security = "curve" if curve is not None else "none"
+        self.events.write(
+            "start",
+            pid=os.getpid(),
+            backend=backend.name,
+            mode=mode,
+            bind=bind,
+            security=security,
+            allowed_clients=len(curve.allowed) if curve else 0,
+            max_relative_target=max_relative_target,
+        )
+        if curve is None and not is_loopback(bind):
+            logger.warning(
+                "\n%s\nINSECURE: the bridge listens on %s without CURVE keys (--insecure): anyone who can "
+                "reach ports %d/%d can move the arm and read the cameras. Use --server-key and "
+                "--allowed-clients (docs/real_robot.md, Security).\n%s",
+                "!" * 100,
+                bind,
+                state_port,
+                cmd_port,
+                "!" * 100,
+            )
+            self.events.write("insecure", bind=bind, state_port=state_port, cmd_port=cmd_port)
+
+    def _count(self, what: str) -> None:
+        self.counts[what] = self.counts.get(what, 0) + 1
 
     # ---- replies ----
     def _reply(self, identity: bytes, msg_type: str, body: dict[str, Any]) -> None:
@@ -570,47 +698,121 @@ class BridgeServer:
         logger.warning("rejecting request %s: %s", reply_to, message)
         self._reply(identity, P.ERROR, {"reply_to": reply_to, "code": code, "message": message})
 
-    def _handle(self, identity: bytes, frames: list[bytes]) -> None:
+    def _refuse(self, identity: bytes, msg: P.Message | None, code: str, reason: str, message: str) -> None:
+        """An error reply for something that could have moved the arm, counted and logged."""
+        self._count(f"refused_{reason}")
+        fields: dict[str, Any] = {"reason": reason, "message": message}
+        if msg is not None:
+            fields.update(sid=msg.sid, seq=msg.seq, type=msg.type)
+        self.events.write("refused", **fields)
+        self._error(identity, None if msg is None else msg.seq, code, message)
+
+    # ---- the arm's holder: one operator at a time ----
+    def _holder_silent_for(self, now: float) -> float | None:
+        """How long the holder has been silent beyond its window (None: the holder is live, or none)."""
+        holder = self._sessions.get(self._holder) if self._holder is not None else None
+        if holder is None:
+            return None
+        silent = now - holder.last_seen
+        return silent if silent > holder.max_age else None
+
+    def _release(self, why: str) -> None:
+        if self._holder is not None:
+            session = self._sessions.get(self._holder)
+            self.events.write(
+                "release", sid=self._holder, client=session.client if session else None, why=why
+            )
+            logger.info("session %s gave up the arm (%s)", self._holder, why)
+            self._holder = None
+
+    def _claim(self, sid: str, now: float) -> bool:
+        """Make ``sid`` the holder if it is, or the arm is free (or its holder fell silent); else False."""
+        if self._holder == sid:
+            return True
+        if self._holder is not None and self._holder in self._sessions:
+            silent = self._holder_silent_for(now)
+            if silent is None:
+                return False
+            self._release(f"silent for {silent:.2f} s")
+        elif self._holder is not None:
+            self._release("session forgotten")
+        session = self._sessions[sid]
+        self._holder = sid
+        self.events.write("claim", sid=sid, client=session.client, key=session.key)
+        logger.info("session %s (%s) holds the arm", sid, session.client)
+        return True
+
+    def _busy_message(self, now: float) -> str:
+        holder = self._sessions[self._holder]
+        return (
+            f"the arm is held by another session (client {holder.client!r}, session {self._holder}, last "
+            f"message {now - holder.last_seen:.2f} s ago): one operator at a time. Stop that LeRobot process "
+            f"(it gives the arm up when it disconnects), or wait until it has been silent for "
+            f"{holder.max_age:.2f} s."
+        )
+
+    def _may_move_arm(self, identity: bytes, msg: P.Message, now: float) -> bool:
+        """Whether ``msg`` (command, hold, reset) may act on the arm; refuses it otherwise."""
+        session = self._sessions.get(msg.sid)
+        if session is None:
+            self._refuse(
+                identity,
+                msg,
+                P.ERR_BAD_REQUEST,
+                "no_hello",
+                f"{msg.type!r} from session {msg.sid} before its hello: say hello first",
+            )
+            return False
+        if self._holder == msg.sid:
+            return True
+        if session.control:
+            if self._claim(msg.sid, now):
+                return True
+        elif self._holder is None or self._holder_silent_for(now) is not None:
+            if msg.type == P.RESET:  # the sim's scripted expert resets a scene nobody else drives
+                return True
+            self._refuse(
+                identity,
+                msg,
+                P.ERR_BAD_REQUEST,
+                "no_control",
+                f"session {msg.sid} said hello with control=false: it may not command the arm",
+            )
+            return False
+        self._refuse(identity, msg, P.ERR_BUSY, "busy", self._busy_message(now))
+        return False
+
+    def _remember(self, sid: str, session: Session) -> None:
+        self._sessions.pop(sid, None)
+        self._sessions[sid] = session  # last: the dict stays in arrival order
+        while len(self._sessions) > P.CommandClock.MAX_SENDERS:
+            oldest = next(sid for sid in self._sessions if sid != self._holder)
+            self._sessions.pop(oldest)
+
+    # ---- requests ----
+    def _handle(self, identity: bytes, frames: list[bytes], key: str | None = None) -> None:
         received, received_mono = time.time(), time.monotonic()
         try:
             msg = P.decode(frames)
             if self._order.check(msg):
                 logger.info("new client session %s (first message: %s)", msg.sid, msg.type)
+        except P.NonFiniteValueError as e:
+            # Only a hand-made message can carry NaN/inf (the plugin's encoder refuses them): nothing is
+            # sent, the arm keeps its target.
+            self._refuse(identity, None, P.ERR_UNSAFE, "non_finite", f"refusing a non-finite value: {e}")
+            return
         except P.ProtocolError as e:
             self._error(identity, None, P.ERR_BAD_REQUEST, f"{type(e).__name__}: {e}")
             return
         age = self._clock.age(msg, received)
         body = msg.body
+        session = self._sessions.get(msg.sid)
         if msg.type == P.HELLO:
-            if body["mode"] != self.mode:
-                self._error(
-                    identity,
-                    msg.seq,
-                    P.ERR_MODE,
-                    f"client wants mode {body['mode']!r} but this bridge runs in mode {self.mode!r} "
-                    f"(restart it with --mode={body['mode']} or change --robot.mode)",
-                )
-                return
-            state = self.backend.latest_state()
-            max_age = min(self.command_timeout_s, body.get("max_command_age_s", self.command_timeout_s))
-            self._max_age[msg.sid] = max_age
-            while len(self._max_age) > P.CommandClock.MAX_SENDERS:
-                self._max_age.pop(next(iter(self._max_age)))
-            self.events.write("hello", sid=msg.sid, client=body["client"], max_command_age_s=max_age)
-            self._reply(
-                identity,
-                P.WELCOME,
-                {
-                    "reply_to": msg.seq,
-                    "backend": self.backend.name,
-                    "mode": self.mode,
-                    "cameras": list(self.backend.cameras),
-                    "joint_names": list(ARM_JOINT_NAMES),
-                    "rate_hz": float(self.backend.rate_hz),
-                },
-            )
-            logger.info("hello from %s (%s); state available: %s", body["client"], msg.sid, state is not None)
-        elif msg.type in (P.COMMAND, P.HOLD):
+            self._hello(identity, msg, received_mono, key)
+            return
+        if session is not None:
+            session.last_seen = received_mono
+        if msg.type in (P.COMMAND, P.HOLD):
             if self.mode != P.MODE_COMMAND:
                 self._error(
                     identity,
@@ -620,10 +822,15 @@ class BridgeServer:
                     "commands from LeRobot are refused",
                 )
                 return
+            if not self._may_move_arm(identity, msg, received_mono):
+                return
             if msg.type == P.COMMAND:
                 self._command(identity, msg, age, received_mono)
             else:
                 self._hold("client asked to hold")
+        elif msg.type == P.BYE:
+            if self._holder == msg.sid:
+                self._release("bye")
         elif msg.type == P.EXPERT:
             try:
                 action = self.backend.expert_action()
@@ -632,6 +839,8 @@ class BridgeServer:
                 return
             self._reply(identity, P.EXPERT_ACTION, {"reply_to": msg.seq, **action})
         elif msg.type == P.RESET:
+            if self.mode == P.MODE_COMMAND and not self._may_move_arm(identity, msg, received_mono):
+                return
             try:
                 self.backend.reset(body["seed"])
             except UnsupportedRequest as e:
@@ -644,8 +853,47 @@ class BridgeServer:
                 identity, msg.seq, P.ERR_BAD_REQUEST, f"{msg.type!r} is not a request a bridge serves"
             )
 
+    def _hello(self, identity: bytes, msg: P.Message, now: float, key: str | None) -> None:
+        body = msg.body
+        if body["mode"] != self.mode:
+            self._error(
+                identity,
+                msg.seq,
+                P.ERR_MODE,
+                f"client wants mode {body['mode']!r} but this bridge runs in mode {self.mode!r} "
+                f"(restart it with --mode={body['mode']} or change --robot.mode)",
+            )
+            return
+        max_age = min(self.command_timeout_s, body.get("max_command_age_s", self.command_timeout_s))
+        control = self.mode == P.MODE_COMMAND and body.get("control", True)
+        self._remember(msg.sid, Session(body["client"], control, max_age, now, key))
+        if not control and self._holder == msg.sid:
+            self._release("hello without control")
+        if control and not self._claim(msg.sid, now):
+            self._sessions[msg.sid].control = False  # refused: it must say hello again to claim
+            self._refuse(identity, msg, P.ERR_BUSY, "busy", self._busy_message(now))
+            return
+        state = self.backend.latest_state()
+        self.events.write(
+            "hello", sid=msg.sid, client=body["client"], max_command_age_s=max_age, control=control, key=key
+        )
+        self._reply(
+            identity,
+            P.WELCOME,
+            {
+                "reply_to": msg.seq,
+                "backend": self.backend.name,
+                "mode": self.mode,
+                "cameras": list(self.backend.cameras),
+                "joint_names": list(ARM_JOINT_NAMES),
+                "rate_hz": float(self.backend.rate_hz),
+            },
+        )
+        logger.info("hello from %s (%s); state available: %s", body["client"], msg.sid, state is not None)
+
     def _command(self, identity: bytes, msg: P.Message, age: float, received_mono: float) -> None:
-        max_age = self._max_age.get(msg.sid, self.command_timeout_s)
+        session = self._sessions.get(msg.sid)
+        max_age = session.max_age if session is not None else self.command_timeout_s
         if age > max_age:
             # A backlog after a stall: the plugin computed this target from a state that is long gone.
             self.events.write("command", sid=msg.sid, seq=msg.seq, age=age, applied=False)
@@ -658,16 +906,58 @@ class BridgeServer:
                 "not executed, the arm holds its measured position. The network or the bridge stalled.",
             )
             return
-        self.backend.send_targets(msg.body["q"], msg.body["gripper"], msg.seq)
+        # The plugin's limits again, on the robot: a client that is not the plugin gets them too.
+        state = self.backend.latest_state()
+        safe = P.clamp_target(
+            msg.body["q"],
+            msg.body["gripper"],
+            None if state is None else state.q,
+            self.max_relative_target,
+            gripper_max=self.gripper_max,
+        )
+        clamped = []
+        if safe.clipped_to_limits:
+            clamped.append("joint_limits")
+        if safe.capped_by_max_relative_target:
+            clamped.append("max_relative_target")
+        for what in clamped:
+            self._count(f"clamped_{what}")
+        if clamped:
+            self.events.write(
+                "clamp",
+                sid=msg.sid,
+                seq=msg.seq,
+                by=clamped,
+                requested={"q": msg.body["q"], "gripper": msg.body["gripper"]},
+                applied={"q": safe.q, "gripper": safe.gripper},
+            )
+        self.backend.send_targets(safe.q, safe.gripper, msg.seq)
         self._target_sent, self._target_max_age = received_mono - age, max_age
         self._held = False
-        self.events.write("command", sid=msg.sid, seq=msg.seq, age=age, applied=True)
+        self.events.write("command", sid=msg.sid, seq=msg.seq, age=age, applied=True, clamped=clamped)
 
     def _hold(self, why: str) -> None:
         if self.backend.hold():
             logger.info("holding the measured position (%s)", why)
             self.events.write("hold", why=why)
         self._held = True
+
+    def _on_monitor(self, monitor: Any, socket_name: str) -> None:
+        from zmq.utils.monitor import recv_monitor_message
+
+        event = recv_monitor_message(monitor)
+        reason = _refused_connection_reason(int(event["event"]), int(event["value"]), self.curve is not None)
+        self._count("connections_refused")
+        # A refused client retries every ~0.1 s: log the first refusal at once, then at most one line a
+        # second per socket and reason, with the number of refusals since.
+        now = time.monotonic()
+        last, pending = self._refusal_logged.get((socket_name, reason), (-1e9, 0))
+        if now - last < 1.0:
+            self._refusal_logged[(socket_name, reason)] = (last, pending + 1)
+            return
+        self._refusal_logged[(socket_name, reason)] = (now, 0)
+        logger.warning("refused a connection on the %s socket: %s", socket_name, reason)
+        self.events.write("connection_refused", socket=socket_name, reason=reason, count=pending + 1)
 
     # ---- publishing ----
     def _publish(self) -> None:
@@ -718,8 +1008,16 @@ class BridgeServer:
         """Run until ``stop`` is set (or ``duration_s`` has passed)."""
         poller = zmq.Poller()
         poller.register(self._router, zmq.POLLIN)
+        for monitor in self._monitors:
+            poller.register(monitor, zmq.POLLIN)
         deadline = None if duration_s is None else time.monotonic() + duration_s
-        logger.info("bridge (%s backend, %s mode) serving on %s", self.backend.name, self.mode, self.endpoint)
+        logger.info(
+            "bridge (%s backend, %s mode) serving on %s, %s",
+            self.backend.name,
+            self.mode,
+            self.endpoint,
+            f"CURVE, {len(self.curve.allowed)} allowed client key(s)" if self.curve else "no encryption",
+        )
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             # Before the tick: after a stall the backend must not advance once more on a stale target.
             self._check_command_watchdog()
@@ -731,21 +1029,36 @@ class BridgeServer:
             if expires_in is not None:
                 wait_s = min(wait_s, expires_in + 0.001)
             events = dict(poller.poll(timeout=max(0.0, wait_s) * 1000.0))
-            while self._router in events:
-                self._handle(*self._split(self._router.recv_multipart()))
+            while events:
+                if self._router in events:
+                    self._handle(*self._split(self._router.recv_multipart(copy=False)))
+                for monitor, name in self._monitors.items():
+                    if monitor in events:
+                        self._on_monitor(monitor, name)
                 events = dict(poller.poll(timeout=0))
 
-    @staticmethod
-    def _split(frames: list[bytes]) -> tuple[bytes, list[bytes]]:
-        return frames[0], frames[1:]
+    def _split(self, frames: list[zmq.Frame]) -> tuple[bytes, list[bytes], str | None]:
+        """(routing identity, message frames, the sender's CURVE public key in z85 or None)."""
+        key = None
+        if self.curve is not None and len(frames) > 1:
+            with contextlib.suppress(zmq.ZMQError, KeyError):
+                key = frames[1].get("User-Id") or None  # set by the authenticator: the client's key
+        return frames[0].bytes, [f.bytes for f in frames[1:]], key
 
     def close(self) -> None:
         if self.mode == P.MODE_COMMAND and not self._held:
             self._hold("bridge shutting down")
-        self.events.write("stop")
+        self.events.write("stop", counts=dict(self.counts))
         self.events.close()
+        for sock in (self._pub, self._router):
+            with contextlib.suppress(zmq.ZMQError):
+                sock.disable_monitor()
+        for monitor in self._monitors:
+            monitor.close(linger=0)
         self._pub.close()
         self._router.close()
+        if self._auth is not None:
+            self._auth.stop()
         self._ctx.term()
 
 
@@ -753,23 +1066,38 @@ class BridgeServer:
 
 
 def check_bridge(
-    host: str, state_port: int, cmd_port: int, mode: str, seconds: float = 2.0
+    host: str,
+    state_port: int,
+    cmd_port: int,
+    mode: str,
+    seconds: float = 2.0,
+    keys: P.ClientKeys | None = None,
 ) -> dict[str, Any]:
-    """Say hello to a bridge, listen for ``seconds`` and report rates; raises TimeoutError if silent."""
+    """Say hello to a bridge, listen for ``seconds`` and report rates; raises TimeoutError if silent.
+
+    The hello says ``control: false``: a check never takes the arm from the operator.
+    """
     ctx = zmq.Context()
     enc = P.Encoder()
     dealer = ctx.socket(zmq.DEALER)
     sub = ctx.socket(zmq.SUB)
     for s in (dealer, sub):
         s.setsockopt(zmq.LINGER, 0)
+        if keys is not None:
+            keys.apply(s)
+    watch = P.HandshakeWatch(dealer)
+    endpoint = f"tcp://{host}:{cmd_port}"
     try:
-        dealer.connect(f"tcp://{host}:{cmd_port}")
+        dealer.connect(endpoint)
         sub.setsockopt(zmq.SUBSCRIBE, b"")
         sub.connect(f"tcp://{host}:{state_port}")
-        dealer.send_multipart(enc.encode(P.HELLO, {"client": "check", "mode": mode}))
+        dealer.send_multipart(enc.encode(P.HELLO, {"client": "check", "mode": mode, "control": False}))
         if not dealer.poll(timeout=int(seconds * 1000)):
+            problem = watch.problem(endpoint, keys, gave_up=True)
+            if problem:
+                raise ConnectionRefusedError(problem)
             raise TimeoutError(
-                f"no reply from tcp://{host}:{cmd_port} within {seconds} s: is the bridge running, "
+                f"no reply from {endpoint} within {seconds} s: is the bridge running, "
                 "are host/ports right, does a firewall block them?"
             )
         reply = P.decode(dealer.recv_multipart())
@@ -796,6 +1124,7 @@ def check_bridge(
             "last_state": last_state,
         }
     finally:
+        watch.close()
         dealer.close()
         sub.close()
         ctx.term()
@@ -822,7 +1151,40 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--backend", choices=["ros2", "ros1", "sim"], default="ros2")
     p.add_argument("--mode", choices=list(P.MODES), default=P.MODE_COMMAND)
-    p.add_argument("--bind", default="0.0.0.0", help="interface to bind (127.0.0.1 for loopback only)")
+    p.add_argument(
+        "--bind",
+        default="127.0.0.1",
+        help="interface to bind (default loopback only); any other needs --server-key/--allowed-clients\n"
+        "or --insecure",
+    )
+    p.add_argument(
+        "--server-key",
+        metavar="FILE",
+        help="CURVE: this bridge's secret key (DIR/robot/server.key_secret from `keys --out DIR`)",
+    )
+    p.add_argument(
+        "--allowed-clients",
+        metavar="DIR",
+        help="CURVE: directory of the client public keys (*.key) allowed to connect",
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow a non-loopback --bind without keys: anyone on the network can move the arm",
+    )
+    p.add_argument(
+        "--max-relative-target",
+        type=float,
+        default=P.DEFAULT_MAX_RELATIVE_TARGET,
+        help="cap |target - measured| per joint and command (rad), as the plugin's\n"
+        "--robot.max_relative_target; targets are also clamped to the URDF joint limits",
+    )
+    p.add_argument(
+        "--gripper-max",
+        type=float,
+        default=P.GRIPPER_MAX,
+        help="clamp gripper targets to 0..this (the robot's units; = --robot.gripper_raw_max)",
+    )
     p.add_argument("--state-port", type=int, default=P.DEFAULT_STATE_PORT)
     p.add_argument("--cmd-port", type=int, default=P.DEFAULT_CMD_PORT)
     p.add_argument(
@@ -852,6 +1214,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
     p.add_argument("--check", metavar="HOST", help="do not serve: check the bridge running at HOST")
+    p.add_argument(
+        "--server-public-key",
+        metavar="FILE",
+        help=f"--check: the bridge's public key (DIR/pc/server.key; default ${P.ENV_SERVER_PUBLIC_KEY})",
+    )
+    p.add_argument(
+        "--client-key",
+        metavar="FILE",
+        help=f"--check: this PC's secret key (DIR/pc/client.key_secret; default ${P.ENV_CLIENT_KEY})",
+    )
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -874,14 +1246,75 @@ def make_backend(args: argparse.Namespace) -> Backend:
     return RosBackend(adapter, args.mode, topics, indices, args.command_velocity, name=args.backend)
 
 
+def build_keys_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="lerobot-fbwm-bridge keys",
+        description="Write a CURVE server keypair and a client keypair (zmq.auth certificate files): "
+        "DIR/robot/ goes to the robot (--server-key, --allowed-clients), DIR/pc/ stays on the LeRobot PC "
+        "(--robot.server_public_key, --robot.client_key).",
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="where to write the keys")
+    p.add_argument(
+        "--client", default="client", metavar="NAME", help="client key name (run again to add a PC)"
+    )
+    return p
+
+
+def keys_main(argv: list[str]) -> int:
+    """``lerobot-fbwm-bridge keys --out DIR``: make the keys and say which file goes where."""
+    args = build_keys_parser().parse_args(argv)
+    try:
+        files = P.write_keys(args.out, args.client)
+    except FileExistsError as e:
+        raise SystemExit(f"lerobot-fbwm-bridge keys: {e}") from e
+    print(
+        f"on the robot (copy {files.server_secret.parent}/ there, keep it private):\n"
+        f"  bridge.py ... --server-key {files.server_secret} --allowed-clients {files.allowed_clients}\n"
+        f"on the LeRobot PC (keep {files.client_secret.name} private):\n"
+        f"  --robot.server_public_key={files.server_public} --robot.client_key={files.client_secret}"
+    )
+    return 0
+
+
+def server_keys(args: argparse.Namespace) -> P.ServerKeys | None:
+    """``--server-key`` + ``--allowed-clients`` (both or neither), checked before anything is bound."""
+    if (args.server_key is None) != (args.allowed_clients is None):
+        raise SystemExit("--server-key and --allowed-clients go together (CURVE needs both)")
+    if args.server_key is None:
+        return None
+    if not zmq.has("curve"):
+        raise SystemExit(
+            "this pyzmq/libzmq has no CURVE support: `python3 -m pip install --user 'pyzmq>=25'`"
+        )
+    try:
+        return P.load_server_keys(args.server_key, args.allowed_clients)
+    except P.KeyFileError as e:
+        raise SystemExit(f"bridge: {e}") from e
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["keys"]:
+        return keys_main(argv[1:])
+    parser = build_parser()
+    args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if args.check:
-        report = check_bridge(args.check, args.state_port, args.cmd_port, args.mode)
+        options = ("--server-public-key", "--client-key")
+        try:
+            keys = P.client_keys_from(args.server_public_key, args.client_key, options)
+        except P.KeyFileError as e:
+            parser.error(str(e))
+        report = check_bridge(args.check, args.state_port, args.cmd_port, args.mode, keys=keys)
         for key, value in report.items():
             print(f"{key}: {value}")
         return 0
+    # Before the backend starts and anything is bound: a bridge that would expose the arm does not start.
+    curve = server_keys(args)
+    try:
+        check_bind_security(args.bind, curve is not None, args.insecure)
+    except InsecureBindError as e:
+        parser.error(str(e))
     backend = make_backend(args)
     stop = threading.Event()
     # SIGTERM (systemd, kill) and SIGINT both stop the loop so the arm is held before exiting.
@@ -899,6 +1332,10 @@ def main(argv: list[str] | None = None) -> int:
             args.command_timeout,
             args.image_rate,
             args.event_log,
+            curve=curve,
+            insecure=args.insecure,
+            max_relative_target=args.max_relative_target,
+            gripper_max=args.gripper_max,
         )
         server.serve(stop, args.duration)
     finally:

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 from lerobot.robots.config import RobotConfig
 
-from lerobot_fbwm.robots.protocol import DEFAULT_CMD_PORT, DEFAULT_STATE_PORT
+from lerobot_fbwm.robots.protocol import DEFAULT_CMD_PORT, DEFAULT_MAX_RELATIVE_TARGET, DEFAULT_STATE_PORT
 
 TRANSPORTS = ("zmq", "sim")
 MODES = ("command", "passthrough")  # same strings as protocol.MODES
@@ -45,8 +45,14 @@ class R1LiteFollowerConfig(RobotConfig):
     # "passthrough": record what the robot's own teleoperation commands; this plugin sends nothing.
     mode: str = "command"
     cameras: dict[str, R1LiteCameraConfig] = field(default_factory=_default_cameras)
-    # Safety. Per-step cap on |target - measured| per joint (rad); null disables it.
-    max_relative_target: float | None = 0.5
+    # CURVE keys (files written by `lerobot-fbwm-bridge keys --out DIR`): the bridge's public key
+    # (DIR/pc/server.key) and this PC's secret key (DIR/pc/client.key_secret). Both, or neither: then
+    # $LEROBOT_FBWM_BRIDGE_SERVER_KEY / $LEROBOT_FBWM_BRIDGE_CLIENT_KEY, else no encryption.
+    server_public_key: str | None = None
+    client_key: str | None = None
+    # Safety. Per-step cap on |target - measured| per joint (rad); null disables it (the bridge still
+    # caps at its --max-relative-target).
+    max_relative_target: float | None = DEFAULT_MAX_RELATIVE_TARGET
     # No fresh state for this long => stop commanding and raise.
     watchdog_timeout_s: float = 0.5
     # No new frame from a camera for this long => the same (a policy must not act on frozen images).
@@ -71,6 +77,11 @@ class R1LiteFollowerConfig(RobotConfig):
             raise ValueError(
                 "--robot.mode=passthrough records the robot's own teleoperation through the bridge: use "
                 "--robot.transport=zmq (with the bridge's --mode=passthrough, or --backend=sim for a dry run)"
+            )
+        if (self.server_public_key is None) != (self.client_key is None):
+            raise ValueError(
+                "--robot.server_public_key and --robot.client_key go together (the bridge's server.key and "
+                "this PC's client.key_secret, from `lerobot-fbwm-bridge keys --out DIR`); got only one"
             )
         if self.max_relative_target is not None and self.max_relative_target <= 0:
             raise ValueError(

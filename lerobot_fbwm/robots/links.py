@@ -43,8 +43,16 @@ class WatchdogError(LinkError):
         self.detected_at = time.monotonic() if detected_at is None else detected_at
 
 
+class BridgeAuthError(BridgeConnectionError):
+    """The bridge answers, but the CURVE handshake fails: a wrong or missing key (the message says which)."""
+
+
 class BridgeRejectedError(LinkError):
     """The bridge answered with an ``error`` message (wrong mode, unsupported request, ...)."""
+
+
+class BridgeBusyError(BridgeRejectedError):
+    """Another session holds the arm (one operator at a time): nothing of this session is executed."""
 
 
 class CommandNotDeliveredError(LinkError):
@@ -123,19 +131,41 @@ class Link(abc.ABC):
 def _connect_help(host: str, state_port: int, cmd_port: int) -> str:
     return (
         "Check: (1) the bridge is running on the robot (`python3 bridge.py --backend=ros2`, see docs/real_robot.md) "
-        "or locally (`lerobot-fbwm-bridge --backend=sim --bind=127.0.0.1`); (2) --robot.host/--robot.state_port/"
-        f"--robot.cmd_port ({host}:{state_port}/{cmd_port}) match the bridge's --bind/--state-port/--cmd-port; "
+        "or locally (`lerobot-fbwm-bridge --backend=sim`); (2) --robot.host/--robot.state_port/"
+        f"--robot.cmd_port ({host}:{state_port}/{cmd_port}) match the bridge's --bind/--state-port/--cmd-port "
+        "(the bridge binds 127.0.0.1 unless started with --bind and CURVE keys, see docs/real_robot.md, Security); "
         f"(3) no firewall blocks TCP {state_port} and {cmd_port} (`nc -vz {host} {cmd_port}`); "
         f"(4) `lerobot-fbwm-bridge --check {host}` from this machine."
     )
 
 
+def resolve_keys(keys: P.ClientKeys | None | str) -> P.ClientKeys | None:
+    """``"env"``: the keys named by ``$LEROBOT_FBWM_BRIDGE_SERVER_KEY`` / ``$LEROBOT_FBWM_BRIDGE_CLIENT_KEY``
+    (for clients without key options of their own); otherwise ``keys`` as given (None: no CURVE)."""
+    if not isinstance(keys, str):
+        return keys
+    try:
+        return P.client_keys_from(None, None)
+    except P.KeyFileError as e:
+        raise BridgeAuthError(str(e)) from e
+
+
 class BridgeClient:
     """Request/reply and one-way messages on the bridge's command channel (DEALER -> ROUTER)."""
 
-    def __init__(self, ctx: zmq.Context | None, host: str, cmd_port: int, client: str, mode: str) -> None:
-        """``ctx=None``: the client owns a context of its own and terminates it on ``close()``."""
+    def __init__(
+        self,
+        ctx: zmq.Context | None,
+        host: str,
+        cmd_port: int,
+        client: str,
+        mode: str,
+        keys: P.ClientKeys | None | str = "env",
+    ) -> None:
+        """``ctx=None``: the client owns a context of its own and terminates it on ``close()``.
+        ``keys``: CURVE keys, None for none, ``"env"`` for those the environment names (``resolve_keys``)."""
         self.host, self.cmd_port, self.client, self.mode = host, cmd_port, client, mode
+        self.keys = resolve_keys(keys)
         self._own_ctx = zmq.Context() if ctx is None else None
         ctx = ctx or self._own_ctx
         self.endpoint = f"tcp://{host}:{cmd_port}"
@@ -148,8 +178,23 @@ class BridgeClient:
         # cannot receive a burst of stale targets. Small HWM for the same reason.
         self._sock.setsockopt(zmq.IMMEDIATE, 1)
         self._sock.setsockopt(zmq.SNDHWM, 4)
+        if self.keys is not None:
+            self.keys.apply(self._sock)
+        # Until the first reply: tells a key mistake (handshake refused) from a bridge that is not there.
+        self._watch: P.HandshakeWatch | None = P.HandshakeWatch(self._sock)
         self._sock.connect(self.endpoint)
         self.welcome: dict[str, Any] | None = None
+
+    def _check_handshake(self, gave_up: bool = False) -> None:
+        if self._watch is not None:
+            problem = self._watch.problem(self.endpoint, self.keys, gave_up)
+            if problem is not None:
+                raise BridgeAuthError(problem)
+
+    def _handshake_ok(self) -> None:
+        if self._watch is not None:
+            self._watch.close()
+            self._watch = None
 
     def _send(self, msg_type: str, body: dict[str, Any] | None = None) -> int | None:
         """Send without blocking; returns the seq, or None when the bridge is not connected."""
@@ -167,9 +212,8 @@ class BridgeClient:
 
     def _raise_if_error(self, msg: P.Message) -> None:
         if msg.type == P.ERROR:
-            raise BridgeRejectedError(
-                f"bridge at {self.endpoint} refused: {msg.body['message']} ({msg.body['code']})"
-            )
+            error = BridgeBusyError if msg.body["code"] == P.ERR_BUSY else BridgeRejectedError
+            raise error(f"bridge at {self.endpoint} refused: {msg.body['message']} ({msg.body['code']})")
 
     def drain(self) -> None:
         """Raise for any error the bridge sent about earlier one-way messages."""
@@ -187,13 +231,17 @@ class BridgeClient:
             while seq is None:
                 seq = self._send(msg_type, body)
                 if seq is None:
+                    # Not connected: a refused handshake (a key mistake) says so at once, not at the deadline.
+                    self._check_handshake()
                     if time.monotonic() > deadline:
+                        self._check_handshake(gave_up=True)
                         raise TimeoutError(f"bridge at {self.endpoint} is not reachable (no connection)")
                     time.sleep(0.02)
             while (remaining := deadline - time.monotonic()) > 0:
                 if not self._sock.poll(timeout=remaining * 1000):
                     break
                 msg = self._recv()
+                self._handshake_ok()
                 self._raise_if_error(msg)  # also a rejection of an earlier one-way message
                 if msg.body.get("reply_to") != seq:
                     continue  # a late reply to an earlier request that timed out
@@ -202,10 +250,14 @@ class BridgeClient:
             f"no reply to {msg_type!r} from the bridge at {self.endpoint} within {timeout_s:.1f} s"
         )
 
-    def hello(self, timeout_s: float, max_command_age_s: float | None = None) -> dict[str, Any]:
+    def hello(
+        self, timeout_s: float, max_command_age_s: float | None = None, control: bool = False
+    ) -> dict[str, Any]:
         """``max_command_age_s``: the bridge drops this session's commands that arrive older than that,
-        and holds once its target is older (see ``protocol.CommandClock``)."""
-        body: dict[str, Any] = {"client": self.client, "mode": self.mode}
+        and holds once its target is older (see ``protocol.CommandClock``). ``control``: claim the arm
+        (a ``BridgeBusyError`` when another session holds it); a session without it may read and ask for
+        the sim's expert, never command."""
+        body: dict[str, Any] = {"client": self.client, "mode": self.mode, "control": bool(control)}
         if max_command_age_s is not None:
             body["max_command_age_s"] = float(max_command_age_s)
         reply = self.request(P.HELLO, body, timeout_s)
@@ -219,7 +271,12 @@ class BridgeClient:
             return self._send(msg_type, body)
 
     def close(self) -> None:
-        self._sock.close()
+        if self._watch is not None:
+            self._watch.close()
+            self._watch = None
+        # A little linger: a last hold / bye already handed to a connected bridge gets out. (IMMEDIATE
+        # queues nothing for a bridge that is gone, so this never waits for one.)
+        self._sock.close(linger=200)
         if self._own_ctx is not None:
             self._own_ctx.term()
 
@@ -228,7 +285,12 @@ class StateStream:
     """Background subscriber to the bridge's state/image stream; keeps only the latest of each."""
 
     def __init__(
-        self, ctx: zmq.Context, host: str, state_port: int, watchdog_timeout_s: float | None = None
+        self,
+        ctx: zmq.Context,
+        host: str,
+        state_port: int,
+        watchdog_timeout_s: float | None = None,
+        keys: P.ClientKeys | None = None,
     ) -> None:
         self.endpoint = f"tcp://{host}:{state_port}"
         self.watchdog_timeout_s = watchdog_timeout_s
@@ -240,6 +302,8 @@ class StateStream:
         self._sock.setsockopt(zmq.LINGER, 0)
         self._sock.setsockopt(zmq.RCVHWM, 32)
         self._sock.setsockopt(zmq.SUBSCRIBE, b"")
+        if keys is not None:
+            keys.apply(self._sock)
         self._sock.connect(self.endpoint)
         self._order = P.OrderChecker()
         self._lock = threading.Lock()
@@ -356,8 +420,13 @@ class ZmqLink(Link):
         connect_timeout_s: float,
         watchdog_timeout_s: float,
         client: str = "r1lite_follower",
+        server_public_key: str | None = None,
+        client_key: str | None = None,
     ) -> None:
+        """``server_public_key`` / ``client_key``: CURVE key files (neither: those the environment names,
+        if any, see ``protocol.client_keys_from``)."""
         self.host, self.state_port, self.cmd_port = host, state_port, cmd_port
+        self.server_public_key, self.client_key = server_public_key, client_key
         self.mode, self.cameras, self.client = mode, list(cameras), client
         self.connect_timeout_s, self.watchdog_timeout_s = connect_timeout_s, watchdog_timeout_s
         self._ctx: zmq.Context | None = None
@@ -371,14 +440,23 @@ class ZmqLink(Link):
         )
 
     def connect(self) -> None:
+        try:
+            keys = P.client_keys_from(self.server_public_key, self.client_key)
+        except P.KeyFileError as e:
+            raise BridgeAuthError(f"cannot connect to {self.describe()}: {e}") from e
         self._ctx = zmq.Context()
-        self._client = BridgeClient(self._ctx, self.host, self.cmd_port, self.client, self.mode)
-        self._stream = StateStream(self._ctx, self.host, self.state_port, self.watchdog_timeout_s)
+        self._client = BridgeClient(self._ctx, self.host, self.cmd_port, self.client, self.mode, keys)
+        self._stream = StateStream(self._ctx, self.host, self.state_port, self.watchdog_timeout_s, keys)
         deadline = time.monotonic() + self.connect_timeout_s
         try:
             # The watchdog window doubles as the bridge's limit on command age: no command older than the
-            # window is executed, and the arm holds once its target is older than that.
-            welcome = self._client.hello(self.connect_timeout_s, max_command_age_s=self.watchdog_timeout_s)
+            # window is executed, and the arm holds once its target is older than that. A commanding robot
+            # claims the arm: a BridgeBusyError while another session holds it.
+            welcome = self._client.hello(
+                self.connect_timeout_s,
+                max_command_age_s=self.watchdog_timeout_s,
+                control=self.mode == P.MODE_COMMAND,
+            )
             missing = [c for c in self.cameras if c not in welcome["cameras"]]
             if missing:
                 raise BridgeConnectionError(
@@ -494,6 +572,8 @@ class ZmqLink(Link):
         if self._client is not None:
             if hold:
                 self._client.send_oneway(P.HOLD)  # best effort: a dead bridge holds by its own watchdog
+            # Give the arm up at once (best effort: otherwise the bridge frees it after the watchdog window).
+            self._client.send_oneway(P.BYE)
             self._client.close()
             self._client = None
         if self._stream is not None:

@@ -34,10 +34,14 @@ class SimBridgeProcess:
         mode: str = P.MODE_COMMAND,
         log_path: Path | None = None,
         event_log: Path | None = None,
+        keys: P.KeyFiles | None = None,
     ) -> None:
-        """``event_log``: the bridge's ``--event-log`` (commands, drops and holds; appended across restarts)."""
+        """``event_log``: the bridge's ``--event-log`` (commands, drops and holds; appended across restarts).
+        ``keys``: serve with CURVE (``protocol.write_keys``); clients then need ``robot_flags()`` /
+        ``client_env()``."""
         self.state_port, self.cmd_port = free_port(), free_port()
         self.mode = mode
+        self.keys = keys
         self.args = [
             sys.executable,
             str(BRIDGE_SCRIPT),  # run as a plain script, exactly as on the robot
@@ -47,11 +51,39 @@ class SimBridgeProcess:
             f"--cmd-port={self.cmd_port}",
             f"--mode={mode}",
             *([f"--event-log={event_log}"] if event_log else []),
+            *(
+                [f"--server-key={keys.server_secret}", f"--allowed-clients={keys.allowed_clients}"]
+                if keys
+                else []
+            ),
             *extra_args,
         ]
         self.log_path = log_path
         self.proc: subprocess.Popen | None = None
         self.starts = 0
+
+    def robot_flags(self, prefix: str = "--robot.") -> list[str]:
+        """The key options of a LeRobot robot connecting to this bridge (none without keys)."""
+        if self.keys is None:
+            return []
+        return [
+            f"{prefix}server_public_key={self.keys.server_public}",
+            f"{prefix}client_key={self.keys.client_secret}",
+        ]
+
+    def client_env(self) -> dict[str, str]:
+        """The environment that gives this bridge's client key to clients without key options (teleops)."""
+        if self.keys is None:
+            return {}
+        return {
+            P.ENV_SERVER_PUBLIC_KEY: str(self.keys.server_public),
+            P.ENV_CLIENT_KEY: str(self.keys.client_secret),
+        }
+
+    def client_keys(self) -> P.ClientKeys | None:
+        if self.keys is None:
+            return None
+        return P.load_client_keys(self.keys.server_public, self.keys.client_secret)
 
     @property
     def pid(self) -> int | None:
@@ -77,7 +109,9 @@ class SimBridgeProcess:
     def _wait_ready(self, timeout_s: float) -> None:
         """Block until the bridge answers ``hello`` (its first import of mujoco/lerobot takes seconds)."""
         ctx = zmq.Context()
-        client = BridgeClient(ctx, "127.0.0.1", self.cmd_port, "loopback-ready-check", self.mode)
+        client = BridgeClient(
+            ctx, "127.0.0.1", self.cmd_port, "loopback-ready-check", self.mode, self.client_keys()
+        )
         deadline = time.monotonic() + timeout_s
         try:
             while time.monotonic() < deadline:
@@ -86,7 +120,7 @@ class SimBridgeProcess:
                         f"the sim bridge exited with code {self.proc.returncode}: {self.log_tail()}"
                     )
                 try:
-                    client.hello(timeout_s=0.5)
+                    client.hello(timeout_s=0.5)  # control=false: the check never takes the arm
                     return
                 except TimeoutError:
                     continue

@@ -5,7 +5,10 @@ the configured cameras (HxWx3 uint8). Action: the same 7 names, as absolute targ
 
 Safety lives here, for every transport: actions with NaN/inf or wrong keys are refused, targets are
 clamped to the URDF joint limits and to ``max_relative_target`` of the measured position, and a
-state watchdog stops commanding (and raises) when the state goes stale.
+state watchdog stops commanding (and raises) when the state goes stale. The bridge applies the same
+limits again on the robot, and serves one commanding session at a time: ``connect()`` and later
+commands raise ``BridgeBusyError`` while another session holds the arm, and ``BridgeAuthError`` names
+the key to check when the CURVE handshake fails.
 """
 
 from __future__ import annotations
@@ -88,6 +91,8 @@ class R1LiteFollower(Robot):
             cameras,
             cfg.connect_timeout_s,
             cfg.watchdog_timeout_s,
+            server_public_key=cfg.server_public_key,
+            client_key=cfg.client_key,
         )
 
     @check_if_already_connected

@@ -1,7 +1,9 @@
 """Plugin-side safety for the R1 Lite right arm: joint limits, per-step caps, non-finite refusal.
 
 These checks run in the LeRobot process before anything is sent, for every transport, so a bad
-policy output never depends on the robot-side bridge or controller to be caught.
+policy output never depends on the robot-side bridge or controller to be caught. The bridge enforces
+the same limits again on the robot (for clients that are not this plugin): the numbers and the clamp
+live in ``protocol.py``, which the bridge imports on the robot without numpy or LeRobot.
 """
 
 from __future__ import annotations
@@ -12,18 +14,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lerobot_fbwm.robots import protocol as P
+
 JOINT_NAMES: tuple[str, ...] = tuple(f"right_arm_joint{i}" for i in range(1, 7))
 JOINT_KEYS: tuple[str, ...] = tuple(f"{name}.pos" for name in JOINT_NAMES)
 GRIPPER_KEY = "gripper.pos"
 ACTION_KEYS: tuple[str, ...] = (*JOINT_KEYS, GRIPPER_KEY)
 
-# Right-arm joint limits in rad, from Galaxea's public R1 Lite URDF (urdf_r1lite_2025.urdf; the 2026
-# A1X URDF has the same right-arm numbers). See shared notes "sim-and-robot" §5.3.
-JOINT_LOWER = np.array([-2.8623, 0.01745, -3.2986, -1.5533, -1.5533, -2.8623])
-JOINT_UPPER = np.array([2.8623, 3.1241, -0.01745, 1.5533, 1.5533, 2.8623])
+# Right-arm joint limits in rad (Galaxea's R1 Lite URDF), as arrays; the one source is protocol.py.
+JOINT_LOWER = np.array(P.JOINT_LOWER)
+JOINT_UPPER = np.array(P.JOINT_UPPER)
 # Gripper stroke as the plugin sees it: 0 = closed, 100 = fully open (the sim's convention; the
 # robot's raw units are mapped onto it with ``gripper_raw_max`` / ``gripper_invert``).
-GRIPPER_MIN, GRIPPER_MAX = 0.0, 100.0
+GRIPPER_MIN, GRIPPER_MAX = P.GRIPPER_MIN, P.GRIPPER_MAX
+DEFAULT_MAX_RELATIVE_TARGET = P.DEFAULT_MAX_RELATIVE_TARGET
 
 
 class UnsafeActionError(ValueError):
@@ -77,33 +81,28 @@ def make_safe_target(
 ) -> SafeTarget:
     """Clamp to the joint limits, then cap the per-step change relative to the measured position.
 
-    The cap is applied after the limit clamp so that the result is both within the limits and within
-    ``max_relative_target`` of where the arm really is (measured, not last commanded: a lagging arm
-    must not be yanked towards a target the policy keeps repeating).
+    The same clamp as the bridge's (``protocol.clamp_target``): the cap comes after the limit clamp so
+    that the result is both within the limits and within ``max_relative_target`` of where the arm
+    really is (measured, not last commanded: a lagging arm must not be yanked towards a target the
+    policy keeps repeating).
     """
     q = np.asarray(q_target, dtype=np.float64)
     if q.shape != (len(JOINT_NAMES),) or not np.all(np.isfinite(q)) or not math.isfinite(gripper_target):
         raise UnsafeActionError(f"refusing target q={q!r} gripper={gripper_target!r}: need 6 finite joints")
-    clipped = np.clip(q, lower, upper)
-    g = float(np.clip(gripper_target, GRIPPER_MIN, GRIPPER_MAX))
-    limits_hit = bool(np.any(clipped != q)) or g != gripper_target
-    capped = False
-    if max_relative_target is not None and q_measured is not None:
-        if max_relative_target <= 0:
-            raise ValueError(f"max_relative_target must be > 0 or None, got {max_relative_target}")
-        measured = np.asarray(q_measured, dtype=np.float64)
-        # Intersect the cap window with the limits; if the measured position is so far outside the
-        # limits that the two do not overlap, the nearest limit is the only acceptable target.
-        lo = np.maximum(measured - max_relative_target, lower)
-        hi = np.minimum(measured + max_relative_target, upper)
-        empty = lo > hi
-        nearest_limit = np.clip(measured, lower, upper)
-        lo, hi = np.where(empty, nearest_limit, lo), np.where(empty, nearest_limit, hi)
-        capped_q = np.clip(clipped, lo, hi)
-        capped = bool(np.any(capped_q != clipped))
-        clipped = capped_q
+    measured = None if q_measured is None else np.asarray(q_measured, dtype=np.float64).tolist()
+    out = P.clamp_target(
+        q.tolist(),
+        float(gripper_target),
+        measured,
+        max_relative_target,
+        np.asarray(lower, dtype=np.float64).tolist(),
+        np.asarray(upper, dtype=np.float64).tolist(),
+    )
     return SafeTarget(
-        q=clipped, gripper=g, clipped_to_limits=limits_hit, capped_by_max_relative_target=capped
+        q=np.array(out.q),
+        gripper=out.gripper,
+        clipped_to_limits=out.clipped_to_limits,
+        capped_by_max_relative_target=out.capped_by_max_relative_target,
     )
 
 
