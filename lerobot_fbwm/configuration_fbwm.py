@@ -372,9 +372,9 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
                 f"{sorted(self.input_features)}."
             )
         if self.action_feature is None or len(self.action_feature.shape) != 1:
-            raise ValueError(
-                f"The fbwm policy needs a 1-D `action` output feature, got {self.output_features}."
-            )
+            # A dataset without `action` reaches here as no output feature at all: say which is missing.
+            got = self.output_features or "no output feature (the dataset has no `action`)"
+            raise ValueError(f"The fbwm policy needs a 1-D `action` output feature, got {got}.")
         usable = {FeatureType.STATE, FeatureType.VISUAL, FeatureType.ENV}
         for key, feature in self.input_features.items():
             if feature.type not in usable:
