@@ -1,7 +1,9 @@
 """End to end on loopback: lerobot-record and lerobot-rollout through the bridge's sim backend.
 
-bridge.py runs as a plain-script subprocess (``--backend=sim``) on 127.0.0.1; LeRobot's own CLIs run
-in-process via ``main()`` under a patched ``sys.argv`` (so plugin discovery is exercised too).
+bridge.py runs as a plain-script subprocess (``--backend=sim``) on 127.0.0.1 with CURVE keys on, as on
+the robot; LeRobot's own CLIs run in-process via ``main()`` under a patched ``sys.argv`` (so plugin
+discovery is exercised too). The robot gets its keys as ``--robot.*`` options, the teleoperators from
+the environment (``LEROBOT_FBWM_BRIDGE_SERVER_KEY`` / ``LEROBOT_FBWM_BRIDGE_CLIENT_KEY``).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+from lerobot_fbwm.robots import protocol as P
 from lerobot_fbwm.robots.links import CommandNotDeliveredError, WatchdogError
 from lerobot_fbwm.robots.loopback import SimBridgeProcess
 from lerobot_fbwm.robots.safety import ACTION_KEYS, JOINT_LOWER, JOINT_UPPER
@@ -38,6 +41,7 @@ def _robot_flags(bridge: SimBridgeProcess) -> list[str]:
         f"--robot.cmd_port={bridge.cmd_port}",
         f"--robot.cameras={CAMERAS}",
         f"--robot.watchdog_timeout_s={WATCHDOG_S}",
+        *bridge.robot_flags(),
     ]
 
 
@@ -56,13 +60,25 @@ def _dataset_flags(repo_id: str, root: Path, episodes: int, seconds: float) -> l
     ]
 
 
-def _start_bridge(tmp: Path) -> SimBridgeProcess:
-    return SimBridgeProcess(f"--sim-image-size={IMAGE}x{IMAGE}", log_path=tmp / "bridge.log").start()
+@pytest.fixture(scope="module")
+def keys(tmp_path_factory) -> P.KeyFiles:
+    """One keypair per side for every bridge of this module; the teleoperators read them from the env."""
+    files = P.write_keys(tmp_path_factory.mktemp("keys"))
+    with pytest.MonkeyPatch.context() as env:
+        env.setenv(P.ENV_SERVER_PUBLIC_KEY, str(files.server_public))
+        env.setenv(P.ENV_CLIENT_KEY, str(files.client_secret))
+        yield files
+
+
+def _start_bridge(tmp: Path, keys: P.KeyFiles) -> SimBridgeProcess:
+    return SimBridgeProcess(
+        f"--sim-image-size={IMAGE}x{IMAGE}", log_path=tmp / "bridge.log", keys=keys
+    ).start()
 
 
 @pytest.fixture(scope="module")
-def sim_bridge(tmp_path_factory):
-    bridge = _start_bridge(tmp_path_factory.mktemp("bridge"))
+def sim_bridge(tmp_path_factory, keys):
+    bridge = _start_bridge(tmp_path_factory.mktemp("bridge"), keys)
     yield bridge
     bridge.stop()
 
@@ -89,7 +105,8 @@ def _episode_lengths(dataset: LeRobotDataset) -> list[int]:
     return [int(n) for n in dataset.meta.episodes["length"]]
 
 
-def test_record_two_episodes_through_the_bridge(demos):
+def test_record_two_episodes_through_the_bridge(demos, sim_bridge):
+    assert "CURVE, 1 allowed client key(s)" in sim_bridge.log_tail(100_000)  # keys were on
     dataset = LeRobotDataset("local/x", root=demos, video_backend="pyav")
     assert dataset.num_episodes == 2 and dataset.fps == FPS
     # 1.5 s at 10 fps; fewer frames only if this shared CPU stalls the loop.
@@ -205,10 +222,10 @@ def test_rollout_two_episodes_resets_the_observer_at_each_episode_start(checkpoi
     assert len(kinds) - second - 1 == lengths[1]
 
 
-def test_killing_the_bridge_mid_rollout_fails_fast_and_keeps_saved_episodes(checkpoint, tmp_path):
+def test_killing_the_bridge_mid_rollout_fails_fast_and_keeps_saved_episodes(checkpoint, keys, tmp_path):
     from lerobot.scripts import lerobot_rollout
 
-    bridge = _start_bridge(tmp_path)
+    bridge = _start_bridge(tmp_path, keys)
     root = tmp_path / "rollout"
     killed_at: list[float] = []
     saved_frames: list[int] = []
@@ -245,12 +262,12 @@ def test_killing_the_bridge_mid_rollout_fails_fast_and_keeps_saved_episodes(chec
     assert all(np.isfinite(f["action"].numpy()).all() for f in frames)
 
 
-def test_record_passthrough_of_the_robots_own_teleoperation(tmp_path):
+def test_record_passthrough_of_the_robots_own_teleoperation(keys, tmp_path):
     """Bridge in passthrough mode (the sim expert plays the vendor's VR teleop); the plugin sends nothing."""
     from lerobot.scripts import lerobot_record
 
     bridge = SimBridgeProcess(
-        f"--sim-image-size={IMAGE}x{IMAGE}", mode="passthrough", log_path=tmp_path / "b.log"
+        f"--sim-image-size={IMAGE}x{IMAGE}", mode="passthrough", log_path=tmp_path / "b.log", keys=keys
     )
     root = tmp_path / "passthrough"
     bridge.start()

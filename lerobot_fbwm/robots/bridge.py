@@ -568,7 +568,8 @@ def _refused_connection_reason(event: int, value: int, curve: bool) -> str:
         return "client without CURVE keys" if curve else "client uses CURVE keys, this bridge does not"
     if event == zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL and value == _CRYPTOGRAPHIC:
         return "client has a wrong server public key"
-    return f"handshake failed (event {event}, value {value})"
+    # Without detail: mostly a wrong server public key, sometimes keys on one side only.
+    return "handshake failed (a wrong server public key on the client, or keys on one side only)"
 
 
 class BridgeServer:
@@ -811,7 +812,9 @@ class BridgeServer:
             self._hello(identity, msg, received_mono, key)
             return
         if session is not None:
-            session.last_seen = received_mono
+            # When it was sent, not when it arrived: a backlog delivered after a stall does not show that
+            # its sender is still there.
+            session.last_seen = max(session.last_seen, received_mono - age)
         if msg.type in (P.COMMAND, P.HOLD):
             if self.mode != P.MODE_COMMAND:
                 self._error(

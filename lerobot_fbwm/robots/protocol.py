@@ -661,7 +661,8 @@ class HandshakeWatch:
         self._monitor: Any = sock.get_monitor_socket(mask)
         self.connected = False  # a TCP connection was made at least once
         self.succeeded = False
-        self.failure: tuple[str, int] | None = None  # ("auth" | "protocol" | "no_detail", event value)
+        # ("auth" | "protocol" | "no_detail", event value) -> how many times; zmq retries every ~0.1 s.
+        self.failures: dict[tuple[str, int], int] = {}
 
     def poll(self) -> None:
         """Read the events that arrived so far."""
@@ -679,17 +680,31 @@ class HandshakeWatch:
             if kind == zmq.EVENT_CONNECTED:
                 self.connected = True
             elif kind == zmq.EVENT_HANDSHAKE_SUCCEEDED:
-                self.succeeded, self.failure = True, None
+                self.succeeded = True
+                self.failures.clear()
             elif kind in kinds:
-                self.failure = (kinds[kind], int(event["value"]))
+                failure = (kinds[kind], int(event["value"]))
+                self.failures[failure] = self.failures.get(failure, 0) + 1
+
+    @property
+    def failure(self) -> tuple[str, int] | None:
+        """The most telling failure seen: the peer's refusal or a mechanism mismatch, else one without
+        detail (what a wrong server key gives, and a mismatch now and then, when the peer hangs up before
+        its greeting is read), once it repeated: a later attempt may tell more."""
+        for failure in self.failures:
+            if failure[0] != "no_detail":
+                return failure
+        repeated = [f for f, n in self.failures.items() if n >= 3]
+        return repeated[0] if repeated else None
 
     def problem(self, endpoint: str, keys: ClientKeys | None, gave_up: bool = False) -> str | None:
         """What to tell the user about a failed handshake (None: none failed); ``gave_up``: the caller's
         deadline passed, so a TCP connection without a completed handshake counts as a failure too."""
         self.poll()
-        if self.failure is None and not (gave_up and self.connected and not self.succeeded):
+        failure = self.failure
+        if failure is None and not (gave_up and self.connected and not self.succeeded):
             return None
-        kind, value = self.failure or ("no_detail", 0)
+        kind, value = failure or ("no_detail", 0)
         mismatch = getattr(self._zmq, "PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH", 0x11000002)
         if kind == "auth":
             return (
@@ -698,7 +713,7 @@ class HandshakeWatch:
                 "--allowed-clients directory. Copy the matching public key (DIR/robot/allowed_clients/*.key from "
                 "`lerobot-fbwm-bridge keys --out DIR`) into that directory on the robot and restart the bridge."
             )
-        if kind == "protocol" and value == mismatch and keys is None:
+        if keys is None:  # a client without keys fails only against a bridge that requires them
             return (
                 f"the bridge at {endpoint} requires CURVE keys and this client has none: set "
                 "--robot.server_public_key=DIR/pc/server.key and --robot.client_key=DIR/pc/client.key_secret "
@@ -710,11 +725,11 @@ class HandshakeWatch:
                 f"{keys.client_option}): start the bridge with --server-key and --allowed-clients, or connect "
                 "without keys."
             )
-        where = f"{keys.server_option}={keys.server_public_path}" if keys else "the bridge's keys"
         return (
-            f"the CURVE handshake with the bridge at {endpoint} failed: check {where}; it must be the server.key "
-            "written together with the bridge's --server-key (server.key_secret) by the same "
-            "`lerobot-fbwm-bridge keys` run."
+            f"the CURVE handshake with the bridge at {endpoint} failed: check {keys.server_option}="
+            f"{keys.server_public_path}; it must be the server.key written together with the bridge's "
+            "--server-key (server.key_secret) by the same `lerobot-fbwm-bridge keys` run. (A bridge started "
+            "without --server-key does not use CURVE: then connect without keys.)"
         )
 
     def close(self) -> None:

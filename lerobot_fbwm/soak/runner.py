@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_fbwm.robots.loopback import SimBridgeProcess
+from lerobot_fbwm.robots.protocol import write_keys
 from lerobot_fbwm.soak.faults import FaultInjector, FaultSpec, make_plan
 from lerobot_fbwm.soak.probe import rss_mb
 
@@ -218,11 +219,13 @@ def bridge_soak(
     """A record or rollout soak: the sim bridge, the seeded fault plan of ``args`` (``seed``, ``faults``,
     ``episodes``, ``episode_time_s``, ``stall_s``, ``downtime_s``, ``image_size``, ``nice``) and the
     sessions of ``make_argv(bridge, resume, episodes)`` until ``remaining()`` is 0."""
+    # CURVE keys on, as on a real robot: the robot gets them as options, the scripted teleop from the env.
     bridge = SimBridgeProcess(
         f"--sim-image-size={args.image_size}x{args.image_size}",
         f"--sim-seed={args.seed}",
         log_path=logs / "bridge.log",
         event_log=logs / "bridge_events.jsonl",
+        keys=write_keys(logs / "keys"),
     )
     plan = make_plan(
         args.seed, args.faults, max(1, args.episodes - 1), args.episode_time_s, args.stall_s, args.downtime_s
@@ -236,14 +239,14 @@ def bridge_soak(
             injector,
             plan,
             logs / "probe.jsonl",
-            lambda resume, n: make_argv(bridge, resume, n),
+            lambda resume, n: [*make_argv(bridge, resume, n), *bridge.robot_flags()],
             remaining=remaining,
             resume_possible=resume_possible,
             log_dir=logs,
             session_timeout_s=lambda n: base_timeout_s + n * per_episode_s,
             max_sessions=args.faults + 10,
             nice=args.nice,
-            env=threads_env,
+            env={**(threads_env or {}), **bridge.client_env()},
         )
     finally:
         bridge.stop()
