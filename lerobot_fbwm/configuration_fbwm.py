@@ -19,6 +19,8 @@ GUIDANCE_FORMS = ("score", "step")
 # The config field that holds the guidance strength of each form: lambda (score) or eta (step).
 STRENGTH_FIELD = {"score": "guidance_scale", "step": "guidance_step"}
 FEEDBACK_SOURCES = ("observation", "belief")
+# What guidance minimises (docs/method.md): the paper's E_ctrl, the learned success value -V, or both.
+ENERGIES = ("ctrl", "value", "mixed")
 # The fields a trained checkpoint may switch at run time (FeedbackGuidedDiffusionPolicy.configure_guidance):
 # every baseline and ablation is a setting of these on one checkpoint.
 GUIDANCE_FIELDS = (
@@ -37,6 +39,10 @@ GUIDANCE_FIELDS = (
     "guidance_gate_quantile",
     "disagreement_penalty",
     "disagreement_gate",
+    "energy",
+    "value_weight",
+    "value_horizon_chunks",
+    "value_gate_threshold",
 )
 # `feedback_gain` value that selects the gain stored by calibration (feedback_gain.py).
 CALIBRATED_GAIN = "calibrated"
@@ -86,6 +92,17 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
         guidance_grad: ``noisy_action`` (gradient w.r.t. the noisy sample, as in the paper; costs world
             model backward passes only) or ``x0`` (gradient of the energy of the Tweedie estimate
             x0(A_tau), back-propagated through the U-Net: one extra U-Net backward per guided step).
+        energy: what guidance and sample-and-rank minimise: ``ctrl`` (the paper's E_ctrl, the distance
+            of the predicted latent to its nearest expert latent), ``value`` (E = -V(z_pred), the learned
+            success value of the predicted latent) or ``mixed`` (E_ctrl - value_weight * V). ``value``
+            and ``mixed`` need a checkpoint with a trained value (``value_head``).
+        value_weight: lambda_V of ``energy=mixed``.
+        value_horizon_chunks: H >= 0 imagined chunks after the candidate's: the world model rolls its
+            prediction forward H chunks, the base policy acting on the predicted latents (unguided, noise
+            shared by all candidates), and V is read at the end. Sample-and-rank only (H > 0 needs
+            ``num_candidates`` >= 2).
+        value_gate_threshold: guide only observations whose value V(z_t) is below this (predicted
+            success is low); None guides always. Needs a value.
 
     World model f_theta(z_t, A_t) -> z_{t+1} (a small Transformer over latent + action tokens):
         wm_dim, wm_depth, wm_heads, wm_dropout: width, number of layers, attention heads, dropout.
@@ -101,10 +118,20 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
         wm_ensemble_size: K, the number of independently initialised world models (1: one model). The
             prediction is their mean; their disagreement feeds ``disagreement_penalty`` and
             ``disagreement_gate``. Costs K world-model passes per energy evaluation.
+        freeze_world_model: keep a loaded world model (``load_base_world_model``) as it is: no world-model
+            loss and no parameter group. With a frozen policy only the success value then trains.
         world_model_only_from_episode: episodes of the training dataset with this index or higher train
             the world model only: the diffusion loss and the expert memory never see them. For
             perturbed-execution data (``lerobot-fbwm-collect --action_noise_std``) appended after the
             demos; None trains both on every episode.
+
+    Success value V(z) (value.py; docs/method.md, "Beyond the paper"):
+        value_head: build the value head (a small MLP on the per-frame latent) and train it on the
+            dataset's per-frame ``next.success`` labels, with the discounted success-to-go as its target.
+        value_dim, value_depth: its width and number of hidden layers.
+        value_lr, value_weight_decay: its own optimizer parameter group.
+        value_discount: gamma per control step (one executed chunk) of the success-to-go target.
+        value_loss_weight: weight of ``value_loss`` in the training loss.
 
     Expert memory and controllability weights (computed with the final encoder when training saves a
     checkpoint, or by ``lerobot-fbwm-calibrate``):
@@ -171,6 +198,11 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     guidance_gate_quantile: float | None = None
     disagreement_penalty: float = 0.0
     disagreement_gate: float | None = None
+    # The paper's energy stays the default: the value is an addition beside it (docs/method.md).
+    energy: str = "ctrl"
+    value_weight: float = 1.0
+    value_horizon_chunks: int = 0
+    value_gate_threshold: float | None = None
 
     # Latent world model.
     wm_dim: int = 128
@@ -184,7 +216,17 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     wm_adversarial_latent_factor: float = 0.0
     wm_adversarial_action_factor: float = 0.0
     wm_ensemble_size: int = 1
+    freeze_world_model: bool = False
     world_model_only_from_episode: int | None = None
+
+    # Learned success value V(z).
+    value_head: bool = False
+    value_dim: int = 128
+    value_depth: int = 2
+    value_lr: float = 1e-3
+    value_weight_decay: float = 1e-5
+    value_discount: float = 0.95
+    value_loss_weight: float = 1.0
 
     # Expert latent memory and action-aware (controllability) weights.
     memory_max_frames: int | None = None
@@ -302,6 +344,7 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
                 "`disagreement_gate` gates sample-and-rank's candidates and the step form's steps; the score "
                 "form has no step to refuse. Use --policy.guidance_form=step or disagreement_penalty."
             )
+        self._check_value()
         if self.world_model_only_from_episode is not None and self.world_model_only_from_episode < 1:
             raise ValueError(
                 "`world_model_only_from_episode` must be >= 1 (the demos come first), got "
@@ -310,6 +353,45 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
         if self.wm_dim % self.wm_heads != 0:
             raise ValueError(f"`wm_dim` ({self.wm_dim}) must be divisible by `wm_heads` ({self.wm_heads}).")
         self._check_gain()
+
+    def _check_value(self) -> None:
+        if self.energy not in ENERGIES:
+            raise ValueError(f"`energy` must be one of {ENERGIES}, got {self.energy!r}.")
+        uses_value = self.energy != "ctrl" or self.value_gate_threshold is not None
+        if uses_value and not self.value_head:
+            raise ValueError(
+                f"energy={self.energy!r} / value_gate_threshold read the learned success value, and this "
+                "policy has none (value_head=false). Train one on rollouts with success labels: "
+                "lerobot-train --policy.type=fbwm --policy.base_policy_path=<this checkpoint> "
+                "--policy.load_base_world_model=true --policy.freeze_world_model=true "
+                "--policy.value_head=true (docs/training.md), or use --policy.energy=ctrl."
+            )
+        if not (math.isfinite(self.value_weight) and self.value_weight >= 0):
+            raise ValueError(
+                f"`value_weight` (lambda_V) must be a finite value >= 0, got {self.value_weight}."
+            )
+        if self.value_horizon_chunks < 0:
+            raise ValueError(f"`value_horizon_chunks` must be >= 0, got {self.value_horizon_chunks}.")
+        if self.value_horizon_chunks > 0 and (self.energy == "ctrl" or self.num_candidates < 2):
+            raise ValueError(
+                "`value_horizon_chunks` > 0 imagines chunks after each candidate of sample-and-rank and reads "
+                "the value at the end: it needs energy=value or mixed and num_candidates >= 2 (the gradient "
+                "forms see one chunk)."
+            )
+        if self.value_gate_threshold is not None and not 0.0 < self.value_gate_threshold <= 1.0:
+            raise ValueError(
+                f"`value_gate_threshold` must lie in (0, 1] or be None, got {self.value_gate_threshold}."
+            )
+        if not 0.0 < self.value_discount <= 1.0:
+            raise ValueError(f"`value_discount` (gamma) must lie in (0, 1], got {self.value_discount}.")
+        for name in ("value_dim", "value_depth"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
+        if self.freeze_world_model and not self.load_base_world_model:
+            raise ValueError(
+                "`freeze_world_model` keeps a loaded world model as it is: it needs "
+                "`load_base_world_model=true` (a world model trained from scratch cannot stay frozen)."
+            )
 
     def adopt_base_policy_architecture(self) -> list[str]:
         """Copy the architecture fields of the wrapped checkpoint (``base_policy_path``) so its weights fit.

@@ -35,6 +35,16 @@ chunk is returned. With ``candidate_noise`` = sigma > 0 the candidates are one d
 copies of it with N(0, sigma^2) noise (one U-Net pass per step instead of N). The OOD gate
 (``guidance_gate_quantile``): guidance acts only on observations whose latent lies farther from the
 expert memory than that quantile of held-out demo distances.
+
+Beyond the paper (``energy``, docs/method.md): with a learned success value V (value.py) the energy is
+
+    energy=value:  E(A) = -V(z_pred(A))            energy=mixed:  E(A) = E_ctrl(A) - lambda_V V(z_pred(A))
+
+(lambda_V = ``value_weight``), used by every form. ``value_horizon_chunks`` = H > 0 reads V after H
+imagined chunks instead (sample-and-rank only): the world model rolls z_pred forward while the base
+policy, conditioned on the predicted latents (psi is its own conditioning), samples each next chunk
+unguided, with one noise shared by all candidates. ``value_gate_threshold`` guides only observations
+with V(z_t) below it.
 """
 
 from __future__ import annotations
@@ -51,7 +61,11 @@ from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD, FeedbackGuidedDiffus
 from lerobot_fbwm.controllability import action_aware_weights
 from lerobot_fbwm.expert_memory import CALIBRATE_HINT, ExpertLatentMemory
 from lerobot_fbwm.observer import FeedbackObserver
+from lerobot_fbwm.value import SuccessValue
 from lerobot_fbwm.world_model import LatentWorldModel, WorldModelEnsemble, disagreement
+
+# Samples an unguided chunk: (global conditioning (R, n_obs * D), noise (R, horizon, A)) -> (R, horizon, A).
+BaseSampler = Callable[[Tensor, Tensor], Tensor]
 
 
 class CandidateRanker(Protocol):
@@ -88,6 +102,7 @@ class GuidanceDiagnostics:
         "step_size",
         "disagreement",  # U of the executed chunk (an ensemble only)
         "disagreement_refused",  # share of candidates / steps the disagreement gate refused
+        "value",  # V(z_t) of the observations (a value energy or gate only)
     )
 
     def __init__(self) -> None:
@@ -122,11 +137,16 @@ class FeedbackGuide:
         world_model: LatentWorldModel | WorldModelEnsemble,
         memory: ExpertLatentMemory,
         observer: FeedbackObserver,
+        value: SuccessValue | None = None,
     ):
         self.config = config
         self.world_model = world_model
         self.memory = memory
         self.observer = observer
+        self.value = value
+        # Set by the sampler for each chunk: the imagined horizon's unguided chunks.
+        self.base_sampler: BaseSampler | None = None
+        self.generator: torch.Generator | None = None
         self.chunk_start = config.n_obs_steps - 1
         self.chunk_end = self.chunk_start + config.n_action_steps
         self.latent: Tensor | None = None
@@ -136,6 +156,7 @@ class FeedbackGuide:
         self.record = False
         self.last_chunk_energy: Tensor | None = None
         self.last_candidate_energies: Tensor | None = None  # (B, N) with sample-and-rank
+        self.last_choice: Tensor | None = None  # (B,) the candidate sample-and-rank ran
         # Evaluation hook (the bench's simulator oracle, bench/oracle.py): its scores replace the learned
         # energy as sample-and-rank's criterion.
         self.candidate_ranker: CandidateRanker | None = None
@@ -195,9 +216,20 @@ class FeedbackGuide:
         """z_t: the last frame's slice of the diffusion conditioning (B, n_obs * D) -> (B, D)."""
         return global_cond.reshape(global_cond.shape[0], self.config.n_obs_steps, -1)[:, -1]
 
+    @property
+    def uses_value(self) -> bool:
+        cfg = self.config
+        return cfg.guidance != "off" and (cfg.energy != "ctrl" or cfg.value_gate_threshold is not None)
+
     def begin_chunk(self, global_cond: Tensor) -> None:
         cfg = self.config
-        needs_memory = self.active or self.num_candidates > 1 or cfg.guidance_gate_quantile is not None
+        ranks = self.active or self.num_candidates > 1
+        needs_memory = (ranks and cfg.energy != "value") or cfg.guidance_gate_quantile is not None
+        if self.uses_value and self.value is None:
+            raise RuntimeError(
+                f"energy={cfg.energy!r} / value_gate_threshold need the learned success value, but this "
+                "policy has none. Train one (docs/training.md) or run with --policy.energy=ctrl."
+            )
         if cfg.guidance != "off" and needs_memory and self.memory.is_empty:
             raise RuntimeError(
                 f"guidance={cfg.guidance!r} needs the expert latent memory, but this policy has none. "
@@ -216,7 +248,14 @@ class FeedbackGuide:
             if gated:
                 threshold = self.memory.gate_threshold(cfg.guidance_gate_quantile)
                 self.gate = (distance > threshold).to(self.latent.dtype)
-                self.diagnostics.add("gate_active", self.gate)
+        if self.uses_value:
+            value = self.value(self.latent)
+            self.diagnostics.add("value", value)
+            if cfg.value_gate_threshold is not None:
+                low = (value < cfg.value_gate_threshold).to(self.latent.dtype)
+                self.gate = low if self.gate is None else self.gate * low
+        if self.gate is not None:
+            self.diagnostics.add("gate_active", self.gate)
 
     def rows(self, tensor: Tensor, num_rows: int) -> Tensor:
         """Per-observation tensor (B, ...) repeated for B * N candidate rows (candidate-major per row)."""
@@ -244,15 +283,42 @@ class FeedbackGuide:
         return self.member_predictions(latent, correction, actions).mean(0)
 
     def scored(
-        self, latent: Tensor, correction: Tensor, actions: Tensor, weights: Tensor
+        self, latent: Tensor, correction: Tensor, actions: Tensor, weights: Tensor, horizon: int = 0
     ) -> tuple[Tensor, Tensor | None]:
-        """E(A) = E_ctrl(A) + lambda_U U(A) per row, and U(A) (None for a single world model)."""
+        """E(A) + lambda_U U(A) per row, and U(A) (None for a single world model). E is ``energy``'s:
+        E_ctrl, -V or E_ctrl - lambda_V V, V read after ``horizon`` imagined chunks."""
+        cfg = self.config
         members = self.member_predictions(latent, correction, actions)
-        energy = control_energy(members.mean(0), self.memory, weights)
+        prediction = members.mean(0)
+        energy = torch.zeros(prediction.shape[:1], device=prediction.device, dtype=prediction.dtype)
+        if cfg.energy != "value":
+            energy = control_energy(prediction, self.memory, weights)
+        if cfg.energy != "ctrl":
+            final = self.imagine(self.rows(latent, prediction.shape[0]), prediction, horizon)
+            energy = energy - (1.0 if cfg.energy == "value" else cfg.value_weight) * self.value(final)
         if members.shape[0] == 1:
             return energy, None
         spread = disagreement(members, weights)
-        return energy + self.config.disagreement_penalty * spread, spread
+        return energy + cfg.disagreement_penalty * spread, spread
+
+    @torch.no_grad()
+    def imagine(self, latent: Tensor, prediction: Tensor, horizon: int) -> Tensor:
+        """The latent after ``horizon`` more chunks (R, D): the base policy, conditioned on the last
+        ``n_obs_steps`` (predicted) latents, samples each chunk and the world model predicts its outcome.
+        One noise per imagined chunk, shared by every row, so candidates differ by their own chunk only."""
+        if horizon == 0:
+            return prediction
+        if self.base_sampler is None:
+            raise RuntimeError("The imagined horizon needs the sampler's base_sampler (set per chunk).")
+        cfg = self.config
+        frames = [latent] * (cfg.n_obs_steps - 1) + [prediction]
+        for _ in range(horizon):
+            cond = torch.cat(frames[-cfg.n_obs_steps :], dim=-1)
+            shape = (1, cfg.horizon, cfg.action_feature.shape[0])
+            noise = torch.randn(shape, generator=self.generator, device=latent.device, dtype=latent.dtype)
+            chunk = self.base_sampler(cond, noise.expand(cond.shape[0], -1, -1).contiguous())
+            frames.append(self.world_model(frames[-1], self.executed_chunk(chunk)))
+        return frames[-1]
 
     def energy(self, actions: Tensor) -> Tensor:
         """E of every row's executed chunk, with this step's prediction."""
@@ -337,7 +403,9 @@ class FeedbackGuide:
     def pick_candidates(self, samples: Tensor) -> Tensor:
         """Sample-and-rank: (B * N, horizon, A) candidates -> (B, horizon, A), the lowest E_ctrl each."""
         num = self.num_candidates
-        energies, spread = self.scored(self.latent, self.guidance_correction(), samples, self.weights())
+        energies, spread = self.scored(
+            self.latent, self.guidance_correction(), samples, self.weights(), self.config.value_horizon_chunks
+        )
         energies = energies.reshape(-1, num)
         self.last_candidate_energies = energies
         candidates = samples.reshape(-1, num, *samples.shape[1:])
@@ -352,6 +420,9 @@ class FeedbackGuide:
             self.diagnostics.add("disagreement_refused", ~trusted[:, 1:])
             scores = torch.where(trusted, scores, torch.full_like(scores, float("inf")))
         best = scores.argmin(dim=1)
+        if self.gate is not None:  # gated-off rows run the first (unguided) candidate
+            best = torch.where(self.gate > 0, best, torch.zeros_like(best))
+        self.last_choice = best
         return candidates[torch.arange(len(best)), best]
 
     @torch.no_grad()
@@ -443,6 +514,10 @@ class GuidedDiffusionModel(DiffusionModel):
         if guide is None:
             return super().conditional_sample(batch_size, global_cond, generator, noise)
         guide.begin_chunk(global_cond)
+        guide.base_sampler = lambda cond, prior: super(GuidedDiffusionModel, self).conditional_sample(
+            cond.shape[0], cond, None, prior
+        )
+        guide.generator = generator
         num, denoised = guide.num_candidates, guide.denoised_per_observation
         rows = batch_size * denoised
         if noise is not None and noise.shape[0] != rows:

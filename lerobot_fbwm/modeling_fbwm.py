@@ -35,6 +35,7 @@ from lerobot_fbwm.expert_memory import CALIBRATE_HINT, EXPERT_MEMORY_FILE, Exper
 from lerobot_fbwm.guidance import FeedbackGuide, GuidedDiffusionModel
 from lerobot_fbwm.observer import FeedbackObserver
 from lerobot_fbwm.processor_fbwm import check_inputs, make_fbwm_pre_post_processors
+from lerobot_fbwm.value import EpisodeOutcomes, SuccessValue, value_loss
 from lerobot_fbwm.world_model import adversarial_inputs, ensemble_loss, make_world_model, masked_mean
 
 # Set while ``from_pretrained`` builds the instance: its weights come from the checkpoint, so the
@@ -68,10 +69,17 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
             heads=config.wm_heads,
             dropout=config.wm_dropout,
         )
+        # The learned success value V(z) (value.py): absent unless asked for, so older checkpoints load.
+        self.value = (
+            SuccessValue(latent_dim, width=config.value_dim, depth=config.value_depth)
+            if config.value_head
+            else None
+        )
+        self._episode_outcomes: EpisodeOutcomes | None = None
         self.expert_memory = ExpertLatentMemory(latent_dim)
         # Saved with the weights: gates `wm_start_step` and survives resume.
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
-        self.guide = FeedbackGuide(config, self.world_model, self.expert_memory, None)
+        self.guide = FeedbackGuide(config, self.world_model, self.expert_memory, None, self.value)
         self._recording = False
         self._selecting = False
         self._repeat_served_frame = False
@@ -116,14 +124,32 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         )
 
     def get_optim_params(self) -> list[dict]:
-        world_model_group = {
-            "params": list(self.world_model.parameters()),
-            "lr": self.config.wm_lr,
-            "weight_decay": self.config.wm_weight_decay,
-        }
-        if self.policy_frozen:
-            return [world_model_group]
-        return [{"params": list(self.diffusion.parameters())}, world_model_group]
+        cfg = self.config
+        groups = [] if self.policy_frozen else [{"params": list(self.diffusion.parameters())}]
+        if not cfg.freeze_world_model:
+            groups.append(
+                {
+                    "params": list(self.world_model.parameters()),
+                    "lr": cfg.wm_lr,
+                    "weight_decay": cfg.wm_weight_decay,
+                }
+            )
+        else:
+            self.world_model.requires_grad_(False)
+        if self.value is not None:
+            groups.append(
+                {
+                    "params": list(self.value.parameters()),
+                    "lr": cfg.value_lr,
+                    "weight_decay": cfg.value_weight_decay,
+                }
+            )
+        if not groups:
+            raise ValueError(
+                "Nothing to train: the policy and the world model are frozen and there is no value head "
+                "(--policy.value_head=true trains one)."
+            )
+        return groups
 
     # ------------------------------------------------------------------ the latent psi(o)
     def encode_frames(self, frames: dict[str, Tensor]) -> Tensor:
@@ -160,25 +186,36 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         policy_batch = dict(batch)
         policy_batch.update({k: batch[k][:, :n_obs] for k in observation_keys})
 
-        if self.policy_frozen:
-            # A frozen policy gets no gradient: running its U-Net only to log dp_loss cost a quarter of
-            # every world-model-only step.
-            wm_loss = self._world_model_loss(batch)
-            return self.config.wm_loss_weight * wm_loss, {"wm_loss": float(wm_loss.detach())}
-        rows = self.policy_rows(batch)
-        if rows is not None:
-            policy_batch = {
-                k: v[rows.to(v.device)] if isinstance(v, Tensor) and v.ndim and v.shape[0] == len(rows) else v
-                for k, v in policy_batch.items()
-            }
-        if rows is None or rows.any():
-            dp_loss, _ = super().forward(policy_batch)
-        else:  # a batch of world-model-only frames: nothing for the diffusion loss
-            dp_loss = torch.zeros((), device=state.device)
+        cfg = self.config
+        loss = torch.zeros((), device=state.device)
+        logged: dict[str, float] = {}
+        # A frozen policy gets no gradient: running its U-Net only to log dp_loss cost a quarter of every
+        # world-model-only step.
+        if not self.policy_frozen:
+            rows = self.policy_rows(batch)
+            if rows is not None:
+                policy_batch = {
+                    k: v[rows.to(v.device)]
+                    if isinstance(v, Tensor) and v.ndim and v.shape[0] == len(rows)
+                    else v
+                    for k, v in policy_batch.items()
+                }
+            if rows is None or rows.any():
+                dp_loss, _ = super().forward(policy_batch)
+            else:  # a batch of world-model-only frames: nothing for the diffusion loss
+                dp_loss = torch.zeros((), device=state.device)
+            loss = loss + dp_loss
+            logged["dp_loss"] = float(dp_loss.detach())
         # After the diffusion loss, so that the adversarial option's random start leaves its noise as it is.
-        wm_loss = self._world_model_loss(batch)
-        loss = dp_loss + self.config.wm_loss_weight * wm_loss
-        return loss, {"dp_loss": float(dp_loss.detach()), "wm_loss": float(wm_loss.detach())}
+        if not cfg.freeze_world_model:
+            wm_loss = self._world_model_loss(batch)
+            loss = loss + cfg.wm_loss_weight * wm_loss
+            logged["wm_loss"] = float(wm_loss.detach())
+        if self.value is not None:
+            value_loss = self._value_loss(batch)
+            loss = loss + cfg.value_loss_weight * value_loss
+            logged["value_loss"] = float(value_loss.detach())
+        return loss, logged
 
     def policy_rows(self, batch: dict[str, Tensor]) -> Tensor | None:
         """(B,) True for the samples the diffusion loss may see: not from the world-model-only episodes
@@ -216,6 +253,32 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
                 valid,
             )
         return masked_mean(ensemble_loss(self.world_model, latent, executed, target), valid)
+
+    def _value_loss(self, batch: dict[str, Tensor]) -> Tensor:
+        """BCE of V(z_t) against the success-to-go of the sample's frame (value.py), every sample."""
+        if self._episode_outcomes is None:
+            if self._dataset_meta is None:
+                raise ValueError(
+                    "Training the success value needs lerobot-train's dataset (its success labels)."
+                )
+            self._episode_outcomes = EpisodeOutcomes.from_dataset(
+                self._dataset_meta.repo_id, self._dataset_meta.root
+            )
+        for key in ("episode_index", "index"):
+            if key not in batch:
+                raise ValueError(
+                    f"Training the success value needs each sample's `{key}` (LeRobot datasets provide it)."
+                )
+        n_obs = self.config.n_obs_steps
+        frames = {k: batch[k][:, n_obs - 1 : n_obs] for k in self.config.input_features}
+        latent = self.encode_frames(frames)[:, 0]
+        target = self._episode_outcomes.targets(
+            torch.as_tensor(batch["episode_index"]).reshape(-1).to(latent.device),
+            torch.as_tensor(batch["index"]).reshape(-1).to(latent.device),
+            self.config.value_discount,
+            self.config.n_action_steps,
+        )
+        return value_loss(self.value, latent, target).mean()
 
     def update(self) -> None:
         """Called by lerobot-train after every optimizer step."""
@@ -404,12 +467,18 @@ def check_checkpoint_tensors(model: torch.nn.Module, model_file: str | os.PathLi
             missing = [k for k in expected if k not in stored]
             if missing:
                 world_model_missing = [k for k in missing if k.startswith("world_model.")]
-                hint = (
-                    " It holds no world model: to use a plain diffusion checkpoint, wrap it with "
-                    "`--policy.type=fbwm --policy.base_policy_path=<it>` and train the world model."
-                    if world_model_missing
-                    else ""
-                )
+                value_missing = [k for k in missing if k.startswith("value.")]
+                hint = ""
+                if world_model_missing:
+                    hint = (
+                        " It holds no world model: to use a plain diffusion checkpoint, wrap it with "
+                        "`--policy.type=fbwm --policy.base_policy_path=<it>` and train the world model."
+                    )
+                elif value_missing:
+                    hint = (
+                        " Its config asks for a success value (value_head=true) that its weights lack: "
+                        "train one (docs/training.md) or load it with --policy.value_head=false."
+                    )
                 raise ValueError(
                     f"Checkpoint {model_file} lacks {len(missing)} tensors, e.g. {missing[:4]}.{hint}"
                 )

@@ -51,6 +51,7 @@ from tqdm import tqdm
 
 from lerobot_fbwm.envs.configs import R1LiteSimEnvConfig, SimEnvConfig
 from lerobot_fbwm.envs.experts import PerturbedExpert, make_expert, rollout_expert
+from lerobot_fbwm.value import SUCCESS_FEATURE, SUCCESS_KEY
 
 logger = logging.getLogger(__name__)
 
@@ -166,6 +167,10 @@ def _rollout(
         grips.append(env.unwrapped.grip_position())
 
     success, steps = rollout_expert(env, expert, seed, on_step=record, post_success_steps=post_success_steps)
+    # LeRobot's per-frame label: the task is done after this frame's action (sticky, so the expert's
+    # post-success frames count as done).
+    for index, frame in enumerate(frames):
+        frame[SUCCESS_KEY] = np.array([success and index >= steps - 1])
     path = np.linalg.norm(np.diff(np.asarray(grips[: steps + 1]), axis=0), axis=-1).sum()
     trace = EpisodeTrace(steps, dict(Counter(phases[:steps])), float(path))
     return frames, success, trace
@@ -205,7 +210,7 @@ def collect(
         dataset = LeRobotDataset.create(
             repo_id=repo_id,
             fps=env_cfg.fps,
-            features=env_cfg.dataset_features(use_videos),
+            features={**env_cfg.dataset_features(use_videos), **SUCCESS_FEATURE},
             root=root,
             robot_type=env_cfg.type,
             use_videos=use_videos,

@@ -53,6 +53,7 @@ from lerobot.utils.import_utils import register_third_party_plugins
 from tqdm import tqdm
 
 from lerobot_fbwm.configuration_fbwm import GUIDANCE_FIELDS, WINDOW_FIELDS, FeedbackGuidedDiffusionConfig
+from lerobot_fbwm.value import SUCCESS_FEATURE
 
 logger = logging.getLogger(__name__)
 
@@ -255,7 +256,7 @@ def record_guided_rollouts(
     dataset = LeRobotDataset.create(
         repo_id,
         fps=first.fps,
-        features=first.dataset_features(False),
+        features={**first.dataset_features(False), **SUCCESS_FEATURE},
         root=root,
         use_videos=False,
         robot_type=first.type,
