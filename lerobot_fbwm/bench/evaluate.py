@@ -21,6 +21,7 @@ import torch
 from lerobot_fbwm.bench.phases import PhaseClassifier, replayed_environment_states
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+from lerobot_fbwm.value import SUCCESS_KEY
 
 # Trajectory entry -> observer history key of the predictions of z_{t+1}, one per executed chunk.
 TRAJECTORY_PREDICTIONS = {
@@ -78,6 +79,7 @@ class PolicyEvaluator:
         from lerobot.policies import make_pre_post_processors
 
         # config: the checkpoint's config with overrides (device, ...); None loads it as saved.
+        self.checkpoint, self.config = checkpoint, config
         self.policy = FeedbackGuidedDiffusionPolicy.from_pretrained(checkpoint, config=config)
         for env_config in env_configs.values():
             env_config.check_policy_action_names(self.policy.config.action_feature_names)
@@ -335,14 +337,20 @@ class RolloutRecorder(PolicyEvaluator):
         self, seeds: list[int], guidance: dict[str, Any] | None = None
     ) -> Iterator[tuple[list[dict[str, Any]], bool]]:
         """Yield (frames, success) per episode of ``seeds``, frames as ``LeRobotDataset.add_frame`` takes
-        them; the actions are the executed ones. ``guidance``: the method's fields (None: off)."""
+        them (the env's ``dataset_features`` plus ``value.SUCCESS_FEATURE``), with the executed actions and the per-frame ``next.success``
+        label. ``guidance``: the method's fields (None: off)."""
         self.policy.configure_guidance(**(guidance or {"guidance": "off"}))
         features = self.env_cfg.dataset_features(False)
         for batch, data, last in self.rollout_batches("record", seeds, return_observations=True):
             for b in range(len(batch)):
                 frames = []
+                # LeRobot's per-frame label (sticky): the task is done after this frame's action.
+                done = data["success"][b, : last[b] + 1].bool().cumsum(0) > 0
                 for t in range(last[b] + 1):
-                    frame = {"action": data["action"][b, t].numpy().astype(np.float32)}
+                    frame = {
+                        "action": data["action"][b, t].numpy().astype(np.float32),
+                        SUCCESS_KEY: np.array([bool(done[t])]),
+                    }
                     for key, spec in features.items():
                         if key == "action":
                             continue

@@ -20,12 +20,23 @@ it needs the simulator, so its rows are oracles that cannot be deployed.
   one-step error on them, per decision.
 * ``ORACLE_ROWS`` are the bench's rows; ``evaluate_oracle_rows`` runs them and
   ``ranking_diagnostics`` reads their records.
+
+The Monte-Carlo lookahead oracle ranks the same candidates by their *outcome* instead of an energy:
+``MonteCarloRanker`` runs every candidate's chunk in a copy of its live env and then lets the unguided
+base policy (``PolicyContinuation``, a second policy instance) play the episode out there, all the
+continuations of a decision in one batch with the same prior noise from their own generator (the live
+rollout's RNG stream is untouched). Candidates are ranked by success, then earlier success, then the
+true one-chunk energy. ``verify_lookahead`` is its self-check: the lookahead of the chunk that the
+live env then executes, in the live batch shape, reproduces the live episode's actions and outcome.
+``MC_ROWS`` are its rows (``rank_mc_oracle``, ``rank_mc_oracle_wide``), run by ``evaluate_mc_rows``.
 """
 
 from __future__ import annotations
 
 import copy
 import itertools
+import time
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -401,9 +412,9 @@ WM_VARIANT_LABELS = {
 
 
 def oracle_row_label(name: str) -> str:
-    """``rank_wm_wide`` or ``rank_wm_wide@online`` -> the table's label."""
+    """``rank_wm_wide``, ``rank_wm_wide@online`` or ``rank_mc_oracle`` -> the table's label."""
     row, _, variant = name.partition("@")
-    label = ORACLE_ROWS[row].label
+    label = {**ORACLE_ROWS, **MC_ROWS}[row].label
     return f"{label} [{WM_VARIANT_LABELS[variant]}]" if variant else label
 
 
@@ -461,4 +472,453 @@ def evaluate_oracle_rows(
             "successes": outcome.successes,
             "diagnostics": ranking_diagnostics(ranker.decisions, episodes, outcome.successes, row.wide),
         }
+    return results
+
+
+# ---------------------------------------------------------------------------------- Monte-Carlo lookahead
+def _env_limits(env: gym.Env) -> tuple[int, int]:
+    """(elapsed steps, step limit) of a live env wrapped in gymnasium's TimeLimit."""
+    return int(env.get_wrapper_attr("_elapsed_steps")), int(env.get_wrapper_attr("_max_episode_steps"))
+
+
+@dataclass
+class Lookahead:
+    """What the continuations of one batch found, per row."""
+
+    success: np.ndarray  # (R,) bool
+    steps: np.ndarray  # (R,) env steps from the copied state to the success (or to the end)
+    actions: list[list[np.ndarray]]  # per row, the env actions it ran (the candidate's first)
+
+
+class PolicyContinuation:
+    """The unguided base policy playing episodes out from copies of live env states, batched.
+
+    ``policy``: a second instance of the checkpoint's policy (its observer and queues are its own);
+    processing is the live rollout's: LeRobot's ``preprocess_observation``, the env and policy
+    processors, and back. Shadow envs are created as needed and reused.
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        env_config: Any,
+        env_processors: tuple[Any, Any],
+        preprocessor: Any,
+        postprocessor: Any,
+    ):
+        self.policy = policy
+        self.policy.configure_guidance(guidance="off")
+        self.env_config = env_config
+        self.env_pre, self.env_post = env_processors
+        self.preprocessor, self.postprocessor = preprocessor, postprocessor
+        self.shadows: list[gym.Env] = []
+        self.task = ""
+
+    def close(self) -> None:
+        for env in self.shadows:
+            env.close()
+        self.shadows = []
+
+    def _shadows(self, count: int) -> list[gym.Env]:
+        while len(self.shadows) < count:
+            env = self.env_config.make_env()
+            env.reset(seed=0)
+            self.task = getattr(env.unwrapped, "task_description", "")
+            self.shadows.append(env)
+        return self.shadows[:count]
+
+    def policy_batch(self, observations: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+        from lerobot.envs import preprocess_observation
+
+        batch = preprocess_observation(stack_observations(observations))
+        batch["task"] = [self.task] * len(observations)
+        return self.preprocessor(self.env_pre(batch))
+
+    def env_actions(self, action: Tensor) -> np.ndarray:
+        from lerobot.utils.constants import ACTION
+
+        return self.env_post({ACTION: self.postprocessor(action)})[ACTION].cpu().numpy()
+
+    def play(
+        self,
+        sources: Sequence[gym.Env],
+        chunks: np.ndarray,
+        generators: Sequence[torch.Generator],
+        draw_of_row: Sequence[int],
+        horizon_chunks: int | None = None,
+    ) -> Lookahead:
+        """Row r: copy ``sources[r]``'s state, run ``chunks[r]`` (T_a env actions), then the base policy
+        until success, the live env's time limit or ``horizon_chunks`` more chunks. Every plan draws one
+        prior noise (1, horizon, A) from each generator; row r uses ``generators[draw_of_row[r]]``'s."""
+        from lerobot.policies.utils import populate_queues
+
+        rows, cfg = len(sources), self.policy.config
+        shadows = self._shadows(rows)
+        limit = np.empty(rows, dtype=np.int64)
+        elapsed = np.empty(rows, dtype=np.int64)
+        for r, (source, shadow) in enumerate(zip(sources, shadows, strict=True)):
+            copy_sim_state(source, shadow)
+            elapsed[r], limit[r] = _env_limits(source)
+        success = np.zeros(rows, dtype=bool)
+        done = elapsed >= limit
+        steps = np.zeros(rows, dtype=np.int64)
+        actions: list[list[np.ndarray]] = [[] for _ in range(rows)]
+        history: list[deque] = [deque(maxlen=cfg.n_obs_steps) for _ in range(rows)]
+        last: list[Any] = [None] * rows
+
+        def step(r: int, action: np.ndarray) -> None:
+            observation, _, terminated, _, info = shadows[r].unwrapped.step(action)
+            actions[r].append(action)
+            steps[r] += 1
+            elapsed[r] += 1
+            history[r].append(observation)
+            last[r] = observation
+            if bool(info.get("is_success", False)):
+                success[r] = True
+            if terminated or success[r] or elapsed[r] >= limit[r]:
+                done[r] = True
+
+        for t in range(chunks.shape[1]):
+            for r in range(rows):
+                if not done[r]:
+                    step(r, chunks[r, t])
+        if done.all() or horizon_chunks == 0:
+            return Lookahead(success, steps, actions)
+        # The policy's observation queue as the live one holds it at the chunk boundary.
+        policy = self.policy
+        policy.reset()
+        frames = [list(h) for h in history]
+        for k in range(cfg.n_obs_steps - 1):
+            older = [f[max(0, len(f) - cfg.n_obs_steps + k)] if f else last[r] for r, f in enumerate(frames)]
+            frame = {k: v for k, v in self.policy_batch(older).items() if k.startswith("observation.")}
+            policy._queues = populate_queues(policy._queues, policy._stack_cameras(frame))
+        plans, call = 0, 0
+        draws = torch.as_tensor(list(draw_of_row))
+        shape = (1, cfg.horizon, cfg.action_feature.shape[0])
+        while not done.all():
+            noise, sampler_seed = None, None
+            if call % cfg.n_action_steps == 0:
+                if horizon_chunks is not None and plans >= horizon_chunks:
+                    break
+                drawn = [draw_plan(g, shape) for g in generators]
+                noise = torch.cat([prior for prior, _ in drawn])[draws].to(cfg.device)
+                sampler_seed = drawn[0][1]
+                plans += 1
+            current = [f[-1] if f else last[r] for r, f in enumerate(frames)]
+            with torch.random.fork_rng(devices=[]), torch.inference_mode():
+                if sampler_seed is not None:
+                    torch.manual_seed(sampler_seed)
+                action = policy.select_action(self.policy_batch(current), noise=noise)
+            env_action = self.env_actions(action)
+            call += 1
+            for r in range(rows):
+                if not done[r]:
+                    step(r, env_action[r])
+            frames = [list(h) for h in history]
+        return Lookahead(success, steps, actions)
+
+
+def draw_plan(generator: torch.Generator, shape: tuple[int, ...]) -> tuple[Tensor, int]:
+    """One plan's randomness from ``generator``: the prior noise (shared by the batch's rows) and a seed
+    for the sampler's own draws (a DDPM step's variance noise; a DDIM sampler draws none)."""
+    prior = torch.randn(shape, generator=generator)
+    return prior, int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
+
+
+class SeededNoise:
+    """The live side of ``verify_lookahead``: the policy's ``select_action`` takes each plan's randomness
+    from ``generator`` (``draw_plan``), as a continuation does."""
+
+    def __init__(self, policy: Any, generator: torch.Generator):
+        from lerobot.utils.constants import ACTION
+
+        self.policy, self.generator, self.original = policy, generator, policy.select_action
+        cfg = policy.config
+        self.shape = (1, cfg.horizon, cfg.action_feature.shape[0])
+
+        def select_action(batch: dict[str, Any]) -> Tensor:
+            if len(policy._queues[ACTION]) != 0:
+                return self.original(batch)
+            prior, seed = draw_plan(self.generator, self.shape)
+            rows = batch["observation.state"].shape[0]
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed)
+                return self.original(batch, noise=prior.expand(rows, -1, -1).contiguous())
+
+        policy.select_action = select_action
+
+    def close(self) -> None:
+        del self.policy.select_action  # the class's method again
+
+
+def verify_lookahead(evaluator: Any, setting: str, seeds: list[int], seed: int = 0, copies: int = 4) -> dict:
+    """The Monte-Carlo oracle's self-check on ``seeds`` (one live batch of ``setting``).
+
+    The live rollout (LeRobot's ``rollout`` on the evaluator's vector env, unguided, noise from a seeded
+    generator) is looked ahead from its first observation: each row's first executed chunk runs in a copy
+    of its env and the continuation policy plays on with the same noise stream. In the live batch shape
+    the lookahead must reproduce every executed action bit for bit and every outcome; with each row
+    repeated ``copies`` times (the oracle's batch shape) it reports the largest action deviation and
+    whether the outcomes agree.
+    """
+    from lerobot.envs.utils import NEW_ROLLOUT_OPTION
+    from lerobot.scripts.lerobot_eval import rollout
+
+    policy = evaluator.policy
+    env = evaluator.envs[setting]
+    env_pre, env_post = evaluator.env_processors[setting]
+    batch = env.num_envs
+    padded = (seeds + [seeds[-1]] * batch)[:batch]
+    policy.configure_guidance(guidance="off")
+    live = SeededNoise(policy, torch.Generator().manual_seed(seed))
+    try:
+        with torch.no_grad():
+            data = rollout(
+                env, policy, env_pre, env_post, evaluator.preprocessor, evaluator.postprocessor, padded
+            )
+    finally:
+        live.close()
+    done = data["done"].numpy()
+    last = np.where(done.any(axis=1), done.argmax(axis=1), done.shape[1] - 1)
+    live_actions = data["action"].numpy()
+    live_success = np.array([bool(data["success"][b, : last[b] + 1].any()) for b in range(batch)])
+    chunk = policy.config.n_action_steps
+    continuation = PolicyContinuation(
+        type(policy).from_pretrained(evaluator.checkpoint, config=evaluator.config),
+        evaluator.env_configs[setting],
+        (env_pre, env_post),
+        evaluator.preprocessor,
+        evaluator.postprocessor,
+    )
+    try:
+        found = {}
+        for name, repeat in (("live_shape", 1), ("copies_shape", copies)):
+            # Each row restarts from its seed's first state; the first chunk is the live one.
+            sources = []
+            for b in range(batch):
+                source = evaluator.env_configs[setting].make_env()
+                source.reset(seed=padded[b], options={NEW_ROLLOUT_OPTION: True})
+                sources.append(source)
+            generator = torch.Generator().manual_seed(seed)
+            draw_plan(generator, live.shape)  # the live chunk's own draw
+            rows = [b for b in range(batch) for _ in range(repeat)]
+            first = np.stack([live_actions[b, :chunk] for b in rows])
+            result = continuation.play([sources[b] for b in rows], first, [generator], [0] * len(rows))
+            for source in sources:
+                source.close()
+            deviation, agree = 0.0, True
+            for i, b in enumerate(rows):
+                ran = np.asarray(result.actions[i])
+                expected = live_actions[b, : last[b] + 1]
+                length_ok = len(ran) == len(expected)
+                if length_ok:
+                    deviation = max(deviation, float(np.abs(ran - expected).max()))
+                agree &= length_ok and bool(result.success[i]) == bool(live_success[b])
+            found[name] = {"max_action_deviation": deviation, "outcomes_agree": bool(agree)}
+    finally:
+        continuation.close()
+    found["episodes"] = batch
+    found["exact"] = (
+        found["live_shape"]["max_action_deviation"] == 0.0 and found["live_shape"]["outcomes_agree"]
+    )
+    return found
+
+
+# Shadow envs (and continuation rows) of one batch: bounds memory, not the result.
+MC_MAX_ROWS = 256
+
+
+@dataclass
+class MonteCarloDecision:
+    """One decision of an MC row: the candidates' mean outcome over the draws and what else ranks them."""
+
+    success: np.ndarray  # (N,) mean success over the K draws
+    steps: np.ndarray  # (N,) mean steps to success over the succeeding draws (inf where none)
+    learned_energy: np.ndarray  # (N,) the learned energy (E_ctrl, or the method's)
+    value: np.ndarray | None  # (N,) V(z_pred(A)) where the policy has a value
+    chosen: int
+
+
+class MonteCarloRanker(SimulatorRanker):
+    """``guide.candidate_ranker`` of a Monte-Carlo oracle row (see the module docstring)."""
+
+    def __init__(
+        self,
+        policy: Any,
+        continuation: PolicyContinuation,
+        vector_env: gym.vector.SyncVectorEnv,
+        env_config: Any,
+        env_processors: tuple[Any, Any],
+        preprocessor: Any,
+        postprocessor: Any,
+        draws: int = 1,
+        horizon_chunks: int | None = None,
+        noise_seed: int = 0,
+        max_rows: int = MC_MAX_ROWS,
+    ):
+        super().__init__(policy, vector_env, env_config, env_processors, preprocessor, postprocessor, "true")
+        if draws < 1:
+            raise ValueError(f"mc_draws must be >= 1, got {draws}.")
+        self.continuation, self.draws, self.horizon_chunks = continuation, draws, horizon_chunks
+        self.noise_seed, self.max_rows = noise_seed, max_rows
+        self.mc_decisions: list[MonteCarloDecision] = []
+
+    def __call__(self, guide: FeedbackGuide, candidates: Tensor, energies: Tensor) -> Tensor:
+        num = energies.shape[1]
+        scores = energies.clone()
+        active = self._active_rows(guide.config.n_action_steps)
+        if not active:
+            return scores
+        rows = torch.tensor(active, device=energies.device)
+        flat = candidates[rows].flatten(0, 1)
+        executed = guide.executed_chunk(flat)
+        actions = self.env_actions(executed)  # (a * N, T_a, A), candidate-major per row
+        # The true one-chunk energy, the last tie-break.
+        observations = [
+            self.outcome(self.vector_env.envs[row], actions[i * num + n])
+            for i, row in enumerate(active)
+            for n in range(num)
+        ]
+        truth = self.encode(observations).to(energies)
+        true_energy = control_energy(truth, guide.memory, guide.weights()).reshape(len(active), num)
+        value = None
+        if guide.value is not None:
+            predicted = guide.predict(guide.latent[rows], guide.guidance_correction()[rows], flat)
+            value = guide.value(predicted).reshape(len(active), num).cpu().numpy()
+        # Continuations: row-major (live row, candidate, draw), in slices of at most ``max_rows`` shadow
+        # envs; every slice re-creates this decision's generators, so all rows see the same noise.
+        decision = len(self.mc_decisions)
+        seeds = [self.noise_seed * 1_000_003 + decision * 97 + k for k in range(self.draws)]
+        jobs = [
+            (self.vector_env.envs[row], actions[i * num + n], k)
+            for i, row in enumerate(active)
+            for n in range(num)
+            for k in range(self.draws)
+        ]
+        state = torch.random.get_rng_state()
+        found_success, found_steps = [], []
+        for start in range(0, len(jobs), self.max_rows):
+            part = jobs[start : start + self.max_rows]
+            generators = [torch.Generator().manual_seed(seed) for seed in seeds]
+            result = self.continuation.play(
+                [j[0] for j in part],
+                np.stack([j[1] for j in part]),
+                generators,
+                [j[2] for j in part],
+                self.horizon_chunks,
+            )
+            found_success.append(result.success)
+            found_steps.append(result.steps)
+        if not torch.equal(state, torch.random.get_rng_state()):
+            raise RuntimeError("The lookahead consumed the live rollout's random numbers.")
+        result = Lookahead(np.concatenate(found_success), np.concatenate(found_steps), [])
+        success = result.success.reshape(len(active), num, self.draws).astype(np.float64)
+        steps = np.where(result.success, result.steps, 0).reshape(len(active), num, self.draws)
+        mean_success = success.mean(-1)
+        wins = success.sum(-1)
+        mean_steps = np.divide(steps.sum(-1), wins, out=np.full(wins.shape, np.inf), where=wins > 0)
+        energy = true_energy.cpu().numpy()
+        for i, row in enumerate(active):
+            order = np.lexsort((energy[i], mean_steps[i], -mean_success[i]))
+            ranks = np.empty(num)
+            ranks[order] = np.arange(num)
+            scores[row] = torch.as_tensor(ranks, dtype=scores.dtype, device=scores.device)
+            self.mc_decisions.append(
+                MonteCarloDecision(
+                    success=mean_success[i],
+                    steps=mean_steps[i],
+                    learned_energy=energies[row].cpu().numpy(),
+                    value=None if value is None else value[i],
+                    chosen=int(order[0]),
+                )
+            )
+        return scores
+
+
+def mc_diagnostics(decisions: Sequence[MonteCarloDecision], episodes: int, seconds: float) -> dict[str, Any]:
+    """What an MC row measured over its decisions: how often some / all candidates succeed, how often the
+    executed one is not candidate 0, the within-decision Spearman rho of the learned energy (negated)
+    and of V with the MC success, and the seconds per episode."""
+
+    def share(flags: list[bool]) -> float | None:
+        return float(np.mean(flags)) if flags else None
+
+    def rho(scores: Callable[[MonteCarloDecision], np.ndarray | None]) -> float | None:
+        return _mean([spearman(scores(d), d.success) for d in decisions if scores(d) is not None])
+
+    return {
+        "decisions": len(decisions),
+        "some_succeed": share([bool((d.success > 0).any()) for d in decisions]),
+        "all_succeed": share([bool((d.success > 0).all()) for d in decisions]),
+        "not_candidate_0": share([d.chosen != 0 for d in decisions]),
+        "spearman_energy_success": rho(lambda d: -d.learned_energy),
+        "spearman_value_success": rho(lambda d: d.value),
+        "seconds_per_episode": seconds / max(episodes, 1),
+    }
+
+
+MC_ROWS: dict[str, OracleRow] = {
+    r.name: r
+    for r in (
+        OracleRow("rank_mc_oracle", "policy's N samples, Monte-Carlo outcome (oracle)", "outcome", False),
+        OracleRow(
+            "rank_mc_oracle_wide",
+            "1 sample + N-1 noisy copies, Monte-Carlo outcome (oracle)",
+            "outcome",
+            True,
+        ),
+    )
+}
+
+
+def evaluate_mc_rows(
+    evaluator: Any,
+    setting: str,
+    seeds: list[int],
+    settings: Mapping[str, Any],
+    num_candidates: int,
+    candidate_noise: float,
+    draws: int = 1,
+    horizon_chunks: int | None = None,
+    rows: Sequence[OracleRow] = tuple(MC_ROWS.values()),
+) -> dict[str, dict[str, Any]]:
+    """The Monte-Carlo rows on ``seeds`` of ``setting``: per row, the per-episode outcomes and
+    ``mc_diagnostics``."""
+    policy = evaluator.policy
+    continuation = PolicyContinuation(
+        type(policy).from_pretrained(evaluator.checkpoint, config=evaluator.config),
+        evaluator.env_configs[setting],
+        evaluator.env_processors[setting],
+        evaluator.preprocessor,
+        evaluator.postprocessor,
+    )
+    results = {}
+    try:
+        for row in rows:
+            ranker = MonteCarloRanker(
+                policy,
+                continuation,
+                evaluator.envs[setting],
+                evaluator.env_configs[setting],
+                evaluator.env_processors[setting],
+                evaluator.preprocessor,
+                evaluator.postprocessor,
+                draws=draws,
+                horizon_chunks=horizon_chunks,
+            )
+            policy.guide.candidate_ranker = ranker
+            start = time.perf_counter()
+            try:
+                outcome = evaluator.evaluate(
+                    setting, seeds, oracle_guidance(row, settings, num_candidates, candidate_noise)
+                )
+            finally:
+                policy.guide.candidate_ranker = None
+                ranker.close()
+            results[row.name] = {
+                "successes": outcome.successes,
+                "diagnostics": mc_diagnostics(ranker.mc_decisions, len(seeds), time.perf_counter() - start),
+            }
+    finally:
+        continuation.close()
     return results
