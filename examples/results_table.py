@@ -1,0 +1,159 @@
+"""The README's results table, generated from the committed reports (docs/results/*/results.json).
+
+    python examples/results_table.py            # print the table (markdown)
+    python examples/results_table.py --write    # put it into README.md between its markers
+    python examples/results_table.py --check    # exit 1 if README.md's table is not this output
+
+One row per committed report: Base's success in distribution / out of distribution, the guided row with
+the best OOD success (every guided method and every deployable sample-and-rank row, with its exact
+McNemar p against Base on the same starts), and the headroom a perfect world model would add OOD (the
+best simulator-oracle row minus Base on the oracle's starts; bench/targets.py, ``oracle_headroom``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from lerobot_fbwm.bench.methods import METHODS
+from lerobot_fbwm.bench.stats import mcnemar_exact
+from lerobot_fbwm.bench.targets import oracle_headroom
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results"
+README = ROOT / "README.md"
+BEGIN = "<!-- results-table: python examples/results_table.py --write -->"
+END = "<!-- /results-table -->"
+HEADERS = ["task", "regime", "Base ID / OOD", "best guided row: ID / OOD (p)", "perfect-model headroom (OOD)"]
+
+
+def regime(results: Mapping[str, Any]) -> str:
+    """The preset, its demos, what the run added to the world model, and the test episodes per split."""
+    preset = results["config"]["preset"]
+    parts = [results["preset"]]
+    if results.get("regime"):
+        setting = results["regime"]
+        parts.append(f"{setting['num_demos']} {setting['demo_style']} demos, {setting['observations']}")
+    else:
+        parts.append(f"{preset['num_demos']} demos")
+    if preset.get("wm_data_episodes"):
+        parts.append(f"+{preset['wm_data_episodes']} perturbed episodes for the WM")
+    if any(flag.startswith("--policy.wm_adversarial") for flag in preset.get("policy_flags", [])):
+        parts.append("adversarial WM")
+    variants = results.get("wm_variants") or {}
+    if variants.get("online"):
+        parts.append(f"{len(variants['online']['rounds'])} online-WM rounds")
+    if variants.get("ensemble"):
+        parts.append(f"{variants['ensemble']['members']}-WM ensemble")
+    parts.append(f"{results['methods']['base']['ood']['episodes']} episodes")
+    return ", ".join(parts)
+
+
+# Short names of the sample-and-rank rows (bench/oracle.py) for N candidates; a row not listed keeps its
+# report label.
+RANK_ROWS = {
+    "rank_wm": "rank {n} samples",
+    "rank_wm_wide": "rank 1 sample + {m} noisy copies",
+    "rank_oracle": "rank {n} samples",
+    "rank_oracle_wide": "rank 1 sample + {m} noisy copies",
+}
+WM_VARIANTS = {"online": "online WM", "ensemble": "WM ensemble"}
+
+
+def rank_label(key: str, row: Mapping[str, Any], candidates: int) -> str:
+    name, _, variant = key.partition("@")
+    if name not in RANK_ROWS:
+        return row["label"]
+    label = RANK_ROWS[name].format(n=candidates, m=candidates - 1)
+    return label + (f", {WM_VARIANTS.get(variant, variant)}" if variant else "")
+
+
+def method_label(key: str, row: Mapping[str, Any]) -> str:
+    return "Ours" if key == "ours" else row["label"].removeprefix("+ ")
+
+
+def best_guided(results: Mapping[str, Any]) -> dict[str, Any]:
+    """The guided row with the highest OOD success (ties: higher ID, then table order), with its p."""
+    base = results["methods"]["base"]
+    candidates = (results.get("oracle_config") or {}).get("candidates", 0)
+    rows = []
+    for key, row in results["methods"].items():
+        if key in METHODS and METHODS[key].guided:
+            p = mcnemar_exact(row["ood"]["outcomes"], base["ood"]["outcomes"])["p_value"]
+            rows.append(
+                {"label": method_label(key, row), "id": row["id"]["rate"], "ood": row["ood"]["rate"], "p": p}
+            )
+    for key, row in (results.get("oracle") or {}).items():
+        if not row.get("oracle"):  # deployable: ranked by the learned energy
+            p = row["ood"]["mcnemar_p_vs_base"]
+            rows.append(
+                {
+                    "label": rank_label(key, row, candidates),
+                    "id": row["id"]["rate"],
+                    "ood": row["ood"]["rate"],
+                    "p": p,
+                }
+            )
+    return max(rows, key=lambda r: (r["ood"], r["id"]))  # max keeps the first of equal rows
+
+
+def table_row(results: Mapping[str, Any]) -> list[str]:
+    base = results["methods"]["base"]
+    best = best_guided(results)
+    headroom = oracle_headroom(results, "ood")
+    room = "—"
+    if headroom is not None and "oracle" in headroom:
+        best_oracle = headroom["oracle"]
+        label = rank_label(best_oracle["row"], best_oracle, results["oracle_config"]["candidates"])
+        room = f"{100 * headroom['headroom']:+.0f} points ({label})"
+    return [
+        results["task"],
+        regime(results),
+        f"{base['id']['rate']:.2f} / {base['ood']['rate']:.2f}",
+        f"{best['label']}: {best['id']:.2f} / {best['ood']:.2f} (p = {best['p']:.2g})",
+        room,
+    ]
+
+
+def results_table(results_dir: Path = RESULTS) -> str:
+    reports = [json.loads(path.read_text()) for path in sorted(results_dir.glob("*/results.json"))]
+    # Grouped by task; within a task, the report folders' order (full, quick..., regime).
+    rows = [table_row(results) for results in sorted(reports, key=lambda r: r["task"])]
+    lines = ["| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def readme_table(text: str) -> str:
+    """The table between the README's markers."""
+    if BEGIN not in text or END not in text:
+        raise ValueError(f"README.md lacks the results-table markers {BEGIN!r} ... {END!r}.")
+    return text.split(BEGIN, 1)[1].split(END, 1)[0].strip("\n")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--write", action="store_true", help="replace the table in README.md")
+    mode.add_argument("--check", action="store_true", help="exit 1 if README.md's table differs")
+    args = parser.parse_args()
+    table = results_table()
+    if args.write:
+        text = README.read_text()
+        before, after = text.split(BEGIN, 1)[0], text.split(END, 1)[1]
+        README.write_text(f"{before}{BEGIN}\n{table}\n{END}{after}")
+    elif args.check:
+        if readme_table(README.read_text()) != table:
+            print("README.md's results table differs: run python examples/results_table.py --write")
+            return 1
+    else:
+        print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,107 @@
+"""The README stays short, its results table is the committed reports' (examples/results_table.py), and its
+figure and links (and those of the docs it links) resolve."""
+
+from __future__ import annotations
+
+import importlib.util
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+# The docs the README hands its detail to: their links must resolve too.
+LINKED_DOCS = [
+    README,
+    ROOT / "docs" / "configuration.md",
+    ROOT / "docs" / "training.md",
+    ROOT / "docs" / "results" / "README.md",
+    ROOT / "examples" / "README.md",
+]
+LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
+
+
+def _results_table_module():
+    spec = importlib.util.spec_from_file_location("results_table", ROOT / "examples" / "results_table.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def github_anchor(heading: str) -> str:
+    """GitHub's heading id: lower case, punctuation dropped (hyphens and underscores kept), spaces to -."""
+    text = re.sub(r"[`*]", "", heading.strip().lower())
+    return re.sub(r"[^\w\- ]", "", text).replace(" ", "-")
+
+
+def anchors(markdown: Path) -> set[str]:
+    text = re.sub(r"```.*?```", "", markdown.read_text(), flags=re.S)
+    return {github_anchor(m.group(1)) for m in re.finditer(r"^#{1,6} (.+)$", text, re.M)}
+
+
+def test_the_readme_is_at_most_150_lines_with_its_sections_in_order():
+    text = README.read_text()
+    assert len(text.splitlines()) <= 150
+    sections = re.findall(r"^## (.+)$", text, re.M)
+    assert sections == [
+        "Results",
+        "Install",
+        "Quick start in simulation",
+        "Your own LeRobot dataset",
+        "Methods as config switches",
+        "Repository map",
+        "Tests",
+        "Licence",
+    ]
+    assert "arxiv.org/abs/" in text and "@article{" in text and "**Status.**" in text
+
+
+def test_the_readme_table_is_the_generated_one():
+    module = _results_table_module()
+    table = module.results_table()
+    assert module.readme_table(README.read_text()) == table
+    rows = table.splitlines()[2:]
+    assert len(rows) == len(list((ROOT / "docs" / "results").glob("*/results.json")))
+    # The regime report's row, recomputed from its outcomes: Base 56 / 32, Ours 63 / 34, p = 0.77.
+    assert (
+        "| fetch_pick_place | regime, 40 varied demos, state, 100 episodes | 0.56 / 0.32 | "
+        "Ours: 0.63 / 0.34 (p = 0.77) | +4 points (rank 16 samples) |" in rows
+    )
+
+
+def test_a_stale_table_is_reported(tmp_path, monkeypatch, capsys):
+    module = _results_table_module()
+    stale = tmp_path / "README.md"
+    stale.write_text(f"x\n{module.BEGIN}\n| old |\n{module.END}\n")
+    monkeypatch.setattr(module, "README", stale)
+    monkeypatch.setattr("sys.argv", ["results_table.py", "--check"])
+    assert module.main() == 1 and "differs" in capsys.readouterr().out
+    monkeypatch.setattr("sys.argv", ["results_table.py", "--write"])
+    assert module.main() == 0
+    assert module.readme_table(stale.read_text()) == module.results_table()
+
+
+@pytest.mark.parametrize("doc", LINKED_DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_figures_and_relative_links_resolve(doc: Path):
+    text = re.sub(r"```.*?```", "", doc.read_text(), flags=re.S)
+    links = [m.group(1) for m in LINK.finditer(text)]
+    assert links, f"{doc} has no links"
+    for link in links:
+        if re.match(r"[a-z]+://", link) or link.startswith("mailto:"):
+            continue
+        path, _, anchor = link.partition("#")
+        target = (doc.parent / path).resolve() if path else doc
+        assert target.exists(), f"{doc.name}: {link} does not exist"
+        if anchor and target.suffix == ".md":
+            assert anchor in anchors(target), f"{doc.name}: {link}: no heading #{anchor}"
+
+
+def test_the_readme_keeps_its_two_self_contained_commands():
+    text = README.read_text()
+    assert (
+        "bash .ci/setup && MUJOCO_GL=egl .venv/bin/lerobot-fbwm-bench --preset=quick "
+        "--task=r1lite_pick_place --output_dir=outputs/bench_quick" in text
+    )
+    full = 'bash .ci/setup && MUJOCO_GL=egl HF_HUB_OFFLINE=1 .venv/bin/python -m pytest -q -m ""'
+    assert full in text and full in (ROOT / ".ci" / "run").read_text()
