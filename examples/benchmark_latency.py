@@ -13,8 +13,8 @@ Measures, side by side in one run (ratios are what count on noisy machines):
   memory of 100k latents (the bench: ``--down_dims 32 64 128 --guidance_steps 3 --memory_size 6000``);
 - p50/p95 of the exact nearest-neighbour search over 100k expert latents.
 Targets: gradient-guided / off <= 1.25 at the bench's settings; sample-and-rank N = 16 <= 2x off;
-noisy-copy proposals N = 16 <= 1.3x off; NN search <= 2 ms. Every ratio is against ``off`` on the
-one-model policy.
+noisy-copy proposals N = 16 <= 1.3x off; the value ranking N = 16 noisy copies <= 1.3x off, with H = 2
+imagined chunks <= 2x; NN search <= 2 ms. Every ratio is against ``off`` on the one-model policy.
 """
 
 from __future__ import annotations
@@ -39,6 +39,8 @@ _SCORE = {
     "num_candidates": 1,
     "candidate_noise": 0.0,
     "action_aware_beta": 0.0,
+    "energy": "ctrl",
+    "value_horizon_chunks": 0,
 }
 # Sample-and-rank over one denoised chunk and N - 1 noisy copies of it (``candidate_noise``).
 _NOISY = {**_SCORE, "guidance": "feedback", "guidance_scale": 0.0, "candidate_noise": 0.1}
@@ -67,6 +69,13 @@ ENSEMBLE_MODES = {
     "step+ens": {**MODES["step"], **_ENSEMBLE},
     "noisy N=16+ens": {**MODES["noisy N=16"], "guidance_form": "step", "guidance_step": 0.0, **_ENSEMBLE},
 }
+# The learned success value (``energy=value``) ranking N - 1 noisy copies, on the one-model policy (which
+# carries a value head): by V of the predicted latent, and after H = 2 imagined chunks.
+VALUE_MODES = {
+    "value noisy N=16": {**MODES["noisy N=16"], "energy": "value"},
+    "value noisy N=16 H=2": {**MODES["noisy N=16"], "energy": "value", "value_horizon_chunks": 2},
+}
+MODES.update(VALUE_MODES)
 SCHEDULERS = {"DDPM-100": ("DDPM", 100), "DDIM-10": ("DDIM", 10)}
 
 
@@ -101,6 +110,7 @@ def make_policy(
         guidance_steps=guidance_steps,
         down_dims=down_dims,
         wm_ensemble_size=wm_ensemble_size,
+        value_head=True,
     )
     policy = FeedbackGuidedDiffusionPolicy(config).eval()
     for member in getattr(policy.world_model, "members", [policy.world_model]):
@@ -234,10 +244,10 @@ def main() -> None:
         args.wm_ensemble_size,
     )
     nn_stats = benchmark_nearest_neighbour(args.memory_size)
-    print(f"{'observations':<17} {'scheduler':<9} {'mode':<14} {'p50 ms':>9} {'p95 ms':>9} {'x off':>6}")
+    print(f"{'observations':<17} {'scheduler':<9} {'mode':<20} {'p50 ms':>9} {'p95 ms':>9} {'x off':>6}")
     for row in rows:
         print(
-            f"{row['observations']:<17} {row['scheduler']:<9} {row['mode']:<14} {row['p50_ms']:>9.1f} "
+            f"{row['observations']:<17} {row['scheduler']:<9} {row['mode']:<20} {row['p50_ms']:>9.1f} "
             f"{row['p95_ms']:>9.1f} {row['ratio_vs_off_p50']:>6.2f}"
         )
     for s in nn_stats:

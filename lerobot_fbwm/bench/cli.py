@@ -75,6 +75,17 @@ class PresetOverrides:
     ensemble_steps: int | None = None
     ensemble_penalty: float | None = None
     ensemble_gate: float | None = None
+    # Monte-Carlo lookahead oracle rows: on or off, their test seeds per split (the preset's None: the
+    # oracle's), noise draws per candidate, continuation horizon in chunks (None: to the episode's end).
+    mc_oracle: bool | None = None
+    mc_episodes: int | None = None
+    mc_draws: int | None = None
+    mc_horizon_chunks: int | None = None
+    # Learned success value: rollouts per split of starts (0: no value stages), value-only training
+    # steps, and the rollout baselines retrained on the value's rollouts.
+    value_episodes: int | None = None
+    value_steps: int | None = None
+    value_baselines: bool | None = None
     # Expert demo style (scripted or varied), camera size of image tasks, and their extra policy flags.
     demo_style: str | None = None
     image_size: int | None = None

@@ -41,11 +41,14 @@ from lerobot_fbwm.bench.methods import (
     tuned_methods,
 )
 from lerobot_fbwm.bench.oracle import (
+    MC_ROWS,
     ORACLE_ROWS,
     STATE_COPY_TOLERANCE,
+    evaluate_mc_rows,
     evaluate_oracle_rows,
     oracle_guidance,
     oracle_row_label,
+    verify_lookahead,
     verify_state_copy,
 )
 from lerobot_fbwm.bench.phases import phase_classifier
@@ -70,8 +73,10 @@ from lerobot_fbwm.bench.stats import (
     white_residual_reduction,
 )
 from lerobot_fbwm.bench.tuning import coordinate_search, search_size
+from lerobot_fbwm.bench.value_rows import VALUE_VARIANTS, ValueStages, value_stage_count
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 from lerobot_fbwm.training import loader_workers, run_lerobot_train
+from lerobot_fbwm.value import SUCCESS_FEATURE
 
 # The decomposition rows each world-model variant (``<row>@<variant>``) runs with its own checkpoint.
 VARIANT_ROWS = ("rank_wm", "rank_wm_wide")
@@ -284,6 +289,7 @@ class Benchmark:
         self.validation_seeds = list(range(VALIDATION_SEED, VALIDATION_SEED + preset.validation_episodes))
         self.test_seeds = list(range(TEST_SEED, TEST_SEED + preset.eval_episodes))
         self.oracle_seeds = self.test_seeds[: preset.oracle_episodes or preset.eval_episodes]
+        self.mc_seeds = self.test_seeds[: preset.mc_episodes or len(self.oracle_seeds)]
         self.envs = {
             setting: make_env_config(task, noise, preset.image_size)
             for setting, noise in (("id", 0.0), ("ood", OOD_JOINT_NOISE_STD))
@@ -301,6 +307,9 @@ class Benchmark:
             baselines = rollout_baselines()
             total += 1 + len({m.retraining.data for m in baselines}) + len(baselines)
             total += sum(m.retraining.calibrate_on_demos for m in baselines)
+        total += 2 * preset.mc_oracle
+        if preset.value_episodes:
+            total += 1 + len(VALUE_VARIANTS) * (value_stage_count(preset.value_baselines))
         self.stages = StageRunner(self.output_dir, total=total)
 
     # ---------------------------------------------------------------- stages
@@ -392,7 +401,7 @@ class Benchmark:
             datasets[name] = LeRobotDataset.create(
                 f"local/bench_rollouts_{name}",
                 fps=cfg.fps,
-                features=cfg.dataset_features(False),
+                features={**cfg.dataset_features(False), **SUCCESS_FEATURE},
                 root=root,
                 use_videos=False,
                 robot_type=cfg.type,
@@ -765,9 +774,60 @@ class Benchmark:
                 oracle[setting]["rows"].update(
                     {f"{name}@{variant}": row for name, row in found["rows"].items()}
                 )
+        value, value_checkpoints = None, {}
+        if p.value_episodes:
+            value, value_checkpoints = ValueStages(self).run(final, demos, tuning, evaluations)
+        mc_setup = None
+        if p.mc_oracle:
+            # On the value checkpoint where there is one: the same policy, and V's ranking of the very
+            # candidates the lookahead scores.
+            mc_checkpoint = value_checkpoints.get("mixed", final)
+            for setting in ("id", "ood"):
+                found = run(
+                    f"oracle_mc_{setting}",
+                    lambda s=setting: self.evaluate_mc_oracle(mc_checkpoint, oracle_settings, s),
+                )
+                oracle[setting]["rows"].update(found["rows"])
+                oracle[setting].setdefault("mc_self_check", found["self_check"])
+            mc_setup = {
+                "checkpoint": mc_checkpoint,
+                "episodes": len(self.mc_seeds),
+                "draws": p.mc_draws,
+                "horizon_chunks": p.mc_horizon_chunks,
+                "self_check": {s: oracle[s]["mc_self_check"] for s in ("id", "ood")},
+            }
         results = self.assemble(demos, tuning, evaluations, calibration, oracle)
         results["wm_variants"] = variant_summaries or None
+        results["value"] = value
+        if results["oracle_config"] is not None:
+            results["oracle_config"]["mc"] = mc_setup
         return results
+
+    def evaluate_mc_oracle(self, checkpoint: str, settings: dict, setting: str) -> dict[str, Any]:
+        """The Monte-Carlo rows on the MC seeds of ``setting``, after the lookahead's self-check (in the
+        live batch shape it must reproduce the live episodes exactly)."""
+        p = self.preset
+        evaluator = PolicyEvaluator(Path(checkpoint), {setting: self.envs[setting]}, p.eval_batch_size)
+        try:
+            check = verify_lookahead(evaluator, setting, self.mc_seeds[: p.eval_batch_size])
+            if not check["exact"]:
+                raise RuntimeError(
+                    f"The Monte-Carlo lookahead does not reproduce the live rollout on {self.task} ({check}): "
+                    "its rows would not measure the outcome of the candidates."
+                )
+            rows = evaluate_mc_rows(
+                evaluator,
+                setting,
+                self.mc_seeds,
+                settings,
+                p.oracle_candidates,
+                p.oracle_candidate_noise,
+                draws=p.mc_draws,
+                horizon_chunks=p.mc_horizon_chunks,
+            )
+        finally:
+            evaluator.close()
+        return {"rows": rows, "self_check": check}
 
     def diagnostics(self, evaluations: dict) -> dict[str, Any]:
         """Per guided method: the ID and OOD diagnostics and the memory's residual autocorrelation."""
@@ -794,7 +854,7 @@ class Benchmark:
                     name,
                     {
                         "label": oracle_row_label(name),
-                        "oracle": ORACLE_ROWS[name.partition("@")[0]].rank_by == "true",
+                        "oracle": {**ORACLE_ROWS, **MC_ROWS}[name.partition("@")[0]].rank_by != "learned",
                     },
                 )
                 entry[setting] = {

@@ -13,6 +13,7 @@ ROLLOUT_SEED = 30_000
 CALIBRATION_SEED = 40_000  # the base policy's own unguided rollouts for the gate and the gain
 WORLD_MODEL_DATA_SEED = 50_000  # perturbed-execution episodes (world-model-only training data)
 ONLINE_SEED = 60_000  # online world modelling: the guided rollouts of each round (1000 seeds per round)
+VALUE_SEED = 70_000  # the success value's training rollouts (ID starts from here, perturbed from +5000)
 VALIDATION_SEED = 10_000
 TEST_SEED = 20_000
 OOD_JOINT_NOISE_STD = 0.1  # rad, the paper's protocol
@@ -111,6 +112,19 @@ class BenchPreset:
     ensemble_steps: int | None = None
     ensemble_penalty: float = 1.0
     ensemble_gate: float | None = None
+    # The Monte-Carlo lookahead oracle rows (bench/oracle.py): on the first ``mc_episodes`` test seeds of
+    # each split (None: the oracle's), ``mc_draws`` noise draws per candidate, continuations to the
+    # episode's end or ``mc_horizon_chunks`` chunks; ``mc_oracle=False`` leaves them out.
+    mc_oracle: bool = True
+    mc_episodes: int | None = None
+    mc_draws: int = 1
+    mc_horizon_chunks: int | None = None
+    # The learned success value (bench/value_rows.py): ``value_episodes`` unguided rollouts per split of
+    # starts (0: no value stages), ``value_steps`` of value-only training per variant, and the rollout
+    # baselines retrained on the same rollouts (``value_baselines``).
+    value_episodes: int = 0
+    value_steps: int = 1000
+    value_baselines: bool = True
     # Demo style of the expert demos: "scripted" (deterministic) or "varied" (what a proficient human
     # teleoperator varies, seeded per episode; envs/experts.py).
     demo_style: str = "scripted"
@@ -214,6 +228,7 @@ PRESETS: dict[str, BenchPreset] = {
         retrain_steps=1000,
         policy_flags=CPU_POLICY_FLAGS,
         oracle_candidate_noise=0.2,
+        value_episodes=100,
         image_size=64,
         image_policy_flags=REGIME_IMAGE_FLAGS,
     ),

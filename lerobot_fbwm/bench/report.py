@@ -58,6 +58,7 @@ from lerobot_fbwm.bench.targets import (
     paired_tests,
     summarised_methods,
 )
+from lerobot_fbwm.bench.value_report import section_value
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 
 # Paired differences below this exact McNemar p count as significant in the report's reading.
@@ -600,6 +601,7 @@ def write_report(results: dict, output_dir: Path) -> dict[str, Path]:
         *_section_header(results),
         *_section_results(results, methods, images),
         *_section_decomposition(results),
+        *section_value(results),
         *_section_weights_and_residual(results, images),
         *_section_tuning(results, images),
         *_section_diagnostics(results),

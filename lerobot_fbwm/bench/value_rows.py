@@ -1,0 +1,445 @@
+"""The learned success value in the bench: its rollout data, its training, its calibration and its rows.
+
+Per value variant (``VALUE_VARIANTS``: which starts its rollouts saw) the stages are: the base policy's
+unguided rollouts on their own seeds (never validation or test seeds), merged after the demos; a
+``lerobot-train`` run of the value head alone (policy and world model frozen, the checkpoint's expert
+memory kept); the value's calibration on the Base test rollouts it never saw; and its rows, ranked
+like every other row against Base on the same test seeds:
+
+* ``rank_value`` / ``rank_value_wide``: sample-and-rank by -V of the predicted latent, over the
+  policy's own N samples / one sample and N - 1 noisy copies;
+* ``ours_value``: Ours' feedback guidance with ``energy=value``, tuned on the validation seeds;
+* ``filtered_bc`` / ``rollout_guidance``: the rollout-data baselines retrained on the same rollouts.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lerobot_fbwm.bench.evaluate import PolicyEvaluator, RolloutRecorder, episode_latents
+from lerobot_fbwm.bench.methods import METHODS, STRENGTH, Method, guidance_for
+from lerobot_fbwm.bench.oracle import ORACLE_ROWS, auroc, oracle_guidance
+from lerobot_fbwm.bench.presets import VALUE_SEED
+from lerobot_fbwm.bench.stats import mcnemar_exact, success_summary
+from lerobot_fbwm.value import SUCCESS_FEATURE, calibration
+
+
+@dataclass(frozen=True)
+class ValueVariant:
+    name: str
+    label: str
+    settings: tuple[str, ...]  # the splits ("id", "ood") whose starts its rollouts use
+
+
+VALUE_VARIANTS = {
+    v.name: v
+    for v in (
+        ValueVariant("id", "rollouts from ID starts only", ("id",)),
+        ValueVariant("mixed", "rollouts from ID and perturbed starts", ("id", "ood")),
+    )
+}
+# Seeds of the value's rollouts: one block per split, disjoint from every other range (presets.py).
+VALUE_SPLIT_OFFSET = {"id": 0, "ood": 5_000}
+
+# The value rows: sample-and-rank over the decomposition's two candidate sets, and Ours with the value.
+RANK_VALUE_ROWS = {"rank_value": ORACLE_ROWS["rank_wm"], "rank_value_wide": ORACLE_ROWS["rank_wm_wide"]}
+OURS_VALUE = Method(
+    "ours_value",
+    "Ours + value (energy = -V, tuned)",
+    {"guidance": "feedback", "energy": "value"},
+    tuned_fields=(STRENGTH, "guidance_steps", "feedback_gain"),
+)
+VALUE_ROW_LABELS = {
+    "rank_value": "policy's N samples, learned value",
+    "rank_value_wide": "1 sample + N-1 noisy copies, learned value",
+    "ours_value": OURS_VALUE.label,
+    "filtered_bc": "Filtered BC on the value's rollouts",
+    "rollout_guidance": "Rollout guidance on the value's rollouts",
+}
+VALUE_BASELINES = ("filtered_bc", "rollout_guidance")
+
+
+def value_stage_count(baselines: bool) -> int:
+    """Stages per value variant: merge, train, two calibrations, two rank rows and Ours + value (tune, two
+    evaluations) with two evaluations per row; with the baselines their merge, training, calibration and
+    evaluations."""
+    count = 2 + 2 + 2 * len(RANK_VALUE_ROWS) + 1 + 2
+    if baselines:
+        # Filtered BC: its own merge (successes only), training, two evaluations; Rollout guidance: the
+        # variant's merge again (cached, but counted), training, calibration, two evaluations.
+        count += 4 + 5
+    return count
+
+
+def value_row_label(name: str) -> str:
+    """``rank_value@mixed`` -> its label with the variant's."""
+    row, _, variant = name.partition("@")
+    return f"{VALUE_ROW_LABELS[row]} [{VALUE_VARIANTS[variant].label}]"
+
+
+def value_guidance(
+    row: str, settings: Mapping[str, Any], num_candidates: int, candidate_noise: float
+) -> dict:
+    """Sample-and-rank by the value (no gradient guidance), on top of Ours' tuned settings."""
+    return {
+        **oracle_guidance(RANK_VALUE_ROWS[row], settings, num_candidates, candidate_noise),
+        "energy": "value",
+    }
+
+
+def success_to_go(success: bool, last_step: int, chunk: int, discount: float, num_chunks: int) -> list[float]:
+    """The value's target at each chunk start 0, T_a, .. of an episode that ends at ``last_step``."""
+    if not success:
+        return [0.0] * num_chunks
+    return [discount ** int(np.ceil(max(0, last_step - k * chunk) / chunk)) for k in range(num_chunks)]
+
+
+# A Fetch goal counts as reached within 5 cm (gymnasium-robotics' distance_threshold).
+GOAL_REACHED_M = 0.05
+
+
+def goal_layout(env_config: Any, demos: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
+    """The latent dimensions of the episode's goal on a state task (ψ = [state, environment state]), and
+    half the demos' range of each in metres (MIN_MAX units -> metres); None without a goal."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    names = env_config.vector_names()
+    goals = [i for i, name in enumerate(names.get("environment_state", [])) if name.startswith("goal_")]
+    if not goals or env_config.obs_type != "state":
+        return None
+    stats = LeRobotDatasetMetadata(demos["repo_id"], root=demos["root"]).stats[
+        "observation.environment_state"
+    ]
+    half_range = (np.asarray(stats["max"]) - np.asarray(stats["min"]))[goals] / 2
+    return len(names["agent_pos"]) + np.asarray(goals), half_range
+
+
+def goal_mismatch(
+    latents: torch.Tensor, memory: Any, dims: np.ndarray, half_range: np.ndarray
+) -> dict[str, Any]:
+    """The regime report's hypothesis, measured: the nearest expert frame of a visited latent (the one
+    E_ctrl pulls toward) may carry another episode's goal. Per visited latent: the distance in metres
+    between its goal and that frame's, and the same for the demo frame whose goal is closest."""
+    with torch.no_grad():
+        _, nearest = memory.nearest(latents.to(memory.latents.device))
+    index = torch.as_tensor(dims)
+    scale = torch.as_tensor(half_range, dtype=torch.float64)
+    goal = latents[:, index].double().cpu() * scale
+    nearest_goal = nearest[:, index].double().cpu() * scale
+    expert_goals = memory.latents[:, index].double().cpu() * scale
+    gap = (goal - nearest_goal).norm(dim=-1)
+    closest = torch.cdist(goal, expert_goals).min(dim=1).values
+    return {
+        "latents": int(len(gap)),
+        "nearest_frame_goal_distance_m": float(gap.mean()),
+        "nearest_frame_other_goal_share": float((gap > GOAL_REACHED_M).double().mean()),
+        "closest_demo_goal_distance_m": float(closest.mean()),
+        "goal_dims": [int(d) for d in dims],
+    }
+
+
+def value_calibration(
+    checkpoint: Path,
+    env_config: Any,
+    seeds: list[int],
+    batch_size: int,
+    goals: tuple[np.ndarray, np.ndarray] | None = None,
+) -> dict[str, Any]:
+    """The value on the unguided policy's own test rollouts (held out from its training): V at every
+    chunk start against the realised success-to-go (Brier, reliability), the AUROC of V(z_0) for
+    failure, the rollouts' outcomes (Base's, since the policy is Base's) and, where the task has a goal
+    (``goals``: ``goal_layout``), ``goal_mismatch`` of the visited latents."""
+    evaluator = PolicyEvaluator(checkpoint, {"eval": env_config}, batch_size)
+    policy = evaluator.policy
+    cfg = policy.config
+    if policy.value is None:
+        raise ValueError(f"{checkpoint} has no success value to calibrate.")
+    predicted, realised, start_values, successes, visited = [], [], [], [], []
+    try:
+        evaluator.policy.configure_guidance(guidance="off")
+        for batch_seeds, data, last_step in evaluator.rollout_batches("eval", seeds):
+            history = policy.observer.history
+            for b in range(len(batch_seeds)):
+                success = bool(data["success"][b, : last_step[b] + 1].any())
+                latents = episode_latents(history, b, int(last_step[b]), cfg.n_action_steps)
+                visited.append(latents)
+                with torch.no_grad():
+                    values = policy.value(latents).double().cpu().numpy()
+                targets = success_to_go(
+                    success, int(last_step[b]), cfg.n_action_steps, cfg.value_discount, len(values)
+                )
+                predicted += values.tolist()
+                realised += targets
+                start_values.append(float(values[0]))
+                successes.append(success)
+    finally:
+        evaluator.close()
+    return {
+        "episodes": len(successes),
+        "successes": successes,
+        "calibration": calibration(predicted, realised),
+        "start_value_calibration": calibration(start_values, [float(s) for s in successes]),
+        "auroc_failure_start_value": auroc([-v for v in start_values], [not s for s in successes]),
+        "goal_mismatch": None
+        if goals is None or policy.expert_memory.is_empty
+        else goal_mismatch(torch.cat(visited), policy.expert_memory, *goals),
+    }
+
+
+def paired_entry(successes: list[bool], base_outcomes: list[int]) -> dict[str, Any]:
+    summary = success_summary(successes)
+    paired = mcnemar_exact(summary["outcomes"], base_outcomes[: len(summary["outcomes"])])
+    return {
+        **summary,
+        "mcnemar_p_vs_base": paired["p_value"],
+        "won_vs_base": paired["a_only"],
+        "lost_vs_base": paired["b_only"],
+    }
+
+
+class ValueStages:
+    """The value's stages of one ``Benchmark`` run (bench/pipeline.py calls ``run``)."""
+
+    def __init__(self, bench: Any):
+        self.bench = bench
+        self.preset = bench.preset
+        self.run_stage = bench.stages.run
+
+    # ------------------------------------------------------------------ data
+    def record(self, checkpoint: str) -> dict[str, Any]:
+        """Unguided rollouts of the base checkpoint, failures kept, one dataset per split of starts."""
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        found: dict[str, Any] = {}
+        for setting, offset in VALUE_SPLIT_OFFSET.items():
+            cfg = self.bench.envs[setting]
+            root = self.bench.output_dir / "data" / f"value_rollouts_{setting}"
+            if root.exists():
+                shutil.rmtree(root)
+            repo_id = f"local/bench_value_rollouts_{setting}"
+            dataset = LeRobotDataset.create(
+                repo_id,
+                fps=cfg.fps,
+                features={**cfg.dataset_features(False), **SUCCESS_FEATURE},
+                root=root,
+                use_videos=False,
+                robot_type=cfg.type,
+            )
+            first = VALUE_SEED + offset
+            seeds = list(range(first, first + self.preset.value_episodes))
+            recorder = RolloutRecorder(Path(checkpoint), cfg, self.preset.eval_batch_size)
+            successes = []
+            try:
+                for frames, success in recorder.record(seeds):
+                    for frame in frames:
+                        dataset.add_frame({**frame, "task": cfg.task_description})
+                    dataset.save_episode()
+                    successes.append(success)
+            finally:
+                recorder.close()
+            dataset.finalize()
+            found[setting] = {
+                "repo_id": repo_id,
+                "root": str(root),
+                "seeds": [seeds[0], seeds[-1]],
+                "episodes": len(successes),
+                "successes": int(sum(successes)),
+            }
+        return found
+
+    def merge(self, demos: dict, rollouts: dict, variant: ValueVariant, successes_only: bool = False) -> dict:
+        """Demos first, then the variant's rollouts (all of them, or the successful ones)."""
+        from lerobot.datasets.dataset_tools import delete_episodes
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        sources = [LeRobotDataset(demos["repo_id"], root=demos["root"])]
+        for setting in variant.settings:
+            part = rollouts[setting]
+            dataset = LeRobotDataset(part["repo_id"], root=part["root"])
+            if successes_only:
+                failed = self._failed_episodes(dataset)
+                if len(failed) == dataset.meta.total_episodes:
+                    continue
+                if failed:
+                    root = self.bench.output_dir / "data" / f"value_successes_{variant.name}_{setting}"
+                    if root.exists():
+                        shutil.rmtree(root)
+                    dataset = delete_episodes(
+                        dataset, failed, output_dir=root, repo_id=f"{part['repo_id']}_successes"
+                    )
+            sources.append(dataset)
+        name = f"value_{'successes' if successes_only else 'all'}_{variant.name}"
+        return {**self.bench._merged(name, sources), "demo_episodes": sources[0].meta.total_episodes}
+
+    @staticmethod
+    def _failed_episodes(dataset: Any) -> list[int]:
+        from lerobot_fbwm.value import SUCCESS_KEY, EpisodeOutcomes
+
+        columns = dataset.hf_dataset.select_columns(["episode_index", "index", SUCCESS_KEY])
+        outcomes = EpisodeOutcomes.from_columns(
+            columns["episode_index"], columns["index"], columns[SUCCESS_KEY]
+        )
+        return [int(e) for e in torch.nonzero(~outcomes.succeeded).flatten()]
+
+    # ------------------------------------------------------------------ training
+    def train(self, checkpoint: str, data: dict, variant: ValueVariant) -> str:
+        """The value head alone (policy and world model frozen, loaded from ``checkpoint``), then the
+        checkpoint's own expert memory (same encoder: the same latents, gate and gain)."""
+        from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
+        from lerobot_fbwm.scripts.online_wm import train_world_model
+
+        p = self.preset
+        trained = train_world_model(
+            Path(checkpoint),
+            (data["repo_id"], Path(data["root"])),
+            self.bench.output_dir / "train" / f"value_{variant.name}",
+            p.value_steps,
+            p.batch_size,
+            data["demo_episodes"],
+            load_world_model=True,
+            overrides={"value_head": True, "freeze_world_model": True, "memory_on_save": False},
+        )
+        shutil.copy(Path(checkpoint) / EXPERT_MEMORY_FILE, trained / EXPERT_MEMORY_FILE)
+        return str(trained)
+
+    # ------------------------------------------------------------------ rows
+    def evaluate_row(self, checkpoint: str, name: str, guidance: dict, base: Mapping[str, dict]) -> dict:
+        """One value row on the test seeds of both splits, paired with Base."""
+        method = Method(name, VALUE_ROW_LABELS[name.partition("@")[0]], guidance, tuning_source="ours")
+        entry: dict[str, Any] = {"label": value_row_label(name), "guidance": guidance}
+        for setting in ("id", "ood"):
+            found = self.run_stage(
+                f"eval_{name}_{setting}",
+                lambda s=setting: self.bench.evaluate_method(checkpoint, method, {}, s),
+            )
+            entry[setting] = paired_entry(
+                [bool(o) for o in found["summary"]["outcomes"]], base[setting]["summary"]["outcomes"]
+            )
+            if found.get("diagnostics"):
+                entry[f"diagnostics_{setting}"] = found["diagnostics"]
+        return entry
+
+    def tune_ours_value(self, checkpoint: str) -> dict[str, Any]:
+        evaluator = PolicyEvaluator(
+            Path(checkpoint), {"ood": self.bench.envs["ood"]}, self.preset.eval_batch_size
+        )
+        try:
+            return self.bench.tune_method(evaluator, OURS_VALUE)
+        finally:
+            evaluator.close()
+
+    def baseline(self, name: str, final: str, demos: dict, rollouts: dict, variant: ValueVariant) -> str:
+        """A rollout-data baseline's checkpoint, retrained on the variant's rollouts as the bench's own."""
+        from lerobot_fbwm.bench.pipeline import calibrate_on_demos, train_policy
+
+        method, p = METHODS[name], self.preset
+        successes_only = method.retraining.data == "success"
+        data = self.run_stage(
+            f"merge_value_{method.retraining.data}_{variant.name}",
+            lambda: self.merge(demos, rollouts, variant, successes_only),
+        )
+        out = self.bench.output_dir / "train" / f"{name}_value_{variant.name}"
+        extra = [
+            f"--policy.base_policy_path={final}",
+            "--policy.load_base_world_model=true",
+            *method.retraining.flags,
+        ]
+        checkpoint = str(
+            self.run_stage(
+                f"train_{name}@{variant.name}",
+                lambda: str(
+                    train_policy(
+                        (data["repo_id"], Path(data["root"])), out, p.retrain_steps or p.train_steps, p, extra
+                    )
+                ),
+            )
+        )
+        if method.retraining.calibrate_on_demos:
+            self.run_stage(f"calibrate_{name}@{variant.name}", lambda: calibrate_on_demos(checkpoint, demos))
+        return checkpoint
+
+    # ------------------------------------------------------------------ all of it
+    def run(
+        self, final: str, demos: dict, tuning: dict, evaluations: dict
+    ) -> tuple[dict[str, Any], dict[str, str]]:
+        """Every value stage; returns ``results["value"]`` and the value checkpoint of each variant."""
+        p = self.preset
+        base = {setting: evaluations[("base", setting)] for setting in ("id", "ood")}
+        ours = tuning["methods"]["ours"]["chosen"]
+        rollouts = self.run_stage("record_value_rollouts", lambda: self.record(final))
+        checkpoints: dict[str, str] = {}
+        variants: dict[str, Any] = {}
+        rows: dict[str, Any] = {}
+        for variant in VALUE_VARIANTS.values():
+            data = self.run_stage(
+                f"merge_value_all_{variant.name}", lambda v=variant: self.merge(demos, rollouts, v)
+            )
+            checkpoint = str(
+                self.run_stage(
+                    f"train_value_{variant.name}", lambda d=data, v=variant: self.train(final, d, v)
+                )
+            )
+            checkpoints[variant.name] = checkpoint
+            variants[variant.name] = {
+                "label": variant.label,
+                "starts": list(variant.settings),
+                "checkpoint": checkpoint,
+                "rollout_episodes": sum(rollouts[s]["episodes"] for s in variant.settings),
+                "rollout_successes": sum(rollouts[s]["successes"] for s in variant.settings),
+                "held_out": {
+                    setting: self.run_stage(
+                        f"value_calibration_{variant.name}_{setting}",
+                        lambda c=checkpoint, s=setting: value_calibration(
+                            Path(c),
+                            self.bench.envs[s],
+                            self.bench.test_seeds,
+                            p.eval_batch_size,
+                            goal_layout(self.bench.envs[s], demos),
+                        ),
+                    )
+                    for setting in ("id", "ood")
+                },
+            }
+            for row in RANK_VALUE_ROWS:
+                guidance = value_guidance(row, ours, p.oracle_candidates, p.oracle_candidate_noise)
+                rows[f"{row}@{variant.name}"] = self.evaluate_row(
+                    checkpoint, f"{row}@{variant.name}", guidance, base
+                )
+            tuned = self.run_stage(
+                f"tune_ours_value@{variant.name}", lambda c=checkpoint: self.tune_ours_value(c)
+            )
+            name = f"ours_value@{variant.name}"
+            rows[name] = {
+                **self.evaluate_row(checkpoint, name, guidance_for(OURS_VALUE, tuned["chosen"]), base),
+                "tuning": tuned,
+            }
+        if p.value_baselines:
+            std_settings = tuning["methods"]["std_guidance"]["chosen"]
+            for variant in VALUE_VARIANTS.values():
+                for name in VALUE_BASELINES:
+                    checkpoint = self.baseline(name, final, demos, rollouts, variant)
+                    guidance = guidance_for(
+                        METHODS[name], std_settings if name == "rollout_guidance" else ours
+                    )
+                    rows[f"{name}@{variant.name}"] = self.evaluate_row(
+                        checkpoint, f"{name}@{variant.name}", guidance, base
+                    )
+        result = {
+            "config": {
+                "episodes_per_split": p.value_episodes,
+                "seeds": {s: rollouts[s]["seeds"] for s in rollouts},
+                "steps": p.value_steps,
+                "target": "discounted success-to-go, gamma per control step (value.py)",
+            },
+            "rollouts": rollouts,
+            "variants": variants,
+            "rows": rows,
+        }
+        return result, checkpoints
