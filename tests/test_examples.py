@@ -9,6 +9,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+# Every test here runs an example script end to end in a fresh interpreter (10-40 s each on 2 cores):
+# the full suite runs them, the developer's loop skips them.
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

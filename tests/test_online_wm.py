@@ -135,8 +135,9 @@ def test_the_cli_fine_tunes_on_rollouts_recorded_elsewhere(two_rounds, tmp_path)
     assert Path(summary["checkpoint"], "model.safetensors").is_file()
 
 
-def test_round_settings_and_training_flags(sim_checkpoints):
-    from lerobot.configs.policies import PreTrainedConfig
+def test_round_settings_and_training_flags(tmp_path):
+    # A unit test of the flag building: the config alone, no trained checkpoint (the tests above train).
+    from tests.fbwm_helpers import tiny_config
 
     with pytest.raises(ValueError, match="--rounds, --episodes and --steps"):
         check_round_counts(0, 1, 1, 0.0)
@@ -144,9 +145,9 @@ def test_round_settings_and_training_flags(sim_checkpoints):
         check_round_counts(1, 1, 1, 1.5)
     parts = rollout_envs(_env(0.1), list(range(10)), 0.3)
     assert [(p[0].joint_noise_std, p[1]) for p in parts] == [(0.0, [0, 1, 2]), (0.1, list(range(3, 10)))]
-    checkpoint = sim_checkpoints[("r1lite_sim", "pick_place")]["checkpoint"]
-    config = PreTrainedConfig.from_pretrained(checkpoint)
-    flags = world_model_training_flags(Path(checkpoint), config, 2, 200)
+    checkpoint = tmp_path / "pretrained_model"
+    config = tiny_config()
+    flags = world_model_training_flags(checkpoint, config, 2, 200)
     assert "--policy.freeze_base_policy=true" in flags and "--policy.load_base_world_model=true" in flags
     assert f"--policy.base_policy_path={checkpoint}" in flags
     assert "--policy.world_model_only_from_episode=2" in flags and "--policy.wm_start_step=0" in flags
