@@ -33,6 +33,9 @@ TINY = [
     "--ensemble_members=2",
     "--ensemble_steps=2",
     "--ensemble_gate=2.0",
+    "--value_episodes=2",
+    "--value_steps=2",
+    "--mc_episodes=2",
 ]
 PLOTS = (
     "latent_mse.png",
@@ -138,9 +141,14 @@ def test_oracle_rows_have_success_paired_tests_and_diagnostics(bench_run):
     variant_rows = {
         f"{row}@{variant}" for row in ("rank_wm", "rank_wm_wide") for variant in ("online", "ensemble")
     }
-    assert set(results["oracle"]) == set(ORACLE_ROWS) | variant_rows
+    assert set(results["oracle"]) == set(ORACLE_ROWS) | variant_rows | {
+        "rank_mc_oracle",
+        "rank_mc_oracle_wide",
+    }
     for name, row in results["oracle"].items():
         name = name.partition("@")[0]
+        if name.startswith("rank_mc"):
+            continue  # test_monte_carlo_rows_and_value_rows
         assert row["oracle"] == (ORACLE_ROWS[name].rank_by == "true")
         for split in ("id", "ood"):
             entry = row[split]
@@ -163,6 +171,72 @@ def test_oracle_rows_have_success_paired_tests_and_diagnostics(bench_run):
     for row in ORACLE_ROWS.values():
         assert row.label in report
     assert "[online-WM rounds]" in report and "[WM ensemble" in report
+
+
+def test_monte_carlo_rows_and_value_rows(bench_run):
+    from lerobot_fbwm.bench.value_rows import VALUE_VARIANTS
+    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+
+    output_dir, results = bench_run
+    mc = results["oracle_config"]["mc"]
+    assert mc["episodes"] == 2 and mc["draws"] == 1
+    for split in ("id", "ood"):
+        check = mc["self_check"][split]
+        assert check["exact"] and check["live_shape"]["max_action_deviation"] == 0.0
+    for name in ("rank_mc_oracle", "rank_mc_oracle_wide"):
+        row = results["oracle"][name]
+        assert row["oracle"] is True
+        assert row["ood"]["episodes"] == 2 and 0 <= row["ood"]["mcnemar_p_vs_base"] <= 1
+        found = row["diagnostics"]
+        assert found["decisions"] > 0 and found["seconds_per_episode"] > 0
+        assert 0 <= found["all_succeed"] <= found["some_succeed"] <= 1
+        assert 0 <= found["not_candidate_0"] <= 1
+    value = results["value"]
+    rollouts = value["rollouts"]
+    assert rollouts["id"]["seeds"] == [70000, 70001] and rollouts["ood"]["seeds"] == [75000, 75001]
+    assert set(value["variants"]) == set(VALUE_VARIANTS)
+    assert (
+        value["variants"]["id"]["rollout_episodes"] == 2
+        and value["variants"]["mixed"]["rollout_episodes"] == 4
+    )
+    # The rollouts carry LeRobot's per-frame success label, consistent with their outcomes.
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_fbwm.value import SUCCESS_KEY, EpisodeOutcomes
+
+    for part in rollouts.values():
+        recorded = LeRobotDataset(part["repo_id"], root=part["root"])
+        assert SUCCESS_KEY in recorded.meta.features
+        columns = recorded.hf_dataset.select_columns(["episode_index", "index", SUCCESS_KEY])
+        outcomes = EpisodeOutcomes.from_columns(
+            columns["episode_index"], columns["index"], columns[SUCCESS_KEY]
+        )
+        assert int(outcomes.succeeded.sum()) == part["successes"]
+    for variant in value["variants"].values():
+        policy = FeedbackGuidedDiffusionPolicy.from_pretrained(variant["checkpoint"])
+        assert policy.value is not None and not policy.expert_memory.is_empty
+        for split in ("id", "ood"):
+            held = variant["held_out"][split]
+            # The value's held-out episodes are Base's test episodes: the same policy, the same outcomes.
+            assert [int(s) for s in held["successes"]] == results["methods"]["base"][split]["outcomes"]
+            assert 0 <= held["calibration"]["brier"] <= 1 and held["calibration"]["count"] > 0
+    rows = value["rows"]
+    expected = {
+        f"{row}@{variant}"
+        for row in ("rank_value", "rank_value_wide", "ours_value", "filtered_bc", "rollout_guidance")
+        for variant in VALUE_VARIANTS
+    }
+    assert set(rows) == expected
+    assert rows["rank_value@mixed"]["guidance"]["energy"] == "value"
+    assert rows["rank_value_wide@mixed"]["guidance"]["candidate_noise"] > 0
+    assert rows["ours_value@id"]["tuning"]["chosen"]["guidance_form"] == "step"
+    for row in rows.values():
+        for split in ("id", "ood"):
+            assert row[split]["episodes"] == 2 and 0 <= row[split]["mcnemar_p_vs_base"] <= 1
+    report = (output_dir / "report.md").read_text()
+    assert "## Guiding toward success: the Monte-Carlo oracle and a learned value" in report
+    assert "Filtered BC on the value's rollouts [rollouts from ID starts only]" in report
+    assert "Learned value realises ≥ half of the MC own-sample headroom" in report
 
 
 def test_world_model_variants_have_their_own_checkpoints(bench_run):

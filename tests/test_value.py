@@ -281,7 +281,8 @@ def test_the_value_trains_on_labelled_rollouts_and_separates_success_from_failur
     original = FeedbackGuidedDiffusionPolicy.from_pretrained(base)
     # Policy and world model frozen: the same tensors; only the value was trained.
     for name, tensor in original.state_dict().items():
-        assert torch.equal(tensor, trained.state_dict()[name]), name
+        if name.startswith(("diffusion.", "world_model.")):
+            assert torch.equal(tensor, trained.state_dict()[name]), name
     from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
 
     stats = LeRobotDataset("local/value_labels", root=tmp_path / "data").meta.stats
@@ -296,3 +297,20 @@ def test_the_value_trains_on_labelled_rollouts_and_separates_success_from_failur
     assert auroc(start_values, outcomes) > 0.9
     assert np.mean([v for v, s in zip(start_values, outcomes, strict=True) if s]) > 0.5
     assert np.mean([v for v, s in zip(start_values, outcomes, strict=True) if not s]) < 0.3
+
+
+def test_collected_demos_carry_the_per_frame_success_label(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.envs.configs import EnvConfig
+
+    from lerobot_fbwm.scripts.collect import collect
+
+    cfg = EnvConfig.get_choice_class("r1lite_sim")(task="pick_place")
+    collect(
+        cfg, 1, "local/labelled", tmp_path / "demos", progress=False, use_videos=False, post_success_steps=5
+    )
+    dataset = LeRobotDataset("local/labelled", root=tmp_path / "demos")
+    assert dataset.meta.features[SUCCESS_KEY]["dtype"] == "bool"
+    labels = [bool(v) for v in dataset.hf_dataset[SUCCESS_KEY]]
+    # False until the success step, then True for it and the 5 post-success frames.
+    assert labels == [False] * (len(labels) - 6) + [True] * 6

@@ -187,6 +187,8 @@ PRESETS: dict[str, BenchPreset] = {
         betas=[0.5],
         rollout_baselines=False,
         policy_flags=CPU_POLICY_FLAGS,
+        # One batch of Monte-Carlo rows per split keeps the main job's time.
+        mc_episodes=10,
     ),
     "full": BenchPreset(
         num_demos=100,
