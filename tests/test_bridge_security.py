@@ -260,6 +260,15 @@ def test_teleop_style_clients_take_their_keys_from_the_environment(curve_bridge,
     assert report["rates_hz"]["state"] > 5
 
 
+def test_the_check_cli_takes_key_options(curve_bridge, keys, capsys):
+    ports = [f"--state-port={curve_bridge.state_port}", f"--cmd-port={curve_bridge.cmd_port}"]
+    keyed = [f"--server-public-key={keys.server_public}", f"--client-key={keys.client_secret}"]
+    assert bridge.main(["--check", "127.0.0.1", *ports, *keyed]) == 0
+    assert "'backend': 'fake'" in capsys.readouterr().out
+    with pytest.raises(ConnectionRefusedError, match="requires CURVE keys"):
+        bridge.main(["--check", "127.0.0.1", *ports])
+
+
 # ---- one operator at a time --------------------------------------------------------------------------------
 
 

@@ -1101,7 +1101,8 @@ def check_bridge(
                 raise ConnectionRefusedError(problem)
             raise TimeoutError(
                 f"no reply from {endpoint} within {seconds} s: is the bridge running, "
-                "are host/ports right, does a firewall block them?"
+                "are host/ports right (it binds 127.0.0.1 unless started with --bind and keys), "
+                "does a firewall block them?"
             )
         reply = P.decode(dealer.recv_multipart())
         if reply.type == P.ERROR:
