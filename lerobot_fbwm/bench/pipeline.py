@@ -775,8 +775,9 @@ class Benchmark:
                     {f"{name}@{variant}": row for name, row in found["rows"].items()}
                 )
         value, value_checkpoints = None, {}
+        value_stages = ValueStages(self)
         if p.value_episodes:
-            value, value_checkpoints = ValueStages(self).run(final, demos, tuning, evaluations)
+            value, value_checkpoints = value_stages.run(final, demos, tuning, evaluations)
         mc_setup = None
         if p.mc_oracle:
             # On the value checkpoint where there is one: the same policy, and V's ranking of the very
@@ -796,6 +797,9 @@ class Benchmark:
                 "horizon_chunks": p.mc_horizon_chunks,
                 "self_check": {s: oracle[s]["mc_self_check"] for s in ("id", "ood")},
             }
+        # After the Monte-Carlo rows: the longest stages come last.
+        if value is not None and p.value_baselines:
+            value_stages.run_baselines(final, demos, tuning, evaluations, value)
         results = self.assemble(demos, tuning, evaluations, calibration, oracle)
         results["wm_variants"] = variant_summaries or None
         results["value"] = value

@@ -369,7 +369,8 @@ class ValueStages:
     def run(
         self, final: str, demos: dict, tuning: dict, evaluations: dict
     ) -> tuple[dict[str, Any], dict[str, str]]:
-        """Every value stage; returns ``results["value"]`` and the value checkpoint of each variant."""
+        """The value's data, training, calibration and rows (the baselines follow in ``run_baselines``);
+        returns ``results["value"]`` and the value checkpoint of each variant."""
         p = self.preset
         base = {setting: evaluations[("base", setting)] for setting in ("id", "ood")}
         ours = tuning["methods"]["ours"]["chosen"]
@@ -420,17 +421,6 @@ class ValueStages:
                 **self.evaluate_row(checkpoint, name, guidance_for(OURS_VALUE, tuned["chosen"]), base),
                 "tuning": tuned,
             }
-        if p.value_baselines:
-            std_settings = tuning["methods"]["std_guidance"]["chosen"]
-            for variant in VALUE_VARIANTS.values():
-                for name in VALUE_BASELINES:
-                    checkpoint = self.baseline(name, final, demos, rollouts, variant)
-                    guidance = guidance_for(
-                        METHODS[name], std_settings if name == "rollout_guidance" else ours
-                    )
-                    rows[f"{name}@{variant.name}"] = self.evaluate_row(
-                        checkpoint, f"{name}@{variant.name}", guidance, base
-                    )
         result = {
             "config": {
                 "episodes_per_split": p.value_episodes,
@@ -443,3 +433,15 @@ class ValueStages:
             "rows": rows,
         }
         return result, checkpoints
+
+    def run_baselines(self, final: str, demos: dict, tuning: dict, evaluations: dict, value: dict) -> None:
+        """Filtered BC and Rollout guidance retrained on each variant's rollouts, into ``value["rows"]``."""
+        base = {setting: evaluations[("base", setting)] for setting in ("id", "ood")}
+        ours, std_settings = tuning["methods"]["ours"]["chosen"], tuning["methods"]["std_guidance"]["chosen"]
+        for variant in VALUE_VARIANTS.values():
+            for name in VALUE_BASELINES:
+                checkpoint = self.baseline(name, final, demos, value["rollouts"], variant)
+                guidance = guidance_for(METHODS[name], std_settings if name == "rollout_guidance" else ours)
+                value["rows"][f"{name}@{variant.name}"] = self.evaluate_row(
+                    checkpoint, f"{name}@{variant.name}", guidance, base
+                )
