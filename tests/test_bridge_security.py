@@ -527,3 +527,33 @@ def _connects(robot: R1LiteFollower) -> bool:
     except BridgeBusyError:
         return False
     return True
+
+
+def test_the_scripted_teleop_takes_its_own_key_options(sim_bridge, other_keys):
+    from lerobot_fbwm.teleoperators.config_r1lite import R1LiteScriptedConfig
+    from lerobot_fbwm.teleoperators.r1lite import R1LiteScripted
+
+    keys = sim_bridge.keys
+    teleop = R1LiteScripted(
+        R1LiteScriptedConfig(
+            cmd_port=sim_bridge.cmd_port,
+            server_public_key=str(keys.server_public),
+            client_key=str(keys.client_secret),
+        )
+    )
+    teleop.connect()
+    try:
+        assert set(teleop.get_action()) == set(teleop.action_features)
+    finally:
+        teleop.disconnect()
+    # A key that is not allowed is refused at connect, naming the option to check.
+    stranger = R1LiteScripted(
+        R1LiteScriptedConfig(
+            cmd_port=sim_bridge.cmd_port,
+            server_public_key=str(keys.server_public),
+            client_key=str(other_keys.client_secret),
+            request_timeout_s=1.0,
+        )
+    )
+    with pytest.raises(BridgeAuthError):
+        stranger.connect()

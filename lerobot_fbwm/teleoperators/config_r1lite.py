@@ -29,6 +29,9 @@ class R1LiteScriptedConfig(TeleoperatorConfig):
     request_timeout_s: float = 2.0
     # Start recording on a fresh scene (seed: the bridge's / robot's sim_seed sequence).
     reset_on_connect: bool = True
+    # CURVE key files of a keyed bridge, as for --robot (neither: those the environment names, if any).
+    server_public_key: str | None = None
+    client_key: str | None = None
 
     def __post_init__(self) -> None:
         if self.transport not in SCRIPTED_TRANSPORTS:
@@ -54,3 +57,6 @@ class R1LitePassthroughConfig(TeleoperatorConfig):
     watchdog_timeout_s: float = 0.5
     gripper_raw_max: float = 100.0
     gripper_invert: bool = False
+    # CURVE key files of a keyed bridge, as for --robot (neither: those the environment names, if any).
+    server_public_key: str | None = None
+    client_key: str | None = None

@@ -10,7 +10,7 @@ from lerobot.teleoperators.teleoperator import Teleoperator
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
 from lerobot_fbwm.robots import protocol as P
-from lerobot_fbwm.robots.links import BridgeClient, BridgeConnectionError, ZmqLink
+from lerobot_fbwm.robots.links import BridgeAuthError, BridgeClient, BridgeConnectionError, ZmqLink
 from lerobot_fbwm.robots.safety import ACTION_KEYS, gripper_from_raw, target_to_action
 from lerobot_fbwm.teleoperators.config_r1lite import R1LitePassthroughConfig, R1LiteScriptedConfig
 
@@ -64,7 +64,15 @@ class R1LiteScripted(_R1LiteTeleop):
     def connect(self, calibrate: bool = True) -> None:
         cfg = self.config
         if cfg.transport == "zmq":
-            self._client = BridgeClient(None, cfg.host, cfg.cmd_port, "r1lite_scripted", P.MODE_COMMAND)
+            try:
+                keys = P.client_keys_from(
+                    cfg.server_public_key,
+                    cfg.client_key,
+                    ("--teleop.server_public_key", "--teleop.client_key"),
+                )
+            except P.KeyFileError as e:
+                raise BridgeAuthError(str(e)) from e
+            self._client = BridgeClient(None, cfg.host, cfg.cmd_port, "r1lite_scripted", P.MODE_COMMAND, keys)
             try:
                 welcome = self._client.hello(cfg.request_timeout_s)
                 if welcome["backend"] != "sim":
@@ -152,6 +160,8 @@ class R1LitePassthrough(_R1LiteTeleop):
             cfg.connect_timeout_s,
             cfg.watchdog_timeout_s,
             client="r1lite_passthrough",
+            server_public_key=cfg.server_public_key,
+            client_key=cfg.client_key,
         )
         link.connect()
         self._link = link
