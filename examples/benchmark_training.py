@@ -29,8 +29,8 @@ import torch
 
 
 def collect_demos(root: Path, episodes: int) -> Path:
+    from lerobot_fbwm.collection import collect
     from lerobot_fbwm.envs.configs import R1LiteSimEnvConfig
-    from lerobot_fbwm.scripts.collect import collect
 
     collect(R1LiteSimEnvConfig(task="pick_place"), episodes, "local/bench_train", root, progress=False)
     return root

@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lerobot_fbwm.bench.evaluate import PolicyEvaluator
 from lerobot_fbwm.bench.pipeline import make_env_config, mean_mse
 from lerobot_fbwm.bench.presets import OOD_JOINT_NOISE_STD, TASKS
 from lerobot_fbwm.bench.stats import mcnemar_exact
 from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
+from lerobot_fbwm.rollouts import PolicyEvaluator
 
 DEFAULT_SETTINGS = {
     "off": {"guidance": "off"},

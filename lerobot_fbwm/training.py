@@ -1,12 +1,21 @@
-"""In-process ``lerobot-train`` runs: the bench's trainings and the online world-model rounds."""
+"""In-process ``lerobot-train`` runs: the bench's trainings and the online world-model rounds, and the
+frozen-policy world-model training both of them use (``train_world_model``)."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import shutil
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import torch
+
+from lerobot_fbwm.configuration_fbwm import WINDOW_FIELDS, FeedbackGuidedDiffusionConfig
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
 
 
 def loader_workers(steps: int) -> int:
@@ -39,3 +48,114 @@ def run_lerobot_train(args: list[str], output_dir: Path, workers: int) -> Path:
     finally:
         torch.set_num_threads(threads)
     return output_dir / "checkpoints" / "last" / "pretrained_model"
+
+
+# fbwm fields the fine-tuning sets itself, or that LeRobot fills in (action names) or adopts from the
+# wrapped checkpoint (the normalisation mapping).
+_SET_BY_THE_ROUND = (
+    "base_policy_path",
+    "freeze_base_policy",
+    "load_base_world_model",
+    "world_model_only_from_episode",
+    "wm_start_step",
+    "action_feature_names",
+    "normalization_mapping",
+)
+
+# Diffusion fields that are not architecture (so not adopted from the wrapped checkpoint) but that the
+# fine-tuned checkpoint must keep: its sampler and its data windows.
+_KEPT_DIFFUSION_FIELDS = ("num_inference_steps", "drop_n_last_frames", "pretrained_backbone_weights")
+
+# LeRobot's diffusion LR schedule warms up over 500 steps; a round of a few hundred steps would spend
+# most of it warming up.
+MAX_WARMUP_SHARE = 0.1
+
+
+def _flag_value(value: Any) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(_flag_value(v) for v in value) + "]"
+    if isinstance(value, str):  # quoted: the flags are read as YAML, where a bare `off` is False
+        return json.dumps(value)
+    return str(value)
+
+
+def world_model_training_flags(
+    checkpoint: Path,
+    config: FeedbackGuidedDiffusionConfig,
+    demo_episodes: int,
+    steps: int,
+    load_world_model: bool = True,
+    overrides: dict[str, Any] | None = None,
+) -> list[str]:
+    """``lerobot-train`` flags that train ``checkpoint``'s world model with its policy frozen and every
+    other setting (world-model size, losses, guidance defaults, memory) as the checkpoint has it, except
+    ``overrides`` (fbwm field -> value, e.g. ``wm_ensemble_size``). ``load_world_model``: continue from
+    the checkpoint's world model (online rounds) instead of training a new one from scratch."""
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    diffusion_fields = {f.name for f in dataclasses.fields(DiffusionConfig)}
+    kept = [
+        f.name
+        for f in dataclasses.fields(FeedbackGuidedDiffusionConfig)
+        if (f.name not in diffusion_fields and f.name not in _SET_BY_THE_ROUND)
+        or f.name in (*WINDOW_FIELDS, *_KEPT_DIFFUSION_FIELDS)
+    ]
+    values = {name: getattr(config, name) for name in kept} | (overrides or {})
+    warmup = min(config.scheduler_warmup_steps, int(steps * MAX_WARMUP_SHARE))
+    return [
+        "--policy.type=fbwm",
+        f"--policy.device={config.device}",
+        "--policy.push_to_hub=false",
+        f"--policy.base_policy_path={checkpoint}",
+        f"--policy.load_base_world_model={_flag_value(load_world_model)}",
+        "--policy.freeze_base_policy=true",
+        # The wrapped world model is trained already (or the policy is): no warm-up without its loss.
+        "--policy.wm_start_step=0",
+        f"--policy.world_model_only_from_episode={demo_episodes}",
+        f"--policy.scheduler_warmup_steps={warmup}",
+        *(f"--policy.{name}={_flag_value(value)}" for name, value in values.items()),
+    ]
+
+
+def train_world_model(
+    checkpoint: Path,
+    dataset: tuple[str, Path | str],
+    output_dir: Path,
+    steps: int,
+    batch_size: int,
+    demo_episodes: int,
+    load_world_model: bool = True,
+    overrides: dict[str, Any] | None = None,
+    train_flags: Sequence[str] = (),
+) -> Path:
+    """One frozen-policy ``lerobot-train`` run of ``checkpoint``'s world model on ``dataset`` (its first
+    ``demo_episodes`` build the expert memory); returns the new checkpoint."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    config = PreTrainedConfig.from_pretrained(str(checkpoint))
+    flags = [
+        *world_model_training_flags(checkpoint, config, demo_episodes, steps, load_world_model, overrides),
+        f"--dataset.repo_id={dataset[0]}",
+        f"--dataset.root={dataset[1]}",
+        "--dataset.video_backend=pyav",
+        f"--steps={steps}",
+        f"--batch_size={batch_size}",
+        f"--save_freq={steps}",
+        f"--log_freq={max(1, steps // 10)}",
+        f"--num_workers={loader_workers(steps)}",
+        "--env_eval_freq=0",
+        "--wandb.enable=false",
+        f"--output_dir={output_dir}",
+        *train_flags,
+    ]
+    return run_lerobot_train(flags, output_dir, loader_workers(steps))
+
+
+def demo_episode_count(config: FeedbackGuidedDiffusionConfig, dataset_episodes: int) -> int:
+    """Episodes of the training dataset that are demos: the expert memory's, never the rollouts'."""
+    start = config.world_model_only_from_episode
+    return dataset_episodes if start is None else min(start, dataset_episodes)

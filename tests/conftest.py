@@ -176,7 +176,7 @@ def sim_checkpoints(tmp_path_factory) -> dict[tuple[str, str], dict[str, str]]:
     trained two steps on them."""
     from lerobot.envs.configs import EnvConfig
 
-    from lerobot_fbwm.scripts.collect import collect
+    from lerobot_fbwm.collection import collect
     from tests.fbwm_helpers import train_tiny
 
     checkpoints = {}

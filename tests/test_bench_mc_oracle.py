@@ -133,7 +133,7 @@ def test_mc_rows_are_oracles_with_labels():
 def test_the_lookahead_reproduces_the_live_rollout_on_every_env_variant(sim_checkpoints, env_type, task):
     from lerobot.envs.configs import EnvConfig
 
-    from lerobot_fbwm.bench.evaluate import PolicyEvaluator
+    from lerobot_fbwm.rollouts import PolicyEvaluator
 
     cfg = EnvConfig.get_choice_class(env_type)(task=task, obs_type="state", joint_noise_std=0.1)
     evaluator = PolicyEvaluator(Path(sim_checkpoints[(env_type, task)]["checkpoint"]), {"ood": cfg}, 2)
@@ -151,8 +151,8 @@ def test_the_lookahead_leaves_the_live_rollout_unchanged(sim_checkpoints):
     every decision and then ignored: the executed actions are identical."""
     from lerobot.envs.configs import EnvConfig
 
-    from lerobot_fbwm.bench.evaluate import PolicyEvaluator
     from lerobot_fbwm.bench.oracle import PolicyContinuation
+    from lerobot_fbwm.rollouts import PolicyEvaluator
 
     env_type, task = "fetch_ood", "FetchPickAndPlace-v4"
     cfg = EnvConfig.get_choice_class(env_type)(task=task, obs_type="state", joint_noise_std=0.1)

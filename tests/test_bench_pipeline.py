@@ -369,8 +369,8 @@ def test_methods_share_the_diffusion_noise_on_the_same_starts(bench_run):
     """Common random numbers: strength-0 guidance reproduces the unguided rollouts exactly (both forms)."""
     import numpy as np
 
-    from lerobot_fbwm.bench.evaluate import PolicyEvaluator
     from lerobot_fbwm.bench.pipeline import make_env_config
+    from lerobot_fbwm.rollouts import PolicyEvaluator
 
     output_dir, _ = bench_run
     checkpoint = output_dir / "train" / "fbwm" / "checkpoints" / "last" / "pretrained_model"
@@ -408,8 +408,8 @@ def test_first_chunk_probe_is_exactly_zero_unguided_and_scales_to_physical_units
     import torch
     from lerobot.utils.constants import ACTION
 
-    from lerobot_fbwm.bench.evaluate import PolicyEvaluator
     from lerobot_fbwm.bench.pipeline import make_env_config
+    from lerobot_fbwm.rollouts import PolicyEvaluator
 
     output_dir, _ = bench_run
     checkpoint = output_dir / "train" / "fbwm" / "checkpoints" / "last" / "pretrained_model"
@@ -442,10 +442,10 @@ def test_calibrate_takes_the_gate_and_the_gain_from_the_policys_own_unguided_rol
 ):
     import torch
 
-    from lerobot_fbwm.bench.evaluate import PolicyEvaluator
     from lerobot_fbwm.envs.configs import R1LiteSimEnvConfig
     from lerobot_fbwm.feedback_gain import calibrate_gain
     from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.rollouts import PolicyEvaluator
     from lerobot_fbwm.scripts import calibrate
     from tests.fbwm_helpers import run_cli
 

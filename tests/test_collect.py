@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+from lerobot_fbwm.collection import collect
 from lerobot_fbwm.envs import FetchOODEnvConfig, R1LiteSimEnvConfig
 from lerobot_fbwm.scripts import collect as collect_script
-from lerobot_fbwm.scripts.collect import collect
 from tests.fbwm_helpers import TINY_TRAIN_FLAGS, pretrained_dir, run_cli, run_lerobot_train
 from tests.test_eval_e2e import POLICY_TRAIN_FLAGS
 

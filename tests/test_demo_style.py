@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import lerobot_fbwm.envs  # noqa: F401  (registers the gym ids)
+from lerobot_fbwm.collection import collect
 from lerobot_fbwm.envs.configs import FetchOODEnvConfig
 from lerobot_fbwm.envs.experts import (
     FetchPickVariation,
@@ -16,7 +17,6 @@ from lerobot_fbwm.envs.experts import (
     make_expert,
     rollout_expert,
 )
-from lerobot_fbwm.scripts.collect import collect
 
 PICK_TASKS = {
     "fetch": ("lerobot_fbwm/FetchPickAndPlace-v4", {}),

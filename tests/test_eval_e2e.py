@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from lerobot_fbwm.collection import collect
 from lerobot_fbwm.envs import R1LiteSimEnvConfig
-from lerobot_fbwm.scripts.collect import collect
 from tests.fbwm_helpers import TINY_POLICY_FLAGS, TINY_TRAIN_FLAGS, pretrained_dir, run_cli, run_lerobot_train
 
 # lerobot-train flags for a tiny CPU policy of each type (lerobot notes §4.6).

@@ -10,14 +10,13 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from lerobot_fbwm.scripts.online_wm import (
+from lerobot_fbwm.online_world_model import (
     check_round_counts,
-    demo_episode_count,
     rollout_envs,
     run_online_rounds,
     world_model_error,
-    world_model_training_flags,
 )
+from lerobot_fbwm.training import demo_episode_count, world_model_training_flags
 
 EPISODES, STEPS = 2, 40
 GUIDED = {  # the deployable ranking: 1 sample + 2 noisy copies, ranked by the learned energy

@@ -1,4 +1,5 @@
-"""The package's import graph has no cycles (lazy imports inside functions and TYPE_CHECKING count)."""
+"""The package's import graph has no cycles, between modules and between its sub-packages (lazy imports
+inside functions and TYPE_CHECKING count)."""
 
 from __future__ import annotations
 
@@ -70,3 +71,48 @@ def test_package_imports_have_no_cycle():
     graph = import_graph()
     assert "lerobot_fbwm.calibration" in graph["lerobot_fbwm.modeling_fbwm"]
     assert find_cycle(graph) is None, find_cycle(graph)
+
+
+def package_of(module: str) -> str:
+    """The sub-package a module belongs to (``lerobot_fbwm.bench``, ...); the top-level modules form the
+    core, ``lerobot_fbwm``."""
+    parts = module.split(".")
+    if len(parts) > 2 or (PACKAGE_DIR / parts[-1] / "__init__.py").exists():
+        return ".".join(parts[:2])
+    return parts[0]
+
+
+def package_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
+    """Sub-package -> the sub-packages its modules import. The root ``__init__`` is left out: it imports
+    the sub-packages that register configs with LeRobot and is the plugin's entry point, which nothing in
+    the package imports."""
+    packages: dict[str, set[str]] = {}
+    for module, targets in graph.items():
+        if module == PACKAGE_DIR.name:
+            continue
+        source = package_of(module)
+        packages.setdefault(source, set()).update(package_of(t) for t in targets if package_of(t) != source)
+    return packages
+
+
+def test_package_of_groups_modules_by_sub_package():
+    assert package_of("lerobot_fbwm.bench.pipeline") == "lerobot_fbwm.bench"
+    assert package_of("lerobot_fbwm.bench") == "lerobot_fbwm.bench"
+    assert package_of("lerobot_fbwm.rollouts") == "lerobot_fbwm"
+    cyclic = {
+        "lerobot_fbwm.bench.a": {"lerobot_fbwm.scripts.b"},
+        "lerobot_fbwm.scripts.b": {"lerobot_fbwm.bench.c"},
+    }
+    assert find_cycle(package_graph(cyclic)) == [
+        "lerobot_fbwm.bench",
+        "lerobot_fbwm.scripts",
+        "lerobot_fbwm.bench",
+    ]
+
+
+def test_sub_packages_import_each_other_without_cycles():
+    packages = package_graph(import_graph())
+    # The bench and the command-line tools share the core (rollouts, training, collection), not each other.
+    assert "lerobot_fbwm.scripts" not in packages["lerobot_fbwm.bench"]
+    assert "lerobot_fbwm.bench" not in packages["lerobot_fbwm.scripts"]
+    assert find_cycle(packages) is None, find_cycle(packages)

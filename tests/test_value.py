@@ -254,7 +254,7 @@ def test_the_value_trains_on_labelled_rollouts_and_separates_success_from_failur
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
-    from lerobot_fbwm.scripts.online_wm import world_model_training_flags
+    from lerobot_fbwm.training import world_model_training_flags
 
     dataset, outcomes = _labelled_dataset(tmp_path / "data")
     base = train_tiny(("local/value_labels", str(tmp_path / "data")), tmp_path / "base", 2)
@@ -303,7 +303,7 @@ def test_collected_demos_carry_the_per_frame_success_label(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.envs.configs import EnvConfig
 
-    from lerobot_fbwm.scripts.collect import collect
+    from lerobot_fbwm.collection import collect
 
     cfg = EnvConfig.get_choice_class("r1lite_sim")(task="pick_place")
     collect(

@@ -9,8 +9,6 @@ from __future__ import annotations
 import json
 import platform
 import shutil
-import subprocess
-import sys
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -21,12 +19,6 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_fbwm.bench.evaluate import (
-    TRAJECTORY_PREDICTIONS,
-    EpisodeBatchResult,
-    PolicyEvaluator,
-    RolloutRecorder,
-)
 from lerobot_fbwm.bench.methods import (
     BASE_CHECKPOINT,
     BASE_METHOD,
@@ -51,7 +43,6 @@ from lerobot_fbwm.bench.oracle import (
     verify_lookahead,
     verify_state_copy,
 )
-from lerobot_fbwm.bench.phases import phase_classifier
 from lerobot_fbwm.bench.presets import (
     CALIBRATION_SEED,
     DEMO_SEED,
@@ -72,10 +63,17 @@ from lerobot_fbwm.bench.stats import (
     success_summary,
     white_residual_reduction,
 )
+from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy
 from lerobot_fbwm.bench.tuning import coordinate_search, search_size
 from lerobot_fbwm.bench.value_rows import VALUE_VARIANTS, ValueStages, value_stage_count
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
-from lerobot_fbwm.training import loader_workers, run_lerobot_train
+from lerobot_fbwm.envs.phases import phase_classifier
+from lerobot_fbwm.rollouts import (
+    TRAJECTORY_PREDICTIONS,
+    EpisodeBatchResult,
+    PolicyEvaluator,
+    RolloutRecorder,
+)
 from lerobot_fbwm.value import SUCCESS_FEATURE
 
 # The decomposition rows each world-model variant (``<row>@<variant>``) runs with its own checkpoint.
@@ -150,63 +148,6 @@ class StageRunner:
         print(stamped, flush=True)
         with self.log_path.open("a") as handle:
             handle.write(stamped + "\n")
-
-
-def train_args(
-    dataset: tuple[str, Path], output_dir: Path, steps: int, preset: BenchPreset, extra: list[str] = ()
-) -> list[str]:
-    """The ``lerobot-train`` flags of one bench training run."""
-    # Intermediate checkpoints feed the rollout-data baselines (also when those run in a later resume).
-    save_freq = max(1, steps // max(1, preset.rollout_checkpoints))
-    return [
-        "--policy.type=fbwm",
-        "--policy.device=cpu",
-        "--policy.push_to_hub=false",
-        *preset.policy_flags,
-        f"--dataset.repo_id={dataset[0]}",
-        f"--dataset.root={dataset[1]}",
-        "--dataset.video_backend=pyav",
-        f"--steps={steps}",
-        f"--batch_size={preset.batch_size}",
-        f"--save_freq={save_freq}",
-        f"--log_freq={max(1, steps // 10)}",
-        # One loader worker overlaps data loading with compute on a 2-core machine; tiny runs skip its start-up.
-        f"--num_workers={loader_workers(steps)}",
-        "--env_eval_freq=0",
-        "--wandb.enable=false",
-        f"--output_dir={output_dir}",
-        *extra,
-    ]
-
-
-def train_policy(
-    dataset: tuple[str, Path], output_dir: Path, steps: int, preset: BenchPreset, extra: list[str] = ()
-) -> Path:
-    """One bench ``lerobot-train --policy.type=fbwm`` run (``train_args``)."""
-    return run_lerobot_train(
-        train_args(dataset, output_dir, steps, preset, extra), output_dir, loader_workers(steps)
-    )
-
-
-def calibrate_on_demos(checkpoint: str, demos: dict[str, Any]) -> str:
-    """``lerobot-fbwm-calibrate`` on the demo set: the checkpoint's expert memory from the demos alone.
-
-    Runs the CLI in a subprocess: its config takes ``--policy.path`` from the command line only
-    (LeRobot's path-field convention), so it cannot be built in process without touching sys.argv.
-    """
-    from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
-
-    argv = [
-        sys.executable,
-        "-m",
-        "lerobot_fbwm.scripts.calibrate",
-        f"--policy.path={checkpoint}",
-        f"--dataset.repo_id={demos['repo_id']}",
-        f"--dataset.root={demos['root']}",
-        "--dataset.video_backend=pyav",
-    ]
-    subprocess.run(argv, check=True)
-    return str(Path(checkpoint) / EXPERT_MEMORY_FILE)
 
 
 def checkpoint_dirs(train_dir: Path) -> list[Path]:
@@ -315,7 +256,7 @@ class Benchmark:
     # ---------------------------------------------------------------- stages
     def _collect(self, name: str, episodes: int, seed: int, **options: Any) -> tuple[str, Path, Any]:
         """One scripted-expert collection in the ID env into ``data/<name>`` (replaced if it exists)."""
-        from lerobot_fbwm.scripts.collect import collect
+        from lerobot_fbwm.collection import collect
 
         root = self.output_dir / "data" / name
         if root.exists():
@@ -463,7 +404,7 @@ class Benchmark:
         """``lerobot-fbwm-calibrate --rollout_env``'s pass on the base checkpoint: unguided ID rollouts on
         their own seeds refit the OOD gate and the calibrated feedback gain (the demo gain is ~0: on its
         training demos the world model's residual is white)."""
-        from lerobot_fbwm.scripts.calibrate import calibrate_checkpoint_on_rollouts
+        from lerobot_fbwm.rollouts import calibrate_checkpoint_on_rollouts
 
         seeds = list(range(CALIBRATION_SEED, CALIBRATION_SEED + self.preset.calibration_episodes))
         summary = calibrate_checkpoint_on_rollouts(
@@ -570,7 +511,7 @@ class Benchmark:
             "guidance": guidance,
             "feedback_dt": feedback_dt,
             "diagnostics": diagnostics,
-            # Episodes per task phase reached (phases.py); None for a task without object states.
+            # Episodes per task phase reached (envs/phases.py); None for a task without object states.
             "phases": dict(Counter(result.phases)) if result.phases else None,
             # Mean nearest-expert distance of the latents observed inside the episodes (any method).
             "visited_distance": float(np.mean(result.visited_distances))
@@ -640,7 +581,7 @@ class Benchmark:
         """``lerobot-fbwm-online-wm``'s rounds: rank_wm_wide's guided rollouts on their own seeds (half ID,
         half OOD), each followed by a frozen-policy fine-tune of the world model and the refit of the
         gate and gain on unguided ID rollouts."""
-        from lerobot_fbwm.scripts.online_wm import run_online_rounds
+        from lerobot_fbwm.online_world_model import run_online_rounds
 
         p = self.preset
         return run_online_rounds(
@@ -666,7 +607,7 @@ class Benchmark:
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-        from lerobot_fbwm.scripts.online_wm import demo_episode_count, train_world_model
+        from lerobot_fbwm.training import demo_episode_count, train_world_model
 
         p = self.preset
         episodes = LeRobotDatasetMetadata(training_data["repo_id"], root=training_data["root"]).total_episodes

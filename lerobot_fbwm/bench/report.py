@@ -470,7 +470,7 @@ def _section_diagnostics(results: Mapping[str, Any]) -> list[str]:
         ]
     if phases := phase_table(results):
         lines += [
-            "Where each method's test episodes stopped (`bench/phases.py`): the task phase reached, read "
+            "Where each method's test episodes stopped (`envs/phases.py`): the task phase reached, read "
             "from the object states of each episode replayed from its seed and executed actions (never "
             "observed by the policy on image tasks); a failed episode counts under the last phase it reached.",
             "",

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from lerobot_fbwm.bench.methods import METHOD_LABELS
-from lerobot_fbwm.bench.phases import SUCCESS
 from lerobot_fbwm.bench.stats import entry_reduction
+from lerobot_fbwm.envs.phases import SUCCESS
 
 HYPERPARAMETER_LABELS = {
     "guidance_scale": "λ (guidance_scale)",

@@ -23,11 +23,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from lerobot_fbwm.bench.evaluate import PolicyEvaluator, RolloutRecorder, episode_latents
 from lerobot_fbwm.bench.methods import METHODS, STRENGTH, Method, guidance_for
 from lerobot_fbwm.bench.oracle import ORACLE_ROWS, auroc, oracle_guidance
 from lerobot_fbwm.bench.presets import VALUE_SEED
 from lerobot_fbwm.bench.stats import mcnemar_exact, success_summary
+from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy
+from lerobot_fbwm.rollouts import PolicyEvaluator, RolloutRecorder, episode_latents
 from lerobot_fbwm.value import SUCCESS_FEATURE, calibration
 
 
@@ -293,7 +294,7 @@ class ValueStages:
         """The value head alone (policy and world model frozen, loaded from ``checkpoint``), then the
         checkpoint's own expert memory (same encoder: the same latents, gate and gain)."""
         from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
-        from lerobot_fbwm.scripts.online_wm import train_world_model
+        from lerobot_fbwm.training import train_world_model
 
         p = self.preset
         trained = train_world_model(
@@ -337,8 +338,6 @@ class ValueStages:
 
     def baseline(self, name: str, final: str, demos: dict, rollouts: dict, variant: ValueVariant) -> str:
         """A rollout-data baseline's checkpoint, retrained on the variant's rollouts as the bench's own."""
-        from lerobot_fbwm.bench.pipeline import calibrate_on_demos, train_policy
-
         method, p = METHODS[name], self.preset
         successes_only = method.retraining.data == "success"
         data = self.run_stage(

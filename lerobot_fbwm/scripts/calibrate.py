@@ -23,6 +23,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.import_utils import register_third_party_plugins
 
 from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
+from lerobot_fbwm.rollouts import calibrate_checkpoint_on_rollouts
 
 
 @dataclass
@@ -99,33 +100,6 @@ def calibrate_checkpoint(cfg: CalibrateConfig) -> Path:
     if cfg.rollout_env is not None:
         calibrate_on_own_rollouts(cfg, output_dir)
     return path
-
-
-def calibrate_checkpoint_on_rollouts(
-    checkpoint: Path,
-    env_cfg: EnvConfig,
-    seeds: list[int],
-    batch_size: int,
-    config: PreTrainedConfig | None = None,
-) -> dict[str, Any]:
-    """Roll ``checkpoint`` out unguided in ``env_cfg`` on ``seeds``, refit its OOD gate and feedback gain
-    on those rollouts (``calibration.calibrate_on_rollouts``) and save its expert memory in place."""
-    from lerobot_fbwm.bench.evaluate import PolicyEvaluator
-    from lerobot_fbwm.calibration import calibrate_on_rollouts
-
-    evaluator = PolicyEvaluator(checkpoint, {"id": env_cfg}, batch_size, config=config)
-    try:
-        latents, chains = evaluator.observed_rollouts("id", seeds)
-    finally:
-        evaluator.close()
-    task = getattr(env_cfg, "task", None)
-    source = (
-        f"{len(seeds)} unguided rollouts in {env_cfg.type}{f'/{task}' if task else ''} from seed {seeds[0]}"
-    )
-    summary = calibrate_on_rollouts(evaluator.policy, latents, chains, source)
-    summary["source"] = source
-    summary["path"] = str(evaluator.policy.expert_memory.save(checkpoint))
-    return summary
 
 
 def calibrate_on_own_rollouts(cfg: CalibrateConfig, checkpoint: Path) -> dict[str, Any]:

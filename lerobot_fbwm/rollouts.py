@@ -5,7 +5,9 @@ Episodes run through LeRobot's own ``lerobot_eval.rollout`` (same preprocessing,
 gives the open-loop and feedback-corrected one-step latent errors along the executed chunks. An
 evaluation also returns the sampler's guidance diagnostics over its rollouts and, on request, the
 first-chunk probe (``PolicyEvaluator.first_chunk_probe``). ``RolloutRecorder`` records rollouts as
-dataset frames (unguided for the rollout-data baselines, guided for online world modelling).
+dataset frames (unguided for the rollout-data baselines, guided for online world modelling), and
+``calibrate_checkpoint_on_rollouts`` refits a checkpoint's gate and gain on its own unguided rollouts.
+The bench, the command-line tools and the online rounds run their rollouts through this module.
 """
 
 from __future__ import annotations
@@ -18,8 +20,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from lerobot_fbwm.bench.phases import PhaseClassifier, replayed_environment_states
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
+from lerobot_fbwm.envs.phases import PhaseClassifier, replayed_environment_states
 from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 from lerobot_fbwm.value import SUCCESS_KEY
 
@@ -65,7 +67,7 @@ class EpisodeBatchResult:
     # Per episode: the one-step residuals d_i along its executed chunks (``episode_residuals``), from which
     # the one-step error of any feedback gain follows offline (exact for an unguided method).
     residual_chains: list[torch.Tensor] = field(default_factory=list)
-    # Per episode, the task phase it reached (``phases.py``); empty without a phase classifier.
+    # Per episode, the task phase it reached (``envs/phases.py``); empty without a phase classifier.
     phases: list[str] = field(default_factory=list)
 
 
@@ -360,3 +362,29 @@ class RolloutRecorder(PolicyEvaluator):
                         frame[key] = value.numpy()
                     frames.append(frame)
                 yield frames, bool(data["success"][b, : last[b] + 1].any())
+
+
+def calibrate_checkpoint_on_rollouts(
+    checkpoint: Path,
+    env_cfg: Any,
+    seeds: list[int],
+    batch_size: int,
+    config: Any | None = None,
+) -> dict[str, Any]:
+    """Roll ``checkpoint`` out unguided in ``env_cfg`` on ``seeds``, refit its OOD gate and feedback gain
+    on those rollouts (``calibration.calibrate_on_rollouts``) and save its expert memory in place."""
+    from lerobot_fbwm.calibration import calibrate_on_rollouts
+
+    evaluator = PolicyEvaluator(checkpoint, {"id": env_cfg}, batch_size, config=config)
+    try:
+        latents, chains = evaluator.observed_rollouts("id", seeds)
+    finally:
+        evaluator.close()
+    task = getattr(env_cfg, "task", None)
+    source = (
+        f"{len(seeds)} unguided rollouts in {env_cfg.type}{f'/{task}' if task else ''} from seed {seeds[0]}"
+    )
+    summary = calibrate_on_rollouts(evaluator.policy, latents, chains, source)
+    summary["source"] = source
+    summary["path"] = str(evaluator.policy.expert_memory.save(checkpoint))
+    return summary

@@ -1,0 +1,71 @@
+"""The bench's training runs: one ``lerobot-train`` of an fbwm policy with the preset's flags, and the
+demo-only expert memory of a checkpoint (``lerobot-fbwm-calibrate`` on the demos). The pipeline and the
+value stages both train through here."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from lerobot_fbwm.bench.presets import BenchPreset
+from lerobot_fbwm.training import loader_workers, run_lerobot_train
+
+
+def train_args(
+    dataset: tuple[str, Path], output_dir: Path, steps: int, preset: BenchPreset, extra: Sequence[str] = ()
+) -> list[str]:
+    """The ``lerobot-train`` flags of one bench training run."""
+    # Intermediate checkpoints feed the rollout-data baselines (also when those run in a later resume).
+    save_freq = max(1, steps // max(1, preset.rollout_checkpoints))
+    return [
+        "--policy.type=fbwm",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        *preset.policy_flags,
+        f"--dataset.repo_id={dataset[0]}",
+        f"--dataset.root={dataset[1]}",
+        "--dataset.video_backend=pyav",
+        f"--steps={steps}",
+        f"--batch_size={preset.batch_size}",
+        f"--save_freq={save_freq}",
+        f"--log_freq={max(1, steps // 10)}",
+        # One loader worker overlaps data loading with compute on a 2-core machine; tiny runs skip its start-up.
+        f"--num_workers={loader_workers(steps)}",
+        "--env_eval_freq=0",
+        "--wandb.enable=false",
+        f"--output_dir={output_dir}",
+        *extra,
+    ]
+
+
+def train_policy(
+    dataset: tuple[str, Path], output_dir: Path, steps: int, preset: BenchPreset, extra: Sequence[str] = ()
+) -> Path:
+    """One bench ``lerobot-train --policy.type=fbwm`` run (``train_args``)."""
+    return run_lerobot_train(
+        train_args(dataset, output_dir, steps, preset, extra), output_dir, loader_workers(steps)
+    )
+
+
+def calibrate_on_demos(checkpoint: str, demos: dict[str, Any]) -> str:
+    """``lerobot-fbwm-calibrate`` on the demo set: the checkpoint's expert memory from the demos alone.
+
+    Runs the CLI in a subprocess: its config takes ``--policy.path`` from the command line only
+    (LeRobot's path-field convention), so it cannot be built in process without touching sys.argv.
+    """
+    from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
+
+    argv = [
+        sys.executable,
+        "-m",
+        "lerobot_fbwm.scripts.calibrate",
+        f"--policy.path={checkpoint}",
+        f"--dataset.repo_id={demos['repo_id']}",
+        f"--dataset.root={demos['root']}",
+        "--dataset.video_backend=pyav",
+    ]
+    subprocess.run(argv, check=True)
+    return str(Path(checkpoint) / EXPERT_MEMORY_FILE)
