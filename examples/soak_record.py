@@ -37,8 +37,8 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
 from lerobot_fbwm.robots.loopback import SimBridgeProcess  # noqa: E402
-from lerobot_fbwm.soak.checkpoint import torch_threads_env  # noqa: E402
-from lerobot_fbwm.soak.report import (  # noqa: E402
+from tools.soak.checkpoint import torch_threads_env  # noqa: E402
+from tools.soak.report import (  # noqa: E402
     add_bridge_soak_arguments,
     bridge_soak_problems,
     print_rows,
@@ -47,7 +47,7 @@ from lerobot_fbwm.soak.report import (  # noqa: E402
     run_soak_script,
     summarize_recording,
 )
-from lerobot_fbwm.soak.runner import bridge_soak  # noqa: E402
+from tools.soak.runner import bridge_soak  # noqa: E402
 
 REPO_ID = "local/soak_record"
 TASK = "Pick up the red cube and place it on the green pad."

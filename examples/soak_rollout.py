@@ -32,9 +32,9 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
 from lerobot_fbwm.robots.loopback import SimBridgeProcess  # noqa: E402
-from lerobot_fbwm.soak import checks  # noqa: E402
-from lerobot_fbwm.soak.checkpoint import TASK, build_checkpoint, cameras, torch_threads_env  # noqa: E402
-from lerobot_fbwm.soak.report import (  # noqa: E402
+from tools.soak import checks  # noqa: E402
+from tools.soak.checkpoint import TASK, build_checkpoint, cameras, torch_threads_env  # noqa: E402
+from tools.soak.report import (  # noqa: E402
     add_bridge_soak_arguments,
     bridge_soak_problems,
     print_rows,
@@ -43,7 +43,7 @@ from lerobot_fbwm.soak.report import (  # noqa: E402
     run_soak_script,
     summarize_recording,
 )
-from lerobot_fbwm.soak.runner import bridge_soak  # noqa: E402
+from tools.soak.runner import bridge_soak  # noqa: E402
 
 REPO_ID = "local/rollout_soak"
 

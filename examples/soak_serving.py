@@ -47,10 +47,10 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
-from lerobot_fbwm.soak.checkpoint import build_checkpoint, torch_threads_env  # noqa: E402
-from lerobot_fbwm.soak.probe import rss_mb  # noqa: E402
-from lerobot_fbwm.soak.report import print_rows, run_settings, run_soak_script  # noqa: E402
-from lerobot_fbwm.soak.runner import RssSampler  # noqa: E402
+from tools.soak.checkpoint import build_checkpoint, torch_threads_env  # noqa: E402
+from tools.soak.probe import rss_mb  # noqa: E402
+from tools.soak.report import print_rows, run_settings, run_soak_script  # noqa: E402
+from tools.soak.runner import RssSampler  # noqa: E402
 
 OBSERVATION_LINE = re.compile(r"fbwm: connection #(\d+) observation (\d+) \(timestep (-?\d+)\)")
 RESET_LINE = re.compile(r"fbwm: observer reset for connection #(\d+) \(observations seen: (\d+)\)")

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from lerobot_fbwm.soak.checkpoint import TINY_POLICY, TINY_TRAIN
+from tools.soak.checkpoint import TINY_POLICY, TINY_TRAIN
 
 STATE_DIM, GOAL_DIM = 4, 2
 FPS = 10

@@ -13,7 +13,7 @@ from __future__ import annotations
 import pytest
 
 from examples import soak_record, soak_rollout, soak_serving
-from lerobot_fbwm.soak.checkpoint import build_checkpoint
+from tools.soak.checkpoint import build_checkpoint
 
 pytestmark = [pytest.mark.slow, pytest.mark.soak]
 

@@ -8,9 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from lerobot_fbwm.soak import checks
-from lerobot_fbwm.soak.faults import make_plan
 from tests.fbwm_helpers import make_synthetic_dataset
+from tools.soak import checks
+from tools.soak.faults import make_plan
 
 
 @pytest.fixture(scope="module")

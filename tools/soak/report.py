@@ -9,8 +9,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from lerobot_fbwm.soak import checks
-from lerobot_fbwm.soak.runner import SoakRun
+from tools.soak import checks
+from tools.soak.runner import SoakRun
 
 
 def parse_range(text: str) -> tuple[float, float]:

@@ -1,9 +1,9 @@
 """What the soak runs assert, from three logs and the dataset on disk.
 
-- the probe's events (``lerobot_fbwm.soak.probe``): what the recording process observed, sent, recorded
+- the probe's events (``tools.soak.probe``): what the recording process observed, sent, recorded
   and saved, per session (one LeRobot process; a fault ends it and the next one resumes);
 - the bridge's ``--event-log``: every command it executed or dropped, with its age, and every hold;
-- the fault records (``lerobot_fbwm.soak.faults``): when the bridge was down or frozen;
+- the fault records (``tools.soak.faults``): when the bridge was down or frozen;
 - the dataset, read back with LeRobot's own ``LeRobotDataset``.
 """
 

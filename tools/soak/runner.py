@@ -1,10 +1,10 @@
 """Run a LeRobot recording CLI session after session against the sim bridge while faults strike it.
 
-Each session is one process (``python -m lerobot_fbwm.soak.probe -- lerobot-record|lerobot-rollout ...``),
+Each session is one process (``python -m tools.soak.probe -- lerobot-record|lerobot-rollout ...``),
 as a person runs it: it records until a fault ends it (LeRobot's record and rollout loops stop at the
 first robot error), and the next session resumes the same dataset with ``--resume=true``, once the bridge
 answers again, asking for the episodes still missing. Faults strike at the planned offsets after the
-planned episode attempts (:func:`lerobot_fbwm.soak.faults.make_plan`).
+planned episode attempts (:func:`tools.soak.faults.make_plan`).
 """
 
 from __future__ import annotations
@@ -23,8 +23,11 @@ from typing import Any
 
 from lerobot_fbwm.robots.loopback import SimBridgeProcess
 from lerobot_fbwm.robots.protocol import write_keys
-from lerobot_fbwm.soak.faults import FaultInjector, FaultSpec, make_plan
-from lerobot_fbwm.soak.probe import rss_mb
+from tools.soak.faults import FaultInjector, FaultSpec, make_plan
+from tools.soak.probe import rss_mb
+
+# The checkout holding tools/ (the harness is not installed with the plugin).
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 class EventTail:
@@ -136,7 +139,10 @@ def run_soak(
     started = time.monotonic()
     sampler = RssSampler(lambda: bridge.pid if bridge.is_running() else None)
     tail = EventTail(events_path)
-    env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+    # The probe runs as ``python -m tools.soak.probe``: the checkout's root goes on the sessions' path so
+    # that it resolves whatever the caller's working directory.
+    path = os.pathsep.join(p for p in (str(REPO_ROOT), os.environ.get("PYTHONPATH")) if p)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": path, **(env or {})}
 
     def poll_events() -> None:
         for ev in tail.read():
@@ -164,7 +170,7 @@ def run_soak(
             resume = resume_possible()
             argv = make_argv(resume, left)
             log = log_dir / f"session_{index:03d}.log"
-            cmd = [sys.executable, "-m", "lerobot_fbwm.soak.probe", f"--events={events_path}", "--", *argv]
+            cmd = [sys.executable, "-m", "tools.soak.probe", f"--events={events_path}", "--", *argv]
             if nice:
                 cmd = ["nice", "-n", str(nice), *cmd]
             t0 = time.monotonic()

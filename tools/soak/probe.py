@@ -1,7 +1,7 @@
 """Run a LeRobot CLI with a probe that logs what the robot, the dataset and the policy do.
 
-    python -m lerobot_fbwm.soak.probe --events=EVENTS.jsonl -- lerobot-record --robot.type=r1lite_follower ...
-    python -m lerobot_fbwm.soak.probe --events=EVENTS.jsonl -- lerobot-rollout --policy.path=... ...
+    python -m tools.soak.probe --events=EVENTS.jsonl -- lerobot-record --robot.type=r1lite_follower ...
+    python -m tools.soak.probe --events=EVENTS.jsonl -- lerobot-rollout --policy.path=... ...
 
 The CLI is LeRobot's own ``main()`` (plugin discovery included); the probe only wraps methods to observe
 them, and never changes what they do or return. Events (one JSON object per line, appended and flushed at
@@ -238,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--" not in argv:
         raise SystemExit(
-            "usage: python -m lerobot_fbwm.soak.probe --events=PATH -- <lerobot-record|lerobot-rollout> ARGS"
+            "usage: python -m tools.soak.probe --events=PATH -- <lerobot-record|lerobot-rollout> ARGS"
         )
     split = argv.index("--")
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

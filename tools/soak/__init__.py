@@ -7,5 +7,6 @@
   (lost, corrupted, half-written episodes, frame counts, timestamps), frames recorded while the bridge was
   not answering, the age of every command the arm executed (the bridge's ``--event-log``), observer resets.
 
-Nothing here is imported by the plugin itself.
+Nothing here is imported by the plugin itself, and it is not installed with it: it runs from a checkout
+(the repository root on ``sys.path``: ``python -m pytest`` and ``examples/soak_*.py`` put it there).
 """
