@@ -41,6 +41,7 @@ _SCORE = {
     "action_aware_beta": 0.0,
     "energy": "ctrl",
     "value_horizon_chunks": 0,
+    "value_horizon_denoising_steps": 1,
 }
 # Sample-and-rank over one denoised chunk and N - 1 noisy copies of it (``candidate_noise``).
 _NOISY = {**_SCORE, "guidance": "feedback", "guidance_scale": 0.0, "candidate_noise": 0.1}
@@ -74,6 +75,13 @@ ENSEMBLE_MODES = {
 VALUE_MODES = {
     "value noisy N=16": {**MODES["noisy N=16"], "energy": "value"},
     "value noisy N=16 H=2": {**MODES["noisy N=16"], "energy": "value", "value_horizon_chunks": 2},
+    # The imagined chunks with the policy's own denoising steps instead of one.
+    "value N=16 H=2 full": {
+        **MODES["noisy N=16"],
+        "energy": "value",
+        "value_horizon_chunks": 2,
+        "value_horizon_denoising_steps": None,
+    },
 }
 MODES.update(VALUE_MODES)
 SCHEDULERS = {"DDPM-100": ("DDPM", 100), "DDIM-10": ("DDIM", 10)}

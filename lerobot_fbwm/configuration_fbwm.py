@@ -42,6 +42,7 @@ GUIDANCE_FIELDS = (
     "energy",
     "value_weight",
     "value_horizon_chunks",
+    "value_horizon_denoising_steps",
     "value_gate_threshold",
 )
 # `feedback_gain` value that selects the gain stored by calibration (feedback_gain.py).
@@ -101,6 +102,8 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
             prediction forward H chunks, the base policy acting on the predicted latents (unguided, noise
             shared by all candidates), and V is read at the end. Sample-and-rank only (H > 0 needs
             ``num_candidates`` >= 2).
+        value_horizon_denoising_steps: denoising steps of each imagined chunk (None: the policy's own).
+            1 takes the U-Net's first x0 estimate, a coarse chunk at a tenth of the cost with DDIM-10.
         value_gate_threshold: guide only observations whose value V(z_t) is below this (predicted
             success is low); None guides always. Needs a value.
 
@@ -202,6 +205,7 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     energy: str = "ctrl"
     value_weight: float = 1.0
     value_horizon_chunks: int = 0
+    value_horizon_denoising_steps: int | None = 1
     value_gate_threshold: float | None = None
 
     # Latent world model.
@@ -377,6 +381,12 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
                 "`value_horizon_chunks` > 0 imagines chunks after each candidate of sample-and-rank and reads "
                 "the value at the end: it needs energy=value or mixed and num_candidates >= 2 (the gradient "
                 "forms see one chunk)."
+            )
+        steps = self.value_horizon_denoising_steps
+        if steps is not None and not 1 <= steps <= self.resolved_num_inference_steps:
+            raise ValueError(
+                f"`value_horizon_denoising_steps` must lie in [1, {self.resolved_num_inference_steps}] or be None, "
+                f"got {steps}."
             )
         if self.value_gate_threshold is not None and not 0.0 < self.value_gate_threshold <= 1.0:
             raise ValueError(

@@ -43,7 +43,8 @@ Beyond the paper (``energy``, docs/method.md): with a learned success value V (v
 (lambda_V = ``value_weight``), used by every form. ``value_horizon_chunks`` = H > 0 reads V after H
 imagined chunks instead (sample-and-rank only): the world model rolls z_pred forward while the base
 policy, conditioned on the predicted latents (psi is its own conditioning), samples each next chunk
-unguided, with one noise shared by all candidates. ``value_gate_threshold`` guides only observations
+unguided (``value_horizon_denoising_steps`` denoising steps), with one noise shared by all candidates.
+``value_gate_threshold`` guides only observations
 with V(z_t) below it.
 """
 
@@ -514,9 +515,7 @@ class GuidedDiffusionModel(DiffusionModel):
         if guide is None:
             return super().conditional_sample(batch_size, global_cond, generator, noise)
         guide.begin_chunk(global_cond)
-        guide.base_sampler = lambda cond, prior: super(GuidedDiffusionModel, self).conditional_sample(
-            cond.shape[0], cond, None, prior
-        )
+        guide.base_sampler = self._imagined_chunk
         guide.generator = generator
         num, denoised = guide.num_candidates, guide.denoised_per_observation
         rows = batch_size * denoised
@@ -538,6 +537,16 @@ class GuidedDiffusionModel(DiffusionModel):
             sample = guide.pick_candidates(sample)
         guide.end_chunk(sample)
         return sample
+
+    def _imagined_chunk(self, global_cond: Tensor, noise: Tensor) -> Tensor:
+        """The base policy's unguided chunk for the imagined horizon, with ``value_horizon_denoising_steps``
+        denoising steps (fewer than the policy's own: a coarse chunk, cheap enough for every candidate)."""
+        steps = self.config.value_horizon_denoising_steps or self.num_inference_steps
+        own, self.num_inference_steps = self.num_inference_steps, steps
+        try:
+            return super().conditional_sample(global_cond.shape[0], global_cond, None, noise)
+        finally:
+            self.num_inference_steps = own
 
     def _guided_sample(
         self, batch_size: int, global_cond: Tensor, generator: torch.Generator | None, noise: Tensor | None

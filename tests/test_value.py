@@ -314,3 +314,24 @@ def test_collected_demos_carry_the_per_frame_success_label(tmp_path):
     labels = [bool(v) for v in dataset.hf_dataset[SUCCESS_KEY]]
     # False until the success step, then True for it and the 5 post-success frames.
     assert labels == [False] * (len(labels) - 6) + [True] * 6
+
+
+def test_imagined_chunks_take_their_own_denoising_steps():
+    policy = _value_policy(
+        num_candidates=2, energy="value", value_horizon_chunks=1, value_horizon_denoising_steps=1
+    )
+    diffusion = policy.diffusion
+    own = diffusion.num_inference_steps
+    cond = torch.randn(3, 2 * policy.config.latent_dim)
+    prior = torch.randn(3, 8, STATE_DIM, generator=torch.Generator().manual_seed(3))
+    with torch.inference_mode():
+        torch.manual_seed(0)
+        coarse = diffusion._imagined_chunk(cond, prior.clone())
+        assert len(diffusion.noise_scheduler.timesteps) == 1 and diffusion.num_inference_steps == own
+        policy.config.value_horizon_denoising_steps = None
+        torch.manual_seed(0)
+        full = diffusion._imagined_chunk(cond, prior.clone())
+        assert len(diffusion.noise_scheduler.timesteps) == own
+    assert coarse.shape == full.shape and not torch.allclose(coarse, full)
+    with pytest.raises(ValueError, match="value_horizon_denoising_steps"):
+        policy.configure_guidance(value_horizon_denoising_steps=0)
