@@ -3,6 +3,7 @@ the statistics of its diagnostics, on real envs and on constructed inputs."""
 
 from __future__ import annotations
 
+import copy
 from types import SimpleNamespace
 
 import numpy as np
@@ -14,6 +15,7 @@ from lerobot_fbwm.bench.oracle import (
     STATE_COPY_TOLERANCE,
     Decision,
     SimulatorRanker,
+    _sim_handles,
     auroc,
     oracle_guidance,
     pairwise_rms,
@@ -21,10 +23,14 @@ from lerobot_fbwm.bench.oracle import (
     spearman,
     verify_state_copy,
 )
+from lerobot_fbwm.envs._render import import_mujoco
 from lerobot_fbwm.guidance import control_energy
 from tests.fbwm_helpers import observation, tiny_policy
 
-# (env type, task, the part whose omission must break the copy on that env)
+# The parts of a complete copy (bench/oracle.py's copy_sim_state); "integration" (mj_setState with
+# mjSTATE_INTEGRATION) in place of "data" copies less than the full MjData.
+COMPLETE = ("data", "site_pos", "attributes")
+# (env type, task, the parts of an incomplete copy that must fail the check on that env)
 ENV_VARIANTS = [
     ("r1lite_sim", "pick_place", ("integration", "attributes")),  # the pads live in model.site_pos
     ("r1lite_sim", "two_stage", ("data", "attributes")),
@@ -39,11 +45,36 @@ def _env_config(env_type: str, task: str):
     return EnvConfig.get_choice_class(env_type)(task=task, obs_type="state", joint_noise_std=0.1)
 
 
+def copy_parts(parts: tuple[str, ...]):
+    """A state copy of only ``parts``: the self-check must tell it from the bench's complete copy."""
+    mujoco = import_mujoco()
+
+    def copy_state(source, target) -> None:
+        src, dst = _sim_handles(source), _sim_handles(target)
+        if "data" in parts:
+            mujoco.mj_copyData(dst.data, dst.model, src.data)
+        elif "integration" in parts:
+            spec = mujoco.mjtState.mjSTATE_INTEGRATION
+            state = np.empty(mujoco.mj_stateSize(src.model, spec))
+            mujoco.mj_getState(src.model, src.data, state, spec)
+            mujoco.mj_setState(dst.model, dst.data, state, spec)
+        if "site_pos" in parts:
+            dst.model.site_pos[:] = src.model.site_pos
+        if "attributes" in parts:
+            for (src_obj, name), (dst_obj, _) in zip(src.attributes, dst.attributes, strict=True):
+                setattr(dst_obj, name, copy.deepcopy(getattr(src_obj, name)))
+
+    return copy_state
+
+
 @pytest.mark.parametrize(("env_type", "task", "incomplete"), ENV_VARIANTS)
 def test_state_copy_is_exact_and_an_incomplete_copy_fails_the_check(env_type, task, incomplete):
     cfg = _env_config(env_type, task)
     assert verify_state_copy(cfg.make_env, seed=5, num_chunks=2) < STATE_COPY_TOLERANCE
-    assert verify_state_copy(cfg.make_env, seed=5, num_chunks=2, parts=incomplete) > 1e-3
+    # The test's own copier is exact with every part, so what breaks below is the part it leaves out.
+    exact = verify_state_copy(cfg.make_env, seed=5, num_chunks=2, copy_state=copy_parts(COMPLETE))
+    assert exact < STATE_COPY_TOLERANCE
+    assert verify_state_copy(cfg.make_env, seed=5, num_chunks=2, copy_state=copy_parts(incomplete)) > 1e-3
 
 
 def test_statistics_on_constructed_inputs():

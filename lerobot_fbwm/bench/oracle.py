@@ -53,9 +53,6 @@ from lerobot_fbwm.world_model import per_sample_loss
 
 mujoco = import_mujoco()
 
-# What ``copy_sim_state`` copies. "integration" (mj_setState with mjSTATE_INTEGRATION) instead of
-# "data" is the incomplete copy the self-check exists to catch.
-SIM_STATE_PARTS = ("data", "site_pos", "attributes")
 # Largest |difference| of any observation value between the live env and its copy that counts as exact.
 STATE_COPY_TOLERANCE = 1e-6
 RANK_BY = ("true", "learned")
@@ -82,21 +79,14 @@ def _sim_handles(env: gym.Env) -> _SimHandles:
     raise TypeError(f"No simulator-state copy for {type(sim).__name__}: r1lite_sim and fetch_ood envs only.")
 
 
-def copy_sim_state(source: gym.Env, target: gym.Env, parts: Sequence[str] = SIM_STATE_PARTS) -> None:
-    """Make ``target`` (an env of the same task) continue exactly as ``source`` would."""
+def copy_sim_state(source: gym.Env, target: gym.Env) -> None:
+    """Make ``target`` (an env of the same task) continue exactly as ``source`` would: its full
+    ``MjData``, the model's site positions and the Python attributes step() reads (module docstring)."""
     src, dst = _sim_handles(source), _sim_handles(target)
-    if "data" in parts:
-        mujoco.mj_copyData(dst.data, dst.model, src.data)
-    elif "integration" in parts:
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        state = np.empty(mujoco.mj_stateSize(src.model, spec))
-        mujoco.mj_getState(src.model, src.data, state, spec)
-        mujoco.mj_setState(dst.model, dst.data, state, spec)
-    if "site_pos" in parts:
-        dst.model.site_pos[:] = src.model.site_pos
-    if "attributes" in parts:
-        for (src_obj, name), (dst_obj, _) in zip(src.attributes, dst.attributes, strict=True):
-            setattr(dst_obj, name, copy.deepcopy(getattr(src_obj, name)))
+    mujoco.mj_copyData(dst.data, dst.model, src.data)
+    dst.model.site_pos[:] = src.model.site_pos
+    for (src_obj, name), (dst_obj, _) in zip(src.attributes, dst.attributes, strict=True):
+        setattr(dst_obj, name, copy.deepcopy(getattr(src_obj, name)))
 
 
 def flatten_observation(observation: Mapping[str, Any]) -> np.ndarray:
@@ -117,11 +107,12 @@ def verify_state_copy(
     seed: int,
     num_chunks: int = 3,
     chunk: int = 8,
-    parts: Sequence[str] = SIM_STATE_PARTS,
     action_seed: int = 0,
+    copy_state: Callable[[gym.Env, gym.Env], None] = copy_sim_state,
 ) -> float:
     """The copy's self-check: the largest |difference| between the observations of a live env and of its
-    copy, re-copied at every chunk boundary, when both run the same random actions (exact: 0)."""
+    copy, re-copied at every chunk boundary, when both run the same random actions (exact: 0).
+    ``copy_state``: the copy under test (the tests show that an incomplete one fails the check)."""
     live, shadow = make_env(), make_env()
     try:
         live.reset(seed=seed)
@@ -129,7 +120,7 @@ def verify_state_copy(
         live.action_space.seed(action_seed)
         worst = 0.0
         for _ in range(num_chunks):
-            copy_sim_state(live, shadow, parts)
+            copy_state(live, shadow)
             for _ in range(chunk):
                 action = live.action_space.sample()
                 expected = live.unwrapped.step(action)[0]
