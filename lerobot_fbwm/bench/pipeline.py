@@ -56,6 +56,7 @@ from lerobot_fbwm.bench.presets import (
     BenchPreset,
     task_observations,
 )
+from lerobot_fbwm.bench.schema import SCHEMA_VERSION, BenchResults, check_results, check_stage
 from lerobot_fbwm.bench.stats import (
     mcnemar_exact,
     mse_reduction,
@@ -65,7 +66,7 @@ from lerobot_fbwm.bench.stats import (
 )
 from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy
 from lerobot_fbwm.bench.tuning import coordinate_search, search_size
-from lerobot_fbwm.bench.value_rows import VALUE_VARIANTS, ValueStages, value_stage_count
+from lerobot_fbwm.bench.value_rows import ValueStages, value_baseline_stage_names, value_stage_names
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 from lerobot_fbwm.envs.phases import phase_classifier
 from lerobot_fbwm.rollouts import (
@@ -116,28 +117,43 @@ def package_versions() -> dict[str, str]:
 
 
 class StageRunner:
-    """Runs named stages once; results are cached as JSON so re-runs resume."""
+    """Runs the declared stages (``plan``: their names in order, a name once per run) once each; results
+    are cached as JSON so re-runs resume, and a cached stage in another schema is refused
+    (``schema.check_stage``)."""
 
-    def __init__(self, output_dir: Path, total: int):
+    def __init__(self, output_dir: Path, plan: list[str]):
         self.dir = output_dir / "stages"
         self.dir.mkdir(parents=True, exist_ok=True)
         self.log_path = output_dir / "stage_log.txt"
-        self.total = total
+        self.plan = plan
         self.count = 0
         self.durations: dict[str, float] = {}
 
+    @property
+    def total(self) -> int:
+        return len(self.plan)
+
     def run(self, name: str, fn: Callable[[], Any]) -> Any:
+        # The progress total is the plan's length: a stage run out of the plan would make it wrong.
+        if self.count >= len(self.plan) or self.plan[self.count] != name:
+            expected = self.plan[self.count] if self.count < len(self.plan) else "the end of the plan"
+            raise RuntimeError(f"Stage {name!r} runs where the bench's stage plan has {expected!r}.")
         self.count += 1
         path = self.dir / f"{name}.json"
         prefix = f"[stage {self.count}/{self.total}] {name}"
         if path.exists():
             record = json.loads(path.read_text())
+            check_stage(name, record, path)
             self._log(f"{prefix}: done earlier, skipped")
         else:
             self._log(f"{prefix}: running")
             start = time.perf_counter()
             result = fn()
-            record = {"result": result, "seconds": time.perf_counter() - start}
+            record = {
+                "result": result,
+                "seconds": time.perf_counter() - start,
+                "schema_version": SCHEMA_VERSION,
+            }
             path.write_text(json.dumps(record))
             self._log(f"{prefix}: finished in {record['seconds']:.1f} s")
         self.durations[name] = record["seconds"]
@@ -170,7 +186,13 @@ def mean_mse(result: EpisodeBatchResult, kind: str = "rollout") -> dict[str, flo
 
     open_loop, feedback = pooled("open_loop"), pooled("feedback")
     if not open_loop.size:
-        return {"open_loop": float("nan"), "feedback": float("nan"), "reduction": float("nan"), "steps": 0}
+        return {
+            "open_loop": float("nan"),
+            "feedback": float("nan"),
+            "reduction": float("nan"),
+            "steps": 0,
+            "chunks_per_episode": [],
+        }
     ol, fb = float(open_loop.mean()), float(feedback.mean())
     return {
         "open_loop": ol,
@@ -238,20 +260,40 @@ class Benchmark:
         spec = TASKS[task]
         self.phase_classifier = phase_classifier(spec["type"], spec["task"])
         self.methods = methods_to_run(preset.rollout_baselines)
-        # collect + train + calibrate on own rollouts + tune, one eval per method and setting, the oracle
-        # rows per setting; with the rollout-data baselines also the rollouts, one merge per augmented
-        # set, one training per baseline and their calibrations.
-        total = 4 + 2 * len(self.methods) + 2 + (2 if preset.wm_data_episodes else 0)
-        # Per world-model variant: its training (the ensemble also its calibration) and two oracle stages.
-        total += 3 * bool(preset.online_rounds) + 4 * (preset.ensemble_members > 1)
-        if preset.rollout_baselines:
+        self.stages = StageRunner(self.output_dir, self.stage_plan())
+
+    def stage_plan(self) -> list[str]:
+        """Every stage ``run`` runs, in order, for this preset: the progress total and the check that
+        ``run`` keeps to it (``StageRunner``)."""
+        p = self.preset
+        plan = ["collect_demos"]
+        plan += ["collect_wm_data", "merge_wm_data"] if p.wm_data_episodes else []
+        plan += ["train_fbwm", "calibrate_own_rollouts"]
+        if p.rollout_baselines:
             baselines = rollout_baselines()
-            total += 1 + len({m.retraining.data for m in baselines}) + len(baselines)
-            total += sum(m.retraining.calibrate_on_demos for m in baselines)
-        total += 2 * preset.mc_oracle
-        if preset.value_episodes:
-            total += 1 + len(VALUE_VARIANTS) * (value_stage_count(preset.value_baselines))
-        self.stages = StageRunner(self.output_dir, total=total)
+            plan.append("record_rollouts")
+            plan += [
+                stage
+                for which, stage in MERGE_STAGES.items()
+                if any(m.retraining.data == which for m in baselines)
+            ]
+            plan += [f"train_{m.name}" for m in baselines]
+            plan += [f"calibrate_{m.name}" for m in baselines if m.retraining.calibrate_on_demos]
+        plan.append("tune_guidance")
+        plan += [f"eval_{m.name}_{s}" for m in self.methods for s in ("id", "ood")]
+        plan += ["oracle_id", "oracle_ood"]
+        variants = []
+        if p.online_rounds:
+            plan.append("online_wm")
+            variants.append("online")
+        if p.ensemble_members > 1:
+            plan += ["train_wm_ensemble", "calibrate_wm_ensemble"]
+            variants.append("ensemble")
+        plan += [f"oracle_{v}_{s}" for v in variants for s in ("id", "ood")]
+        plan += value_stage_names() if p.value_episodes else []
+        plan += ["oracle_mc_id", "oracle_mc_ood"] if p.mc_oracle else []
+        plan += value_baseline_stage_names() if p.value_episodes and p.value_baselines else []
+        return plan
 
     # ---------------------------------------------------------------- stages
     def _collect(self, name: str, episodes: int, seed: int, **options: Any) -> tuple[str, Path, Any]:
@@ -294,7 +336,7 @@ class Benchmark:
         return {
             "observations": task_observations(self.task),
             "num_demos": demos["kept"],
-            "demo_style": demos.get("demo_style", "scripted"),
+            "demo_style": demos["demo_style"],
         }
 
     def collect_world_model_data(self, demos: dict[str, Any]) -> dict[str, Any]:
@@ -741,12 +783,16 @@ class Benchmark:
         # After the Monte-Carlo rows: the longest stages come last.
         if value is not None and p.value_baselines:
             value_stages.run_baselines(final, demos, tuning, evaluations, value)
-        results = self.assemble(demos, tuning, evaluations, calibration, oracle)
-        results["wm_variants"] = variant_summaries or None
-        results["value"] = value
-        if results["oracle_config"] is not None:
-            results["oracle_config"]["mc"] = mc_setup
-        return results
+        return self.assemble(
+            demos,
+            tuning,
+            evaluations,
+            calibration,
+            oracle,
+            wm_variants=variant_summaries or None,
+            value=value,
+            mc_setup=mc_setup,
+        )
 
     def evaluate_mc_oracle(self, checkpoint: str, settings: dict, setting: str) -> dict[str, Any]:
         """The Monte-Carlo rows on the MC seeds of ``setting``, after the lookahead's self-check (in the
@@ -778,12 +824,12 @@ class Benchmark:
         """Per guided method: the ID and OOD diagnostics and the memory's residual autocorrelation."""
         methods: dict[str, dict[str, Any]] = {}
         for (method, setting), evaluation in evaluations.items():
-            found = evaluation.get("diagnostics")
-            if not found:  # unguided, or a stage cached before diagnostics existed
+            found = evaluation["diagnostics"]
+            if found is None:  # unguided
                 continue
             entry = methods.setdefault(method, {"label": METHOD_LABELS[method]})
             entry[setting] = {k: v for k, v in found.items() if k != "residual_autocorrelation"}
-            entry["residual_autocorrelation"] = found.get("residual_autocorrelation")
+            entry["residual_autocorrelation"] = found["residual_autocorrelation"]
         return {"probe": PROBE_DESCRIPTION, "test_episodes": len(self.test_seeds), "methods": methods}
 
     def oracle_results(self, oracle: dict[str, dict], evaluations: dict) -> dict[str, Any]:
@@ -818,19 +864,22 @@ class Benchmark:
         evaluations: dict,
         calibration: dict | None = None,
         oracle: dict[str, dict] | None = None,
-    ) -> dict[str, Any]:
+        wm_variants: dict[str, Any] | None = None,
+        value: dict[str, Any] | None = None,
+        mc_setup: dict[str, Any] | None = None,
+    ) -> BenchResults:
+        """``results.json`` (``schema.BenchResults``, checked before it is returned)."""
         # Per method: success, and along its own test rollouts the world model's one-step error on the
-        # chunks it ran and the nearest-expert distance of the states it visited (absent in stages cached
-        # before it).
+        # chunks it ran and the nearest-expert distance of the states it visited.
         methods: dict[str, dict[str, Any]] = {}
         own_rollouts: dict[str, dict[str, Any]] = {}
         for (method, setting), evaluation in evaluations.items():
             label = METHODS[method].label
             methods.setdefault(method, {"label": label})[setting] = evaluation["summary"]
             own_rollouts.setdefault(method, {"label": label})[setting] = {
-                "one_step_mse": evaluation["latent_mse_one_step"].get("open_loop"),
-                "visited_distance": evaluation.get("visited_distance"),
-                "phases": evaluation.get("phases"),
+                "one_step_mse": evaluation["latent_mse_one_step"]["open_loop"],
+                "visited_distance": evaluation["visited_distance"],
+                "phases": evaluation["phases"],
             }
         base_ood = evaluations[(BASE_METHOD, "ood")]
         gain = base_ood["guidance"]["feedback_gain"]  # the observer's L along the base rollouts
@@ -866,11 +915,11 @@ class Benchmark:
         calibrated = {
             setting: {**entry, "episodes": len(self.test_seeds)}
             for setting in ("id", "ood")
-            if (entry := evaluations[(BASE_METHOD, setting)].get("latent_mse_one_step_calibrated"))
+            if (entry := evaluations[(BASE_METHOD, setting)]["latent_mse_one_step_calibrated"])
         }
-        if calibrated:
-            mse_tables["latent_mse_one_step_calibrated"] = calibrated
-        return {
+        mse_tables["latent_mse_one_step_calibrated"] = calibrated or None
+        results = {
+            "schema_version": SCHEMA_VERSION,
             "task": self.task,
             "preset": self.preset_name,
             "regime": self.regime(demos),
@@ -910,8 +959,13 @@ class Benchmark:
                     for s in oracle
                 },
                 "state_copy_max_deviation": max(o["state_copy_max_deviation"] for o in oracle.values()),
+                "mc": mc_setup,
             }
             if oracle
             else None,
+            "wm_variants": wm_variants,
+            "value": value,
             "stage_seconds": self.stages.durations,
+            "analysis": None,  # the command line's --analysis
         }
+        return check_results(results, "the assembled results")

@@ -67,16 +67,31 @@ VALUE_ROW_LABELS = {
 VALUE_BASELINES = ("filtered_bc", "rollout_guidance")
 
 
-def value_stage_count(baselines: bool) -> int:
-    """Stages per value variant: merge, train, two calibrations, two rank rows and Ours + value (tune, two
-    evaluations) with two evaluations per row; with the baselines their merge, training, calibration and
-    evaluations."""
-    count = 2 + 2 + 2 * len(RANK_VALUE_ROWS) + 1 + 2
-    if baselines:
-        # Filtered BC: its own merge (successes only), training, two evaluations; Rollout guidance: the
-        # variant's merge again (cached, but counted), training, calibration, two evaluations.
-        count += 4 + 5
-    return count
+def value_stage_names() -> list[str]:
+    """The stages of ``ValueStages.run``, in order: the rollouts, then per variant its merge, training,
+    two calibrations, the two rank rows and Ours + value (tune, two evaluations), two evaluations a row."""
+    names = ["record_value_rollouts"]
+    for variant in VALUE_VARIANTS:
+        names += [f"merge_value_all_{variant}", f"train_value_{variant}"]
+        names += [f"value_calibration_{variant}_{s}" for s in ("id", "ood")]
+        for row in RANK_VALUE_ROWS:
+            names += [f"eval_{row}@{variant}_{s}" for s in ("id", "ood")]
+        names += [f"tune_ours_value@{variant}", *(f"eval_ours_value@{variant}_{s}" for s in ("id", "ood"))]
+    return names
+
+
+def value_baseline_stage_names() -> list[str]:
+    """The stages of ``ValueStages.run_baselines``, in order: per variant and baseline its merge (the
+    variant's own merge again for Rollout guidance: cached, but run), training, calibration where the
+    method has one, and two evaluations."""
+    names = []
+    for variant in VALUE_VARIANTS:
+        for name in VALUE_BASELINES:
+            retraining = METHODS[name].retraining
+            names += [f"merge_value_{retraining.data}_{variant}", f"train_{name}@{variant}"]
+            names += [f"calibrate_{name}@{variant}"] if retraining.calibrate_on_demos else []
+            names += [f"eval_{name}@{variant}_{s}" for s in ("id", "ood")]
+    return names
 
 
 def value_row_label(name: str) -> str:

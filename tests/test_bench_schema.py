@@ -1,0 +1,137 @@
+"""results.json's declared shape (bench/schema.py): the committed reports in the current schema and
+re-rendered with the same tables, the converter, the refusal of older results and cached stages, and the
+bench's declared stage plan."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import pytest
+
+from lerobot_fbwm.bench import schema
+from lerobot_fbwm.bench.pipeline import Benchmark, StageRunner
+from lerobot_fbwm.bench.presets import PRESETS
+from lerobot_fbwm.bench.report import write_report
+
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+COMMITTED = sorted(RESULTS.glob("*/results.json"))
+# Reports whose report.md the current renderer wrote (the older ones predate the rollout-MSE target's
+# white-residual reference, so their target row reads as it was then).
+RERENDERED = ("regime_fetch_pick_place", "regime_fetch_pick_place_images")
+
+
+def tables(markdown: str) -> list[str]:
+    """The markdown tables of a report, each as its lines joined."""
+    found, current = [], []
+    for line in [*markdown.splitlines(), ""]:
+        if line.startswith("|"):
+            current.append(line)
+        elif current:
+            found.append("\n".join(current))
+            current = []
+    return found
+
+
+def test_every_committed_report_is_in_the_current_schema():
+    assert len(COMMITTED) >= 2
+    for path in COMMITTED:
+        results = schema.load_results(path)
+        assert results["schema_version"] == schema.SCHEMA_VERSION, path
+
+
+@pytest.mark.parametrize("name", RERENDERED)
+def test_a_committed_report_rerenders_with_the_same_tables(name, tmp_path):
+    results = schema.load_results(RESULTS / name / "results.json")
+    written = write_report(results, tmp_path)
+    committed = tables((RESULTS / name / "report.md").read_text())
+    assert len(committed) > 10
+    assert tables(written["report"].read_text()) == committed
+
+
+def _version_one(results: dict) -> dict:
+    """What the bench wrote before results.json was versioned: the same keys, later stages' absent."""
+    old = copy.deepcopy(results)
+    for key in ("schema_version", "value", "wm_variants", "analysis", "regime"):
+        old.pop(key)
+    old["oracle_config"].pop("mc")
+    return old
+
+
+def test_upgrade_fills_what_was_not_measured_and_keeps_every_measured_value():
+    current = schema.load_results(RESULTS / RERENDERED[0] / "results.json")
+    old = _version_one(current)
+    upgraded = schema.upgrade(old)
+    assert upgraded["schema_version"] == schema.SCHEMA_VERSION
+    assert upgraded["value"] is None and upgraded["wm_variants"] is None and upgraded["regime"] is None
+    assert upgraded["oracle_config"]["mc"] is None
+    kept = {k: v for k, v in upgraded.items() if k in old}
+    kept["oracle_config"] = {k: v for k, v in kept["oracle_config"].items() if k != "mc"}
+    assert kept == old
+    assert schema.upgrade(upgraded) == upgraded  # the current version is left as it is
+
+
+def test_the_renderer_refuses_older_results_and_names_the_converter(tmp_path):
+    old = _version_one(schema.load_results(RESULTS / RERENDERED[0] / "results.json"))
+    with pytest.raises(schema.SchemaError, match="--upgrade"):
+        write_report(old, tmp_path)
+    incomplete = schema.upgrade(old)
+    del incomplete["oracle_config"]["mc"]
+    with pytest.raises(schema.SchemaError, match=r"oracle_config\.mc"):
+        schema.check_results(incomplete)
+
+
+def test_the_converter_command_upgrades_files_in_place(tmp_path, capsys):
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps(_version_one(schema.load_results(RESULTS / RERENDERED[0] / "results.json"))))
+    assert schema.main([str(path)]) == 1  # a check without --upgrade refuses version 1
+    assert schema.main(["--upgrade", str(path)]) == 0
+    assert "schema version 1 -> 2" in capsys.readouterr().out
+    assert schema.load_results(path)["schema_version"] == schema.SCHEMA_VERSION
+
+
+def _evaluation_stage() -> dict:
+    return {
+        key: None
+        for key in schema.EvaluationStage.__required_keys__
+        if key not in ("summary", "latent_mse", "latent_mse_one_step", "controllability", "guidance")
+    } | {
+        "summary": {"successes": 0, "episodes": 0, "rate": 0.0, "ci95": [0.0, 1.0], "outcomes": []},
+        "latent_mse": {},
+        "latent_mse_one_step": {},
+        "controllability": [],
+        "guidance": {},
+    }
+
+
+def test_a_stage_cached_by_an_older_bench_is_refused_with_how_to_rerun_it(tmp_path):
+    runner = StageRunner(tmp_path, ["eval_base_id", "eval_base_ood"])
+    stale = _evaluation_stage()
+    del stale["visited_distance"]  # what an evaluation cached before that key existed holds
+    (runner.dir / "eval_base_id.json").write_text(json.dumps({"result": stale, "seconds": 1.0}))
+    with pytest.raises(schema.SchemaError, match=r"visited_distance.*delete .*eval_base_id\.json"):
+        runner.run("eval_base_id", lambda: pytest.fail("a cached stage does not run"))
+
+
+def test_a_complete_unversioned_stage_is_read_and_new_stages_are_versioned(tmp_path):
+    runner = StageRunner(tmp_path, ["eval_base_id", "train_fbwm"])
+    complete = _evaluation_stage()
+    (runner.dir / "eval_base_id.json").write_text(json.dumps({"result": complete, "seconds": 1.0}))
+    assert runner.run("eval_base_id", lambda: pytest.fail("a cached stage does not run")) == complete
+    assert runner.run("train_fbwm", lambda: "checkpoint") == "checkpoint"
+    record = json.loads((runner.dir / "train_fbwm.json").read_text())
+    assert record["schema_version"] == schema.SCHEMA_VERSION
+
+
+def test_the_progress_total_is_the_declared_plan_and_the_run_keeps_to_it(tmp_path):
+    for name, preset in PRESETS.items():
+        bench = Benchmark("fetch_pick_place", name, preset, tmp_path / name, "test", progress=False)
+        plan = bench.stage_plan()
+        assert bench.stages.total == len(plan) and plan[0] == "collect_demos"
+    runner = StageRunner(tmp_path / "plan", ["collect_demos"])
+    with pytest.raises(RuntimeError, match="stage plan has 'collect_demos'"):
+        runner.run("train_fbwm", lambda: None)
+    runner.run("collect_demos", lambda: {})
+    with pytest.raises(RuntimeError, match="the end of the plan"):
+        runner.run("train_fbwm", lambda: None)
