@@ -13,13 +13,13 @@ best simulator-oracle row minus Base on the oracle's starts; bench/targets.py, `
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from lerobot_fbwm.bench.methods import METHODS
+from lerobot_fbwm.bench.schema import load_results
 from lerobot_fbwm.bench.stats import mcnemar_exact
 from lerobot_fbwm.bench.targets import oracle_headroom
 
@@ -35,7 +35,7 @@ def regime(results: Mapping[str, Any]) -> str:
     """The preset, its demos, what the run added to the world model, and the test episodes per split."""
     preset = results["config"]["preset"]
     parts = [results["preset"]]
-    if results.get("regime"):
+    if results["regime"]:
         setting = results["regime"]
         parts.append(f"{setting['num_demos']} {setting['demo_style']} demos, {setting['observations']}")
     else:
@@ -44,7 +44,7 @@ def regime(results: Mapping[str, Any]) -> str:
         parts.append(f"+{preset['wm_data_episodes']} perturbed episodes for the WM")
     if any(flag.startswith("--policy.wm_adversarial") for flag in preset.get("policy_flags", [])):
         parts.append("adversarial WM")
-    variants = results.get("wm_variants") or {}
+    variants = results["wm_variants"] or {}
     if variants.get("online"):
         parts.append(f"{len(variants['online']['rounds'])} online-WM rounds")
     if variants.get("ensemble"):
@@ -79,7 +79,7 @@ def method_label(key: str, row: Mapping[str, Any]) -> str:
 def best_guided(results: Mapping[str, Any]) -> dict[str, Any]:
     """The guided row with the highest OOD success (ties: higher ID, then table order), with its p."""
     base = results["methods"]["base"]
-    candidates = (results.get("oracle_config") or {}).get("candidates", 0)
+    candidates = results["oracle_config"]["candidates"] if results["oracle_config"] else 0
     rows = []
     for key, row in results["methods"].items():
         if key in METHODS and METHODS[key].guided:
@@ -87,8 +87,8 @@ def best_guided(results: Mapping[str, Any]) -> dict[str, Any]:
             rows.append(
                 {"label": method_label(key, row), "id": row["id"]["rate"], "ood": row["ood"]["rate"], "p": p}
             )
-    for key, row in (results.get("oracle") or {}).items():
-        if not row.get("oracle"):  # deployable: ranked by the learned energy
+    for key, row in (results["oracle"] or {}).items():
+        if not row["oracle"]:  # deployable: ranked by the learned energy
             p = row["ood"]["mcnemar_p_vs_base"]
             rows.append(
                 {
@@ -120,7 +120,7 @@ def table_row(results: Mapping[str, Any]) -> list[str]:
 
 
 def results_table(results_dir: Path = RESULTS) -> str:
-    reports = [json.loads(path.read_text()) for path in sorted(results_dir.glob("*/results.json"))]
+    reports = [load_results(path) for path in sorted(results_dir.glob("*/results.json"))]
     # Grouped by task; within a task, the report folders' order (full, quick..., regime).
     rows = [table_row(results) for results in sorted(reports, key=lambda r: r["task"])]
     lines = ["| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]

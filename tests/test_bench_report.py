@@ -11,6 +11,7 @@ import pytest
 from matplotlib import image as mpimg
 
 from lerobot_fbwm.bench import plots, report, stats
+from lerobot_fbwm.bench.schema import SCHEMA_VERSION
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -25,8 +26,18 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
     truth = np.cumsum(rng.normal(size=(20, 6)), axis=0)
     open_loop_mse, feedback_mse = reduction_mse
     return {
+        "schema_version": SCHEMA_VERSION,
         "task": "r1lite_pick_place",
         "preset": "quick",
+        "regime": None,
+        "calibration": None,
+        "own_rollouts": {},
+        "oracle": None,
+        "oracle_config": None,
+        "wm_variants": None,
+        "value": None,
+        "stage_seconds": {},
+        "analysis": None,
         "command": "lerobot-fbwm-bench --preset=quick --task=r1lite_pick_place --output_dir=out",
         "versions": {
             "python": "3.12.1",
@@ -397,8 +408,15 @@ def test_missing_methods_and_optional_parts_are_left_out(meeting_results, tmp_pa
         "base": results["methods"]["base"],
         "ours": {"ood": {"successes": 7, "episodes": 10}},
     }
-    for optional in ("trajectory", "controllability", "residual", "tuning", "analysis", "diagnostics"):
-        results.pop(optional, None)
+    # What a run that did not measure these parts writes (schema.BenchResults).
+    results |= {
+        "trajectory": {},
+        "controllability": {"weights": []},
+        "residual": {},
+        "tuning": {"methods": {}},
+        "analysis": None,
+        "diagnostics": {"probe": "", "test_episodes": 0, "methods": {}},
+    }
     results["latent_mse"]["ood_rollout_wm"] = {"open_loop": 0.02, "feedback": 0.004}  # reduction computed
     written = report.write_report(results, tmp_path)
     assert set(written) == {"report", "latent_mse", "success"}

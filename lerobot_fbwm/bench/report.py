@@ -2,8 +2,9 @@
 around the tables of ``tables.py`` and the target checks of ``targets.py``, and the plots.
 
 Everything here is a pure function of the results dict, so a report can be regenerated (or a test
-can build one) without rerunning the benchmark. Optional parts that are missing (methods not run,
-no trajectory, ...) are left out of the tables and plots, and the report says so.
+can build one) without rerunning the benchmark. Parts a run did not measure (methods not run, no
+trajectory: ``None`` or empty in ``schema.BenchResults``) are left out of the tables and plots, and the
+report says so.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from lerobot_fbwm.bench.plots import (
     plot_success,
     plot_validation_success,
 )
+from lerobot_fbwm.bench.schema import BenchResults, require_version
 from lerobot_fbwm.bench.stats import residual_bound, strength_curve, top_count, top_share
 from lerobot_fbwm.bench.tables import (
     DECOMPOSITION_COLUMNS,
@@ -91,20 +93,21 @@ PLOT_FILES = {
 REPORT_FILE = "report.md"
 
 
-def format_table(results: Mapping[str, Any]) -> str:
+def format_table(results: BenchResults) -> str:
     """The plain-text summary the CLI prints: success table, latent-MSE line and the target tally."""
+    results = require_version(results)
     methods = summarised_methods(results)
     lines = [
-        f"{results.get('task', 'unknown task')} ({results.get('preset', 'unknown')} preset): "
+        f"{results['task']} ({results['preset']} preset): "
         "success rate, rate (successes/episodes) [95% Wilson CI]",
         text_table(SUCCESS_HEADERS, success_rows(methods)) if methods else "No method was evaluated.",
     ]
     if missing := missing_methods(methods):
         lines.append(f"Not run: {', '.join(missing)}")
     lines += paired_lines(methods)
-    if results.get("latent_mse_one_step"):
+    if results["latent_mse_one_step"]:
         lines.append(mse_line(results, "latent_mse_one_step", ", one-step"))
-    if results.get("latent_mse_one_step_calibrated"):
+    if results["latent_mse_one_step_calibrated"]:
         lines.append(mse_line(results, "latent_mse_one_step_calibrated", ", one-step, calibrated gain"))
     lines.append(mse_line(results, kind=", rollout"))
     if (found := oracle_headroom(results)) and "oracle" in found:
@@ -120,16 +123,16 @@ def format_table(results: Mapping[str, Any]) -> str:
 
 
 def _section_header(results: Mapping[str, Any]) -> list[str]:
-    versions = results.get("versions") or {}
+    versions = results["versions"] or {}
     version_keys = [*VERSION_KEYS, *(k for k in versions if k not in VERSION_KEYS)]
-    seeds = results.get("seeds") or {}
+    seeds = results["seeds"] or {}
     return [
-        f"# FBWM benchmark: {results.get('task', 'unknown task')} ({results.get('preset', 'unknown')} preset)",
+        f"# FBWM benchmark: {results['task']} ({results['preset']} preset)",
         "",
         "## Command",
         "",
         "```bash",
-        str(results.get("command", "(not recorded)")),
+        str(results["command"]),
         "```",
         "",
         "## Versions",
@@ -139,7 +142,7 @@ def _section_header(results: Mapping[str, Any]) -> list[str]:
         "## Config",
         "",
         "```json",
-        json.dumps(results.get("config", {}), indent=2, default=str),
+        json.dumps(results["config"], indent=2, default=str),
         "```",
         "",
         *_regime_lines(results),
@@ -154,7 +157,7 @@ def _section_header(results: Mapping[str, Any]) -> list[str]:
 
 def _regime_lines(results: Mapping[str, Any]) -> list[str]:
     """What the policy observes, from how many demos of which style, and how varied the demos are."""
-    regime = results.get("regime")
+    regime = results["regime"]
     if not regime:
         return []
     lines = [
@@ -163,7 +166,7 @@ def _regime_lines(results: Mapping[str, Any]) -> list[str]:
         f"- Observations: {regime['observations']} (+ proprioception); "
         f"{regime['num_demos']} demos, {regime['demo_style']} style.",
     ]
-    variety = ((results.get("config") or {}).get("demos") or {}).get("variety")
+    variety = ((results["config"] or {}).get("demos") or {}).get("variety")
     if variety:
         steps, path = variety["steps"], variety["path_length_m"]
         phases = ", ".join(
@@ -201,8 +204,8 @@ def _section_results(
             "",
         ]
     lines += [images["success"], "", "## Latent prediction MSE (open-loop vs feedback world model)", ""]
-    latent_mse = results.get("latent_mse") or {}
-    one_step = results.get("latent_mse_one_step") or {}
+    latent_mse = results["latent_mse"] or {}
+    one_step = results["latent_mse_one_step"] or {}
     lines += ["Along the base policy's rollouts, per executed chunk.", ""]
     if one_step:
         lines += [
@@ -213,7 +216,7 @@ def _section_results(
             markdown_table(MSE_HEADERS, mse_rows(one_step)),
             "",
         ]
-    if calibrated := results.get("latent_mse_one_step_calibrated") or {}:
+    if calibrated := results["latent_mse_one_step_calibrated"] or {}:
         first = next(iter(calibrated.values()))
         lines += [
             "**One-step, calibrated gain** (`--policy.feedback_gain=calibrated`): the same Base rollouts, "
@@ -305,7 +308,7 @@ def _model_vs_truth_lines(oracle: Mapping[str, Any]) -> list[str]:
 
 def _variant_lines(results: Mapping[str, Any]) -> list[str]:
     """What the world-model variants' stages did (``wm_variants``); their rows are in the tables above."""
-    variants = results.get("wm_variants") or {}
+    variants = results["wm_variants"] or {}
     lines = []
     if online := variants.get("online"):
         lines += [
@@ -337,8 +340,8 @@ def _variant_lines(results: Mapping[str, Any]) -> list[str]:
 
 
 def _section_decomposition(results: Mapping[str, Any]) -> list[str]:
-    oracle = results.get("oracle") or {}
-    setup = results.get("oracle_config") or {}
+    oracle = results["oracle"] or {}
+    setup = results["oracle_config"] or {}
     lines = ["## Where can guidance win? The simulator as a perfect world model", ""]
     if not oracle:
         return [*lines, "No oracle rows in these results.", ""]
@@ -378,14 +381,14 @@ def _section_decomposition(results: Mapping[str, Any]) -> list[str]:
 
 def _section_weights_and_residual(results: Mapping[str, Any], images: Mapping[str, str]) -> list[str]:
     lines = ["## Controllability weights", ""]
-    weights = (results.get("controllability") or {}).get("weights") or []
+    weights = (results["controllability"] or {}).get("weights") or []
     if _can_plot_weights(weights):
         lines.append(
             f"{len(weights)} latent dimensions; the top 5 % ({top_count(len(weights), 0.05)} dims) hold "
             f"{100 * top_share(weights, 0.05):.1f} % of the total weight."
         )
     lines += ["", images["controllability"], "", "## Feedback residual", ""]
-    residual = results.get("residual") or {}
+    residual = results["residual"] or {}
     bound = _residual_bound_value(residual)
     norms = [float(n) for n in residual.get("norms") or []]
     if norms and bound is not None:
@@ -400,7 +403,7 @@ def _section_weights_and_residual(results: Mapping[str, Any], images: Mapping[st
 
 
 def _section_tuning(results: Mapping[str, Any], images: Mapping[str, str]) -> list[str]:
-    tuned = (results.get("tuning") or {}).get("methods") or {}
+    tuned = (results["tuning"] or {}).get("methods") or {}
     lines = ["## Guidance hyper-parameters", ""]
     if not tuned:
         return [*lines, "No tuning recorded.", ""]
@@ -436,7 +439,7 @@ def _section_tuning(results: Mapping[str, Any], images: Mapping[str, str]) -> li
 
 
 def _section_diagnostics(results: Mapping[str, Any]) -> list[str]:
-    diagnostics = results.get("diagnostics") or {}
+    diagnostics = results["diagnostics"] or {}
     methods = diagnostics.get("methods") or {}
     lines = ["## Guidance diagnostics", ""]
     if not methods:
@@ -496,8 +499,8 @@ def _strength_field(grid: list[Mapping[str, Any]]) -> str | None:
 
 def tuning_curves(results: Mapping[str, Any]) -> tuple[str | None, dict[str, dict]]:
     """(strength field, label -> {"points", "chosen"}) of every tuned method with a grid."""
-    tuned = (results.get("tuning") or {}).get("methods") or {}
-    fallback = len((results.get("seeds") or {}).get("validation") or [])
+    tuned = (results["tuning"] or {}).get("methods") or {}
+    fallback = len((results["seeds"] or {}).get("validation") or [])
     curves, field = {}, None
     for method, tuning in tuned.items():
         grid = tuning.get("grid") or []
@@ -526,7 +529,7 @@ def _section_targets(results: Mapping[str, Any]) -> list[str]:
     if missed:
         lines += ["### Why targets were missed", ""]
         lines += [f"- {c.gap}" for c in missed]
-        analysis = results.get("analysis")
+        analysis = results["analysis"]
         lines += ["", analysis if analysis else "No further analysis was recorded with these results.", ""]
     return lines
 
@@ -545,12 +548,12 @@ def _residual_bound_value(residual: Mapping[str, Any]) -> float | None:
 
 def _make_plots(results: Mapping[str, Any], methods: Mapping[str, dict], output_dir: Path) -> dict[str, Path]:
     """Draw every plot whose data is present; absent ones are simply not drawn."""
-    latent_mse = results.get("latent_mse") or {}
-    one_step = results.get("latent_mse_one_step") or {}
-    task = str(results.get("task", "task"))
-    trajectory = results.get("trajectory") or {}
-    weights = (results.get("controllability") or {}).get("weights") or []
-    residual = results.get("residual") or {}
+    latent_mse = results["latent_mse"] or {}
+    one_step = results["latent_mse_one_step"] or {}
+    task = str(results["task"])
+    trajectory = results["trajectory"] or {}
+    weights = (results["controllability"] or {}).get("weights") or []
+    residual = results["residual"] or {}
     bound = _residual_bound_value(residual)
     ood_mse = latent_mse.get("ood") or {}
     strength_field, curves = tuning_curves(results)
@@ -582,11 +585,13 @@ def _make_plots(results: Mapping[str, Any], methods: Mapping[str, dict], output_
     }
 
 
-def write_report(results: dict, output_dir: Path) -> dict[str, Path]:
+def write_report(results: BenchResults, output_dir: Path) -> dict[str, Path]:
     """Write every plot whose data is present and ``report.md`` into ``output_dir``.
 
     Returns name -> path of everything written (``report`` plus the plot names of ``PLOT_FILES``).
+    Results of another schema version are refused (``schema.require_version``: convert them first).
     """
+    results = require_version(results)
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     methods = summarised_methods(results)

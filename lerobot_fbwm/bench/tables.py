@@ -101,7 +101,7 @@ def text_table(headers: list[str], rows: list[list[str]]) -> str:
 
 
 def mse_line(results: Mapping[str, Any], key: str = "latent_mse", kind: str = "") -> str:
-    entry = (results.get(key) or {}).get("ood")
+    entry = (results[key] or {}).get("ood")
     if not entry:
         return f"Latent MSE{kind} (OOD): not measured"
     episodes = f", {entry['episodes']} episodes" if entry.get("episodes") is not None else ""
@@ -228,7 +228,7 @@ OWN_ROLLOUT_HEADERS = [
 
 def own_rollout_rows(results: Mapping[str, Any]) -> list[list[str]]:
     rows = []
-    for key, entry in (results.get("own_rollouts") or {}).items():
+    for key, entry in (results["own_rollouts"] or {}).items():
         splits = [entry.get(s) or {} for s in ("id", "ood")]
         rows.append(
             [
@@ -243,7 +243,7 @@ def own_rollout_rows(results: Mapping[str, Any]) -> list[list[str]]:
 def phase_table(results: Mapping[str, Any]) -> str | None:
     """Episodes per task phase reached, one row per method and split, success first; None if unrecorded."""
     rows, phases = [], {}
-    for key, entry in (results.get("own_rollouts") or {}).items():
+    for key, entry in (results["own_rollouts"] or {}).items():
         for split in ("id", "ood"):
             counts = (entry.get(split) or {}).get("phases")
             if counts:

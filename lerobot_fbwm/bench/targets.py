@@ -27,7 +27,7 @@ MIN_BASE_ID_SUCCESS = 0.5
 
 def summarised_methods(results: Mapping[str, Any]) -> dict[str, dict]:
     """The methods that were run, canonical ones first, each with a label and summarised splits."""
-    methods = results.get("methods") or {}
+    methods = results["methods"] or {}
     ordered = [k for k in METHOD_LABELS if k in methods] + [k for k in methods if k not in METHOD_LABELS]
     return {
         key: {
@@ -125,7 +125,7 @@ def _check_mse_reduction(results: Mapping[str, Any], methods: Mapping[str, dict]
     of the rollout MSE (stats.white_residual_reduction). The target is on the rest: the feedback MSE is
     at most 30 % of what white residuals would leave, 1 - (1 - r) / (1 - r_white) >= 70 %."""
     name = f"OOD latent-MSE reduction ≥ {100 * MSE_REDUCTION_TARGET:.0f} % beyond white residuals"
-    entry = (results.get("latent_mse") or {}).get("ood")
+    entry = (results["latent_mse"] or {}).get("ood")
     reduction = entry_reduction(entry) if entry else None
     if reduction is None:
         return TargetCheck(name, NOT_EVALUATED, "no OOD latent-MSE measurement in the results")
@@ -136,7 +136,7 @@ def _check_mse_reduction(results: Mapping[str, Any], methods: Mapping[str, dict]
         detail += f", white-residual reference {percent(white)}, beyond it {100 * excess:.1f} %"
     else:
         detail += " (no white-residual reference: the raw rollout reduction counts)"
-    one_step = (results.get("latent_mse_one_step") or {}).get("ood")
+    one_step = (results["latent_mse_one_step"] or {}).get("ood")
     if one_step and entry_reduction(one_step) is not None:
         detail = f"one-step reduction {100 * entry_reduction(one_step):.1f} %; {detail}"
     gaps = []
@@ -151,7 +151,7 @@ def _check_mse_reduction(results: Mapping[str, Any], methods: Mapping[str, dict]
 
 def _check_calibrated_one_step(results: Mapping[str, Any], methods: Mapping[str, dict]) -> TargetCheck:
     name = "One-step latent-MSE reduction ≥ 0 with the calibrated gain"
-    table = results.get("latent_mse_one_step_calibrated") or {}
+    table = results["latent_mse_one_step_calibrated"] or {}
     reductions = {split: entry_reduction(entry) for split, entry in table.items()}
     reductions = {split: r for split, r in reductions.items() if r is not None}
     if not reductions:
@@ -222,7 +222,7 @@ def _check_ablation(results: Mapping[str, Any], methods: Mapping[str, dict]) -> 
 
 def _check_seeds(results: Mapping[str, Any], methods: Mapping[str, dict]) -> TargetCheck:
     name = "Guidance tuned on validation seeds disjoint from the test seeds"
-    seeds = results.get("seeds") or {}
+    seeds = results["seeds"] or {}
     validation, test = seeds.get("validation") or [], seeds.get("test") or []
     if not validation or not test:
         return TargetCheck(name, NOT_EVALUATED, "the validation or test seed set is not recorded")
@@ -252,8 +252,8 @@ def oracle_headroom(results: Mapping[str, Any], split: str = "ood") -> dict[str,
     """The decomposition's reading: Base on the oracle episodes, the best oracle row (the headroom is its
     rate minus Base's) and the best deployable (learned-energy) row, with the share of the headroom it
     realises (None where there is no headroom). None without oracle rows."""
-    oracle = results.get("oracle") or {}
-    base = (((results.get("oracle_config") or {}).get("base") or {}).get(split) or {}).get("rate")
+    oracle = results["oracle"] or {}
+    base = (((results["oracle_config"] or {}).get("base") or {}).get(split) or {}).get("rate")
     rated = {name: row for name, row in oracle.items() if (row.get(split) or {}).get("rate") is not None}
     if not rated or base is None:
         return None
