@@ -105,10 +105,17 @@ def item_trains(item: pytest.Item) -> bool:
     return any(trains(defs[-1].func) for defs in definitions.values() if defs)
 
 
+# pytest-timeout's limit for a slow test (the fast ones get pyproject's `timeout`): a bench run in a module
+# fixture took up to 15 min on 2 cores shared with other jobs; a hang still ends inside .ci/run's budget.
+SLOW_TIMEOUT_S = 1800
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
         if item.get_closest_marker("slow") is None and item_trains(item):
             item.add_marker(pytest.mark.slow)
+        if item.get_closest_marker("slow") is not None and item.get_closest_marker("timeout") is None:
+            item.add_marker(pytest.mark.timeout(SLOW_TIMEOUT_S))
 
 
 # A runtime guard for what the code scan cannot see (a training call reached through a library): an

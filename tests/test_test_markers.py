@@ -72,6 +72,10 @@ def test_every_collected_test_that_trains_or_uses_the_sim_checkpoints_is_slow(re
     for item in items:
         if "sim_checkpoints" in item.fixturenames or conftest.item_trains(item):
             assert item.get_closest_marker("slow") is not None, item.nodeid
+        if item.get_closest_marker("slow") is not None:  # slow tests get the long timeout
+            assert item.get_closest_marker("timeout").args == (conftest.SLOW_TIMEOUT_S,), item.nodeid
+    assert request.config.getini("timeout") == "300"
+    assert request.node.get_closest_marker("timeout") is None  # a fast test keeps pyproject's 300 s
 
 
 def test_an_unmarked_test_that_runs_lerobot_train_fails_with_the_reason():
