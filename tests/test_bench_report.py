@@ -63,6 +63,8 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
                         "action_aware_beta": 0.0,
                     },
                     "validation_success": 0.3,
+                    "strength_zero_success": 0.2,
+                    "no_gain": False,
                     "validation_episodes": 10,
                 },
                 "ours": {
@@ -89,6 +91,8 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
                         "action_aware_beta": 0.75,
                     },
                     "validation_success": 0.6,
+                    "strength_zero_success": 0.2,
+                    "no_gain": False,
                     "validation_episodes": 10,
                 },
             },
@@ -406,7 +410,7 @@ def test_missing_methods_and_optional_parts_are_left_out(meeting_results, tmp_pa
     results = copy.deepcopy(meeting_results)
     results["methods"] = {
         "base": results["methods"]["base"],
-        "ours": {"ood": {"successes": 7, "episodes": 10}},
+        "ours": {"label": report.METHOD_LABELS["ours"], "ood": {"successes": 7, "episodes": 10}},
     }
     # What a run that did not measure these parts writes (schema.BenchResults).
     results |= {
@@ -556,11 +560,7 @@ def test_tuning_curves_and_plot_come_from_the_stored_grid(meeting_results, tmp_p
     std = curves["Std. guidance"]
     assert [p["strength"] for p in std["points"]] == [0.0, 1.0, 3.0] and std["chosen"] == 1.0
     assert std["points"][1]["ci95"] == list(stats.wilson_interval(3, 10))
-    # Without a stored episode count the validation seed set gives it (3 seeds here).
-    results = copy.deepcopy(meeting_results)
-    del results["tuning"]["methods"]["std_guidance"]["validation_episodes"]
-    _, curves = report.tuning_curves(results)
-    assert curves["Std. guidance"]["points"][1]["successes"] == 1  # round(0.3 * 3)
+    assert std["points"][1]["successes"] == 3  # round(0.3 * 10 validation episodes)
     path = plots.plot_validation_success(curves, "λ", tmp_path / "v.png")
     pixels = mpimg.imread(path)
     assert pixels.shape[:2] == (500, 800) and pixels[..., :3].std() > 0.01

@@ -123,9 +123,9 @@ def format_table(results: BenchResults) -> str:
 
 
 def _section_header(results: Mapping[str, Any]) -> list[str]:
-    versions = results["versions"] or {}
+    versions = results["versions"]
     version_keys = [*VERSION_KEYS, *(k for k in versions if k not in VERSION_KEYS)]
-    seeds = results["seeds"] or {}
+    seeds = results["seeds"]
     return [
         f"# FBWM benchmark: {results['task']} ({results['preset']} preset)",
         "",
@@ -148,9 +148,8 @@ def _section_header(results: Mapping[str, Any]) -> list[str]:
         *_regime_lines(results),
         "## Seeds",
         "",
-        f"- Validation (guidance tuning only), {len(seeds.get('validation') or [])} seeds: "
-        f"`{seeds.get('validation', 'not recorded')}`",
-        f"- Test (every reported number), {len(seeds.get('test') or [])} seeds: `{seeds.get('test', 'not recorded')}`",
+        f"- Validation (guidance tuning only), {len(seeds['validation'])} seeds: `{seeds['validation']}`",
+        f"- Test (every reported number), {len(seeds['test'])} seeds: `{seeds['test']}`",
         "",
     ]
 
@@ -166,7 +165,7 @@ def _regime_lines(results: Mapping[str, Any]) -> list[str]:
         f"- Observations: {regime['observations']} (+ proprioception); "
         f"{regime['num_demos']} demos, {regime['demo_style']} style.",
     ]
-    variety = ((results["config"] or {}).get("demos") or {}).get("variety")
+    variety = results["config"]["demos"]["variety"]
     if variety:
         steps, path = variety["steps"], variety["path_length_m"]
         phases = ", ".join(
@@ -204,8 +203,8 @@ def _section_results(
             "",
         ]
     lines += [images["success"], "", "## Latent prediction MSE (open-loop vs feedback world model)", ""]
-    latent_mse = results["latent_mse"] or {}
-    one_step = results["latent_mse_one_step"] or {}
+    latent_mse = results["latent_mse"]
+    one_step = results["latent_mse_one_step"]
     lines += ["Along the base policy's rollouts, per executed chunk.", ""]
     if one_step:
         lines += [
@@ -320,19 +319,19 @@ def _variant_lines(results: Mapping[str, Any]) -> list[str]:
             "| round | rollouts | their success | WM error before | after |",
             "|---|---|---|---|---|",
         ]
-        for index, summary in enumerate(online.get("rounds") or [], start=1):
-            rollouts = summary.get("rollouts") or {}
+        for index, summary in enumerate(online["rounds"], start=1):
+            rollouts = summary["rollouts"]
             lines.append(
-                f"| {index} | {fmt(rollouts.get('episodes'))} | {fmt(rollouts.get('success_rate'))} | "
-                f"{fmt(summary.get('wm_error_before'))} | {fmt(summary.get('wm_error_after'))} |"
+                f"| {index} | {fmt(rollouts['episodes'])} | {fmt(rollouts['success_rate'])} | "
+                f"{fmt(summary['wm_error_before'])} | {fmt(summary['wm_error_after'])} |"
             )
         lines.append("")
     if ensemble := variants.get("ensemble"):
         lines += [
-            f"**[WM ensemble]**: {fmt(ensemble.get('members'))} world models trained from scratch for "
-            f"{fmt(ensemble.get('steps'))} steps with the policy frozen; ranked by E_ctrl + λ_U U with "
-            f"λ_U = {fmt(ensemble.get('disagreement_penalty'))} and the gate κ = "
-            f"{fmt(ensemble.get('disagreement_gate'))} (`--policy.disagreement_penalty`, "
+            f"**[WM ensemble]**: {fmt(ensemble['members'])} world models trained from scratch for "
+            f"{fmt(ensemble['steps'])} steps with the policy frozen; ranked by E_ctrl + λ_U U with "
+            f"λ_U = {fmt(ensemble['disagreement_penalty'])} and the gate κ = "
+            f"{fmt(ensemble['disagreement_gate'])} (`--policy.disagreement_penalty`, "
             "`--policy.disagreement_gate`).",
             "",
         ]
@@ -345,20 +344,20 @@ def _section_decomposition(results: Mapping[str, Any]) -> list[str]:
     lines = ["## Where can guidance win? The simulator as a perfect world model", ""]
     if not oracle:
         return [*lines, "No oracle rows in these results.", ""]
-    base = {"label": "— (Base, `guidance=off`)", **(setup.get("base") or {})}
-    entries = [base, *({**row, "label": row.get("label", name)} for name, row in oracle.items())]
+    base = {"label": "— (Base, `guidance=off`)", **setup["base"]}
+    entries = [base, *oracle.values()]
     lines += [
-        f"Sample-and-rank over N = {fmt(setup.get('candidates'))} candidate chunks per decision, without "
+        f"Sample-and-rank over N = {fmt(setup['candidates'])} candidate chunks per decision, without "
         "gradient guidance, on the first "
-        f"{fmt(setup.get('episodes'))} test seeds of each split (the same diffusion noise as Base; McNemar "
+        f"{fmt(setup['episodes'])} test seeds of each split (the same diffusion noise as Base; McNemar "
         "against Base on those episodes). The candidates are the policy's own N samples, or one sample and "
-        f"N − 1 copies with N(0, {fmt(setup.get('candidate_noise'))}²) noise in normalised action units "
+        f"N − 1 copies with N(0, {fmt(setup['candidate_noise'])}²) noise in normalised action units "
         "(`--policy.candidate_noise`). **Oracle** rows rank them by the true energy: each candidate runs in "
         "an exact copy of the simulator state (`bench/oracle.py`; largest observation difference in the "
-        f"self-check {fmt(setup.get('state_copy_max_deviation'))}) and E_ctrl is taken of what the policy's "
+        f"self-check {fmt(setup['state_copy_max_deviation'])}) and E_ctrl is taken of what the policy's "
         "encoder then observes. They use the simulator and cannot be deployed; they bound what a learned "
         f"world model with this energy can give. Learned rows rank by the energy of Ours' prediction "
-        f"(settings tuned for {setup.get('settings_from', 'ours')}).",
+        f"(settings tuned for {setup['settings_from']}).",
         "",
         render(DECOMPOSITION_COLUMNS, entries),
         "",
@@ -381,14 +380,14 @@ def _section_decomposition(results: Mapping[str, Any]) -> list[str]:
 
 def _section_weights_and_residual(results: Mapping[str, Any], images: Mapping[str, str]) -> list[str]:
     lines = ["## Controllability weights", ""]
-    weights = (results["controllability"] or {}).get("weights") or []
+    weights = results["controllability"]["weights"]
     if _can_plot_weights(weights):
         lines.append(
             f"{len(weights)} latent dimensions; the top 5 % ({top_count(len(weights), 0.05)} dims) hold "
             f"{100 * top_share(weights, 0.05):.1f} % of the total weight."
         )
     lines += ["", images["controllability"], "", "## Feedback residual", ""]
-    residual = results["residual"] or {}
+    residual = results["residual"]
     bound = _residual_bound_value(residual)
     norms = [float(n) for n in residual.get("norms") or []]
     if norms and bound is not None:
@@ -403,7 +402,7 @@ def _section_weights_and_residual(results: Mapping[str, Any], images: Mapping[st
 
 
 def _section_tuning(results: Mapping[str, Any], images: Mapping[str, str]) -> list[str]:
-    tuned = (results["tuning"] or {}).get("methods") or {}
+    tuned = results["tuning"]["methods"]
     lines = ["## Guidance hyper-parameters", ""]
     if not tuned:
         return [*lines, "No tuning recorded.", ""]
@@ -421,32 +420,32 @@ def _section_tuning(results: Mapping[str, Any], images: Mapping[str, str]) -> li
         "",
     ]
     for method, tuning in tuned.items():
-        chosen = tuning.get("chosen") or {}
+        chosen = tuning["chosen"]
         settings = ", ".join(f"{HYPERPARAMETER_LABELS.get(k, k)} = {fmt(v)}" for k, v in chosen.items())
-        score = tuning.get("validation_success")
+        score = tuning["validation_success"]
         suffix = f" (validation success {fmt(score)})" if score is not None else ""
         lines += [f"### {METHOD_LABELS.get(method, method)}", "", f"Chosen: {settings}{suffix}.", ""]
-        if tuning.get("no_gain"):
+        if tuning["no_gain"]:
             lines += [
                 f"**No gain**: no guided setting beats strength 0 (validation success "
-                f"{fmt(tuning.get('strength_zero_success'))}) on validation; the best guided setting is "
+                f"{fmt(tuning['strength_zero_success'])}) on validation; the best guided setting is "
                 "evaluated and reported anyway.",
                 "",
             ]
-        if tuning.get("grid"):
+        if tuning["grid"]:
             lines += [markdown_table(*hyperparameter_rows(tuning)), ""]
     return lines
 
 
 def _section_diagnostics(results: Mapping[str, Any]) -> list[str]:
-    diagnostics = results["diagnostics"] or {}
-    methods = diagnostics.get("methods") or {}
+    diagnostics = results["diagnostics"]
+    methods = diagnostics["methods"]
     lines = ["## Guidance diagnostics", ""]
     if not methods:
         return [*lines, "No guidance diagnostics recorded.", ""]
     lines += [
-        f"Per guided method and test split ({fmt(diagnostics.get('test_episodes'))} episodes each). "
-        f"Measured on the {diagnostics.get('probe', 'first chunk of every test episode')}",
+        f"Per guided method and test split ({fmt(diagnostics['test_episodes'])} episodes each). "
+        f"Measured on the {diagnostics['probe']}",
         "",
         "guidance / ε: RMS of the guidance term over that of the predicted noise (`score` form only); "
         "clip fraction: share of x̂0 entries outside the clip range; step size: accepted step of the "
@@ -499,19 +498,18 @@ def _strength_field(grid: list[Mapping[str, Any]]) -> str | None:
 
 def tuning_curves(results: Mapping[str, Any]) -> tuple[str | None, dict[str, dict]]:
     """(strength field, label -> {"points", "chosen"}) of every tuned method with a grid."""
-    tuned = (results["tuning"] or {}).get("methods") or {}
-    fallback = len((results["seeds"] or {}).get("validation") or [])
+    tuned = results["tuning"]["methods"]
     curves, field = {}, None
     for method, tuning in tuned.items():
-        grid = tuning.get("grid") or []
+        grid = tuning["grid"]
         strength = _strength_field(grid)
         if strength is None:
             continue
         field = field or strength
-        episodes = int(tuning.get("validation_episodes") or fallback)
+        episodes = int(tuning["validation_episodes"])
         curves[METHOD_LABELS.get(method, method)] = {
             "points": strength_curve(grid, strength, episodes),
-            "chosen": (tuning.get("chosen") or {}).get(strength),
+            "chosen": tuning["chosen"].get(strength),
         }
     return field, {label: curve for label, curve in curves.items() if curve["points"]}
 
@@ -548,12 +546,12 @@ def _residual_bound_value(residual: Mapping[str, Any]) -> float | None:
 
 def _make_plots(results: Mapping[str, Any], methods: Mapping[str, dict], output_dir: Path) -> dict[str, Path]:
     """Draw every plot whose data is present; absent ones are simply not drawn."""
-    latent_mse = results["latent_mse"] or {}
-    one_step = results["latent_mse_one_step"] or {}
+    latent_mse = results["latent_mse"]
+    one_step = results["latent_mse_one_step"]
     task = str(results["task"])
-    trajectory = results["trajectory"] or {}
-    weights = (results["controllability"] or {}).get("weights") or []
-    residual = results["residual"] or {}
+    trajectory = results["trajectory"]
+    weights = results["controllability"]["weights"]
+    residual = results["residual"]
     bound = _residual_bound_value(residual)
     ood_mse = latent_mse.get("ood") or {}
     strength_field, curves = tuning_curves(results)

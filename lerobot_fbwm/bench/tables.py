@@ -12,7 +12,6 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from lerobot_fbwm.bench.methods import METHOD_LABELS
 from lerobot_fbwm.bench.stats import entry_reduction
 from lerobot_fbwm.envs.phases import SUCCESS
 
@@ -150,7 +149,7 @@ RHO_HEADERS = ["Method", "Dims", "mean ρ", "min ρ", "max ρ", "share ρ > 1/3"
 
 def diagnostic_rows(methods: Mapping[str, Mapping[str, Any]]) -> list[list[str]]:
     rows = []
-    for key, entry in methods.items():
+    for entry in methods.values():
         for split in ("id", "ood"):
             found = entry.get(split)
             if not found:
@@ -161,7 +160,7 @@ def diagnostic_rows(methods: Mapping[str, Mapping[str, Any]]) -> list[list[str]]
             gate_text = fmt(gate) if gate is not None or found.get("gate_quantile") is not None else "no gate"
             rows.append(
                 [
-                    entry.get("label") or METHOD_LABELS.get(key, key),
+                    entry["label"],
                     split.upper(),
                     *(
                         fmt(chunk.get(k))
@@ -183,25 +182,22 @@ def diagnostic_rows(methods: Mapping[str, Mapping[str, Any]]) -> list[list[str]]
 
 def nearest_distance_lines(methods: Mapping[str, Mapping[str, Any]]) -> list[str]:
     lines = []
-    for key, entry in methods.items():
+    for entry in methods.values():
         distances = {
             s: ((entry.get(s) or {}).get("sampler") or {}).get("nearest_distance") for s in ("id", "ood")
         }
         if distances["id"] is None or distances["ood"] is None:
             continue
         ratio = f" ({distances['ood'] / distances['id']:.2f}× ID)" if distances["id"] > 0 else ""
-        lines.append(
-            f"- {entry.get('label') or METHOD_LABELS.get(key, key)}: ID {fmt(distances['id'])}, "
-            f"OOD {fmt(distances['ood'])}{ratio}"
-        )
+        lines.append(f"- {entry['label']}: ID {fmt(distances['id'])}, OOD {fmt(distances['ood'])}{ratio}")
     return lines
 
 
 def rho_rows(methods: Mapping[str, Mapping[str, Any]]) -> list[list[str]]:
     rows = []
-    for key, entry in methods.items():
-        label = entry.get("label") or METHOD_LABELS.get(key, key)
-        rho = entry.get("residual_autocorrelation")
+    for entry in methods.values():
+        label = entry["label"]
+        rho = entry["residual_autocorrelation"]
         if not rho:
             rows.append([label, "—", "not stored with this checkpoint's memory", "—", "—", "—"])
             continue
@@ -228,11 +224,11 @@ OWN_ROLLOUT_HEADERS = [
 
 def own_rollout_rows(results: Mapping[str, Any]) -> list[list[str]]:
     rows = []
-    for key, entry in (results["own_rollouts"] or {}).items():
+    for entry in (results["own_rollouts"] or {}).values():
         splits = [entry.get(s) or {} for s in ("id", "ood")]
         rows.append(
             [
-                entry.get("label") or METHOD_LABELS.get(key, key),
+                entry["label"],
                 *(fmt(split.get("one_step_mse")) for split in splits),
                 *(fmt(split.get("visited_distance")) for split in splits),
             ]
@@ -243,11 +239,11 @@ def own_rollout_rows(results: Mapping[str, Any]) -> list[list[str]]:
 def phase_table(results: Mapping[str, Any]) -> str | None:
     """Episodes per task phase reached, one row per method and split, success first; None if unrecorded."""
     rows, phases = [], {}
-    for key, entry in (results["own_rollouts"] or {}).items():
+    for entry in (results["own_rollouts"] or {}).values():
         for split in ("id", "ood"):
             counts = (entry.get(split) or {}).get("phases")
             if counts:
-                label = entry.get("label") or METHOD_LABELS.get(key, key)
+                label = entry["label"]
                 rows.append((f"{label} ({split.upper()})", counts))
                 phases.update(dict.fromkeys(counts))
     if not rows:

@@ -31,7 +31,7 @@ def summarised_methods(results: Mapping[str, Any]) -> dict[str, dict]:
     ordered = [k for k in METHOD_LABELS if k in methods] + [k for k in methods if k not in METHOD_LABELS]
     return {
         key: {
-            "label": methods[key].get("label") or METHOD_LABELS.get(key, key),
+            "label": methods[key]["label"],
             "id": complete_summary(methods[key].get("id")),
             "ood": complete_summary(methods[key].get("ood")),
         }
@@ -156,7 +156,7 @@ def _check_calibrated_one_step(results: Mapping[str, Any], methods: Mapping[str,
     reductions = {split: r for split, r in reductions.items() if r is not None}
     if not reductions:
         return TargetCheck(name, NOT_EVALUATED, "no calibrated-gain one-step measurement in the results")
-    source = next(iter(table.values())).get("gain_source") or "unknown data"
+    source = next(iter(table.values()))["gain_source"] or "unknown data"
     parts = [f"{MSE_SPLIT_LABELS.get(k, k)} {100 * r:+.1f} %" for k, r in sorted(reductions.items())]
     detail = f"{', '.join(parts)} along the Base test rollouts (gain fitted on {source})"
     gaps = [
@@ -222,8 +222,7 @@ def _check_ablation(results: Mapping[str, Any], methods: Mapping[str, dict]) -> 
 
 def _check_seeds(results: Mapping[str, Any], methods: Mapping[str, dict]) -> TargetCheck:
     name = "Guidance tuned on validation seeds disjoint from the test seeds"
-    seeds = results["seeds"] or {}
-    validation, test = seeds.get("validation") or [], seeds.get("test") or []
+    validation, test = results["seeds"]["validation"], results["seeds"]["test"]
     if not validation or not test:
         return TargetCheck(name, NOT_EVALUATED, "the validation or test seed set is not recorded")
     shared = sorted(set(validation) & set(test))
@@ -253,20 +252,21 @@ def oracle_headroom(results: Mapping[str, Any], split: str = "ood") -> dict[str,
     rate minus Base's) and the best deployable (learned-energy) row, with the share of the headroom it
     realises (None where there is no headroom). None without oracle rows."""
     oracle = results["oracle"] or {}
-    base = (((results["oracle_config"] or {}).get("base") or {}).get(split) or {}).get("rate")
+    setup = results["oracle_config"]
+    base = setup["base"][split]["rate"] if setup is not None and split in setup["base"] else None
     rated = {name: row for name, row in oracle.items() if (row.get(split) or {}).get("rate") is not None}
     if not rated or base is None:
         return None
 
     def best(is_oracle: bool) -> tuple[str, dict] | None:
-        rows = [(n, r) for n, r in rated.items() if bool(r.get("oracle")) == is_oracle]
+        rows = [(n, r) for n, r in rated.items() if r["oracle"] == is_oracle]
         return max(rows, key=lambda item: item[1][split]["rate"]) if rows else None
 
     found: dict[str, Any] = {"split": split, "base": float(base)}
     for key, is_oracle in (("oracle", True), ("learned", False)):
         if (pick := best(is_oracle)) is not None:
             name, row = pick
-            found[key] = {"row": name, "label": row.get("label", name), **row[split]}
+            found[key] = {"row": name, "label": row["label"], **row[split]}
     if "oracle" in found:
         found["headroom"] = found["oracle"]["rate"] - found["base"]
         if "learned" in found and found["headroom"] > _TOLERANCE:
