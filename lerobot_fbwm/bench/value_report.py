@@ -52,16 +52,16 @@ def _rate(entry: Mapping[str, Any] | None, split: str) -> float | None:
 
 
 def _base(results: Mapping[str, Any], split: str) -> float | None:
-    return (((results.get("methods") or {}).get("base") or {}).get(split) or {}).get("rate")
+    return ((results["methods"].get("base") or {}).get(split) or {}).get("rate")
 
 
 def _mc_rows(results: Mapping[str, Any]) -> dict[str, Any]:
-    return {name: row for name, row in (results.get("oracle") or {}).items() if name in MC_ROWS}
+    return {name: row for name, row in (results["oracle"] or {}).items() if name in MC_ROWS}
 
 
 def best_value_row(results: Mapping[str, Any], split: str = "ood") -> tuple[str, dict] | None:
     """The deployable value row with the highest ``split`` success."""
-    rows = ((results.get("value") or {}).get("rows")) or {}
+    rows = (results["value"] or {}).get("rows") or {}
     rated = [
         (n, r)
         for n, r in rows.items()
@@ -74,7 +74,7 @@ def value_targets(results: Mapping[str, Any]) -> list[TargetCheck]:
     """The targets of guiding toward success, each with its numbers; NOT EVALUATED where rows are absent."""
     checks: list[TargetCheck] = []
     mc = _mc_rows(results)
-    base_oracle = ((results.get("oracle_config") or {}).get("base") or {}).get("ood") or {}
+    base_oracle = ((results["oracle_config"] or {}).get("base") or {}).get("ood") or {}
     own = _rate(mc.get("rank_mc_oracle"), "ood")
     base_mc = base_oracle.get("rate")
     if own is None or base_mc is None:
@@ -90,7 +90,7 @@ def value_targets(results: Mapping[str, Any]) -> list[TargetCheck]:
                 f"episodes: {100 * headroom:+.0f} points",
             )
         )
-    value = results.get("value") or {}
+    value = results["value"] or {}
     rows = value.get("rows") or {}
     best = best_value_row(results)
     base_ood, base_id = _base(results, "ood"), _base(results, "id")
@@ -213,10 +213,10 @@ def _goal_lines(variants: Mapping[str, Any]) -> list[str]:
 
 def section_value(results: Mapping[str, Any]) -> list[str]:
     """The report's section (empty where the results have neither MC rows nor a value)."""
-    mc, value = _mc_rows(results), results.get("value") or {}
+    mc, value = _mc_rows(results), results["value"] or {}
     if not mc and not value:
         return []
-    setup = (results.get("oracle_config") or {}).get("mc") or {}
+    setup = (results["oracle_config"] or {}).get("mc") or {}
     lines = ["## Guiding toward success: the Monte-Carlo oracle and a learned value", ""]
     if mc:
         checks = setup.get("self_check") or {}
@@ -270,7 +270,7 @@ def section_value(results: Mapping[str, Any]) -> list[str]:
         ]
     rows = value.get("rows") or {}
     if rows:
-        base = {"label": "— (Base, `guidance=off`)", **((results.get("methods") or {}).get("base") or {})}
+        base = {"label": "— (Base, `guidance=off`)", **(results["methods"].get("base") or {})}
         entries = [base, *({**row, "label": row.get("label", n)} for n, row in rows.items())]
         lines += [
             "Value rows on every test seed (McNemar against Base on the same episodes): sample-and-rank by −V "
