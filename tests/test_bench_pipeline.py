@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
@@ -400,7 +401,9 @@ def test_rerun_skips_finished_stages(bench_run, capsys):
     output_dir, results = bench_run
     again = run_bench([*TINY, f"--output_dir={output_dir}"])
     out = capsys.readouterr().out
-    assert "running" not in out and out.count("done earlier, skipped") == 36
+    # Every stage of the declared plan (its length is the progress total) comes from the cache.
+    total = int(re.search(r"\[stage 1/(\d+)\]", out).group(1))
+    assert not re.search(r"\] \S+: running", out) and out.count("done earlier, skipped") == total
     assert again["methods"] == results["methods"]
 
 

@@ -116,3 +116,20 @@ def test_sub_packages_import_each_other_without_cycles():
     assert "lerobot_fbwm.scripts" not in packages["lerobot_fbwm.bench"]
     assert "lerobot_fbwm.bench" not in packages["lerobot_fbwm.scripts"]
     assert find_cycle(packages) is None, find_cycle(packages)
+
+
+def test_the_wheel_holds_the_plugin_and_not_the_soak_harness():
+    import tomllib
+
+    pyproject = tomllib.loads((PACKAGE_DIR.parent / "pyproject.toml").read_text())
+    declared = set(pyproject["tool"]["setuptools"]["packages"])
+    on_disk = {
+        _module_name(init)
+        for init in PACKAGE_DIR.rglob("__init__.py")
+        if init.parent.name != "_plugin"  # installed as lerobot_policy_fbwm (package-dir)
+    }
+    assert on_disk <= declared, on_disk - declared
+    # The soak harness monkeypatches LeRobot classes: it runs from a checkout (tools/soak), never installed.
+    assert not (PACKAGE_DIR / "soak").exists()
+    assert not any(name.startswith("tools") or name.endswith(".soak") for name in declared)
+    assert (PACKAGE_DIR.parent / "tools" / "soak" / "runner.py").exists()
