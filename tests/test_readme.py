@@ -105,3 +105,42 @@ def test_the_readme_keeps_its_two_self_contained_commands():
     )
     full = 'bash .ci/setup && MUJOCO_GL=egl HF_HUB_OFFLINE=1 .venv/bin/python -m pytest -q -m ""'
     assert full in text and full in (ROOT / ".ci" / "run").read_text()
+
+
+def _literal(text: str):
+    """A documented default (`null`, `true`, `0.5`, `off`) as the Python value the config holds."""
+    return {"null": None, "true": True, "false": False}.get(text, text)
+
+
+def test_the_documented_defaults_are_the_configs():
+    """docs/configuration.md's defaults, read from its tables, equal FeedbackGuidedDiffusionConfig's."""
+    import dataclasses
+
+    from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
+
+    defaults = {
+        f.name: f.default
+        for f in dataclasses.fields(FeedbackGuidedDiffusionConfig)
+        if f.default is not dataclasses.MISSING
+    }
+    checked = 0
+    for line in (ROOT / "docs" / "configuration.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) < 3 or not cells[0].startswith("`"):
+            continue
+        names = re.findall(r"`([a-z_]+)`", cells[0])
+        values = re.findall(r"`([^`]+)`", cells[1])
+        literal_cell = re.fullmatch(r"`[^`]+`(, `[^`]+`)*", cells[1])
+        if not literal_cell or len(values) != len(names) or not all(n in defaults for n in names):
+            continue  # a default described in words (e.g. "filled by `lerobot-train`")
+        for name, value in zip(names, values, strict=True):
+            expected = defaults[name]
+            documented = _literal(value)
+            if isinstance(expected, bool) or expected is None:
+                assert documented is expected, (name, value)
+            elif isinstance(expected, int | float):
+                assert float(documented) == expected, (name, value)
+            else:
+                assert documented == expected, (name, value)
+            checked += 1
+    assert checked >= 35
