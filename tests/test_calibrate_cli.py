@@ -1,5 +1,6 @@
-"""lerobot-fbwm-calibrate and lerobot-fbwm-check-guidance through their CLIs on an untrained tiny checkpoint
-(no lerobot-train run, so they stay in the fast loop; tests/test_own_dataset.py runs them after training)."""
+"""The scripts' CLIs (lerobot-fbwm-calibrate, -check-guidance, -online-wm) on an untrained tiny checkpoint:
+no lerobot-train run, so they stay in the fast loop (tests/test_own_dataset.py and tests/test_online_wm.py
+run them after training)."""
 
 from __future__ import annotations
 
@@ -74,3 +75,25 @@ def test_the_commands_refuse_what_they_cannot_use(checkpoint, state_dataset):
     # Not calibrated yet: the gate and the energy need the expert memory.
     assert "has no expert memory" in _refusal(check_guidance.main, with_path)
     assert "needs --policy.path" in _refusal(calibrate.main, ["lerobot-fbwm-calibrate", *dataset_flags])
+
+
+def test_online_wm_cli_refuses_what_it_cannot_run_and_prints_its_rounds(
+    checkpoint, state_dataset, tmp_path, capsys
+):
+    from lerobot_fbwm.scripts import online_wm
+
+    repo_id, root = state_dataset
+    base = ["lerobot-fbwm-online-wm", f"--dataset.repo_id={repo_id}", f"--dataset.root={root}"]
+    base.append(f"--output_dir={tmp_path / 'online'}")
+    assert "needs --policy.path" in _refusal(online_wm.main, base)
+    with_path = [*base, f"--policy.path={checkpoint}"]
+    assert "Pass either --env.*" in _refusal(online_wm.main, with_path)
+    recorded = [*with_path, f"--recorded.repo_id={repo_id}", f"--recorded.root={root}"]
+    assert "A recorded dataset is one round" in _refusal(online_wm.main, [*recorded, "--rounds=2"])
+
+    rounds = [
+        {"rollouts": {"episodes": 4, "success_rate": 0.5}, "wm_error_before": 0.2, "wm_error_after": 0.1}
+    ]
+    online_wm.print_rounds({"rounds": rounds, "checkpoint": "ckpt"})
+    out = capsys.readouterr().out.splitlines()
+    assert out[1].split() == ["1", "4", "0.50", "0.2000", "0.1000"] and out[2] == "final checkpoint: ckpt"
