@@ -5,9 +5,11 @@
     python examples/results_table.py --check    # exit 1 if README.md's table is not this output
 
 One row per committed report: Base's success in distribution / out of distribution, the guided row with
-the best OOD success (every guided method and every deployable sample-and-rank row, with its exact
-McNemar p against Base on the same starts), and the headroom a perfect world model would add OOD (the
-best simulator-oracle row minus Base on the oracle's starts; bench/targets.py, ``oracle_headroom``).
+the best OOD success (every guided method, every deployable sample-and-rank row and every guided row of
+the learned success value, with its exact McNemar p against Base on the same starts), the headroom a
+perfect world model would add OOD (the best simulator-oracle row with the paper's energy minus Base on
+the oracle's starts; bench/targets.py, ``oracle_headroom``), and the headroom of ranking the policy's own
+samples by their Monte-Carlo outcome (``rank_mc_oracle``, where the report has it).
 """
 
 from __future__ import annotations
@@ -28,7 +30,20 @@ RESULTS = ROOT / "docs" / "results"
 README = ROOT / "README.md"
 BEGIN = "<!-- results-table: python examples/results_table.py --write -->"
 END = "<!-- /results-table -->"
-HEADERS = ["task", "regime", "Base ID / OOD", "best guided row: ID / OOD (p)", "perfect-model headroom (OOD)"]
+HEADERS = [
+    "task",
+    "regime",
+    "Base ID / OOD",
+    "best guided row: ID / OOD (p)",
+    "perfect-model headroom (OOD)",
+    "outcome-ranking headroom (OOD)",
+]
+# Guided rows of the learned success value (bench/value_rows.py); its rollout baselines are not guidance.
+VALUE_GUIDED = {
+    "rank_value": "rank {n} samples by V",
+    "rank_value_wide": "rank 1 + {m} copies by V",
+    "ours_value": "Ours + V",
+}
 
 
 def regime(results: Mapping[str, Any]) -> str:
@@ -98,7 +113,24 @@ def best_guided(results: Mapping[str, Any]) -> dict[str, Any]:
                     "p": p,
                 }
             )
+    for key, row in ((results.get("value") or {}).get("rows") or {}).items():
+        name, _, variant = key.partition("@")
+        if name in VALUE_GUIDED:
+            label = VALUE_GUIDED[name].format(n=candidates, m=candidates - 1) + f" ({variant} starts)"
+            p = row["ood"]["mcnemar_p_vs_base"]
+            rows.append({"label": label, "id": row["id"]["rate"], "ood": row["ood"]["rate"], "p": p})
     return max(rows, key=lambda r: (r["ood"], r["id"]))  # max keeps the first of equal rows
+
+
+def outcome_headroom(results: Mapping[str, Any]) -> str:
+    """``rank_mc_oracle`` minus Base on the same OOD starts, or a dash."""
+    row = (results["oracle"] or {}).get("rank_mc_oracle")
+    base = ((results["oracle_config"] or {}).get("base") or {}).get("ood")
+    if row is None or base is None:
+        return "—"
+    return (
+        f"{100 * (row['ood']['rate'] - base['rate']):+.0f} points (p = {row['ood']['mcnemar_p_vs_base']:.2g})"
+    )
 
 
 def table_row(results: Mapping[str, Any]) -> list[str]:
@@ -116,6 +148,7 @@ def table_row(results: Mapping[str, Any]) -> list[str]:
         f"{base['id']['rate']:.2f} / {base['ood']['rate']:.2f}",
         f"{best['label']}: {best['id']:.2f} / {best['ood']:.2f} (p = {best['p']:.2g})",
         room,
+        outcome_headroom(results),
     ]
 
 

@@ -66,7 +66,7 @@ def test_the_readme_table_is_the_generated_one():
     # The regime report's row, recomputed from its outcomes: Base 56 / 32, Ours 63 / 34, p = 0.77.
     assert (
         "| fetch_pick_place | regime, 40 varied demos, state, 100 episodes | 0.56 / 0.32 | "
-        "Ours: 0.63 / 0.34 (p = 0.77) | +4 points (rank 16 samples) |" in rows
+        "Ours: 0.63 / 0.34 (p = 0.77) | +4 points (rank 16 samples) | — |" in rows
     )
 
 

@@ -247,11 +247,16 @@ def check_targets(results: Mapping[str, Any]) -> list[TargetCheck]:
     return [check(results, methods) for check in TARGET_CHECKS]
 
 
+# The Monte-Carlo rows rank by outcome, not by the energy: a headroom of their own (bench/value_report.py).
+OUTCOME_ORACLE_PREFIX = "rank_mc_"
+
+
 def oracle_headroom(results: Mapping[str, Any], split: str = "ood") -> dict[str, Any] | None:
-    """The decomposition's reading: Base on the oracle episodes, the best oracle row (the headroom is its
-    rate minus Base's) and the best deployable (learned-energy) row, with the share of the headroom it
-    realises (None where there is no headroom). None without oracle rows."""
-    oracle = results["oracle"] or {}
+    """The decomposition's reading: Base on the oracle episodes, the best energy-oracle row (the headroom
+    is its rate minus Base's: a perfect world model with the paper's energy) and the best deployable
+    (learned-energy) row, with the share of the headroom it realises (None where there is no headroom).
+    None without oracle rows."""
+    oracle = {n: r for n, r in (results["oracle"] or {}).items() if not n.startswith(OUTCOME_ORACLE_PREFIX)}
     setup = results["oracle_config"]
     base = setup["base"][split]["rate"] if setup is not None and split in setup["base"] else None
     rated = {name: row for name, row in oracle.items() if (row.get(split) or {}).get("rate") is not None}
