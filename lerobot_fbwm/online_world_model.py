@@ -92,6 +92,7 @@ def record_guided_rollouts(
         "repo_id": repo_id,
         "root": str(root),
         "episodes": len(successes),
+        "successes": int(sum(successes)),
         "frames": frames,
         "success_rate": sum(successes) / len(successes),
     }

@@ -239,15 +239,24 @@ class SimulatorRanker:
         frames = {key: batch[key][:, None] for key in self.policy.config.input_features}
         return self.policy.encode_frames(frames)[:, 0]
 
+    def _decision(
+        self, guide: FeedbackGuide, candidates: Tensor, energies: Tensor
+    ) -> tuple[list[int], Tensor, Tensor, Tensor] | None:
+        """The rows still inside their episode (None: none) and their candidates: (rows, as a tensor, the
+        full sequences (a * N, horizon, A), candidate-major per row, their executed chunks)."""
+        active = self._active_rows(guide.config.n_action_steps)
+        if not active:
+            return None
+        rows = torch.tensor(active, device=energies.device)
+        flat = candidates[rows].flatten(0, 1)
+        return active, rows, flat, guide.executed_chunk(flat)
+
     def __call__(self, guide: FeedbackGuide, candidates: Tensor, energies: Tensor) -> Tensor:
         num = energies.shape[1]
         scores = energies.clone()
-        active = self._active_rows(guide.config.n_action_steps)
-        if not active:
+        if (decision := self._decision(guide, candidates, energies)) is None:
             return scores
-        rows = torch.tensor(active, device=energies.device)
-        flat = candidates[rows].flatten(0, 1)  # (a * N, horizon, A), candidate-major per row
-        executed = guide.executed_chunk(flat)
+        active, rows, flat, executed = decision
         actions = self.env_actions(executed)
         observations = [
             self.outcome(self.vector_env.envs[row], actions[i * num + n])
@@ -757,12 +766,9 @@ class MonteCarloRanker(SimulatorRanker):
     def __call__(self, guide: FeedbackGuide, candidates: Tensor, energies: Tensor) -> Tensor:
         num = energies.shape[1]
         scores = energies.clone()
-        active = self._active_rows(guide.config.n_action_steps)
-        if not active:
+        if (decision := self._decision(guide, candidates, energies)) is None:
             return scores
-        rows = torch.tensor(active, device=energies.device)
-        flat = candidates[rows].flatten(0, 1)
-        executed = guide.executed_chunk(flat)
+        active, rows, flat, executed = decision
         actions = self.env_actions(executed)  # (a * N, T_a, A), candidate-major per row
         # The true one-chunk energy, the last tie-break.
         observations = [

@@ -28,8 +28,9 @@ from lerobot_fbwm.bench.oracle import ORACLE_ROWS, auroc, oracle_guidance
 from lerobot_fbwm.bench.presets import VALUE_SEED
 from lerobot_fbwm.bench.stats import mcnemar_exact, success_summary
 from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy
-from lerobot_fbwm.rollouts import PolicyEvaluator, RolloutRecorder, episode_latents
-from lerobot_fbwm.value import SUCCESS_FEATURE, calibration
+from lerobot_fbwm.online_world_model import record_guided_rollouts
+from lerobot_fbwm.rollouts import PolicyEvaluator, episode_latents
+from lerobot_fbwm.value import calibration
 
 
 @dataclass(frozen=True)
@@ -231,42 +232,22 @@ class ValueStages:
     # ------------------------------------------------------------------ data
     def record(self, checkpoint: str) -> dict[str, Any]:
         """Unguided rollouts of the base checkpoint, failures kept, one dataset per split of starts."""
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
         found: dict[str, Any] = {}
         for setting, offset in VALUE_SPLIT_OFFSET.items():
-            cfg = self.bench.envs[setting]
-            root = self.bench.output_dir / "data" / f"value_rollouts_{setting}"
-            if root.exists():
-                shutil.rmtree(root)
-            repo_id = f"local/bench_value_rollouts_{setting}"
-            dataset = LeRobotDataset.create(
-                repo_id,
-                fps=cfg.fps,
-                features={**cfg.dataset_features(False), **SUCCESS_FEATURE},
-                root=root,
-                use_videos=False,
-                robot_type=cfg.type,
-            )
             first = VALUE_SEED + offset
             seeds = list(range(first, first + self.preset.value_episodes))
-            recorder = RolloutRecorder(Path(checkpoint), cfg, self.preset.eval_batch_size)
-            successes = []
-            try:
-                for frames, success in recorder.record(seeds):
-                    for frame in frames:
-                        dataset.add_frame({**frame, "task": cfg.task_description})
-                    dataset.save_episode()
-                    successes.append(success)
-            finally:
-                recorder.close()
-            dataset.finalize()
+            recorded = record_guided_rollouts(
+                Path(checkpoint),
+                [(self.bench.envs[setting], seeds)],
+                {"guidance": "off"},
+                f"local/bench_value_rollouts_{setting}",
+                self.bench.output_dir / "data" / f"value_rollouts_{setting}",
+                self.preset.eval_batch_size,
+                progress=self.bench.progress,
+            )
             found[setting] = {
-                "repo_id": repo_id,
-                "root": str(root),
+                **{k: recorded[k] for k in ("repo_id", "root", "episodes", "successes")},
                 "seeds": [seeds[0], seeds[-1]],
-                "episodes": len(successes),
-                "successes": int(sum(successes)),
             }
         return found
 

@@ -24,6 +24,7 @@ from lerobot.utils.import_utils import register_third_party_plugins
 
 from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
 from lerobot_fbwm.rollouts import calibrate_checkpoint_on_rollouts
+from lerobot_fbwm.scripts._checkpoint import fbwm_policy_config, load_policy_and_dataset
 
 
 @dataclass
@@ -41,17 +42,8 @@ class CalibrateConfig:
     rollout_batch_size: int = 10
 
     def __post_init__(self) -> None:
-        policy_path = parser.get_path_arg("policy")
-        if not policy_path:
-            raise ValueError(
-                "lerobot-fbwm-calibrate needs --policy.path=<fbwm checkpoint dir or Hub repo id>."
-            )
-        self.policy = PreTrainedConfig.from_pretrained(
-            policy_path, cli_overrides=parser.get_cli_overrides("policy")
-        )
-        self.policy.pretrained_path = Path(policy_path)
-        if self.policy.type != "fbwm":
-            raise ValueError(f"--policy.path must be an fbwm checkpoint, got a `{self.policy.type}` policy.")
+        self.policy = fbwm_policy_config("lerobot-fbwm-calibrate")
+        policy_path = str(self.policy.pretrained_path)
         if self.output_dir is None:
             if not Path(policy_path).is_dir():
                 raise ValueError("The policy comes from the Hub: pass --output_dir for the calibrated copy.")
@@ -68,24 +60,8 @@ class CalibrateConfig:
 
 def calibrate_checkpoint(cfg: CalibrateConfig) -> Path:
     """Load the checkpoint and its preprocessor, encode the dataset, write the memory file."""
-    from lerobot.policies.factory import make_pre_post_processors
-
-    from lerobot_fbwm.calibration import open_demo_dataset
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
-
     source = str(cfg.policy.pretrained_path)
-    policy = FeedbackGuidedDiffusionPolicy.from_pretrained(source, config=cfg.policy)
-    preprocessor, _ = make_pre_post_processors(
-        cfg.policy,
-        pretrained_path=source,
-        preprocessor_overrides={"device_processor": {"device": cfg.policy.device}},
-    )
-    dataset = open_demo_dataset(
-        cfg.dataset.repo_id,
-        cfg.dataset.root,
-        cfg.policy.n_action_steps,
-        video_backend=cfg.dataset.video_backend,
-    )
+    policy, preprocessor, dataset = load_policy_and_dataset(cfg.policy, cfg.dataset)
     summary = policy.calibrate(dataset, preprocessor)
     output_dir = Path(cfg.output_dir)
     if Path(source).is_dir() and output_dir.resolve() != Path(source).resolve():

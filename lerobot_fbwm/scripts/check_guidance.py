@@ -37,6 +37,7 @@ from lerobot.utils.import_utils import register_third_party_plugins
 from torch import Tensor
 
 from lerobot_fbwm.configuration_fbwm import CALIBRATED_GAIN
+from lerobot_fbwm.scripts._checkpoint import fbwm_policy_config, load_policy_and_dataset
 
 # Below this one-step error reduction feedback is not worth a robot session.
 MIN_REDUCTION = 0.05
@@ -58,19 +59,7 @@ class CheckGuidanceConfig:
     json_path: Path | None = None
 
     def __post_init__(self) -> None:
-        policy_path = parser.get_path_arg("policy")
-        if not policy_path:
-            raise ValueError(
-                "lerobot-fbwm-check-guidance needs --policy.path=<fbwm checkpoint dir or Hub id>."
-            )
-        self.policy = PreTrainedConfig.from_pretrained(
-            policy_path, cli_overrides=parser.get_cli_overrides("policy")
-        )
-        self.policy.pretrained_path = Path(policy_path)
-        if self.policy.type != "fbwm":
-            raise ValueError(f"--policy.path must be an fbwm checkpoint, got a `{self.policy.type}` policy.")
-        if self.device is not None:
-            self.policy.device = self.device
+        self.policy = fbwm_policy_config("lerobot-fbwm-check-guidance", self.device)
         if self.gate_quantile is not None and not 0.0 < self.gate_quantile < 1.0:
             raise ValueError(f"--gate_quantile must lie in (0, 1), got {self.gate_quantile}.")
         if not 0.0 <= self.min_reduction < 1.0:
@@ -335,24 +324,7 @@ def report_lines(check: GuidanceCheck) -> list[str]:
 
 
 def run_check(cfg: CheckGuidanceConfig) -> GuidanceCheck:
-    from lerobot.policies.factory import make_pre_post_processors
-
-    from lerobot_fbwm.calibration import open_demo_dataset
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
-
-    source = str(cfg.policy.pretrained_path)
-    policy = FeedbackGuidedDiffusionPolicy.from_pretrained(source, config=cfg.policy)
-    preprocessor, _ = make_pre_post_processors(
-        cfg.policy,
-        pretrained_path=source,
-        preprocessor_overrides={"device_processor": {"device": cfg.policy.device}},
-    )
-    dataset = open_demo_dataset(
-        cfg.dataset.repo_id,
-        cfg.dataset.root,
-        cfg.policy.n_action_steps,
-        video_backend=cfg.dataset.video_backend,
-    )
+    policy, preprocessor, dataset = load_policy_and_dataset(cfg.policy, cfg.dataset)
     check = check_guidance(policy, dataset, preprocessor, cfg.gate_quantile, cfg.min_reduction)
     print("\n".join(report_lines(check)))
     if cfg.json_path is not None:

@@ -48,6 +48,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.utils.import_utils import register_third_party_plugins
 
 from lerobot_fbwm.online_world_model import check_round_counts, guidance_of, online_round, run_online_rounds
+from lerobot_fbwm.scripts._checkpoint import fbwm_policy_config
 from lerobot_fbwm.training import demo_episode_count, train_world_model
 
 # The Python API of the online rounds, importable from here as from lerobot_fbwm.online_world_model
@@ -95,17 +96,7 @@ class OnlineWorldModelConfig:
     train_flags: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        policy_path = parser.get_path_arg("policy")
-        if not policy_path:
-            raise ValueError("lerobot-fbwm-online-wm needs --policy.path=<fbwm checkpoint dir>.")
-        self.policy = PreTrainedConfig.from_pretrained(
-            policy_path, cli_overrides=parser.get_cli_overrides("policy")
-        )
-        self.policy.pretrained_path = Path(policy_path)
-        if self.policy.type != "fbwm":
-            raise ValueError(f"--policy.path must be an fbwm checkpoint, got a `{self.policy.type}` policy.")
-        if self.device is not None:
-            self.policy.device = self.device
+        self.policy = fbwm_policy_config("lerobot-fbwm-online-wm", self.device)
         if (self.env is None) == (self.recorded is None):
             raise ValueError(
                 "Pass either --env.* (roll out in a sim) or --recorded.* (rollouts recorded on a robot)."
