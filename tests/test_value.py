@@ -76,6 +76,12 @@ def test_a_value_free_checkpoint_refuses_the_value_energy(tmp_path):
         FeedbackGuidedDiffusionPolicy.from_pretrained(tmp_path / "ckpt", config=config)
 
 
+def _begin(policy, obs: dict) -> None:
+    """One control step on ``obs`` (a frame repeated n_obs_steps times): the guide takes z_t."""
+    cond = policy.diffusion._prepare_global_conditioning({k: torch.stack([v, v], 1) for k, v in obs.items()})
+    policy.guide.begin_chunk(cond)
+
+
 def _value_policy(**overrides):
     policy = tiny_policy(seed=3, value_head=True, **overrides)
     torch.manual_seed(11)
@@ -131,10 +137,7 @@ def test_sample_and_rank_with_the_value_runs_the_highest_value_candidate():
     guide = policy.guide
     obs = observation(batch_size=batch)
     with torch.inference_mode():
-        cond = policy.diffusion._prepare_global_conditioning(
-            {k: torch.stack([v, v], 1) for k, v in obs.items()}
-        )
-        guide.begin_chunk(cond)
+        _begin(policy, obs)
         samples = torch.randn(batch * num, 8, STATE_DIM, generator=torch.Generator().manual_seed(5))
         picked = guide.pick_candidates(samples)
         values = guide.value(guide.predict(guide.latent, guide.guidance_correction(), samples)).reshape(
@@ -146,7 +149,7 @@ def test_sample_and_rank_with_the_value_runs_the_highest_value_candidate():
     # mixed: E_ctrl - lambda_V V; a huge lambda_V ranks by the value alone.
     policy.configure_guidance(energy="mixed", value_weight=1e6)
     with torch.inference_mode():
-        guide.begin_chunk(cond)
+        _begin(policy, obs)
         assert torch.equal(guide.pick_candidates(samples), picked)
 
 
@@ -160,10 +163,7 @@ def test_the_value_gate_leaves_confident_observations_unguided(confident):
     obs = observation(batch_size=batch)
     samples = torch.randn(batch * num, 8, STATE_DIM, generator=torch.Generator().manual_seed(6))
     with torch.inference_mode():
-        cond = policy.diffusion._prepare_global_conditioning(
-            {k: torch.stack([v, v], 1) for k, v in obs.items()}
-        )
-        guide.begin_chunk(cond)
+        _begin(policy, obs)
         assert guide.gate is not None and bool(guide.gate.any()) != confident
         picked = guide.pick_candidates(samples)
         logits = policy.value.logits(guide.predict(guide.latent, guide.guidance_correction(), samples))
@@ -183,10 +183,7 @@ def test_the_imagined_horizon_rolls_the_base_policy_on_predicted_latents():
     obs = observation(batch_size=batch)
     samples = torch.randn(batch * num, 8, STATE_DIM, generator=torch.Generator().manual_seed(7))
     with torch.inference_mode():
-        cond = policy.diffusion._prepare_global_conditioning(
-            {k: torch.stack([v, v], 1) for k, v in obs.items()}
-        )
-        guide.begin_chunk(cond)
+        _begin(policy, obs)
         guide.generator = torch.Generator().manual_seed(9)
         guide.base_sampler = lambda c, prior: super(
             type(policy.diffusion), policy.diffusion
