@@ -1094,8 +1094,15 @@ def check_bridge(
         dealer.connect(endpoint)
         sub.setsockopt(zmq.SUBSCRIBE, b"")
         sub.connect(f"tcp://{host}:{state_port}")
-        dealer.send_multipart(enc.encode(P.HELLO, {"client": "check", "mode": mode, "control": False}))
-        if not dealer.poll(timeout=int(seconds * 1000)):
+        try:
+            # Without a connected peer a DEALER blocks on send: a refused handshake can drop the pipe first.
+            dealer.send_multipart(
+                enc.encode(P.HELLO, {"client": "check", "mode": mode, "control": False}), zmq.NOBLOCK
+            )
+            sent = True
+        except zmq.Again:
+            sent = False
+        if not sent or not dealer.poll(timeout=int(seconds * 1000)):
             problem = watch.problem(endpoint, keys, gave_up=True)
             if problem:
                 raise ConnectionRefusedError(problem)
