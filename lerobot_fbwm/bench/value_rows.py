@@ -30,7 +30,7 @@ from lerobot_fbwm.bench.stats import mcnemar_exact, success_summary
 from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy
 from lerobot_fbwm.online_world_model import record_guided_rollouts
 from lerobot_fbwm.rollouts import PolicyEvaluator, episode_latents
-from lerobot_fbwm.value import calibration
+from lerobot_fbwm.value import EpisodeOutcomes, calibration
 
 
 @dataclass(frozen=True)
@@ -112,10 +112,11 @@ def value_guidance(
 
 
 def success_to_go(success: bool, last_step: int, chunk: int, discount: float, num_chunks: int) -> list[float]:
-    """The value's target at each chunk start 0, T_a, .. of an episode that ends at ``last_step``."""
-    if not success:
-        return [0.0] * num_chunks
-    return [discount ** int(np.ceil(max(0, last_step - k * chunk) / chunk)) for k in range(num_chunks)]
+    """The value's training target (``EpisodeOutcomes.targets``) at each chunk start 0, T_a, .. of one
+    episode whose success, if any, came at ``last_step``."""
+    outcomes = EpisodeOutcomes(torch.tensor([last_step if success else -1]))
+    starts = torch.arange(num_chunks) * chunk
+    return outcomes.targets(torch.zeros_like(starts), starts, discount, chunk).double().tolist()
 
 
 # A Fetch goal counts as reached within 5 cm (gymnasium-robotics' distance_threshold).
@@ -277,7 +278,7 @@ class ValueStages:
 
     @staticmethod
     def _failed_episodes(dataset: Any) -> list[int]:
-        from lerobot_fbwm.value import SUCCESS_KEY, EpisodeOutcomes
+        from lerobot_fbwm.value import SUCCESS_KEY
 
         columns = dataset.hf_dataset.select_columns(["episode_index", "index", SUCCESS_KEY])
         outcomes = EpisodeOutcomes.from_columns(
