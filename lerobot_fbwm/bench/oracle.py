@@ -587,9 +587,8 @@ class PolicyContinuation:
         # The policy's observation queue as the live one holds it at the chunk boundary.
         policy = self.policy
         policy.reset()
-        frames = [list(h) for h in history]
         for k in range(cfg.n_obs_steps - 1):
-            older = [f[max(0, len(f) - cfg.n_obs_steps + k)] if f else last[r] for r, f in enumerate(frames)]
+            older = [h[max(0, len(h) - cfg.n_obs_steps + k)] if h else last[r] for r, h in enumerate(history)]
             frame = {k: v for k, v in self.policy_batch(older).items() if k.startswith("observation.")}
             policy._queues = populate_queues(policy._queues, policy._stack_cameras(frame))
         plans, call = 0, 0
@@ -604,17 +603,16 @@ class PolicyContinuation:
                 noise = torch.cat([prior for prior, _ in drawn])[draws].to(cfg.device)
                 sampler_seed = drawn[0][1]
                 plans += 1
-            current = [f[-1] if f else last[r] for r, f in enumerate(frames)]
             with torch.random.fork_rng(devices=[]), torch.inference_mode():
                 if sampler_seed is not None:
                     torch.manual_seed(sampler_seed)
-                action = policy.select_action(self.policy_batch(current), noise=noise)
+                # last[r]: each row's newest observation (a finished row keeps its final one).
+                action = policy.select_action(self.policy_batch(last), noise=noise)
             env_action = self.env_actions(action)
             call += 1
             for r in range(rows):
                 if not done[r]:
                     step(r, env_action[r])
-            frames = [list(h) for h in history]
         return Lookahead(success, steps, actions)
 
 
