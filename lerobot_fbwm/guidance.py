@@ -44,8 +44,7 @@ Beyond the paper (``energy``, docs/method.md): with a learned success value V (v
 imagined chunks instead (sample-and-rank only): the world model rolls z_pred forward while the base
 policy, conditioned on the predicted latents (psi is its own conditioning), samples each next chunk
 unguided (``value_horizon_denoising_steps`` denoising steps), with one noise shared by all candidates.
-``value_gate_threshold`` guides only observations
-with V(z_t) below it.
+``value_gate_threshold`` guides only observations with V(z_t) below it.
 """
 
 from __future__ import annotations
