@@ -19,6 +19,11 @@ os.environ.setdefault("HF_HOME", os.path.join(_HOME, "hf"))
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "1")
 os.environ.setdefault("WANDB_MODE", "disabled")
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # One worker per core (pyproject's addopts): a worker, and every subprocess it starts, computes on one
+    # thread, so the workers do not oversubscribe the cores they share.
+    for _variable in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_variable, "1")
 
 import pytest  # noqa: E402
 
