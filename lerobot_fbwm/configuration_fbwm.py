@@ -184,12 +184,13 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     # context-matched expert search got closest (0.80 / 0.63) but not above. Turn it on with
     # --policy.guidance=feedback once lerobot-fbwm-bench shows a gain on validation seeds.
     guidance: str = "off"
-    # Step form on the last 3 steps: on a trained r1lite checkpoint (docs/results) it lowers the
-    # executed chunk's energy ~20x with a 0.03 mean action change; the paper's score form at
-    # lambda = 0.5-1 on all 10 steps raises it.
+    # The step form on the last 3 denoising steps, because the paper's score form raised the executed
+    # chunk's energy on the bench's checkpoints; eta is the step that lerobot-fbwm-bench's validation
+    # picks on its tasks (docs/results/README.md), larger steps lose there. Tune both on your own
+    # checkpoint's validation starts.
     guidance_form: str = "step"
     guidance_scale: float = 1.0
-    guidance_step: float = 0.1
+    guidance_step: float = 0.01
     guidance_steps: int = 3
     action_aware_beta: float = 0.5
     feedback_gain: float | list[float] | str = 0.5
