@@ -49,20 +49,6 @@ from lerobot.utils.import_utils import register_third_party_plugins
 
 from lerobot_fbwm.online_world_model import check_round_counts, guidance_of, online_round, run_online_rounds
 from lerobot_fbwm.scripts._checkpoint import fbwm_policy_config
-from lerobot_fbwm.training import demo_episode_count, train_world_model
-
-# The Python API of the online rounds, importable from here as from lerobot_fbwm.online_world_model
-# (benchmark processes started before the rounds moved there import them from this module).
-__all__ = [
-    "OnlineWorldModelConfig",
-    "RecordedDatasetConfig",
-    "demo_episode_count",
-    "main",
-    "online_round",
-    "online_world_model",
-    "run_online_rounds",
-    "train_world_model",
-]
 
 
 @dataclass
