@@ -289,17 +289,24 @@ class FeedbackGuide:
         E_ctrl, -V or E_ctrl - lambda_V V, V read after ``horizon`` imagined chunks."""
         cfg = self.config
         members = self.member_predictions(latent, correction, actions)
-        prediction = members.mean(0)
+        energy = self.prediction_energy(latent, members.mean(0), weights, horizon)
+        if members.shape[0] == 1:
+            return energy, None
+        spread = disagreement(members, weights)
+        return energy + cfg.disagreement_penalty * spread, spread
+
+    def prediction_energy(
+        self, latent: Tensor, prediction: Tensor, weights: Tensor, horizon: int = 0
+    ) -> Tensor:
+        """``energy``'s E of next latents ``prediction`` (R, D) reached from ``latent`` (B or R rows)."""
+        cfg = self.config
         energy = torch.zeros(prediction.shape[:1], device=prediction.device, dtype=prediction.dtype)
         if cfg.energy != "value":
             energy = control_energy(prediction, self.memory, weights)
         if cfg.energy != "ctrl":
             final = self.imagine(self.rows(latent, prediction.shape[0]), prediction, horizon)
             energy = energy - (1.0 if cfg.energy == "value" else cfg.value_weight) * self.value(final)
-        if members.shape[0] == 1:
-            return energy, None
-        spread = disagreement(members, weights)
-        return energy + cfg.disagreement_penalty * spread, spread
+        return energy
 
     @torch.no_grad()
     def imagine(self, latent: Tensor, prediction: Tensor, horizon: int) -> Tensor:

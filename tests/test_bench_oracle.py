@@ -161,13 +161,11 @@ class _ConstructedRanker(SimulatorRanker):
         return torch.stack(rows)
 
 
-@pytest.mark.parametrize("rank_by", ["true", "learned"])
-def test_oracle_ranking_picks_the_true_energy_argmin(rank_by):
-    batch, num = 3, 5
-    policy = tiny_policy(seed=6, guidance="feedback", guidance_scale=0.0, num_candidates=num)
+def _constructed_pick(policy, rank_by: str, batch: int, num: int):
+    """One sample-and-rank decision of ``policy`` with constructed true outcomes: (ranker, truth,
+    samples, the picked candidates)."""
     guide = policy.guide
-    latent_dim = policy.config.latent_dim
-    truth = torch.randn(batch, num, latent_dim, generator=torch.Generator().manual_seed(4))
+    truth = torch.randn(batch, num, policy.config.latent_dim, generator=torch.Generator().manual_seed(4))
     ranker = _ConstructedRanker(policy, truth, rank_by, batch)
     obs = observation(batch_size=batch)
     with torch.inference_mode():
@@ -180,6 +178,15 @@ def test_oracle_ranking_picks_the_true_energy_argmin(rank_by):
         )
         guide.candidate_ranker = ranker
         picked = guide.pick_candidates(samples)
+    return ranker, truth, samples, picked
+
+
+@pytest.mark.parametrize("rank_by", ["true", "learned"])
+def test_oracle_ranking_picks_the_true_energy_argmin(rank_by):
+    batch, num = 3, 5
+    policy = tiny_policy(seed=6, guidance="feedback", guidance_scale=0.0, num_candidates=num)
+    guide = policy.guide
+    ranker, truth, samples, picked = _constructed_pick(policy, rank_by, batch, num)
     true_energy = control_energy(truth.flatten(0, 1), guide.memory, guide.weights()).reshape(batch, num)
     learned = guide.last_candidate_energies
     expected = (true_energy if rank_by == "true" else learned).argmin(1)
@@ -199,6 +206,26 @@ def test_oracle_ranking_picks_the_true_energy_argmin(rank_by):
     assert len(ranker.decisions) == batch + 2
     ranker.reset()
     assert [len(e["energies"]) for e in ranker.batches[0]] == [2, 1, 2]
+
+
+def test_the_true_ranking_of_a_value_policy_ranks_by_the_value_of_the_true_next_latent():
+    batch, num = 3, 5
+    policy = tiny_policy(
+        seed=6, guidance="feedback", guidance_scale=0.0, num_candidates=num, value_head=True, energy="value"
+    )
+    torch.manual_seed(11)
+    for parameter in policy.value.parameters():  # a value that varies over the latents
+        torch.nn.init.normal_(parameter, std=0.1)
+    guide = policy.guide
+    ranker, truth, samples, picked = _constructed_pick(policy, "true", batch, num)
+    with torch.inference_mode():
+        value = guide.value(truth.flatten(0, 1)).reshape(batch, num)
+    true_ctrl = control_energy(truth.flatten(0, 1), guide.memory, guide.weights()).reshape(batch, num)
+    candidates = samples.reshape(batch, num, *samples.shape[1:])
+    assert torch.equal(picked, candidates[torch.arange(batch), value.argmax(1)])
+    assert not torch.equal(value.argmax(1), true_ctrl.argmin(1))  # not the paper's energy's choice
+    # The diagnostics keep E_ctrl of the outcome, whatever ranks.
+    assert np.allclose(ranker.decisions[0].true_energy, true_ctrl[0].numpy(), atol=1e-6)
 
 
 def test_oracle_rows_cover_both_candidate_sets_and_both_rankings():

@@ -231,13 +231,18 @@ def test_monte_carlo_rows_and_value_rows(bench_run):
     assert rows["rank_value@mixed"]["guidance"]["energy"] == "value"
     assert rows["rank_value_wide@mixed"]["guidance"]["candidate_noise"] > 0
     assert rows["ours_value@id"]["tuning"]["chosen"]["guidance_form"] == "step"
-    for row in rows.values():
+    oracle_rows = value["oracle_rows"]
+    assert set(oracle_rows) == {f"rank_value_oracle@{variant}" for variant in VALUE_VARIANTS}
+    assert oracle_rows["rank_value_oracle@mixed"]["guidance"]["energy"] == "value"
+    for row in [*rows.values(), *oracle_rows.values()]:
         for split in ("id", "ood"):
             assert row[split]["episodes"] == 2 and 0 <= row[split]["mcnemar_p_vs_base"] <= 1
+    assert oracle_rows["rank_value_oracle@id"]["diagnostics_ood"]["decisions"] > 0
     report = (output_dir / "report.md").read_text()
     assert "## Guiding toward success: the Monte-Carlo oracle and a learned value" in report
     assert "Filtered BC on the value's rollouts [rollouts from ID starts only]" in report
     assert "Learned value realises ≥ half of the MC own-sample headroom" in report
+    assert "learned value of the true next latent (oracle) [rollouts from ID starts only]" in report
 
 
 def test_world_model_variants_have_their_own_checkpoints(bench_run):

@@ -5,9 +5,10 @@ lowest energy E_ctrl of its predicted outcome. Ranking the same candidates by th
 happens separates the three parts guidance needs: the energy itself, the learned world model, and the
 candidates it chooses among. For every candidate, the live env's state is copied into a second env of
 the same task, the candidate's executed chunk runs there, the observation that follows is encoded with
-the policy's own psi, and its true energy (same memory, same weights) replaces the learned one. That is
-a world model without error, with the paper's energy: it bounds what any learned model can give, and
-it needs the simulator, so its rows are oracles that cannot be deployed.
+the policy's own psi, and its true energy (same memory, same weights; with ``energy=value`` the learned
+value of that true latent) replaces the learned one. That is a world model without error, with the
+policy's energy: it bounds what any learned model can give with that energy, and it needs the
+simulator, so its rows are oracles that cannot be deployed.
 
 * ``copy_sim_state`` copies an env's whole simulator state: the full ``MjData`` (``mj_copyData``:
   Fetch's action step reads body positions left by the previous step, so the integration state of
@@ -269,7 +270,10 @@ class SimulatorRanker:
         predicted = guide.predict(guide.latent[rows], guide.guidance_correction()[rows], flat)
         wm_error = per_sample_loss(predicted, truth).reshape(len(active), num)
         if self.rank_by == "true":
-            scores[rows] = true_energy
+            # The policy's own energy (E_ctrl, -V or both) of the outcome: a perfect one-chunk world model.
+            scores[rows] = guide.prediction_energy(
+                guide.latent[rows], truth, weights, guide.config.value_horizon_chunks
+            ).reshape(len(active), num)
         chosen = scores[rows].argmin(1)
         start_energy = control_energy(guide.latent[rows], guide.memory, weights)
         truth = truth.reshape(len(active), num, -1)

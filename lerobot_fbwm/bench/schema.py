@@ -11,6 +11,11 @@ that lacks one, or whose version is not this one, and names the command that upg
 :func:`upgrade` converts results written before the schema was versioned (version 1: the same keys,
 with those added by later stages absent) to the current version: absent keys become ``None``,
 measured values are kept as they are, so a re-rendered report shows the same tables.
+
+A run over several training seeds (``--train_seeds``) writes one such file per seed, in
+``seed_<k>/results.json``, and at its top an :class:`AggregateResults` (``bench/aggregate.py``): a file
+of its own kind (``kind`` = :data:`AGGREGATE_KIND`, ``aggregate_schema_version``), which
+:func:`check_results` refuses with a pointer to :func:`check_aggregate`.
 """
 
 # No `from __future__ import annotations`: TypedDict reads NotRequired from evaluated annotations only.
@@ -230,6 +235,9 @@ class ValueResults(TypedDict):
     rollouts: dict[str, dict[str, Any]]
     variants: dict[str, ValueVariantEntry]
     rows: dict[str, ValueRow]
+    # The perfect-model value rows on the oracle seeds (value_rows.VALUE_ORACLE_ROW); runs before it
+    # have none.
+    oracle_rows: NotRequired[dict[str, ValueRow]]
 
 
 class Regime(TypedDict):
@@ -277,6 +285,135 @@ class BenchResults(TypedDict):
     value: ValueResults | None
     stage_seconds: dict[str, float]
     analysis: str | None  # the run's analysis of missed targets (``--analysis``), quoted in the report
+
+
+# ---------------------------------------------------------------------------------------------------
+# The aggregate of several training seeds (``bench/aggregate.py``): ``<output_dir>/results.json`` of a
+# ``--train_seeds`` run, beside its ``seed_<k>/results.json``.
+AGGREGATE_KIND = "fbwm-bench-aggregate"
+AGGREGATE_SCHEMA_VERSION = 1
+
+
+class SeedRate(TypedDict):
+    """One seed's success on a split, and its own paired test against that seed's Base (None for Base)."""
+
+    successes: int
+    episodes: int
+    rate: float
+    won_vs_base: int | None
+    lost_vs_base: int | None
+    mcnemar_p_vs_base: float | None
+
+
+class PooledRate(TypedDict):
+    """Successes over every seed's episodes together, with the 95 % Wilson interval."""
+
+    successes: int
+    episodes: int
+    rate: float
+    ci95: list[float]
+
+
+class PooledVsBase(TypedDict):
+    """Won / lost against Base on the same episodes pooled over the seeds (``stats.pooled_mcnemar``), and
+    the minimum detectable effect of this row's own pairs and discordance."""
+
+    won: int
+    lost: int
+    pairs: int
+    p_value: float
+    base_rate: float  # pooled Base on the same pairs
+    difference: float  # pooled rate - base_rate
+    discordance_rate: float
+    mde: float | None
+
+
+class SplitAggregate(TypedDict):
+    """A row on one split over the seeds that ran it."""
+
+    seeds: list[int]
+    per_seed_rates: list[float]  # in the order of ``seeds``
+    per_seed: dict[str, SeedRate]  # by seed, as a string
+    pooled: PooledRate
+    mean: float
+    sd: float | None  # sample sd across seeds; None with one seed
+    vs_base: PooledVsBase | None  # None for Base itself
+    not_repeated: list[str]  # why a per-seed result does not repeat (empty: it does, or no test)
+
+
+class AggregateRow(TypedDict):
+    label: str
+    oracle: bool  # ranked with the simulator (an oracle row, not deployable)
+    id: NotRequired[SplitAggregate]
+    ood: NotRequired[SplitAggregate]
+
+
+class MinimumDetectableEffect(TypedDict):
+    """The smallest Ours - Base difference the design detects (``stats.minimum_detectable_effect``)."""
+
+    comparison: str
+    split: str
+    pairs: int
+    discordant: int
+    discordance_rate: float
+    alpha: float
+    power: float
+    mde: float | None
+    power_at_mde: float | None
+    convention: str | None  # how a discordance of 0 (all ties) is read
+
+
+class NotRepeated(TypedDict):
+    group: str  # methods, oracle or value
+    row: str
+    label: str
+    split: str
+    reason: str
+
+
+class AggregateResults(TypedDict):
+    """``<output_dir>/results.json`` of a ``--train_seeds`` run."""
+
+    kind: str
+    aggregate_schema_version: int
+    task: str
+    preset: str
+    command: str
+    train_seeds: list[int]
+    seed_dirs: dict[str, str]  # seed -> its directory, relative to the aggregate's
+    seed_seconds: dict[str, float]  # seed -> the sum of its stages' seconds
+    test_seeds: list[int]
+    alpha: float
+    power: float
+    stratified_test: str
+    methods: dict[str, AggregateRow]
+    oracle: dict[str, AggregateRow]
+    value: dict[str, AggregateRow]
+    mde: MinimumDetectableEffect | None  # Ours - Base OOD; None without both rows
+    not_repeated: list[NotRepeated]
+    headline: str
+
+
+def is_aggregate(results: Mapping[str, Any]) -> bool:
+    return results.get("kind") == AGGREGATE_KIND
+
+
+def check_aggregate(results: Mapping[str, Any], source: str = "results.json") -> AggregateResults:
+    """``results`` as :class:`AggregateResults`; :class:`SchemaError` for another kind, another version
+    or a missing key."""
+    if not is_aggregate(results):
+        raise SchemaError(f"{source} is not a training-seed aggregate (kind {results.get('kind')!r}).")
+    version = results.get("aggregate_schema_version")
+    if version != AGGREGATE_SCHEMA_VERSION:
+        raise SchemaError(
+            f"{source} has aggregate schema version {version}; this bench reads version "
+            f"{AGGREGATE_SCHEMA_VERSION}. Rebuild it from its seed directories with "
+            f"`python -m lerobot_fbwm.bench.aggregate {Path(source).parent}`."
+        )
+    missing = missing_keys(results, AggregateResults)
+    if missing:
+        raise SchemaError(f"{source} lacks {', '.join(missing)}.")
+    return typing.cast(AggregateResults, results)
 
 
 class EvaluationStage(TypedDict):
@@ -351,6 +488,11 @@ def missing_keys(value: Any, shape: type, path: str = "") -> list[str]:
 def require_version(results: Mapping[str, Any], source: str = "results.json") -> BenchResults:
     """``results`` as :class:`BenchResults` if it is of the current version; else :class:`SchemaError`,
     naming the upgrade command (the renderers read the current fields only)."""
+    if is_aggregate(results):
+        raise SchemaError(
+            f"{source} is the aggregate of several training seeds ({AGGREGATE_KIND}), not one run's results: "
+            "check it with schema.check_aggregate; each seed's own results are in seed_<k>/results.json."
+        )
     version = results.get("schema_version", 1)
     if version != SCHEMA_VERSION:
         raise SchemaError(
@@ -453,7 +595,10 @@ def main(argv: list[str] | None = None) -> int:
     for path in args.paths:
         results = json.loads(path.read_text())
         try:
-            if args.upgrade:
+            if is_aggregate(results):  # rebuilt from its seeds' files, never upgraded in place
+                check_aggregate(results, str(path))
+                print(f"{path}: training-seed aggregate, version {AGGREGATE_SCHEMA_VERSION}")
+            elif args.upgrade:
                 before = results.get("schema_version", 1)
                 path.write_text(json.dumps(upgrade(results), indent=2) + "\n")
                 print(f"{path}: schema version {before} -> {SCHEMA_VERSION}")

@@ -7,6 +7,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from lerobot_fbwm.bench.oracle import MC_ROWS
+from lerobot_fbwm.bench.stats import success_summary
 from lerobot_fbwm.bench.tables import (
     Column,
     _diagnostic_cell,
@@ -57,6 +58,32 @@ def _base(results: Mapping[str, Any], split: str) -> float | None:
 
 def _mc_rows(results: Mapping[str, Any]) -> dict[str, Any]:
     return {name: row for name, row in (results["oracle"] or {}).items() if name in MC_ROWS}
+
+
+def _oracle_row_lines(results: Mapping[str, Any], oracle_rows: Mapping[str, Any]) -> list[str]:
+    """The perfect-model value rows, beside Base and the MC own-sample row on the same (oracle) seeds."""
+    if not oracle_rows:
+        return []
+    episodes = next(iter(oracle_rows.values()))["ood"]["episodes"]
+    base = results["methods"].get("base") or {}
+    entries = [
+        {
+            "label": f"— (Base, `guidance=off`, first {episodes} test seeds)",
+            **{s: success_summary(base[s]["outcomes"][:episodes]) for s in ("id", "ood") if s in base},
+        },
+        *({**row, "label": row.get("label", n)} for n, row in oracle_rows.items()),
+    ]
+    mc = _mc_rows(results).get("rank_mc_oracle")
+    if mc is not None and mc["ood"]["episodes"] == episodes:
+        entries.append({**mc, "label": MC_ROWS["rank_mc_oracle"].label})
+    return [
+        f"The learned value with a perfect one-chunk world model, on the first {episodes} test seeds: the "
+        "policy's own samples ranked by V of the simulator's next latent. Beside the value rows above "
+        "(V of the world model's prediction) it separates the value's ranking from the world model's error.",
+        "",
+        render(VALUE_ROW_COLUMNS, entries),
+        "",
+    ]
 
 
 def best_value_row(results: Mapping[str, Any], split: str = "ood") -> tuple[str, dict] | None:
@@ -281,6 +308,7 @@ def section_value(results: Mapping[str, Any]) -> list[str]:
             render(VALUE_ROW_COLUMNS, entries),
             "",
         ]
+    lines += _oracle_row_lines(results, value.get("oracle_rows") or {})
     checks = value_targets(results)
     lines += [
         "Targets of guiding toward success:",

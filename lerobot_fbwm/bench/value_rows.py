@@ -66,17 +66,24 @@ VALUE_ROW_LABELS = {
     "rollout_guidance": "Rollout guidance on the value's rollouts",
 }
 VALUE_BASELINES = ("filtered_bc", "rollout_guidance")
+# The value's perfect-model row: the policy's own samples ranked by V of the simulator's next latent (a
+# one-chunk world model without error), on the oracle seeds. Beside rank_value it tells whether the value
+# or the world model's prediction is what fails to rank a decision's candidates.
+VALUE_ORACLE_ROW = "rank_value_oracle"
+VALUE_ROW_LABELS[VALUE_ORACLE_ROW] = "policy's N samples, learned value of the true next latent (oracle)"
 
 
 def value_stage_names() -> list[str]:
     """The stages of ``ValueStages.run``, in order: the rollouts, then per variant its merge, training,
-    two calibrations, the two rank rows and Ours + value (tune, two evaluations), two evaluations a row."""
+    two calibrations, the two rank rows, the perfect-model row and Ours + value (tune, two evaluations),
+    two evaluations a row."""
     names = ["record_value_rollouts"]
     for variant in VALUE_VARIANTS:
         names += [f"merge_value_all_{variant}", f"train_value_{variant}"]
         names += [f"value_calibration_{variant}_{s}" for s in ("id", "ood")]
         for row in RANK_VALUE_ROWS:
             names += [f"eval_{row}@{variant}_{s}" for s in ("id", "ood")]
+        names += [f"oracle_value@{variant}_{s}" for s in ("id", "ood")]
         names += [f"tune_ours_value@{variant}", *(f"eval_ours_value@{variant}_{s}" for s in ("id", "ood"))]
     return names
 
@@ -324,6 +331,26 @@ class ValueStages:
                 entry[f"diagnostics_{setting}"] = found["diagnostics"]
         return entry
 
+    def evaluate_oracle_row(
+        self, checkpoint: str, variant: str, settings: dict, base: Mapping[str, dict]
+    ) -> dict:
+        """``VALUE_ORACLE_ROW`` on the oracle seeds of both splits (the simulator ranks), paired with Base."""
+        p = self.preset
+        guidance = value_guidance("rank_value", settings, p.oracle_candidates, p.oracle_candidate_noise)
+        name = f"{VALUE_ORACLE_ROW}@{variant}"
+        entry: dict[str, Any] = {"label": value_row_label(name), "guidance": guidance}
+        for setting in ("id", "ood"):
+            found = self.run_stage(
+                f"oracle_value@{variant}_{setting}",
+                lambda s=setting: self.bench.evaluate_oracle(checkpoint, guidance, s, rows=("rank_oracle",)),
+            )
+            row = found["rows"]["rank_oracle"]
+            entry[setting] = paired_entry(
+                [bool(o) for o in row["successes"]], base[setting]["summary"]["outcomes"]
+            )
+            entry[f"diagnostics_{setting}"] = row["diagnostics"]
+        return entry
+
     def tune_ours_value(self, checkpoint: str) -> dict[str, Any]:
         evaluator = PolicyEvaluator(
             Path(checkpoint), {"ood": self.bench.envs["ood"]}, self.preset.eval_batch_size
@@ -374,6 +401,7 @@ class ValueStages:
         checkpoints: dict[str, str] = {}
         variants: dict[str, Any] = {}
         rows: dict[str, Any] = {}
+        oracle_rows: dict[str, Any] = {}
         for variant in VALUE_VARIANTS.values():
             data = self.run_stage(
                 f"merge_value_all_{variant.name}", lambda v=variant: self.merge(demos, rollouts, v)
@@ -409,6 +437,9 @@ class ValueStages:
                 rows[f"{row}@{variant.name}"] = self.evaluate_row(
                     checkpoint, f"{row}@{variant.name}", guidance, base
                 )
+            oracle_rows[f"{VALUE_ORACLE_ROW}@{variant.name}"] = self.evaluate_oracle_row(
+                checkpoint, variant.name, ours, base
+            )
             tuned = self.run_stage(
                 f"tune_ours_value@{variant.name}", lambda c=checkpoint: self.tune_ours_value(c)
             )
@@ -427,6 +458,7 @@ class ValueStages:
             "rollouts": rollouts,
             "variants": variants,
             "rows": rows,
+            "oracle_rows": oracle_rows,
         }
         return result, checkpoints
 
