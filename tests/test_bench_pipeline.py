@@ -224,12 +224,21 @@ def test_monte_carlo_rows_and_value_rows(bench_run):
     rows = value["rows"]
     expected = {
         f"{row}@{variant}"
-        for row in ("rank_value", "rank_value_wide", "ours_value", "filtered_bc", "rollout_guidance")
+        for row in (
+            "rank_value",
+            "rank_value_wide",
+            "rank_value_h2",
+            "ours_value",
+            "filtered_bc",
+            "rollout_guidance",
+        )
         for variant in VALUE_VARIANTS
     }
     assert set(rows) == expected
     assert rows["rank_value@mixed"]["guidance"]["energy"] == "value"
     assert rows["rank_value_wide@mixed"]["guidance"]["candidate_noise"] > 0
+    assert rows["rank_value_h2@id"]["guidance"]["value_horizon_chunks"] == 2
+    assert rows["rank_value@id"]["guidance"]["value_horizon_chunks"] == 0
     assert rows["ours_value@id"]["tuning"]["chosen"]["guidance_form"] == "step"
     oracle_rows = value["oracle_rows"]
     assert set(oracle_rows) == {f"rank_value_oracle@{variant}" for variant in VALUE_VARIANTS}

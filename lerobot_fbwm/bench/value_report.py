@@ -27,7 +27,7 @@ VALUE_SIGNIFICANCE = 0.05
 # The share of the Monte-Carlo own-sample headroom the learned value must realise.
 VALUE_HEADROOM_SHARE = 0.5
 # The deployable value rows (``value.rows``) a target may pick from; the baselines are not guidance.
-DEPLOYABLE_VALUE_ROWS = ("rank_value", "rank_value_wide", "ours_value")
+DEPLOYABLE_VALUE_ROWS = ("rank_value", "rank_value_wide", "rank_value_h2", "ours_value")
 
 MC_DIAGNOSTIC_COLUMNS = [
     Column("Candidates, ranked by", lambda e: e["label"]),

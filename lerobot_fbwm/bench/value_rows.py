@@ -51,7 +51,14 @@ VALUE_VARIANTS = {
 VALUE_SPLIT_OFFSET = {"id": 0, "ood": 5_000}
 
 # The value rows: sample-and-rank over the decomposition's two candidate sets, and Ours with the value.
-RANK_VALUE_ROWS = {"rank_value": ORACLE_ROWS["rank_wm"], "rank_value_wide": ORACLE_ROWS["rank_wm_wide"]}
+RANK_VALUE_ROWS = {
+    "rank_value": ORACLE_ROWS["rank_wm"],
+    "rank_value_wide": ORACLE_ROWS["rank_wm_wide"],
+    "rank_value_h2": ORACLE_ROWS["rank_wm"],
+}
+# Imagined chunks before V is read (value_horizon_chunks), where a row has them: the outcome of a chunk
+# may show only later, as GPC's and FOREWARN's horizons assume.
+VALUE_HORIZON_CHUNKS = {"rank_value_h2": 2}
 OURS_VALUE = Method(
     "ours_value",
     "Ours + value (energy = -V, tuned)",
@@ -61,6 +68,7 @@ OURS_VALUE = Method(
 VALUE_ROW_LABELS = {
     "rank_value": "policy's N samples, learned value",
     "rank_value_wide": "1 sample + N-1 noisy copies, learned value",
+    "rank_value_h2": "policy's N samples, learned value after 2 imagined chunks",
     "ours_value": OURS_VALUE.label,
     "filtered_bc": "Filtered BC on the value's rollouts",
     "rollout_guidance": "Rollout guidance on the value's rollouts",
@@ -115,6 +123,7 @@ def value_guidance(
     return {
         **oracle_guidance(RANK_VALUE_ROWS[row], settings, num_candidates, candidate_noise),
         "energy": "value",
+        "value_horizon_chunks": VALUE_HORIZON_CHUNKS.get(row, 0),
     }
 
 
