@@ -7,6 +7,9 @@ import dataclasses
 import json
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -23,9 +26,34 @@ def loader_workers(steps: int) -> int:
     return 1 if steps >= 500 else 0
 
 
+# The training seed of every ``lerobot-train`` run inside ``training_seed(k)`` (None: lerobot-train's own
+# default, 1000): one bench run with ``--train_seeds`` reaches the runs whose callers pass no flags of it
+# (the world-model rounds, the ensemble, the value head) as well as ``bench.training_runs.train_args``.
+_TRAIN_SEED: ContextVar[int | None] = ContextVar("fbwm_train_seed", default=None)
+
+
+@contextmanager
+def training_seed(seed: int | None) -> Iterator[None]:
+    """Every ``run_lerobot_train`` inside the block gets ``--seed=<seed>`` unless its flags hold one."""
+    token = _TRAIN_SEED.set(seed)
+    try:
+        yield
+    finally:
+        _TRAIN_SEED.reset(token)
+
+
+def seeded_args(args: list[str]) -> list[str]:
+    """``args`` with ``--seed`` of the enclosing ``training_seed`` block appended (flags that set one win)."""
+    seed = _TRAIN_SEED.get()
+    if seed is None or any(a == "--seed" or a.startswith("--seed=") for a in args):
+        return list(args)
+    return [*args, f"--seed={seed}"]
+
+
 def run_lerobot_train(args: list[str], output_dir: Path, workers: int) -> Path:
-    """``lerobot-train <args>`` in process (the config parsed from the flags, ``--output_dir`` among them);
-    ``workers``: its ``--num_workers``. Returns the last checkpoint's ``pretrained_model``."""
+    """``lerobot-train <args>`` in process (the config parsed from the flags, ``--output_dir`` among them,
+    and ``--seed`` from an enclosing ``training_seed`` block); ``workers``: its ``--num_workers``. Returns
+    the last checkpoint's ``pretrained_model``."""
     import draccus
     from lerobot.configs.train import TrainPipelineConfig
     from lerobot.scripts.lerobot_train import train
@@ -35,7 +63,7 @@ def run_lerobot_train(args: list[str], output_dir: Path, workers: int) -> Path:
     register_third_party_plugins()
     if output_dir.exists():  # a run interrupted before its stage finished: lerobot-train refuses to reuse it
         shutil.rmtree(output_dir)
-    cfg = draccus.parse(TrainPipelineConfig, args=args)
+    cfg = draccus.parse(TrainPipelineConfig, args=seeded_args(args))
     # The loader worker takes a core: with torch's default one thread per core the two fight, and
     # OpenMP's spinning made the update 2x slower (2 cores, 1 worker: 0.41-0.46 s vs 0.19 s per update,
     # 200 steps in 130 s vs 91 s).

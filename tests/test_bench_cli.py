@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shlex
 from pathlib import Path
 
 import pytest
@@ -70,7 +71,7 @@ def test_every_preset_field_has_a_flag():
     preset_fields = {f.name for f in dataclasses.fields(BenchPreset)}
     assert {f.name for f in dataclasses.fields(PresetOverrides)} == preset_fields
     own = {f.name for f in dataclasses.fields(BenchConfig)} - preset_fields
-    assert own == {"output_dir", "preset", "task", "config", "analysis", "progress"}
+    assert own == {"output_dir", "preset", "task", "config", "analysis", "progress", "train_seeds"}
 
 
 def test_help_lists_the_flags_with_their_comments(capsys):
@@ -147,4 +148,4 @@ def test_readme_bench_commands_parse():
     assert len(lines) >= 4
     for line in lines:
         command = line.split("lerobot-fbwm-bench", 1)[1].split("#", 1)[0].split("`", 1)[0]
-        parse_config(command.split())
+        parse_config(shlex.split(command))  # as a shell reads it: --train_seeds='[0,1,2]' unquoted

@@ -8,7 +8,10 @@ Stages: collect in-distribution expert demos -> train fbwm (diffusion policy + w
 [rollout-data baselines] -> tune guidance on validation seeds -> evaluate every method ID and OOD
 (sigma = 0.1 rad) on the same seeded test starts -> the decomposition (oracle) rows -> results.json,
 report.md and plots. Finished
-stages are skipped when the command is re-run with the same --output_dir. Every preset value
+stages are skipped when the command is re-run with the same --output_dir. ``--train_seeds='[0,1,2]'``
+runs all of it once per training seed in ``<output_dir>/seed_<k>/`` (``lerobot-train --seed=k``; the
+same demos, validation and test seeds) and writes the aggregate over the seeds (``bench/aggregate.py``)
+at ``<output_dir>``; each seed resumes on its own. Every preset value
 (``BenchPreset``) can be overridden by its flag (lists as ``'[a,b]'``), or from a JSON file
 (``--config``); flags win over the file.
 """
@@ -90,6 +93,8 @@ class PresetOverrides:
     demo_style: str | None = None
     image_size: int | None = None
     image_policy_flags: list[str] | None = None
+    # lerobot-train --seed of every training run of a single run (default: lerobot-train's, 1000).
+    train_seed: int | None = None
 
     def overrides(self) -> dict[str, Any]:
         return {
@@ -114,6 +119,10 @@ class BenchConfig(PresetOverrides):
     analysis: Path | None = None
     # Progress bars (demo collection, rollout recording, tuning grid).
     progress: bool = True
+    # Training seeds, e.g. '[0,1,2]': one complete run per seed in <output_dir>/seed_<k>/ (lerobot-train
+    # --seed=k, the same demos and test seeds), then the aggregate over the seeds (results.json, report.md)
+    # at <output_dir>. Default: one run at <output_dir> with lerobot-train's default seed.
+    train_seeds: list[int] | None = None
 
     def __post_init__(self) -> None:
         if self.output_dir is None:
@@ -123,6 +132,13 @@ class BenchConfig(PresetOverrides):
         if self.task not in TASKS:
             raise ValueError(f"Unknown --task={self.task!r}; choose one of {sorted(TASKS)}.")
         self.output_dir = Path(self.output_dir)
+        if self.train_seeds is not None:
+            seeds = list(self.train_seeds)
+            if not seeds or len(set(seeds)) != len(seeds) or any(s < 0 for s in seeds):
+                raise ValueError(f"--train_seeds needs distinct seeds >= 0, got {seeds}.")
+            if self.train_seed is not None:
+                raise ValueError("Give --train_seed (one run) or --train_seeds (one run per seed), not both.")
+            self.train_seeds = seeds
 
     def resolved_preset(self) -> BenchPreset:
         """The preset with the ``--config`` file's overrides, then the flags'."""
@@ -134,17 +150,35 @@ class BenchConfig(PresetOverrides):
 
 
 def run_benchmark(cfg: BenchConfig, command: str) -> dict:
-    """Run the benchmark of ``cfg``, write results.json + report; returns the results."""
+    """Run the benchmark of ``cfg``, write results.json + report; returns the results (with
+    ``--train_seeds``: every seed's run in ``seed_<k>/``, then the aggregate, which it returns)."""
     preset = cfg.resolved_preset()
 
     from lerobot.utils.import_utils import register_third_party_plugins
 
     register_third_party_plugins()
+    output_dir = Path(cfg.output_dir)
+    if cfg.train_seeds is None:
+        return _run_one(cfg, preset, output_dir, command)
+    if preset.train_seed is not None:
+        raise ValueError(f"{cfg.config} sets train_seed; --train_seeds sets it per seed, so leave it out.")
+    from lerobot_fbwm.bench.aggregate import seed_dir, write_aggregate
+
+    for seed in cfg.train_seeds:
+        # A finished seed re-runs from its cached stages only (each "done earlier, skipped").
+        _run_one(cfg, preset.with_overrides(train_seed=seed), seed_dir(output_dir, seed), command)
+    aggregate = write_aggregate(output_dir, cfg.train_seeds, command)
+    print(aggregate["headline"])
+    print(f"wrote {output_dir / 'results.json'} and {output_dir / 'report.md'} (the aggregate)")
+    return aggregate
+
+
+def _run_one(cfg: BenchConfig, preset: BenchPreset, output_dir: Path, command: str) -> dict:
+    """One complete run of the benchmark in ``output_dir``: results.json, report and plots."""
     from lerobot_fbwm.bench.pipeline import Benchmark
     from lerobot_fbwm.bench.report import format_table, write_report
 
     analysis = Path(cfg.analysis).read_text().strip() if cfg.analysis else None
-    output_dir = Path(cfg.output_dir)
     results = Benchmark(cfg.task, cfg.preset, preset, output_dir, command, progress=cfg.progress).run()
     if analysis:
         results["analysis"] = analysis

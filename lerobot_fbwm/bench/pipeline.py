@@ -75,6 +75,7 @@ from lerobot_fbwm.rollouts import (
     PolicyEvaluator,
     RolloutRecorder,
 )
+from lerobot_fbwm.training import training_seed
 from lerobot_fbwm.value import SUCCESS_FEATURE
 
 # The decomposition rows each world-model variant (``<row>@<variant>``) runs with its own checkpoint.
@@ -668,6 +669,11 @@ class Benchmark:
 
     # ---------------------------------------------------------------- the whole run
     def run(self) -> dict[str, Any]:
+        """Every stage, each ``lerobot-train`` run with the preset's ``train_seed`` (``training_seed``)."""
+        with training_seed(self.preset.train_seed):
+            return self._run()
+
+    def _run(self) -> dict[str, Any]:
         p, run = self.preset, self.stages.run
         demos = run("collect_demos", self.collect_demos)
         training_data, training_flags = demos, []

@@ -132,6 +132,9 @@ class BenchPreset:
     image_size: int | None = None
     # lerobot-train --policy.* flags added on image tasks only (the vision encoder's size).
     image_policy_flags: list[str] = field(default_factory=list)
+    # lerobot-train --seed of every training run (model initialisation, data order); None: lerobot-train's
+    # default (1000). ``--train_seeds`` sets it per seed directory.
+    train_seed: int | None = None
 
     def with_overrides(self, **overrides: Any) -> BenchPreset:
         return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})

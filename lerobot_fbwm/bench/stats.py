@@ -1,4 +1,5 @@
-"""Statistics behind the benchmark report: success intervals, MSE reduction, weight shares, bounds, PCA,
+"""Statistics behind the benchmark report: success intervals, paired tests (per run and pooled over
+training seeds), their power and minimum detectable effect, MSE reduction, weight shares, bounds, PCA,
 tuning curves.
 
 Pure functions of plain numbers / numpy arrays, so the report can be rebuilt from ``results.json``
@@ -7,6 +8,7 @@ alone and every number in it is checkable by hand.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -94,9 +96,155 @@ def mcnemar_exact(outcomes_a: Sequence[int], outcomes_b: Sequence[int]) -> dict:
         raise ValueError(f"Paired outcomes differ in length: {len(outcomes_a)} vs {len(outcomes_b)}.")
     a_only = sum(1 for a, b in zip(outcomes_a, outcomes_b, strict=True) if a and not b)
     b_only = sum(1 for a, b in zip(outcomes_a, outcomes_b, strict=True) if b and not a)
+    return {
+        "a_only": a_only,
+        "b_only": b_only,
+        "episodes": len(outcomes_a),
+        "p_value": mcnemar_p(a_only, b_only),
+    }
+
+
+def mcnemar_p(a_only: int, b_only: int) -> float:
+    """The exact two-sided McNemar p of ``a_only`` against ``b_only`` discordant pairs:
+    ``min(1, 2 P[Bin(a_only + b_only, 1/2) <= min(a_only, b_only)])`` (1.0 without a discordant pair)."""
+    if a_only < 0 or b_only < 0:
+        raise ValueError(f"Discordant counts must be >= 0, got {a_only} and {b_only}.")
     discordant = a_only + b_only
     tail = sum(math.comb(discordant, k) for k in range(min(a_only, b_only) + 1)) / 2**discordant
-    return {"a_only": a_only, "b_only": b_only, "episodes": len(outcomes_a), "p_value": min(1.0, 2 * tail)}
+    return min(1.0, 2 * tail)
+
+
+# How the pooled test below is stratified, as the aggregate report states it.
+STRATIFIED_TEST = (
+    "exact McNemar on the discordant pairs pooled over the training seeds. For 1:1 matched pairs the "
+    "Cochran–Mantel–Haenszel test stratified by pair reduces to McNemar's, and under H0 every discordant "
+    "pair is a fair coin whatever its seed (the seeds' own success rates enter only through which pairs "
+    "are discordant), so the wins among all D discordant pairs are exactly Bin(D, 1/2) given D: pooling "
+    "the discordant pairs across seeds is the exact conditional test stratified by seed (and by pair)."
+)
+
+
+def pooled_mcnemar(strata: Sequence[tuple[Sequence[int], Sequence[int]]]) -> dict:
+    """The stratified exact test of A against B over strata (training seeds) of paired outcomes.
+
+    ``strata``: per seed, A's and B's outcomes on the same episodes. A's and B's discordant pairs are
+    summed over the seeds and tested with the exact McNemar test (``STRATIFIED_TEST`` says why that is
+    the exact stratified conditional test); the result equals ``mcnemar_exact`` on the concatenated pairs.
+    Returns ``a_only``, ``b_only``, ``episodes`` (pairs), ``strata`` and ``p_value``.
+    """
+    a_only = b_only = episodes = 0
+    for outcomes_a, outcomes_b in strata:
+        found = mcnemar_exact(outcomes_a, outcomes_b)
+        a_only, b_only = a_only + found["a_only"], b_only + found["b_only"]
+        episodes += found["episodes"]
+    return {
+        "a_only": a_only,
+        "b_only": b_only,
+        "episodes": episodes,
+        "strata": len(strata),
+        "p_value": mcnemar_p(a_only, b_only),
+    }
+
+
+def mean_sd(values: Sequence[float]) -> tuple[float, float | None]:
+    """Mean and sample standard deviation (n - 1 in the denominator) of per-seed values; the sd is None
+    for a single value (a spread needs two)."""
+    data = [float(v) for v in values]
+    if not data:
+        raise ValueError("mean_sd needs at least one value.")
+    mean = math.fsum(data) / len(data)
+    if len(data) < 2:
+        return mean, None
+    return mean, math.sqrt(math.fsum((v - mean) ** 2 for v in data) / (len(data) - 1))
+
+
+@functools.lru_cache(maxsize=64)
+def _critical_counts(pairs: int, alpha: float) -> np.ndarray:
+    """Per number of discordant pairs D = 0..pairs, the largest k with the exact two-sided McNemar
+    p(k, D - k) <= alpha (so the test rejects when min(wins, losses) <= k); -1 where none does."""
+    critical = np.full(pairs + 1, -1, dtype=np.int64)
+    for discordant in range(pairs + 1):
+        total, cumulative, term = 2**discordant, 0, 1
+        for k in range(discordant // 2 + 1):
+            cumulative += term  # C(D, k)
+            term = term * (discordant - k) // (k + 1)
+            if min(1.0, 2 * (cumulative / total)) > alpha:  # mcnemar_p's own arithmetic
+                break
+            critical[discordant] = k
+    critical.flags.writeable = False
+    return critical
+
+
+def _log_binomial(n: np.ndarray, k: np.ndarray, p: float, log_factorial: np.ndarray) -> np.ndarray:
+    """log P[Bin(n, p) = k] elementwise (``-inf`` where k > n), exact at p = 0 and p = 1."""
+    valid = (k >= 0) & (k <= n)
+    kk, rest = np.where(valid, k, 0), np.where(valid, n - k, 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_p, log_q = math.log(p) if p > 0 else -math.inf, math.log1p(-p) if p < 1 else -math.inf
+        terms = np.where(kk > 0, kk * log_p, 0.0) + np.where(rest > 0, rest * log_q, 0.0)
+    found = log_factorial[np.where(valid, n, 0)] - log_factorial[kk] - log_factorial[rest] + terms
+    return np.where(valid, found, -math.inf)
+
+
+def mcnemar_power(pairs: int, delta: float, discordance: float, alpha: float = 0.05) -> float:
+    """Exact power of the two-sided exact McNemar test at level ``alpha`` over ``pairs`` paired episodes
+    when the true success difference is ``delta`` (A - B, in rate units) and the discordance rate is
+    ``discordance``.
+
+    A pair is discordant with probability q = max(discordance, |delta|) (a difference |delta| needs at
+    least that many discordant pairs), and a discordant pair is a win with probability
+    (1 + |delta| / q) / 2, so that P(win) - P(loss) = delta. The number discordant is D ~ Bin(pairs, q),
+    the wins given D are Bin(D, (1 + |delta| / q) / 2), and the test rejects where its exact p <= alpha;
+    the power sums those probabilities exactly (terms below 1e-16 left out).
+    """
+    if pairs < 0 or not 0 <= discordance <= 1 or not -1 <= delta <= 1:
+        raise ValueError(
+            f"Need pairs >= 0, discordance in [0, 1], delta in [-1, 1]; got {pairs}, {discordance}, {delta}."
+        )
+    effect = abs(delta)
+    q = max(discordance, effect)
+    if pairs == 0 or q == 0:
+        return 0.0
+    win = (1.0 + effect / q) / 2.0
+    log_factorial = np.concatenate([[0.0], np.cumsum(np.log(np.arange(1, pairs + 1, dtype=np.float64)))])
+    counts = np.arange(pairs + 1)
+    weight = np.exp(_log_binomial(np.full(pairs + 1, pairs), counts, q, log_factorial))
+    critical = _critical_counts(pairs, float(alpha))
+    keep = (weight > 1e-16) & (critical >= 0)
+    if not keep.any():
+        return 0.0
+    discordant, k = counts[keep][:, None], critical[keep][:, None]
+    wins = np.arange(int(discordant.max()) + 1)[None, :]
+    probability = np.exp(_log_binomial(discordant, wins, win, log_factorial))
+    rejects = (wins <= discordant) & ((wins <= k) | (wins >= discordant - k))
+    return float(min(1.0, (weight[keep] * (probability * rejects).sum(axis=1)).sum()))
+
+
+# The aggregate report's design: two-sided exact McNemar at 5 %, power 80 %, a 0.1-point grid.
+MDE_ALPHA, MDE_POWER, MDE_STEP = 0.05, 0.8, 0.001
+# What an observed discordance of 0 (all pairs tied) means for the minimum detectable effect.
+ALL_TIES_CONVENTION = "no pair discordant, so d = Δ is taken: the best case, every discordant pair a win"
+
+
+def minimum_detectable_effect(
+    pairs: int,
+    discordance: float,
+    alpha: float = MDE_ALPHA,
+    power: float = MDE_POWER,
+    step: float = MDE_STEP,
+) -> float | None:
+    """The smallest difference Δ (rate units, on a grid of ``step``) that the exact two-sided McNemar
+    test at ``alpha`` detects with at least ``power`` over ``pairs`` pairs at the observed
+    ``discordance`` rate (``mcnemar_power``; a discordance of 0 gives d = Δ, ``ALL_TIES_CONVENTION``).
+    None when no Δ <= 1 reaches ``power`` (too few pairs: the test needs 6 discordant pairs at 5 %).
+    """
+    if not 0 < step <= 1:
+        raise ValueError(f"`step` must be in (0, 1], got {step}.")
+    for index in range(1, int(round(1 / step)) + 1):
+        delta = round(index * step, 12)
+        if mcnemar_power(pairs, delta, discordance, alpha) >= power:
+            return delta
+    return None
 
 
 def white_residual_reduction(gain_dt: float | Sequence[float], chunks_per_episode: Sequence[int]) -> float:
