@@ -115,7 +115,33 @@ def item_trains(item: pytest.Item) -> bool:
 SLOW_TIMEOUT_S = 1800
 
 
+# Files whose tests take minutes (a bench run or a trained checkpoint in a module fixture, soak runs, DDP
+# launches), longest first: pytest-xdist hands out whole files in collection order (``--dist loadfile``),
+# so starting these first lets the other workers take the short files meanwhile instead of waiting at the
+# end for the one worker that drew the longest file. Only the order depends on this list.
+LONG_FILES = (
+    "test_bench_pipeline.py",
+    "test_bench_regime.py",
+    "test_soak.py",
+    "test_bench_seeds.py",
+    "test_record_rollout_e2e.py",
+    "test_examples.py",
+    "test_train_cli.py",
+    "test_distributed_train.py",
+    "test_online_wm.py",
+    "test_world_model_ensemble.py",
+    "test_eval_e2e.py",
+    "test_own_dataset.py",
+)
+
+
+def _file_rank(item: pytest.Item) -> int:
+    name = item.path.name
+    return LONG_FILES.index(name) if name in LONG_FILES else len(LONG_FILES)
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    items.sort(key=_file_rank)  # stable: the tests of a file keep their order
     for item in items:
         if item.get_closest_marker("slow") is None and item_trains(item):
             item.add_marker(pytest.mark.slow)

@@ -29,7 +29,9 @@ pytestmark = pytest.mark.slow
 FPS = 10
 IMAGE = 32  # the smallest size the policy's ResNet accepts; keeps rendering and training cheap
 CAMERAS = f"{{head: {{width: {IMAGE}, height: {IMAGE}}}, wrist: {{width: {IMAGE}, height: {IMAGE}}}}}"
-WATCHDOG_S = 0.5
+# The robot's state watchdog: long enough that a bridge starved of CPU by the other test workers for a
+# moment does not trip it, short enough to show a kill is detected within it.
+WATCHDOG_S = 1.0
 
 
 def _robot_flags(bridge: SimBridgeProcess) -> list[str]:
@@ -249,6 +251,7 @@ def test_killing_the_bridge_mid_rollout_fails_fast_and_keeps_saved_episodes(chec
         bridge.stop()
 
     text = str(err.value)
+    assert killed_at, f"The robot gave up before the bridge was killed: {text}"
     assert f"tcp://127.0.0.1:{bridge.state_port}" in text and "stopped commanding" in text
     # Detected (and commanding stopped) by the receiver thread within the watchdog time, even if the
     # control loop was inside a slow policy call at that moment.
