@@ -266,3 +266,19 @@ class FolderHub:
 
 def read_json(path: Path) -> dict:
     return json.loads(Path(path).read_text())
+
+
+# lerobot-fbwm-bench's quick preset in a seconds-scale form (two demos, two training steps, two episodes):
+# the base of the tiny bench runs of the tests, which add the stages they check.
+TINY_BENCH = [
+    "--preset=quick",
+    "--task=r1lite_pick_place",
+    "--num_demos=2",
+    "--train_steps=2",
+    "--batch_size=8",
+    "--eval_episodes=2",
+    "--validation_episodes=2",
+    "--eval_batch_size=2",
+    "--guidance_strengths=[0,0.1]",
+    "--calibration_episodes=2",
+]

@@ -8,24 +8,16 @@ import re
 import pytest
 
 from lerobot_fbwm.bench.cli import run_bench
+from tests.fbwm_helpers import TINY_BENCH
 
 pytestmark = pytest.mark.slow
 
 TINY = [
-    "--preset=quick",
-    "--task=r1lite_pick_place",
-    "--num_demos=2",
-    "--train_steps=2",
-    "--batch_size=8",
-    "--eval_episodes=2",
-    "--validation_episodes=2",
-    "--eval_batch_size=2",
-    "--guidance_strengths=[0,0.1]",
+    *TINY_BENCH,
     "--rollout_baselines=true",
     "--rollout_checkpoints=2",
     "--rollout_episodes=2",
     "--retrain_steps=2",
-    "--calibration_episodes=2",
     "--oracle_candidates=3",
     "--wm_data_episodes=2",
     "--online_rounds=1",

@@ -13,21 +13,13 @@ from lerobot_fbwm.bench.cli import parse_config, run_bench
 from lerobot_fbwm.bench.presets import PRESETS
 from lerobot_fbwm.bench.training_runs import train_args
 from lerobot_fbwm.training import seeded_args, training_seed
+from tests.fbwm_helpers import TINY_BENCH
 
 # The pipeline test's tiny bench without the stages that do not change with the seed: no rollout
 # baselines, world-model data, online rounds, ensemble or value rows; Monte-Carlo rows on 2 episodes.
 SMALL = [
-    "--preset=quick",
-    "--task=r1lite_pick_place",
-    "--num_demos=2",
-    "--train_steps=2",
-    "--batch_size=8",
-    "--eval_episodes=2",
-    "--validation_episodes=2",
-    "--eval_batch_size=2",
-    "--guidance_strengths=[0,0.1]",
+    *TINY_BENCH,
     "--rollout_baselines=false",
-    "--calibration_episodes=2",
     "--oracle_candidates=2",
     "--value_episodes=0",
     "--mc_episodes=2",

@@ -46,7 +46,7 @@ from lerobot_fbwm.bench.stats import (
     pooled_mcnemar,
     summary_from_counts,
 )
-from lerobot_fbwm.bench.tables import markdown_table
+from lerobot_fbwm.bench.tables import command_section, markdown_table
 
 SEED_DIR = "seed_{}"
 _SEED_DIR_PATTERN = re.compile(r"^seed_(\d+)$")
@@ -438,12 +438,7 @@ def format_report(results: AggregateResults) -> str:
         )
     lines += [
         "",
-        "## Command",
-        "",
-        "```bash",
-        str(results["command"]),
-        "```",
-        "",
+        *command_section(str(results["command"])),
         "## Seeds",
         "",
         f"- Training seeds (`lerobot-train --seed`): `{seeds}`, each a complete run in its directory:",

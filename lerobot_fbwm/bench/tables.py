@@ -309,3 +309,8 @@ RANKING_DIAGNOSTIC_COLUMNS = [
     Column("AUROC mean E", _diagnostic_cell("auroc_failure_energy", "mean_along_episode")),
     Column("AUROC start E", _diagnostic_cell("auroc_failure_energy", "start")),
 ]
+
+
+def command_section(command: str) -> list[str]:
+    """A report's "Command" section: the command that wrote it, as a bash block."""
+    return ["## Command", "", "```bash", command, "```", ""]
