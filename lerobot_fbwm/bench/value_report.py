@@ -299,11 +299,17 @@ def section_value(results: Mapping[str, Any]) -> list[str]:
     if rows:
         base = {"label": "— (Base, `guidance=off`)", **(results["methods"].get("base") or {})}
         entries = [base, *({**row, "label": row.get("label", n)} for n, row in rows.items())]
+        baselines = any(n.partition("@")[0] not in DEPLOYABLE_VALUE_ROWS for n in rows)
         lines += [
             "Value rows on every test seed (McNemar against Base on the same episodes): sample-and-rank by −V "
             "over the policy's own samples and over noisy copies (`--policy.energy=value "
             "--policy.num_candidates=N [--policy.candidate_noise=σ]`), Ours' guidance with the value's energy "
-            "(tuned on validation seeds), and the rollout-data baselines retrained on the same rollouts.",
+            "(tuned on validation seeds)"
+            + (
+                ", and the rollout-data baselines retrained on the same rollouts."
+                if baselines
+                else "; the rollout-data baselines on the same rollouts were not run (`--value_baselines=false`)."
+            ),
             "",
             render(VALUE_ROW_COLUMNS, entries),
             "",
