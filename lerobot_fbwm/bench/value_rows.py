@@ -83,7 +83,7 @@ VALUE_ROW_LABELS[VALUE_ORACLE_ROW] = "policy's N samples, learned value of the t
 
 def value_stage_names() -> list[str]:
     """The stages of ``ValueStages.run``, in order: the rollouts, then per variant its merge, training,
-    two calibrations, the two rank rows, the perfect-model row and Ours + value (tune, two evaluations),
+    two calibrations, the rank rows (``RANK_VALUE_ROWS``), the perfect-model row and Ours + value (tune, two evaluations),
     two evaluations a row."""
     names = ["record_value_rollouts"]
     for variant in VALUE_VARIANTS:
