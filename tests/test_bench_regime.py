@@ -24,6 +24,11 @@ TINY_REGIME = [
     "--rollout_baselines=false",
     "--calibration_episodes=1",
     "--oracle_candidates=2",
+    # The preset's value stages at a seconds scale too (its 100 rollouts per split and 1000-step value and
+    # baseline retraining made this the suite's longest file).
+    "--value_episodes=2",
+    "--value_steps=2",
+    "--retrain_steps=2",
 ]
 
 
