@@ -27,8 +27,8 @@ def loader_workers(steps: int) -> int:
 
 
 # The training seed of every ``lerobot-train`` run inside ``training_seed(k)`` (None: lerobot-train's own
-# default, 1000): one bench run with ``--train_seeds`` reaches the runs whose callers pass no flags of it
-# (the world-model rounds, the ensemble, the value head) as well as ``bench.training_runs.train_args``.
+# default, 1000): a bench run with ``--train_seeds`` sets it once around all its stages, so it reaches the
+# policy runs, the world-model rounds, the ensemble and the value head alike.
 _TRAIN_SEED: ContextVar[int | None] = ContextVar("fbwm_train_seed", default=None)
 
 

@@ -50,10 +50,13 @@ def test_train_seeds_flag_parses_and_refuses_bad_lists(tmp_path):
 def test_every_training_run_gets_the_seed_and_the_default_run_none():
     preset = PRESETS["quick"]
     dataset = ("local/demos", Path("data"))
-    # The single default run passes no --seed: lerobot-train's default, as before.
-    assert not [a for a in train_args(dataset, Path("out"), 10, preset) if a.startswith("--seed")]
-    assert "--seed=2" in train_args(dataset, Path("out"), 10, preset.with_overrides(train_seed=2))
-    # The runs that take no preset (world-model rounds, ensemble, value head) get it from the scope.
+    # The flags hold no --seed: the pipeline's training_seed block adds it to every run, and without one
+    # (the single default run) lerobot-train keeps its default, as before.
+    args = train_args(dataset, Path("out"), 10, preset.with_overrides(train_seed=2))
+    assert not [a for a in args if a.startswith("--seed")]
+    assert seeded_args(args) == args
+    with training_seed(2):
+        assert seeded_args(args) == [*args, "--seed=2"]
     flags = ["--steps=2"]
     assert seeded_args(flags) == flags
     with training_seed(4):

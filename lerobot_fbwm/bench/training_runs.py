@@ -17,8 +17,8 @@ from lerobot_fbwm.training import loader_workers, run_lerobot_train
 def train_args(
     dataset: tuple[str, Path], output_dir: Path, steps: int, preset: BenchPreset, extra: Sequence[str] = ()
 ) -> list[str]:
-    """The ``lerobot-train`` flags of one bench training run (``--seed`` where the preset has a
-    ``train_seed``; None keeps lerobot-train's default)."""
+    """The ``lerobot-train`` flags of one bench training run. Its ``--seed`` comes from the pipeline's
+    ``training.training_seed`` block, which reaches every training run of a stage."""
     # Intermediate checkpoints feed the rollout-data baselines (also when those run in a later resume).
     save_freq = max(1, steps // max(1, preset.rollout_checkpoints))
     return [
@@ -38,7 +38,6 @@ def train_args(
         "--env_eval_freq=0",
         "--wandb.enable=false",
         f"--output_dir={output_dir}",
-        *([] if preset.train_seed is None else [f"--seed={preset.train_seed}"]),
         *extra,
     ]
 
