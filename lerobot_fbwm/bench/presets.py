@@ -172,11 +172,11 @@ CPU_POLICY_FLAGS = [
 REGIME_IMAGE_FLAGS = ["--policy.crop_shape=[56,56]"]
 
 PRESETS: dict[str, BenchPreset] = {
-    # Quick: 100 demos x 4000 steps (r1lite pick_place, test seeds, guidance off: ID / OOD 0.50 / 0.45 at
-    # 40 x 2000 in 6.6 min, 0.90 / 0.70 at 100 x 4000 in 10.9 min on 2 cores; training is data-bound).
+    # Quick: the main job, sized to a quarter of an hour on 2 cores. 100 demos, because training is bound by
+    # the data, not the steps; 3000 steps, because training is most of the job's time.
     "quick": BenchPreset(
         num_demos=100,
-        train_steps=4000,
+        train_steps=3000,
         batch_size=32,
         eval_episodes=20,
         validation_episodes=10,
@@ -190,8 +190,9 @@ PRESETS: dict[str, BenchPreset] = {
         betas=[0.5],
         rollout_baselines=False,
         policy_flags=CPU_POLICY_FLAGS,
-        # One batch of Monte-Carlo rows per split keeps the main job's time.
-        mc_episodes=10,
+        # The oracle rows (decomposition and Monte-Carlo) on the first 8 test seeds of each split, one batch:
+        # with 16 candidates per decision they cost more per episode than all the method rows together.
+        oracle_episodes=8,
     ),
     "full": BenchPreset(
         num_demos=100,
