@@ -19,7 +19,12 @@ RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 COMMITTED = sorted(RESULTS.glob("*/results.json"))
 # Reports whose report.md the current renderer wrote (the older ones predate the rollout-MSE target's
 # white-residual reference, so their target row reads as it was then).
-RERENDERED = ("regime_fetch_pick_place", "regime_fetch_pick_place_images")
+RERENDERED = (
+    "regime_fetch_pick_place",
+    "regime_fetch_pick_place_images",
+    "regime_fetch_pick_place_value",
+    "regime_r1lite_pick_place_value",
+)
 
 
 def tables(markdown: str) -> list[str]:

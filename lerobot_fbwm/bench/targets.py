@@ -21,6 +21,8 @@ _TOLERANCE = 1e-9
 
 MET, MISSED, NOT_EVALUATED, INCONCLUSIVE = "MET", "MISSED", "NOT EVALUATED", "INCONCLUSIVE"
 STATUSES = (MET, MISSED, INCONCLUSIVE, NOT_EVALUATED)
+# A target that asks for a number to be measured, not for it to reach a bound (the oracle's headroom).
+MEASURED = "MEASURED"
 # A success comparison says nothing about guidance when the base policy fails in distribution.
 MIN_BASE_ID_SUCCESS = 0.5
 
@@ -76,7 +78,8 @@ def _rate(methods: Mapping[str, dict], key: str, split: str) -> float | None:
 
 @dataclass(frozen=True)
 class TargetCheck:
-    """One target: its status (MET / MISSED / INCONCLUSIVE / NOT EVALUATED), the numbers, the gap."""
+    """One target: its status (MET / MISSED / INCONCLUSIVE / NOT EVALUATED / MEASURED), the numbers, the
+    gap."""
 
     name: str
     status: str

@@ -17,7 +17,7 @@ from lerobot_fbwm.bench.tables import (
     render,
     success_cell,
 )
-from lerobot_fbwm.bench.targets import _TOLERANCE, MET, MISSED, NOT_EVALUATED, TargetCheck
+from lerobot_fbwm.bench.targets import _TOLERANCE, MEASURED, MET, MISSED, NOT_EVALUATED, TargetCheck
 
 # Targets of the value rows, as fractions.
 VALUE_GAIN_OVER_BASE = 0.15
@@ -112,7 +112,7 @@ def value_targets(results: Mapping[str, Any]) -> list[TargetCheck]:
         checks.append(
             TargetCheck(
                 "Monte-Carlo own-sample headroom (OOD)",
-                MET,
+                MEASURED,
                 f"rank_mc_oracle {own:.2f} vs Base {base_mc:.2f} on {fmt(base_oracle.get('episodes'))} "
                 f"episodes: {100 * headroom:+.0f} points",
             )
