@@ -10,20 +10,25 @@ the learned success value, with its exact McNemar p against Base on the same sta
 perfect world model would add OOD (the best simulator-oracle row with the paper's energy minus Base on
 the oracle's starts; bench/targets.py, ``oracle_headroom``), and the headroom of ranking the policy's own
 samples by their Monte-Carlo outcome (``rank_mc_oracle``, where the report has it).
+
+A folder whose ``results.json`` is a training-seed aggregate (``--train_seeds``, bench/aggregate.py) gives
+one row of pooled numbers: every rate over all seeds' episodes, each p the exact McNemar test on the pairs
+pooled over the seeds, each headroom a row's pooled rate minus Base's on the same pairs.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from lerobot_fbwm.bench.methods import METHODS
-from lerobot_fbwm.bench.schema import load_results
+from lerobot_fbwm.bench.schema import check_aggregate, is_aggregate, load_results
 from lerobot_fbwm.bench.stats import mcnemar_exact
-from lerobot_fbwm.bench.targets import oracle_headroom
+from lerobot_fbwm.bench.targets import OUTCOME_ORACLE_PREFIX, oracle_headroom
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
@@ -46,8 +51,9 @@ VALUE_GUIDED = {
 }
 
 
-def regime(results: Mapping[str, Any]) -> str:
-    """The preset, its demos, what the run added to the world model, and the test episodes per split."""
+def regime(results: Mapping[str, Any], seeds: int | None = None) -> str:
+    """The preset, its demos, what the run added to the world model, and the test episodes per split
+    (times the training seeds of an aggregate)."""
     preset = results["config"]["preset"]
     parts = [results["preset"]]
     if results["regime"]:
@@ -64,7 +70,8 @@ def regime(results: Mapping[str, Any]) -> str:
         parts.append(f"{len(variants['online']['rounds'])} online-WM rounds")
     if variants.get("ensemble"):
         parts.append(f"{variants['ensemble']['members']}-WM ensemble")
-    parts.append(f"{results['methods']['base']['ood']['episodes']} episodes")
+    episodes = results["methods"]["base"]["ood"]["episodes"]
+    parts.append(f"{episodes} episodes" if seeds is None else f"{seeds} training seeds × {episodes} episodes")
     return ", ".join(parts)
 
 
@@ -152,10 +159,70 @@ def table_row(results: Mapping[str, Any]) -> list[str]:
     ]
 
 
+def _pooled(split: Mapping[str, Any]) -> float:
+    return split["pooled"]["rate"]
+
+
+def aggregate_row(results: Mapping[str, Any], first_seed: Mapping[str, Any]) -> list[str]:
+    """``table_row`` for a training-seed aggregate; ``first_seed``: its first seed's results (the config)."""
+    candidates = first_seed["oracle_config"]["candidates"] if first_seed["oracle_config"] else 0
+    guided = []
+    for key, row in results["methods"].items():
+        if key in METHODS and METHODS[key].guided:
+            guided.append((method_label(key, row), row))
+    for key, row in results["oracle"].items():
+        if not row["oracle"]:
+            guided.append((rank_label(key, row, candidates), row))
+    for key, row in results["value"].items():
+        name, _, variant = key.partition("@")
+        if name in VALUE_GUIDED and not row["oracle"]:
+            guided.append(
+                (VALUE_GUIDED[name].format(n=candidates, m=candidates - 1) + f" ({variant} starts)", row)
+            )
+    guided = [(label, row) for label, row in guided if "ood" in row and "id" in row]
+    label, best = max(guided, key=lambda item: (_pooled(item[1]["ood"]), _pooled(item[1]["id"])))
+    energy_oracles = [
+        (name, row)
+        for name, row in results["oracle"].items()
+        if row["oracle"] and not name.startswith(OUTCOME_ORACLE_PREFIX) and "ood" in row
+    ]
+    room = "—"
+    if energy_oracles:
+        name, row = max(energy_oracles, key=lambda item: item[1]["ood"]["vs_base"]["difference"])
+        room = (
+            f"{100 * row['ood']['vs_base']['difference']:+.0f} points ({rank_label(name, row, candidates)})"
+        )
+    outcome = "—"
+    if "ood" in (mc := results["oracle"].get("rank_mc_oracle") or {}):
+        versus = mc["ood"]["vs_base"]
+        outcome = f"{100 * versus['difference']:+.0f} points (p = {versus['p_value']:.2g})"
+    base = results["methods"]["base"]
+    return [
+        results["task"],
+        regime(first_seed, seeds=len(results["train_seeds"])),
+        f"{_pooled(base['id']):.2f} / {_pooled(base['ood']):.2f}",
+        f"{label}: {_pooled(best['id']):.2f} / {_pooled(best['ood']):.2f} "
+        f"(p = {best['ood']['vs_base']['p_value']:.2g})",
+        room,
+        outcome,
+    ]
+
+
+def report_row(path: Path) -> tuple[str, list[str]]:
+    """A committed report's task and table row: a single run, or a training-seed aggregate."""
+    raw = json.loads(path.read_text())
+    if not is_aggregate(raw):
+        results = load_results(path)
+        return results["task"], table_row(results)
+    results = check_aggregate(raw, str(path))
+    first = path.parent / results["seed_dirs"][str(results["train_seeds"][0])] / "results.json"
+    return results["task"], aggregate_row(results, load_results(first))
+
+
 def results_table(results_dir: Path = RESULTS) -> str:
-    reports = [load_results(path) for path in sorted(results_dir.glob("*/results.json"))]
+    found = [report_row(path) for path in sorted(results_dir.glob("*/results.json"))]
     # Grouped by task; within a task, the report folders' order (full, quick..., regime).
-    rows = [table_row(results) for results in sorted(reports, key=lambda r: r["task"])]
+    rows = [row for _, row in sorted(found, key=lambda item: item[0])]
     lines = ["| " + " | ".join(HEADERS) + " |", "|" + "---|" * len(HEADERS)]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
     return "\n".join(lines)

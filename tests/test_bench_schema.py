@@ -42,6 +42,12 @@ def tables(markdown: str) -> list[str]:
 def test_every_committed_report_is_in_the_current_schema():
     assert len(COMMITTED) >= 2
     for path in COMMITTED:
+        raw = json.loads(path.read_text())
+        if schema.is_aggregate(raw):  # a --train_seeds run: the aggregate and each seed's own run
+            found = schema.check_aggregate(raw, str(path))
+            for seed_dir in found["seed_dirs"].values():
+                schema.load_results(path.parent / seed_dir / "results.json")
+            continue
         results = schema.load_results(path)
         assert results["schema_version"] == schema.SCHEMA_VERSION, path
 

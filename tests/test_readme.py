@@ -4,6 +4,7 @@ figure and links (and those of the docs it links) resolve."""
 from __future__ import annotations
 
 import importlib.util
+import json
 import re
 from pathlib import Path
 
@@ -68,6 +69,39 @@ def test_the_readme_table_is_the_generated_one():
         "| fetch_pick_place | regime, 40 varied demos, state, 100 episodes | 0.56 / 0.32 | "
         "Ours: 0.63 / 0.34 (p = 0.77) | +4 points (rank 16 samples) | — |" in rows
     )
+
+
+def test_a_training_seed_aggregate_gets_one_row_of_pooled_numbers(tmp_path):
+    from lerobot_fbwm.bench import aggregate
+    from lerobot_fbwm.bench.stats import mcnemar_exact
+
+    module = _results_table_module()
+    single = ROOT / "docs" / "results" / "regime_r1lite_pick_place_value" / "results.json"
+    first = json.loads(single.read_text())
+    second = json.loads(single.read_text())
+    second["config"]["preset"]["train_seed"] = 1
+    second["methods"]["ours"]["ood"]["outcomes"] = [1] * len(first["methods"]["ours"]["ood"]["outcomes"])
+    seeds = tmp_path / "results" / "seeds"
+    for seed, run in ((0, first), (1, second)):
+        (seeds / f"seed_{seed}").mkdir(parents=True)
+        (seeds / f"seed_{seed}" / "results.json").write_text(json.dumps(run))
+    assert aggregate.main([str(seeds)]) == 0
+    (tmp_path / "results" / "single").mkdir()
+    (tmp_path / "results" / "single" / "results.json").write_text(single.read_text())
+
+    rows = [line.split(" | ") for line in module.results_table(tmp_path / "results").splitlines()[2:]]
+    assert len(rows) == 2
+    pooled = next(row for row in rows if "training seeds" in row[1])
+    alone = next(row for row in rows if "training seeds" not in row[1])
+    assert pooled[1].endswith("2 training seeds × 100 episodes") and alone[1].endswith(", 100 episodes")
+    assert pooled[2] == alone[2] == "0.53 / 0.50"  # Base is the same run twice
+    # Ours: the second seed succeeds everywhere OOD, so it is the best guided row, with the pooled pairs' p.
+    ours, base = first["methods"]["ours"], first["methods"]["base"]
+    ood = (sum(ours["ood"]["outcomes"]) + 100) / 200
+    p = mcnemar_exact(ours["ood"]["outcomes"] + [1] * 100, base["ood"]["outcomes"] * 2)["p_value"]
+    assert pooled[3] == f"Ours: {ours['id']['rate']:.2f} / {ood:.2f} (p = {p:.2g})"
+    # The headrooms are differences on the same pairs: equal to the single run's, with the pooled p.
+    assert pooled[4] == alone[4] and pooled[5].startswith(alone[5].split(" (")[0])
 
 
 def test_a_stale_table_is_reported(tmp_path, monkeypatch, capsys):
