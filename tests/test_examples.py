@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 # Every test here runs an example script end to end in a fresh interpreter (10-40 s each on 2 cores):
@@ -246,3 +247,63 @@ def test_guidance_settings_compares_off_and_the_defaults_on_shared_seeds(sim_che
     gated = report["settings"]["defaults, guidance on, 0.95 gate"]
     assert 0.0 <= gated["gate_active_id"] <= 1.0 and report["settings"]["off"]["gate_active_id"] is None
     assert "defaults, guidance on" in stdout
+
+
+def test_candidate_ranking_metrics_read_the_first_ranked_candidate_and_the_within_auroc():
+    from examples.candidate_scorer_probe import candidate_features, ranking_metrics
+    from lerobot_fbwm.bench.oracle import MonteCarloDecision
+
+    success = np.array([[1, 0, 0, 1], [0, 0, 0, 0], [1, 1, 1, 1], [0, 1, 0, 0]], float)
+    scores = np.array([[0.9, 0.1, 0.2, 0.3], [1, 0, 0, 0], [0, 0, 0, 1], [0.5, 0.4, 0.6, 0.1]])
+    found = ranking_metrics(success, scores)
+    # Mixed: decisions 0 and 3; ranked first: candidate 0 (succeeds), then 2 (fails). All four: 1, 0, 1, 0.
+    assert found["mixed_decisions"] == 2
+    assert found["top1_success_mixed"] == 0.5 and found["top1_success_all"] == 0.5
+    # Within AUROC: decision 0, both successes outscore both failures (1); decision 3, the success beats
+    # one failure of three (1/3).
+    assert found["within_auroc_mixed"] == pytest.approx(2 / 3)
+    assert ranking_metrics(success[1:3], scores[1:3])["top1_success_mixed"] is None
+
+    decision = MonteCarloDecision(
+        success=np.array([1.0, 0.0, 1.0]),
+        steps=np.array([3.0, np.inf, 4.0]),
+        learned_energy=np.zeros(3),
+        value=None,
+        chosen=0,
+        latent=np.array([1.0, 2.0]),
+        predicted=np.array([[1.5, 2.0], [1.0, 1.0], [0.0, 2.0]]),
+        chunks=np.arange(12.0).reshape(3, 2, 2),
+    )
+    features, labels = candidate_features([decision])
+    assert features.shape == (3, 2 + 2 + 4 + 4) and labels.tolist() == [1.0, 0.0, 1.0]
+    assert features[1, :4].tolist() == [1.0, 2.0, 0.0, -1.0]  # z_t, then z_pred - z_t
+    assert features[0, 4:8].abs().sum() == 0 and features[2, 4:8].tolist() == [8.0] * 4  # A - A_0
+
+
+def test_candidate_scorer_probe_labels_the_value_seeds_and_reads_every_scorer(sim_checkpoints, tmp_path):
+    checkpoint = sim_checkpoints[("r1lite_sim", "pick_place")]["checkpoint"]
+    output = tmp_path / "probe.json"
+    argv = [
+        f"--checkpoint={checkpoint}",
+        "--train_episodes=2",
+        "--held_out_episodes=2",
+        "--batch_size=2",
+        "--candidates=3",
+        "--epochs=3",
+        f"--output={output}",
+    ]
+    stdout = _run_example("candidate_scorer_probe.py", argv, tmp_path)
+    report = json.loads(output.read_text())
+    # The value's perturbed starts, never validation or test seeds.
+    assert report["train_seeds"] == [75000, 75001] and report["held_out_seeds"] == [75002, 75003]
+    assert report["train_decisions"] > 0 and report["held_out_decisions"] > 0
+    scorers = report["scorers"]
+    assert {"candidate 0 (the policy's sample)", "-E_ctrl (learned energy)", "MLP on MC labels (BCE)"} <= set(
+        scorers
+    )
+    assert (
+        scorers["MLP on MC labels (listwise), its training decisions"]["decisions"]
+        == report["train_decisions"]
+    )
+    assert scorers["MLP on MC labels (BCE)"]["decisions"] == report["held_out_decisions"]
+    assert "top-1 success" in stdout

@@ -739,6 +739,12 @@ class MonteCarloDecision:
     learned_energy: np.ndarray  # (N,) the learned energy (E_ctrl, or the method's)
     value: np.ndarray | None  # (N,) V(z_pred(A)) where the policy has a value
     chosen: int
+    # With ``keep_candidates``: what a candidate-level scorer would see (training data for one, and the
+    # probe examples/candidate_scorer_probe.py): z_t, z_pred(A) (N, D) and the executed chunks (N, T_a, A),
+    # normalised.
+    latent: np.ndarray | None = None
+    predicted: np.ndarray | None = None
+    chunks: np.ndarray | None = None
 
 
 class MonteCarloRanker(SimulatorRanker):
@@ -757,12 +763,13 @@ class MonteCarloRanker(SimulatorRanker):
         horizon_chunks: int | None = None,
         noise_seed: int = 0,
         max_rows: int = MC_MAX_ROWS,
+        keep_candidates: bool = False,
     ):
         super().__init__(policy, vector_env, env_config, env_processors, preprocessor, postprocessor, "true")
         if draws < 1:
             raise ValueError(f"mc_draws must be >= 1, got {draws}.")
         self.continuation, self.draws, self.horizon_chunks = continuation, draws, horizon_chunks
-        self.noise_seed, self.max_rows = noise_seed, max_rows
+        self.noise_seed, self.max_rows, self.keep_candidates = noise_seed, max_rows, keep_candidates
         self.mc_decisions: list[MonteCarloDecision] = []
 
     def __call__(self, guide: FeedbackGuide, candidates: Tensor, energies: Tensor) -> Tensor:
@@ -780,10 +787,18 @@ class MonteCarloRanker(SimulatorRanker):
         ]
         truth = self.encode(observations).to(energies)
         true_energy = control_energy(truth, guide.memory, guide.weights()).reshape(len(active), num)
-        value = None
-        if guide.value is not None:
+        value = predicted = None
+        if guide.value is not None or self.keep_candidates:
             predicted = guide.predict(guide.latent[rows], guide.guidance_correction()[rows], flat)
+        if guide.value is not None:
             value = guide.value(predicted).reshape(len(active), num).cpu().numpy()
+        kept: dict[str, np.ndarray] = {}
+        if self.keep_candidates:
+            kept = {
+                "latent": guide.latent[rows].detach().cpu().numpy(),
+                "predicted": predicted.detach().reshape(len(active), num, -1).cpu().numpy(),
+                "chunks": executed.detach().reshape(len(active), num, *executed.shape[1:]).cpu().numpy(),
+            }
         # Continuations: row-major (live row, candidate, draw), in slices of at most ``max_rows`` shadow
         # envs; every slice re-creates this decision's generators, so all rows see the same noise.
         decision = len(self.mc_decisions)
@@ -829,6 +844,7 @@ class MonteCarloRanker(SimulatorRanker):
                     learned_energy=energies[row].cpu().numpy(),
                     value=None if value is None else value[i],
                     chosen=int(order[0]),
+                    **{key: found[i] for key, found in kept.items()},
                 )
             )
         return scores
@@ -880,9 +896,11 @@ def evaluate_mc_rows(
     draws: int = 1,
     horizon_chunks: int | None = None,
     rows: Sequence[OracleRow] = tuple(MC_ROWS.values()),
+    keep_candidates: bool = False,
 ) -> dict[str, dict[str, Any]]:
     """The Monte-Carlo rows on ``seeds`` of ``setting``: per row, the per-episode outcomes and
-    ``mc_diagnostics``."""
+    ``mc_diagnostics``; with ``keep_candidates`` also its ``MonteCarloDecision`` list (``decisions``),
+    each with the candidates' latents and chunks."""
     policy = evaluator.policy
     continuation = PolicyContinuation(
         type(policy).from_pretrained(evaluator.checkpoint, config=evaluator.config),
@@ -904,6 +922,7 @@ def evaluate_mc_rows(
                 evaluator.postprocessor,
                 draws=draws,
                 horizon_chunks=horizon_chunks,
+                keep_candidates=keep_candidates,
             )
             policy.guide.candidate_ranker = ranker
             start = time.perf_counter()
@@ -918,6 +937,8 @@ def evaluate_mc_rows(
                 "successes": outcome.successes,
                 "diagnostics": mc_diagnostics(ranker.mc_decisions, len(seeds), time.perf_counter() - start),
             }
+            if keep_candidates:
+                results[row.name]["decisions"] = ranker.mc_decisions
     finally:
         continuation.close()
     return results

@@ -1,0 +1,202 @@
+"""Can a scorer learned from Monte-Carlo outcomes pick a decision's succeeding candidates?
+
+    python examples/candidate_scorer_probe.py --checkpoint <pretrained_model> [--task r1lite_pick_place] \
+        [--row rank_mc_oracle_wide] [--setting ood] [--train_episodes 120] [--held_out_episodes 40] \
+        [--output outputs/benchmarks/candidate_scorer_probe.json]
+
+The MC oracle row (bench/oracle.py) runs on the value seeds (never the validation or test seeds): the
+first ``train_episodes`` label the candidates of every decision with the outcome of the base policy's
+continuation, the next ``held_out_episodes`` test the scorers. A scorer ranks one decision's N candidates;
+it is read on the held-out decisions where some but not all candidates succeed ("mixed"), by the success
+of the candidate it ranks first and by its within-decision AUROC. The scorers: the policy's own sample
+(candidate 0), the learned energy E_ctrl, the closest copy, and an MLP on (z_t, z_pred(A) - z_t,
+A - A_0, A) trained on the labelled decisions per candidate (BCE) or per decision (listwise softmax).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from lerobot_fbwm.bench.oracle import MC_ROWS, MonteCarloDecision, auroc, evaluate_mc_rows
+from lerobot_fbwm.bench.pipeline import make_env_config
+from lerobot_fbwm.bench.presets import OOD_JOINT_NOISE_STD, VALUE_SEED
+from lerobot_fbwm.rollouts import PolicyEvaluator
+
+# The value's perturbed starts begin here (bench/presets.py); ID starts at VALUE_SEED.
+PERTURBED_OFFSET = 5000
+
+
+def ranking_metrics(success: np.ndarray, scores: np.ndarray) -> dict[str, Any]:
+    """``success`` and ``scores``: (decisions, N). Top-1 success (the candidate ranked first, ties to the
+    lowest index) on the mixed decisions and on all; the mean within-decision AUROC on the mixed ones."""
+    mixed = (success.max(1) > 0) & (success.min(1) < 1)
+    top1 = success[np.arange(len(success)), scores.argmax(1)]
+    within = [auroc(s, y > 0.5) for s, y in zip(scores[mixed], success[mixed], strict=True)]
+    return {
+        "decisions": int(len(success)),
+        "mixed_decisions": int(mixed.sum()),
+        "top1_success_mixed": float(top1[mixed].mean()) if mixed.any() else None,
+        "top1_success_all": float(top1.mean()) if len(top1) else None,
+        "within_auroc_mixed": float(np.mean(within)) if within else None,
+    }
+
+
+def candidate_features(decisions: Sequence[MonteCarloDecision]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(decisions * N, F) features per candidate and (decisions * N,) MC success."""
+    rows, labels = [], []
+    for d in decisions:
+        chunks = d.chunks.reshape(len(d.chunks), -1)
+        latent = np.broadcast_to(d.latent, d.predicted.shape)
+        rows.append(np.concatenate([latent, d.predicted - latent, chunks - chunks[0], chunks], axis=1))
+        labels.append(d.success)
+    return torch.as_tensor(np.concatenate(rows), dtype=torch.float32), torch.as_tensor(
+        np.concatenate(labels), dtype=torch.float32
+    )
+
+
+def fit_scorer(
+    features: torch.Tensor, success: torch.Tensor, num: int, listwise: bool, args: argparse.Namespace
+) -> Callable[[torch.Tensor], np.ndarray]:
+    """An MLP candidate scorer; ``listwise``: softmax over a decision's candidates against its successes
+    (mixed decisions only), else BCE per candidate. Features are standardised with the training stats."""
+    torch.manual_seed(args.seed)
+    mean, std = features.mean(0), features.std(0) + 1e-6
+    x = (features - mean) / std
+    model = nn.Sequential(
+        nn.Linear(x.shape[1], args.hidden), nn.ReLU(), nn.Linear(args.hidden, args.hidden), nn.ReLU(),
+        nn.Linear(args.hidden, 1),
+    )  # fmt: skip
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=args.weight_decay)
+    grouped = success.reshape(-1, num)
+    mixed = (grouped.sum(1) > 0) & (grouped.sum(1) < num)
+    for _ in range(args.epochs):
+        logits = model(x).squeeze(-1)
+        if listwise:
+            if not mixed.any():
+                break
+            target = grouped[mixed] / grouped[mixed].sum(1, keepdim=True)
+            loss = -(target * torch.log_softmax(logits.reshape(-1, num)[mixed], 1)).sum(1).mean()
+        else:
+            loss = nn.functional.binary_cross_entropy_with_logits(logits, success)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    def score(found: torch.Tensor) -> np.ndarray:
+        with torch.no_grad():
+            return model((found - mean) / std).squeeze(-1).reshape(-1, num).numpy()
+
+    return score
+
+
+def collect(
+    evaluator: PolicyEvaluator, args: argparse.Namespace, seeds: list[int]
+) -> list[MonteCarloDecision]:
+    rows = evaluate_mc_rows(
+        evaluator,
+        args.setting,
+        seeds,
+        {"guidance_form": "step"},
+        args.candidates,
+        args.candidate_noise,
+        rows=[MC_ROWS[args.row]],
+        keep_candidates=True,
+    )
+    return rows[args.row]["decisions"]
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", type=Path, required=True)
+    parser.add_argument("--task", default="r1lite_pick_place")
+    parser.add_argument("--row", default="rank_mc_oracle_wide", choices=sorted(MC_ROWS))
+    parser.add_argument("--setting", default="ood", choices=["id", "ood"])
+    parser.add_argument("--candidates", type=int, default=16)
+    parser.add_argument("--candidate_noise", type=float, default=0.1)
+    parser.add_argument("--train_episodes", type=int, default=120)
+    parser.add_argument("--held_out_episodes", type=int, default=40)
+    parser.add_argument("--batch_size", type=int, default=10)
+    parser.add_argument("--hidden", type=int, default=64)
+    parser.add_argument("--epochs", type=int, default=200)
+    parser.add_argument("--weight_decay", type=float, default=1e-2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/candidate_scorer_probe.json"))
+    args = parser.parse_args(argv)
+
+    first = VALUE_SEED + (PERTURBED_OFFSET if args.setting == "ood" else 0)
+    train_seeds = list(range(first, first + args.train_episodes))
+    held_seeds = list(range(train_seeds[-1] + 1, train_seeds[-1] + 1 + args.held_out_episodes))
+    noise = OOD_JOINT_NOISE_STD if args.setting == "ood" else 0.0
+    start = time.perf_counter()
+    evaluator = PolicyEvaluator(
+        args.checkpoint, {args.setting: make_env_config(args.task, noise)}, args.batch_size
+    )
+    try:
+        train, held = collect(evaluator, args, train_seeds), collect(evaluator, args, held_seeds)
+    finally:
+        evaluator.close()
+    num = args.candidates
+    x_train, y_train = candidate_features(train)
+    x_held, y_held = candidate_features(held)
+    success = y_held.reshape(-1, num).numpy()
+    chunks = np.stack([d.chunks.reshape(num, -1) for d in held])
+    scorers = {
+        "candidate 0 (the policy's sample)": np.tile(np.r_[1.0, np.zeros(num - 1)], (len(held), 1)),
+        "-E_ctrl (learned energy)": -np.stack([d.learned_energy for d in held]),
+        "closest copy, -|A - A_0|": -np.linalg.norm(chunks - chunks[:, :1], axis=2),
+    }
+    for listwise in (False, True):
+        name = f"MLP on MC labels ({'listwise' if listwise else 'BCE'})"
+        scorer = fit_scorer(x_train, y_train, num, listwise, args)
+        scorers[name] = scorer(x_held)
+        scorers[name + ", its training decisions"] = scorer(x_train)
+    metrics = {}
+    for name, scores in scorers.items():
+        labels = y_train.reshape(-1, num).numpy() if name.endswith("training decisions") else success
+        metrics[name] = ranking_metrics(labels, scores)
+    mixed = (success.max(1) > 0) & (success.min(1) < 1)
+    report = {
+        "checkpoint": str(args.checkpoint),
+        "task": args.task,
+        "row": args.row,
+        "setting": args.setting,
+        "candidates": num,
+        "candidate_noise": args.candidate_noise,
+        "train_seeds": [train_seeds[0], train_seeds[-1]] if train_seeds else [],
+        "held_out_seeds": [held_seeds[0], held_seeds[-1]] if held_seeds else [],
+        "train_decisions": len(train),
+        "held_out_decisions": len(held),
+        "random_pick_success_mixed": float(success[mixed].mean()) if mixed.any() else None,
+        "scorers": metrics,
+        "seconds": time.perf_counter() - start,
+    }
+    print(
+        f"{args.row} on {args.task} ({args.setting}), {len(train)} training / {len(held)} held-out decisions"
+    )
+    print(f"{'scorer':52s} | top-1 success (mixed) | top-1 (all) | within AUROC (mixed)")
+
+    def fmt(value: float | None) -> str:
+        return "—" if value is None else f"{value:.3f}"
+
+    print(f"{'random pick':52s} | {fmt(report['random_pick_success_mixed']):>21s} |")
+    for name, found in metrics.items():
+        print(
+            f"{name:52s} | {fmt(found['top1_success_mixed']):>21s} | {fmt(found['top1_success_all']):>11s} | "
+            f"{fmt(found['within_auroc_mixed'])}"
+        )
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(report, indent=2))
+    return report
+
+
+if __name__ == "__main__":
+    main()
