@@ -191,6 +191,11 @@ class BridgeClient:
             if problem is not None:
                 raise BridgeAuthError(problem)
 
+    def handshake_refused(self) -> bool:
+        """Whether the bridge refused the security handshake (a key mistake), as opposed to not having
+        completed it yet."""
+        return self._watch is not None and self._watch.failure is not None
+
     def _handshake_ok(self) -> None:
         if self._watch is not None:
             self._watch.close()

@@ -13,7 +13,7 @@ from pathlib import Path
 import zmq
 
 from lerobot_fbwm.robots import protocol as P
-from lerobot_fbwm.robots.links import BridgeClient
+from lerobot_fbwm.robots.links import BridgeAuthError, BridgeClient
 
 BRIDGE_SCRIPT = Path(__file__).with_name("bridge.py")
 
@@ -124,6 +124,11 @@ class SimBridgeProcess:
                     return
                 except TimeoutError:
                     continue
+                except BridgeAuthError:
+                    # Connected, but the handshake was not through when this try gave up: a bridge still
+                    # starting on a loaded machine. A refusal the client saw is a key mistake, and final.
+                    if client.handshake_refused():
+                        raise
             raise TimeoutError(f"the sim bridge did not answer within {timeout_s} s: {self.log_tail()}")
         finally:
             client.close()
