@@ -63,3 +63,18 @@ def test_a_refused_handshake_is_reported_at_once(bridge, monkeypatch):
     with pytest.raises(BridgeAuthError, match="CURVE handshake"):
         bridge._wait_ready(30.0)
     assert calls == ["slow", "refused"]
+
+
+def test_a_bridge_that_never_comes_up_is_stopped(bridge, monkeypatch):
+    stopped = []
+
+    def refuse(timeout_s):
+        raise BridgeAuthError("refused")
+
+    bridge.proc = None  # not started yet
+    monkeypatch.setattr(loopback.subprocess, "Popen", lambda *args, **kwargs: _Running())
+    monkeypatch.setattr(bridge, "_wait_ready", refuse)
+    monkeypatch.setattr(bridge, "stop", lambda: stopped.append(True))
+    with pytest.raises(BridgeAuthError):
+        bridge.start()
+    assert stopped == [True]

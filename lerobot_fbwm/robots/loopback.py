@@ -103,7 +103,11 @@ class SimBridgeProcess:
         self.starts += 1
         if self.log_path:
             log.close()
-        self._wait_ready(ready_timeout_s)
+        try:
+            self._wait_ready(ready_timeout_s)
+        except BaseException:
+            self.stop()  # a bridge that never came up is not left running (__exit__ never runs for it)
+            raise
         return self
 
     def _wait_ready(self, timeout_s: float) -> None:
