@@ -98,34 +98,35 @@ def method_label(key: str, row: Mapping[str, Any]) -> str:
     return "Ours" if key == "ours" else row["label"].removeprefix("+ ")
 
 
+def guided_rows(
+    methods: Mapping[str, Any], oracle: Mapping[str, Any], value: Mapping[str, Any], candidates: int
+) -> list[tuple[str, str, Mapping[str, Any]]]:
+    """(group, label, row) of every guided row: the guided methods, the deployable sample-and-rank rows
+    (ranked by the learned energy) and the guided rows of the learned value."""
+    found = [
+        ("methods", method_label(k, r), r) for k, r in methods.items() if k in METHODS and METHODS[k].guided
+    ]
+    found += [("oracle", rank_label(k, r, candidates), r) for k, r in oracle.items() if not r["oracle"]]
+    for key, row in value.items():
+        name, _, variant = key.partition("@")
+        if name in VALUE_GUIDED and not row.get("oracle", False):
+            label = VALUE_GUIDED[name].format(n=candidates, m=candidates - 1) + f" ({variant} starts)"
+            found.append(("value", label, row))
+    return found
+
+
 def best_guided(results: Mapping[str, Any]) -> dict[str, Any]:
     """The guided row with the highest OOD success (ties: higher ID, then table order), with its p."""
     base = results["methods"]["base"]
     candidates = results["oracle_config"]["candidates"] if results["oracle_config"] else 0
     rows = []
-    for key, row in results["methods"].items():
-        if key in METHODS and METHODS[key].guided:
+    value_rows = (results.get("value") or {}).get("rows") or {}
+    for group, label, row in guided_rows(results["methods"], results["oracle"] or {}, value_rows, candidates):
+        if group == "methods":
             p = mcnemar_exact(row["ood"]["outcomes"], base["ood"]["outcomes"])["p_value"]
-            rows.append(
-                {"label": method_label(key, row), "id": row["id"]["rate"], "ood": row["ood"]["rate"], "p": p}
-            )
-    for key, row in (results["oracle"] or {}).items():
-        if not row["oracle"]:  # deployable: ranked by the learned energy
+        else:
             p = row["ood"]["mcnemar_p_vs_base"]
-            rows.append(
-                {
-                    "label": rank_label(key, row, candidates),
-                    "id": row["id"]["rate"],
-                    "ood": row["ood"]["rate"],
-                    "p": p,
-                }
-            )
-    for key, row in ((results.get("value") or {}).get("rows") or {}).items():
-        name, _, variant = key.partition("@")
-        if name in VALUE_GUIDED:
-            label = VALUE_GUIDED[name].format(n=candidates, m=candidates - 1) + f" ({variant} starts)"
-            p = row["ood"]["mcnemar_p_vs_base"]
-            rows.append({"label": label, "id": row["id"]["rate"], "ood": row["ood"]["rate"], "p": p})
+        rows.append({"label": label, "id": row["id"]["rate"], "ood": row["ood"]["rate"], "p": p})
     return max(rows, key=lambda r: (r["ood"], r["id"]))  # max keeps the first of equal rows
 
 
@@ -166,20 +167,11 @@ def _pooled(split: Mapping[str, Any]) -> float:
 def aggregate_row(results: Mapping[str, Any], first_seed: Mapping[str, Any]) -> list[str]:
     """``table_row`` for a training-seed aggregate; ``first_seed``: its first seed's results (the config)."""
     candidates = first_seed["oracle_config"]["candidates"] if first_seed["oracle_config"] else 0
-    guided = []
-    for key, row in results["methods"].items():
-        if key in METHODS and METHODS[key].guided:
-            guided.append((method_label(key, row), row))
-    for key, row in results["oracle"].items():
-        if not row["oracle"]:
-            guided.append((rank_label(key, row, candidates), row))
-    for key, row in results["value"].items():
-        name, _, variant = key.partition("@")
-        if name in VALUE_GUIDED and not row["oracle"]:
-            guided.append(
-                (VALUE_GUIDED[name].format(n=candidates, m=candidates - 1) + f" ({variant} starts)", row)
-            )
-    guided = [(label, row) for label, row in guided if "ood" in row and "id" in row]
+    guided = [
+        (label, row)
+        for _, label, row in guided_rows(results["methods"], results["oracle"], results["value"], candidates)
+        if "ood" in row and "id" in row
+    ]
     label, best = max(guided, key=lambda item: (_pooled(item[1]["ood"]), _pooled(item[1]["id"])))
     energy_oracles = [
         (name, row)
