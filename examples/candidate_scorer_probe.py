@@ -2,7 +2,7 @@
 
     python examples/candidate_scorer_probe.py --checkpoint <pretrained_model> [--task r1lite_pick_place] \
         [--row rank_mc_oracle_wide] [--setting ood] [--train_episodes 120] [--held_out_episodes 40] \
-        [--output outputs/benchmarks/candidate_scorer_probe.json]
+        [--mc_draws 1] [--output outputs/benchmarks/candidate_scorer_probe.json]
 
 The MC oracle row (bench/oracle.py) runs on the value seeds (never the validation or test seeds): the
 first ``train_episodes`` label the candidates of every decision with the outcome of the base policy's
@@ -11,6 +11,12 @@ it is read on the held-out decisions where some but not all candidates succeed (
 of the candidate it ranks first and by its within-decision AUROC. The scorers: the policy's own sample
 (candidate 0), the learned energy E_ctrl, the closest copy, and an MLP on (z_t, z_pred(A) - z_t,
 A - A_0, A) trained on the labelled decisions per candidate (BCE) or per decision (listwise softmax).
+
+With ``--mc_draws K`` (K >= 2) every candidate's label is the mean of K continuations, and the probe
+measures the ceiling of any candidate scorer: the candidates ranked by the mean of half the draws, read on
+the mean of the other half (both ways, averaged), against candidate 0 read on the same halves. A scorer
+that knew each candidate's success probability as well as K/2 continuations do gets that top-1; with
+K = 1 labels alone a gap between it and candidate 0 cannot be told from label noise.
 """
 
 from __future__ import annotations
@@ -47,6 +53,33 @@ def ranking_metrics(success: np.ndarray, scores: np.ndarray) -> dict[str, Any]:
         "top1_success_mixed": float(top1[mixed].mean()) if mixed.any() else None,
         "top1_success_all": float(top1.mean()) if len(top1) else None,
         "within_auroc_mixed": float(np.mean(within)) if within else None,
+    }
+
+
+def split_half_metrics(decisions: Sequence[MonteCarloDecision]) -> dict[str, dict[str, Any]]:
+    """Rank by the mean of one half of each candidate's draws, read on the other half (both ways,
+    averaged); candidate 0 read on the same halves. Ties rank the lowest index first (candidate 0)."""
+    draws = np.stack([d.draw_success for d in decisions]).astype(np.float64)  # (decisions, N, K)
+    half = draws.shape[-1] // 2
+    if half < 1:
+        raise ValueError("The split-half ceiling needs --mc_draws >= 2.")
+    halves = draws[..., :half].mean(-1), draws[..., half : 2 * half].mean(-1)
+    first = np.tile(np.r_[1.0, np.zeros(draws.shape[1] - 1)], (len(draws), 1))
+
+    def averaged(found: list[dict[str, Any]]) -> dict[str, Any]:
+        out = dict(found[0])
+        for key in ("mixed_decisions", "top1_success_mixed", "top1_success_all", "within_auroc_mixed"):
+            values = [f[key] for f in found if f[key] is not None]
+            out[key] = float(np.mean(values)) if values else None
+        return out
+
+    return {
+        f"MC mean of {half} other draw(s) (the ceiling)": averaged(
+            [ranking_metrics(halves[1], halves[0]), ranking_metrics(halves[0], halves[1])]
+        ),
+        "candidate 0, read on the same halves": averaged(
+            [ranking_metrics(halves[1], first), ranking_metrics(halves[0], first)]
+        ),
     }
 
 
@@ -100,7 +133,8 @@ def fit_scorer(
 
 def collect(
     evaluator: PolicyEvaluator, args: argparse.Namespace, seeds: list[int]
-) -> list[MonteCarloDecision]:
+) -> tuple[list[MonteCarloDecision], float]:
+    """The MC row's decisions on ``seeds`` and the row's own (live) success rate there."""
     rows = evaluate_mc_rows(
         evaluator,
         args.setting,
@@ -108,10 +142,12 @@ def collect(
         {"guidance_form": "step"},
         args.candidates,
         args.candidate_noise,
+        draws=args.mc_draws,
         rows=[MC_ROWS[args.row]],
         keep_candidates=True,
     )
-    return rows[args.row]["decisions"]
+    found = rows[args.row]
+    return found["decisions"], float(np.mean(found["successes"]))
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -124,6 +160,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--candidate_noise", type=float, default=0.1)
     parser.add_argument("--train_episodes", type=int, default=120)
     parser.add_argument("--held_out_episodes", type=int, default=40)
+    parser.add_argument(
+        "--mc_draws", type=int, default=1, help="continuations per candidate (its label: the mean)"
+    )
     parser.add_argument("--batch_size", type=int, default=10)
     parser.add_argument("--hidden", type=int, default=64)
     parser.add_argument("--epochs", type=int, default=200)
@@ -141,7 +180,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         args.checkpoint, {args.setting: make_env_config(args.task, noise)}, args.batch_size
     )
     try:
-        train, held = collect(evaluator, args, train_seeds), collect(evaluator, args, held_seeds)
+        (train, train_rate), (held, held_rate) = (
+            collect(evaluator, args, train_seeds),
+            collect(evaluator, args, held_seeds),
+        )
     finally:
         evaluator.close()
     num = args.candidates
@@ -163,6 +205,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for name, scores in scorers.items():
         labels = y_train.reshape(-1, num).numpy() if name.endswith("training decisions") else success
         metrics[name] = ranking_metrics(labels, scores)
+    if args.mc_draws >= 2:
+        metrics.update(split_half_metrics(held))
     mixed = (success.max(1) > 0) & (success.min(1) < 1)
     report = {
         "checkpoint": str(args.checkpoint),
@@ -171,6 +215,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "setting": args.setting,
         "candidates": num,
         "candidate_noise": args.candidate_noise,
+        "mc_draws": args.mc_draws,
+        "mc_row_success": {"train": train_rate, "held_out": held_rate},
         "train_seeds": [train_seeds[0], train_seeds[-1]] if train_seeds else [],
         "held_out_seeds": [held_seeds[0], held_seeds[-1]] if held_seeds else [],
         "train_decisions": len(train),

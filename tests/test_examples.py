@@ -280,6 +280,30 @@ def test_candidate_ranking_metrics_read_the_first_ranked_candidate_and_the_withi
     assert features[0, 4:8].abs().sum() == 0 and features[2, 4:8].tolist() == [8.0] * 4  # A - A_0
 
 
+def test_the_split_half_ceiling_ranks_by_some_draws_and_reads_the_others():
+    from examples.candidate_scorer_probe import split_half_metrics
+    from lerobot_fbwm.bench.oracle import MonteCarloDecision
+
+    def decision(draws: list[list[int]]) -> MonteCarloDecision:
+        found = np.array(draws, float)
+        return MonteCarloDecision(
+            found.mean(1), found[:, 0], np.zeros(len(found)), None, 0, draw_success=found
+        )
+
+    # Candidate 1 succeeds in both halves, candidate 0 in neither: the ceiling finds it both ways.
+    # The second decision: candidate 0 wins its first half only, candidate 2 its second half only.
+    found = split_half_metrics([decision([[0, 0], [1, 1], [0, 0]]), decision([[1, 0], [0, 0], [0, 1]])])
+    ceiling = found["MC mean of 1 other draw(s) (the ceiling)"]
+    own = found["candidate 0, read on the same halves"]
+    # Ranked by half a, read on half b: decision 1 -> candidate 1 (1), decision 2 -> candidate 0 (0);
+    # the other way: 1 and candidate 2 (0). Both decisions are mixed on either half.
+    assert ceiling["top1_success_mixed"] == 0.5 and ceiling["mixed_decisions"] == 2
+    # Candidate 0 on half b: 0 and 0; on half a: 0 and 1.
+    assert own["top1_success_mixed"] == 0.25
+    with pytest.raises(ValueError, match="mc_draws >= 2"):
+        split_half_metrics([decision([[1], [0], [0]])])
+
+
 def test_candidate_scorer_probe_labels_the_value_seeds_and_reads_every_scorer(sim_checkpoints, tmp_path):
     checkpoint = sim_checkpoints[("r1lite_sim", "pick_place")]["checkpoint"]
     output = tmp_path / "probe.json"
@@ -290,6 +314,7 @@ def test_candidate_scorer_probe_labels_the_value_seeds_and_reads_every_scorer(si
         "--batch_size=2",
         "--candidates=3",
         "--epochs=3",
+        "--mc_draws=2",
         f"--output={output}",
     ]
     stdout = _run_example("candidate_scorer_probe.py", argv, tmp_path)
@@ -306,4 +331,7 @@ def test_candidate_scorer_probe_labels_the_value_seeds_and_reads_every_scorer(si
         == report["train_decisions"]
     )
     assert scorers["MLP on MC labels (BCE)"]["decisions"] == report["held_out_decisions"]
+    # Two draws per candidate: the labels are their means, and the split-half ceiling is read.
+    assert report["mc_draws"] == 2 and 0.0 <= report["mc_row_success"]["held_out"] <= 1.0
+    assert scorers["MC mean of 1 other draw(s) (the ceiling)"]["decisions"] == report["held_out_decisions"]
     assert "top-1 success" in stdout

@@ -741,10 +741,11 @@ class MonteCarloDecision:
     chosen: int
     # With ``keep_candidates``: what a candidate-level scorer would see (training data for one, and the
     # probe examples/candidate_scorer_probe.py): z_t, z_pred(A) (N, D) and the executed chunks (N, T_a, A),
-    # normalised.
+    # normalised; and every draw's outcome (N, K), so that a probe can rank by some draws and read others.
     latent: np.ndarray | None = None
     predicted: np.ndarray | None = None
     chunks: np.ndarray | None = None
+    draw_success: np.ndarray | None = None
 
 
 class MonteCarloRanker(SimulatorRanker):
@@ -828,6 +829,8 @@ class MonteCarloRanker(SimulatorRanker):
         result = Lookahead(np.concatenate(found_success), np.concatenate(found_steps), [])
         success = result.success.reshape(len(active), num, self.draws).astype(np.float64)
         steps = np.where(result.success, result.steps, 0).reshape(len(active), num, self.draws)
+        if self.keep_candidates:
+            kept["draw_success"] = success
         mean_success = success.mean(-1)
         wins = success.sum(-1)
         mean_steps = np.divide(steps.sum(-1), wins, out=np.full(wins.shape, np.inf), where=wins > 0)
