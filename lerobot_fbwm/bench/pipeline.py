@@ -703,7 +703,9 @@ class Benchmark:
         calibration = run("calibrate_own_rollouts", lambda: self.calibrate_own_rollouts(final))
 
         if p.rollout_baselines:
-            intermediate = [str(c) for c in checkpoint_dirs(train_dir)[:-1]] or [final]
+            # The first ``rollout_checkpoints`` saves before the final one (bench/training_runs.py).
+            saved = checkpoint_dirs(train_dir)[:-1][: p.rollout_checkpoints]
+            intermediate = [str(c) for c in saved] or [final]
             rollouts = run("record_rollouts", lambda: self.record_rollouts(intermediate))
             augmented = {
                 which: run(stage, lambda which=which: self.merge(demos, rollouts, which))

@@ -14,13 +14,20 @@ from lerobot_fbwm.bench.presets import BenchPreset
 from lerobot_fbwm.training import loader_workers, run_lerobot_train
 
 
+def rollout_save_freq(steps: int, checkpoints: int) -> int:
+    """``--save_freq`` that leaves ``checkpoints`` saves strictly before the final one (lerobot-train saves
+    every ``save_freq`` steps and at the last): steps // (k + 1). steps // k put the k-th save on the final
+    step when k divides it (the regime preset: 4000 steps, k = 2, one intermediate checkpoint)."""
+    return max(1, steps // (max(1, checkpoints) + 1))
+
+
 def train_args(
     dataset: tuple[str, Path], output_dir: Path, steps: int, preset: BenchPreset, extra: Sequence[str] = ()
 ) -> list[str]:
     """The ``lerobot-train`` flags of one bench training run. Its ``--seed`` comes from the pipeline's
     ``training.training_seed`` block, which reaches every training run of a stage."""
     # Intermediate checkpoints feed the rollout-data baselines (also when those run in a later resume).
-    save_freq = max(1, steps // max(1, preset.rollout_checkpoints))
+    save_freq = rollout_save_freq(steps, preset.rollout_checkpoints)
     return [
         "--policy.type=fbwm",
         "--policy.device=cpu",
