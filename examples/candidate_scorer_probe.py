@@ -2,7 +2,7 @@
 
     python examples/candidate_scorer_probe.py --checkpoint <pretrained_model> [--task r1lite_pick_place] \
         [--row rank_mc_oracle_wide] [--setting ood] [--train_episodes 120] [--held_out_episodes 40] \
-        [--mc_draws 1] [--output outputs/benchmarks/candidate_scorer_probe.json]
+        [--mc_draws 1] [--output outputs/benchmarks/candidate_scorer_probe.json] [--decisions_cache PATH]
 
 The MC oracle row (bench/oracle.py) runs on the value seeds (never the validation or test seeds): the
 first ``train_episodes`` label the candidates of every decision with the outcome of the base policy's
@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import pickle
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -32,7 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from lerobot_fbwm.bench.oracle import MC_ROWS, MonteCarloDecision, auroc, evaluate_mc_rows
+from lerobot_fbwm.bench.oracle import MC_ROWS, MonteCarloDecision, evaluate_mc_rows
 from lerobot_fbwm.bench.pipeline import make_env_config
 from lerobot_fbwm.bench.presets import OOD_JOINT_NOISE_STD, VALUE_SEED
 from lerobot_fbwm.rollouts import PolicyEvaluator
@@ -41,12 +42,29 @@ from lerobot_fbwm.rollouts import PolicyEvaluator
 PERTURBED_OFFSET = 5000
 
 
+def within_concordance(scores: np.ndarray, labels: np.ndarray) -> float | None:
+    """P(of two candidates whose labels differ, the better one scores higher), score ties counting 1/2:
+    the AUROC for 0/1 labels, and its graded form for labels that are means of K draws (where a
+    decision can be mixed with no label above 1/2). None when every label is the same."""
+    better = labels[:, None] > labels[None, :]
+    if not better.any():
+        return None
+    gap = scores[:, None] - scores[None, :]
+    return float(((gap > 0) + 0.5 * (gap == 0))[better].mean())
+
+
+def mixed_decisions(success: np.ndarray) -> np.ndarray:
+    """(decisions,) whether a decision's candidates differ in their label (some but not all succeed, for
+    0/1 labels; for means of K draws a decision whose candidates all scored 1/2 is not mixed)."""
+    return success.max(1) > success.min(1)
+
+
 def ranking_metrics(success: np.ndarray, scores: np.ndarray) -> dict[str, Any]:
     """``success`` and ``scores``: (decisions, N). Top-1 success (the candidate ranked first, ties to the
     lowest index) on the mixed decisions and on all; the mean within-decision AUROC on the mixed ones."""
-    mixed = (success.max(1) > 0) & (success.min(1) < 1)
+    mixed = mixed_decisions(success)
     top1 = success[np.arange(len(success)), scores.argmax(1)]
-    within = [auroc(s, y > 0.5) for s, y in zip(scores[mixed], success[mixed], strict=True)]
+    within = [within_concordance(s, y) for s, y in zip(scores[mixed], success[mixed], strict=True)]
     return {
         "decisions": int(len(success)),
         "mixed_decisions": int(mixed.sum()),
@@ -110,7 +128,7 @@ def fit_scorer(
     )  # fmt: skip
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=args.weight_decay)
     grouped = success.reshape(-1, num)
-    mixed = (grouped.sum(1) > 0) & (grouped.sum(1) < num)
+    mixed = torch.as_tensor(mixed_decisions(grouped.numpy()))
     for _ in range(args.epochs):
         logits = model(x).squeeze(-1)
         if listwise:
@@ -169,6 +187,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--weight_decay", type=float, default=1e-2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/candidate_scorer_probe.json"))
+    parser.add_argument(
+        "--decisions_cache",
+        type=Path,
+        default=None,
+        help="pickle of the labelled decisions: written after the MC rows ran, read instead of running them",
+    )
     args = parser.parse_args(argv)
 
     first = VALUE_SEED + (PERTURBED_OFFSET if args.setting == "ood" else 0)
@@ -176,16 +200,38 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     held_seeds = list(range(train_seeds[-1] + 1, train_seeds[-1] + 1 + args.held_out_episodes))
     noise = OOD_JOINT_NOISE_STD if args.setting == "ood" else 0.0
     start = time.perf_counter()
-    evaluator = PolicyEvaluator(
-        args.checkpoint, {args.setting: make_env_config(args.task, noise)}, args.batch_size
-    )
-    try:
-        (train, train_rate), (held, held_rate) = (
-            collect(evaluator, args, train_seeds),
-            collect(evaluator, args, held_seeds),
+    # The labels are the expensive part (an hour at K = 4): cached with what produced them.
+    labelled_by = {
+        key: str(getattr(args, key))
+        for key in ("checkpoint", "task", "row", "setting", "candidates", "candidate_noise", "mc_draws")
+    } | {"train_seeds": train_seeds, "held_out_seeds": held_seeds}
+    from_cache = args.decisions_cache is not None and args.decisions_cache.exists()
+    if from_cache:
+        cached = pickle.loads(args.decisions_cache.read_bytes())
+        if cached["labelled_by"] != labelled_by:
+            raise ValueError(
+                f"{args.decisions_cache} holds decisions labelled by {cached['labelled_by']}, not {labelled_by}."
+            )
+        (train, train_rate), (held, held_rate) = cached["train"], cached["held_out"]
+    else:
+        evaluator = PolicyEvaluator(
+            args.checkpoint, {args.setting: make_env_config(args.task, noise)}, args.batch_size
         )
-    finally:
-        evaluator.close()
+        try:
+            (train, train_rate), (held, held_rate) = (
+                collect(evaluator, args, train_seeds),
+                collect(evaluator, args, held_seeds),
+            )
+        finally:
+            evaluator.close()
+        if args.decisions_cache is not None:
+            args.decisions_cache.parent.mkdir(parents=True, exist_ok=True)
+            payload = {
+                "labelled_by": labelled_by,
+                "train": (train, train_rate),
+                "held_out": (held, held_rate),
+            }
+            args.decisions_cache.write_bytes(pickle.dumps(payload))
     num = args.candidates
     x_train, y_train = candidate_features(train)
     x_held, y_held = candidate_features(held)
@@ -207,7 +253,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         metrics[name] = ranking_metrics(labels, scores)
     if args.mc_draws >= 2:
         metrics.update(split_half_metrics(held))
-    mixed = (success.max(1) > 0) & (success.min(1) < 1)
+    mixed = mixed_decisions(success)
     report = {
         "checkpoint": str(args.checkpoint),
         "task": args.task,
@@ -216,6 +262,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "candidates": num,
         "candidate_noise": args.candidate_noise,
         "mc_draws": args.mc_draws,
+        "decisions_from_cache": from_cache,
         "mc_row_success": {"train": train_rate, "held_out": held_rate},
         "train_seeds": [train_seeds[0], train_seeds[-1]] if train_seeds else [],
         "held_out_seeds": [held_seeds[0], held_seeds[-1]] if held_seeds else [],

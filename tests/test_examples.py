@@ -280,6 +280,23 @@ def test_candidate_ranking_metrics_read_the_first_ranked_candidate_and_the_withi
     assert features[0, 4:8].abs().sum() == 0 and features[2, 4:8].tolist() == [8.0] * 4  # A - A_0
 
 
+def test_within_concordance_is_the_auroc_for_binary_labels_and_grades_mean_labels():
+    from examples.candidate_scorer_probe import ranking_metrics, within_concordance
+    from lerobot_fbwm.bench.oracle import auroc
+
+    scores = np.array([0.3, 0.9, 0.1, 0.9])
+    binary = np.array([1.0, 0.0, 0.0, 1.0])
+    assert within_concordance(scores, binary) == auroc(scores, binary > 0.5) == 0.625
+    # Means of 4 draws, mixed with no label above 1/2 (the case the 0/1 AUROC cannot read): the pairs
+    # (0.25 > 0) are (0, 2) and (1, 2) and (3, 2); candidate 2 scores lowest, so all three are concordant.
+    assert within_concordance(scores, np.array([0.25, 0.25, 0.0, 0.25])) == 1.0
+    assert within_concordance(scores, np.full(4, 0.5)) is None
+    # A decision whose candidates all scored 1/2 over their draws is not mixed: nothing to rank there.
+    found = ranking_metrics(np.array([[0.5, 0.5, 0.5], [0.25, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]] * 2))
+    assert found["mixed_decisions"] == 1 and found["top1_success_mixed"] == 0.0
+    assert found["within_auroc_mixed"] == 0.25  # (0 over 1: discordant, 0 over 2: a tie)
+
+
 def test_the_split_half_ceiling_ranks_by_some_draws_and_reads_the_others():
     from examples.candidate_scorer_probe import split_half_metrics
     from lerobot_fbwm.bench.oracle import MonteCarloDecision
@@ -317,8 +334,19 @@ def test_candidate_scorer_probe_labels_the_value_seeds_and_reads_every_scorer(si
         "--mc_draws=2",
         f"--output={output}",
     ]
-    stdout = _run_example("candidate_scorer_probe.py", argv, tmp_path)
+    cache = tmp_path / "decisions.pkl"
+    stdout = _run_example("candidate_scorer_probe.py", [*argv, f"--decisions_cache={cache}"], tmp_path)
     report = json.loads(output.read_text())
+    assert cache.exists() and not report["decisions_from_cache"]
+    # A second run reads the labelled decisions instead of running the MC rows, and scores them the same.
+    _run_example("candidate_scorer_probe.py", [*argv, f"--decisions_cache={cache}"], tmp_path)
+    again = json.loads(output.read_text())
+    assert again["decisions_from_cache"] and again["scorers"] == report["scorers"]
+    # Decisions labelled otherwise are refused, not scored as if they matched.
+    with pytest.raises(AssertionError, match="holds decisions labelled by"):
+        _run_example(
+            "candidate_scorer_probe.py", [*argv, "--candidates=4", f"--decisions_cache={cache}"], tmp_path
+        )
     # The value's perturbed starts, never validation or test seeds.
     assert report["train_seeds"] == [75000, 75001] and report["held_out_seeds"] == [75002, 75003]
     assert report["train_decisions"] > 0 and report["held_out_decisions"] > 0
