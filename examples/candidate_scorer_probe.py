@@ -2,7 +2,8 @@
 
     python examples/candidate_scorer_probe.py --checkpoint <pretrained_model> [--task r1lite_pick_place] \
         [--row rank_mc_oracle_wide] [--setting ood] [--train_episodes 120] [--held_out_episodes 40] \
-        [--mc_draws 1] [--output outputs/benchmarks/candidate_scorer_probe.json] [--decisions_cache PATH]
+        [--mc_draws 1] [--mc_horizon_chunks H] [--decisions_cache PATH] \
+        [--output outputs/benchmarks/candidate_scorer_probe.json]
 
 The MC oracle row (bench/oracle.py) runs on the value seeds (never the validation or test seeds): the
 first ``train_episodes`` label the candidates of every decision with the outcome of the base policy's
@@ -161,6 +162,7 @@ def collect(
         args.candidates,
         args.candidate_noise,
         draws=args.mc_draws,
+        horizon_chunks=args.mc_horizon_chunks,
         rows=[MC_ROWS[args.row]],
         keep_candidates=True,
     )
@@ -180,6 +182,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--held_out_episodes", type=int, default=40)
     parser.add_argument(
         "--mc_draws", type=int, default=1, help="continuations per candidate (its label: the mean)"
+    )
+    parser.add_argument(
+        "--mc_horizon_chunks",
+        type=int,
+        default=None,
+        help="continue this many chunks (default: to the episode's end)",
     )
     parser.add_argument("--batch_size", type=int, default=10)
     parser.add_argument("--hidden", type=int, default=64)
@@ -203,7 +211,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     # The labels are the expensive part (an hour at K = 4): cached with what produced them.
     labelled_by = {
         key: str(getattr(args, key))
-        for key in ("checkpoint", "task", "row", "setting", "candidates", "candidate_noise", "mc_draws")
+        for key in (
+            "checkpoint",
+            "task",
+            "row",
+            "setting",
+            "candidates",
+            "candidate_noise",
+            "mc_draws",
+            "mc_horizon_chunks",
+        )
     } | {"train_seeds": train_seeds, "held_out_seeds": held_seeds}
     from_cache = args.decisions_cache is not None and args.decisions_cache.exists()
     if from_cache:
@@ -262,6 +279,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "candidates": num,
         "candidate_noise": args.candidate_noise,
         "mc_draws": args.mc_draws,
+        "mc_horizon_chunks": args.mc_horizon_chunks,
         "decisions_from_cache": from_cache,
         "mc_row_success": {"train": train_rate, "held_out": held_rate},
         "train_seeds": [train_seeds[0], train_seeds[-1]] if train_seeds else [],

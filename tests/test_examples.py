@@ -332,6 +332,7 @@ def test_candidate_scorer_probe_labels_the_value_seeds_and_reads_every_scorer(si
         "--candidates=3",
         "--epochs=3",
         "--mc_draws=2",
+        "--mc_horizon_chunks=1",  # continuations of one chunk: the test reads the plumbing, not the labels
         f"--output={output}",
     ]
     cache = tmp_path / "decisions.pkl"
@@ -343,10 +344,16 @@ def test_candidate_scorer_probe_labels_the_value_seeds_and_reads_every_scorer(si
     again = json.loads(output.read_text())
     assert again["decisions_from_cache"] and again["scorers"] == report["scorers"]
     # Decisions labelled otherwise are refused, not scored as if they matched.
-    with pytest.raises(AssertionError, match="holds decisions labelled by"):
-        _run_example(
-            "candidate_scorer_probe.py", [*argv, "--candidates=4", f"--decisions_cache={cache}"], tmp_path
-        )
+    refused = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "candidate_scorer_probe.py"), *argv, "--candidates=4"]
+        + [f"--decisions_cache={cache}"],
+        cwd=tmp_path,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert refused.returncode != 0 and "holds decisions labelled by" in refused.stderr
     # The value's perturbed starts, never validation or test seeds.
     assert report["train_seeds"] == [75000, 75001] and report["held_out_seeds"] == [75002, 75003]
     assert report["train_decisions"] > 0 and report["held_out_decisions"] > 0
