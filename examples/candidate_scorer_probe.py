@@ -37,10 +37,8 @@ from torch import nn
 from lerobot_fbwm.bench.oracle import MC_ROWS, MonteCarloDecision, evaluate_mc_rows
 from lerobot_fbwm.bench.pipeline import make_env_config
 from lerobot_fbwm.bench.presets import OOD_JOINT_NOISE_STD, VALUE_SEED
+from lerobot_fbwm.bench.value_rows import VALUE_SPLIT_OFFSET
 from lerobot_fbwm.rollouts import PolicyEvaluator
-
-# The value's perturbed starts begin here (bench/presets.py); ID starts at VALUE_SEED.
-PERTURBED_OFFSET = 5000
 
 
 def within_concordance(scores: np.ndarray, labels: np.ndarray) -> float | None:
@@ -75,6 +73,11 @@ def ranking_metrics(success: np.ndarray, scores: np.ndarray) -> dict[str, Any]:
     }
 
 
+def own_sample_scores(decisions: int, num: int) -> np.ndarray:
+    """(decisions, N) scores that rank candidate 0, the policy's own sample, first."""
+    return np.tile(np.r_[1.0, np.zeros(num - 1)], (decisions, 1))
+
+
 def split_half_metrics(decisions: Sequence[MonteCarloDecision]) -> dict[str, dict[str, Any]]:
     """Rank by the mean of one half of each candidate's draws, read on the other half (both ways,
     averaged); candidate 0 read on the same halves. Ties rank the lowest index first (candidate 0)."""
@@ -83,7 +86,7 @@ def split_half_metrics(decisions: Sequence[MonteCarloDecision]) -> dict[str, dic
     if half < 1:
         raise ValueError("The split-half ceiling needs --mc_draws >= 2.")
     halves = draws[..., :half].mean(-1), draws[..., half : 2 * half].mean(-1)
-    first = np.tile(np.r_[1.0, np.zeros(draws.shape[1] - 1)], (len(draws), 1))
+    first = own_sample_scores(len(draws), draws.shape[1])
 
     def averaged(found: list[dict[str, Any]]) -> dict[str, Any]:
         out = dict(found[0])
@@ -203,7 +206,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     args = parser.parse_args(argv)
 
-    first = VALUE_SEED + (PERTURBED_OFFSET if args.setting == "ood" else 0)
+    first = VALUE_SEED + VALUE_SPLIT_OFFSET[args.setting]
     train_seeds = list(range(first, first + args.train_episodes))
     held_seeds = list(range(train_seeds[-1] + 1, train_seeds[-1] + 1 + args.held_out_episodes))
     noise = OOD_JOINT_NOISE_STD if args.setting == "ood" else 0.0
@@ -255,7 +258,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     success = y_held.reshape(-1, num).numpy()
     chunks = np.stack([d.chunks.reshape(num, -1) for d in held])
     scorers = {
-        "candidate 0 (the policy's sample)": np.tile(np.r_[1.0, np.zeros(num - 1)], (len(held), 1)),
+        "candidate 0 (the policy's sample)": own_sample_scores(len(held), num),
         "-E_ctrl (learned energy)": -np.stack([d.learned_energy for d in held]),
         "closest copy, -|A - A_0|": -np.linalg.norm(chunks - chunks[:, :1], axis=2),
     }

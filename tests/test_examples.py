@@ -49,8 +49,10 @@ def test_benchmark_training_writes_both_policies_and_the_breakdown(tmp_path):
     )
 
 
-def _run_example(name: str, args: list[str], cwd: Path, timeout: int = 600) -> str:
-    done = subprocess.run(
+def _example_process(
+    name: str, args: list[str], cwd: Path, timeout: int = 600
+) -> subprocess.CompletedProcess:
+    return subprocess.run(
         [sys.executable, str(ROOT / "examples" / name), *args],
         cwd=cwd,
         env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HF_HUB_OFFLINE": "1"},
@@ -58,6 +60,10 @@ def _run_example(name: str, args: list[str], cwd: Path, timeout: int = 600) -> s
         text=True,
         timeout=timeout,
     )
+
+
+def _run_example(name: str, args: list[str], cwd: Path, timeout: int = 600) -> str:
+    done = _example_process(name, args, cwd, timeout)
     assert done.returncode == 0, (done.stdout[-2000:], done.stderr[-3000:])
     return done.stdout
 
@@ -344,14 +350,8 @@ def test_candidate_scorer_probe_labels_the_value_seeds_and_reads_every_scorer(si
     again = json.loads(output.read_text())
     assert again["decisions_from_cache"] and again["scorers"] == report["scorers"]
     # Decisions labelled otherwise are refused, not scored as if they matched.
-    refused = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / "candidate_scorer_probe.py"), *argv, "--candidates=4"]
-        + [f"--decisions_cache={cache}"],
-        cwd=tmp_path,
-        env={**os.environ, "HF_HUB_OFFLINE": "1"},
-        capture_output=True,
-        text=True,
-        timeout=600,
+    refused = _example_process(
+        "candidate_scorer_probe.py", [*argv, "--candidates=4", f"--decisions_cache={cache}"], tmp_path
     )
     assert refused.returncode != 0 and "holds decisions labelled by" in refused.stderr
     # The value's perturbed starts, never validation or test seeds.
