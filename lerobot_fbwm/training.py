@@ -7,6 +7,7 @@ import dataclasses
 import json
 import os
 import shutil
+import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
@@ -50,10 +51,49 @@ def seeded_args(args: list[str]) -> list[str]:
     return [*args, f"--seed={seed}"]
 
 
+def train_args_record(output_dir: Path) -> Path:
+    """Beside a run's ``output_dir`` (lerobot-train refuses to start in an existing one): the flags it was
+    started with, so an interrupted run resumes only when asked for the very same training."""
+    return output_dir.with_name(f"{output_dir.name}.train_args.json")
+
+
+@contextmanager
+def command_line(argv: list[str]) -> Iterator[None]:
+    """``sys.argv`` is ``argv`` inside the block."""
+    saved = sys.argv
+    sys.argv = argv
+    try:
+        yield
+    finally:
+        sys.argv = saved
+
+
+def resumable_checkpoint(output_dir: Path, args: list[str]) -> Path | None:
+    """The last checkpoint of an interrupted run of exactly ``args`` in ``output_dir``, or None.
+
+    A run started with other flags, one that never saved, or one whose last save lacks its training state
+    (optimizer, scheduler, RNG, step) is not resumed: it is trained again from scratch.
+    """
+    record = train_args_record(output_dir)
+    last = output_dir / "checkpoints" / "last"
+    if not record.is_file() or json.loads(record.read_text()) != args:
+        return None
+    if not (last / "training_state" / "training_step.json").is_file():
+        return None
+    if not (last / "pretrained_model" / "train_config.json").is_file():
+        return None
+    return last.resolve()
+
+
 def run_lerobot_train(args: list[str], output_dir: Path, workers: int) -> Path:
     """``lerobot-train <args>`` in process (the config parsed from the flags, ``--output_dir`` among them,
     and ``--seed`` from an enclosing ``training_seed`` block); ``workers``: its ``--num_workers``. Returns
-    the last checkpoint's ``pretrained_model``."""
+    the last checkpoint's ``pretrained_model``.
+
+    A run of the same flags that was interrupted after a checkpoint resumes from it with lerobot-train's
+    own ``--resume`` (weights, optimizer, scheduler, RNG and the sampler's position); anything else left
+    in ``output_dir`` is removed first, since lerobot-train refuses to reuse it.
+    """
     import draccus
     from lerobot.configs.train import TrainPipelineConfig
     from lerobot.scripts.lerobot_train import train
@@ -61,18 +101,30 @@ def run_lerobot_train(args: list[str], output_dir: Path, workers: int) -> Path:
 
     # What lerobot-train's main() does first: plugin discovery, so --policy.type=fbwm resolves.
     register_third_party_plugins()
-    if output_dir.exists():  # a run interrupted before its stage finished: lerobot-train refuses to reuse it
+    args = seeded_args(args)
+    checkpoint = resumable_checkpoint(output_dir, args)
+    if checkpoint is None and output_dir.exists():
         shutil.rmtree(output_dir)
-    cfg = draccus.parse(TrainPipelineConfig, args=seeded_args(args))
+    if checkpoint is None:
+        output_dir.parent.mkdir(parents=True, exist_ok=True)
+        train_args_record(output_dir).write_text(json.dumps(args))
+    if checkpoint is None:
+        cfg = draccus.parse(TrainPipelineConfig, args=args)
+    else:  # what lerobot-train --resume=true --config_path=<checkpoint> does: the checkpoint's own config
+        cfg = TrainPipelineConfig.from_pretrained(checkpoint / "pretrained_model", cli_args=["--resume=true"])
+    # validate() reads --config_path (the checkpoint to resume) and --policy.path from sys.argv, which the
+    # bench's own command line never holds: it gets the resume's alone.
+    argv = [sys.argv[0]] + (
+        [] if checkpoint is None else [f"--config_path={checkpoint / 'pretrained_model'}"]
+    )
     # The loader worker takes a core: with torch's default one thread per core the two fight, and
     # OpenMP's spinning made the update 2x slower (2 cores, 1 worker: 0.41-0.46 s vs 0.19 s per update,
     # 200 steps in 130 s vs 91 s).
     threads = torch.get_num_threads()
     torch.set_num_threads(max(1, (os.cpu_count() or 1) - workers))
     try:
-        # parser.wrap passes a parsed config through; validate() still reads --policy.path from sys.argv,
-        # which the bench's own command line never holds.
-        train(cfg)
+        with command_line(argv):
+            train(cfg)
     finally:
         torch.set_num_threads(threads)
     return output_dir / "checkpoints" / "last" / "pretrained_model"
