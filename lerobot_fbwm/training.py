@@ -4,6 +4,7 @@ frozen-policy world-model training both of them use (``train_world_model``)."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import shutil
@@ -68,15 +69,29 @@ def command_line(argv: list[str]) -> Iterator[None]:
         sys.argv = saved
 
 
-def resumable_checkpoint(output_dir: Path, args: list[str]) -> Path | None:
-    """The last checkpoint of an interrupted run of exactly ``args`` in ``output_dir``, or None.
+def training_record(args: list[str]) -> dict[str, Any]:
+    """What a resume must match: the flags, and a digest of the dataset's ``meta/`` (info, stats, episodes),
+    so a dataset written again at the same root with other episodes is trained on from scratch."""
+    root = next((a.split("=", 1)[1] for a in args if a.startswith("--dataset.root=")), None)
+    digest = hashlib.sha256()
+    meta = Path(root) / "meta" if root else None
+    for path in sorted(meta.rglob("*")) if meta and meta.is_dir() else ():
+        if path.is_file():
+            digest.update(str(path.relative_to(meta)).encode())
+            digest.update(path.read_bytes())
+    return {"args": list(args), "dataset_meta_sha256": digest.hexdigest()}
 
-    A run started with other flags, one that never saved, or one whose last save lacks its training state
-    (optimizer, scheduler, RNG, step) is not resumed: it is trained again from scratch.
+
+def resumable_checkpoint(output_dir: Path, args: list[str]) -> Path | None:
+    """The last checkpoint of an interrupted run of exactly ``args`` (and the same dataset) in
+    ``output_dir``, or None.
+
+    A run started with other flags or on other data, one that never saved, or one whose last save lacks
+    its training state (optimizer, scheduler, RNG, step) is not resumed: it is trained again from scratch.
     """
     record = train_args_record(output_dir)
     last = output_dir / "checkpoints" / "last"
-    if not record.is_file() or json.loads(record.read_text()) != args:
+    if not record.is_file() or json.loads(record.read_text()) != training_record(args):
         return None
     if not (last / "training_state" / "training_step.json").is_file():
         return None
@@ -107,7 +122,7 @@ def run_lerobot_train(args: list[str], output_dir: Path, workers: int) -> Path:
         shutil.rmtree(output_dir)
     if checkpoint is None:
         output_dir.parent.mkdir(parents=True, exist_ok=True)
-        train_args_record(output_dir).write_text(json.dumps(args))
+        train_args_record(output_dir).write_text(json.dumps(training_record(args)))
     if checkpoint is None:
         cfg = draccus.parse(TrainPipelineConfig, args=args)
     else:  # what lerobot-train --resume=true --config_path=<checkpoint> does: the checkpoint's own config

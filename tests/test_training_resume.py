@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from safetensors.torch import load_file
 
-from lerobot_fbwm.training import resumable_checkpoint, run_lerobot_train, train_args_record
+from lerobot_fbwm.training import resumable_checkpoint, run_lerobot_train, train_args_record, training_record
 from tests.fbwm_helpers import TINY_POLICY_FLAGS, TINY_TRAIN_FLAGS
 
 
@@ -82,14 +82,20 @@ def test_an_interrupted_run_resumes_from_its_last_checkpoint_and_ends_where_the_
     assert distance(resumed, full_weights) < distance(step_2, full_weights)
 
 
-@pytest.mark.parametrize("change", ["other_flags", "no_record", "no_training_state"])
+@pytest.mark.parametrize("change", ["other_flags", "other_data", "no_record", "no_training_state"])
 def test_a_run_that_cannot_be_resumed_is_trained_again_from_scratch(state_dataset, tmp_path, change):
+    # A copy of the session's dataset: one case writes it again.
+    shutil.copytree(state_dataset[1], tmp_path / "data")
+    state_dataset = (state_dataset[0], str(tmp_path / "data"))
     output_dir = tmp_path / "run"
     run_lerobot_train(_args(state_dataset, output_dir, 4), output_dir, workers=0)
     _interrupt_after_first_save(output_dir)
     args = _args(state_dataset, output_dir, 4)
     if change == "other_flags":
         args = _args(state_dataset, output_dir, 6)
+    elif change == "other_data":  # the dataset written again at the same root, with other episodes
+        info = Path(state_dataset[1]) / "meta" / "info.json"
+        info.write_text(json.dumps(json.loads(info.read_text()) | {"robot_type": "another"}))
     elif change == "no_record":
         train_args_record(output_dir).unlink()
     else:
@@ -100,8 +106,8 @@ def test_a_run_that_cannot_be_resumed_is_trained_again_from_scratch(state_datase
 
     run_lerobot_train(args, output_dir, workers=0)
 
+    assert json.loads(train_args_record(output_dir).read_text()) == training_record(args)
     assert not stale.exists()
-    assert json.loads(train_args_record(output_dir).read_text()) == args
     last_step = json.loads(
         (output_dir / "checkpoints" / "last" / "training_state" / "training_step.json").read_text()
     )
