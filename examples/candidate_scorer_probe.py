@@ -192,6 +192,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         default=None,
         help="continue this many chunks (default: to the episode's end)",
     )
+    parser.add_argument(
+        "--learning_curve",
+        type=lambda text: [float(share) for share in text.split(",")],
+        default=[],
+        help="comma-separated shares of the training decisions to fit the MLPs on too (e.g. 0.125,0.25,0.5)",
+    )
     parser.add_argument("--batch_size", type=int, default=10)
     parser.add_argument("--hidden", type=int, default=64)
     parser.add_argument("--epochs", type=int, default=200)
@@ -267,6 +273,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         scorer = fit_scorer(x_train, y_train, num, listwise, args)
         scorers[name] = scorer(x_held)
         scorers[name + ", its training decisions"] = scorer(x_train)
+    # Does more labelled data help? The same scorers fit on the first share of the training decisions (in
+    # the order they were taken, so about the first share of the training episodes), read on all held out.
+    learning_curve = []
+    for share in args.learning_curve:
+        decisions = max(1, round(share * len(train)))
+        point: dict[str, Any] = {"share": share, "training_decisions": decisions}
+        for listwise in (False, True):
+            scorer = fit_scorer(x_train[: decisions * num], y_train[: decisions * num], num, listwise, args)
+            point["listwise" if listwise else "BCE"] = ranking_metrics(success, scorer(x_held))
+        learning_curve.append(point)
     metrics = {}
     for name, scores in scorers.items():
         labels = y_train.reshape(-1, num).numpy() if name.endswith("training decisions") else success
@@ -291,6 +307,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "held_out_decisions": len(held),
         "random_pick_success_mixed": float(success[mixed].mean()) if mixed.any() else None,
         "scorers": metrics,
+        "learning_curve": learning_curve,
         "seconds": time.perf_counter() - start,
     }
     print(
@@ -306,6 +323,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(
             f"{name:52s} | {fmt(found['top1_success_mixed']):>21s} | {fmt(found['top1_success_all']):>11s} | "
             f"{fmt(found['within_auroc_mixed'])}"
+        )
+    for point in learning_curve:
+        print(
+            f"learning curve, {point['training_decisions']:4d} training decisions: top-1 success (mixed) "
+            f"BCE {fmt(point['BCE']['top1_success_mixed'])}, listwise {fmt(point['listwise']['top1_success_mixed'])}"
         )
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(report, indent=2))

@@ -344,11 +344,20 @@ def test_candidate_scorer_probe_labels_the_value_seeds_and_reads_every_scorer(si
     cache = tmp_path / "decisions.pkl"
     stdout = _run_example("candidate_scorer_probe.py", [*argv, f"--decisions_cache={cache}"], tmp_path)
     report = json.loads(output.read_text())
-    assert cache.exists() and not report["decisions_from_cache"]
-    # A second run reads the labelled decisions instead of running the MC rows, and scores them the same.
-    _run_example("candidate_scorer_probe.py", [*argv, f"--decisions_cache={cache}"], tmp_path)
+    assert cache.exists() and not report["decisions_from_cache"] and report["learning_curve"] == []
+    # A second run reads the labelled decisions instead of running the MC rows, and scores them the same;
+    # its learning curve fits the MLPs on the first half of the training decisions and on all of them.
+    _run_example(
+        "candidate_scorer_probe.py", [*argv, f"--decisions_cache={cache}", "--learning_curve=0.5,1"], tmp_path
+    )
     again = json.loads(output.read_text())
     assert again["decisions_from_cache"] and again["scorers"] == report["scorers"]
+    half, full = again["learning_curve"]
+    assert half["training_decisions"] == round(report["train_decisions"] / 2)
+    assert full["training_decisions"] == report["train_decisions"]
+    # All the training decisions: the same fit (same seed) as the scorer read above.
+    assert full["BCE"] == report["scorers"]["MLP on MC labels (BCE)"]
+    assert half["listwise"]["decisions"] == report["held_out_decisions"]
     # Decisions labelled otherwise are refused, not scored as if they matched.
     refused = _example_process(
         "candidate_scorer_probe.py", [*argv, "--candidates=4", f"--decisions_cache={cache}"], tmp_path
