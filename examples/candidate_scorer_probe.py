@@ -12,6 +12,8 @@ it is read on the held-out decisions where some but not all candidates succeed (
 of the candidate it ranks first and by its within-decision AUROC. The scorers: the policy's own sample
 (candidate 0), the learned energy E_ctrl, the closest copy, and an MLP on (z_t, z_pred(A) - z_t,
 A - A_0, A) trained on the labelled decisions per candidate (BCE) or per decision (listwise softmax).
+Beside them, a fallback's two halves: how well candidate 0's failure can be told, and how often a copy
+rescues a decision where it fails (``own_sample_failure``).
 
 With ``--mc_draws K`` (K >= 2) every candidate's label is the mean of K continuations, and the probe
 measures the ceiling of any candidate scorer: the candidates ranked by the mean of half the draws, read on
@@ -34,7 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from lerobot_fbwm.bench.oracle import MC_ROWS, MonteCarloDecision, evaluate_mc_rows
+from lerobot_fbwm.bench.oracle import MC_ROWS, MonteCarloDecision, auroc, evaluate_mc_rows
 from lerobot_fbwm.bench.pipeline import make_env_config
 from lerobot_fbwm.bench.presets import OOD_JOINT_NOISE_STD, VALUE_SEED
 from lerobot_fbwm.bench.value_rows import VALUE_SPLIT_OFFSET
@@ -151,6 +153,36 @@ def fit_scorer(
             return model((found - mean) / std).squeeze(-1).reshape(-1, num).numpy()
 
     return score
+
+
+def own_sample_failure(
+    train: Sequence[MonteCarloDecision], held: Sequence[MonteCarloDecision], args: argparse.Namespace
+) -> dict[str, Any]:
+    """Can a fallback tell when the policy's own sample (candidate 0) fails, and would a copy rescue it?
+
+    An MLP on candidate 0's features (as the candidate scorers see them) is fit to its failure (mean success
+    below 1/2) on the training decisions and read on the held-out ones by AUROC. Beside it: what switching
+    can win there, a random copy's success where candidate 0 fails (and where it succeeds), and the best
+    copy's."""
+    num = args.candidates
+    (x_train, y_train), (x_held, y_held) = candidate_features(train), candidate_features(held)
+    fails_train, fails_held = y_train[::num] < 0.5, y_held[::num] < 0.5
+    success = y_held.reshape(-1, num).numpy()
+    detector = fit_scorer(x_train[::num], fails_train.float(), 1, False, args)
+    copies = success[:, 1:]
+    fails = fails_held.numpy()
+
+    def mean(values: np.ndarray) -> float | None:
+        return float(values.mean()) if values.size else None
+
+    return {
+        "decisions_where_it_fails": mean(fails.astype(float)),
+        "failure_auroc_held_out": auroc(detector(x_held[::num])[:, 0], fails),
+        "failure_auroc_its_training_decisions": auroc(detector(x_train[::num])[:, 0], fails_train.numpy()),
+        "random_copy_success_where_it_fails": mean(copies[fails]),
+        "random_copy_success_where_it_succeeds": mean(copies[~fails]),
+        "best_copy_success_where_it_fails": mean(copies[fails].max(1)) if fails.any() else None,
+    }
 
 
 def collect(
@@ -308,6 +340,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "random_pick_success_mixed": float(success[mixed].mean()) if mixed.any() else None,
         "scorers": metrics,
         "learning_curve": learning_curve,
+        "own_sample_failure": own_sample_failure(train, held, args),
         "seconds": time.perf_counter() - start,
     }
     print(
@@ -324,6 +357,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             f"{name:52s} | {fmt(found['top1_success_mixed']):>21s} | {fmt(found['top1_success_all']):>11s} | "
             f"{fmt(found['within_auroc_mixed'])}"
         )
+    fallback = report["own_sample_failure"]
+    print(
+        f"candidate 0 fails in {fmt(fallback['decisions_where_it_fails'])} of the held-out decisions; an MLP on its "
+        f"features tells which at AUROC {fmt(fallback['failure_auroc_held_out'])}; a random copy succeeds in "
+        f"{fmt(fallback['random_copy_success_where_it_fails'])} of those, the best copy in "
+        f"{fmt(fallback['best_copy_success_where_it_fails'])}"
+    )
     for point in learning_curve:
         print(
             f"learning curve, {point['training_decisions']:4d} training decisions: top-1 success (mixed) "

@@ -358,6 +358,16 @@ def test_candidate_scorer_probe_labels_the_value_seeds_and_reads_every_scorer(si
     # All the training decisions: the same fit (same seed) as the scorer read above.
     assert full["BCE"] == report["scorers"]["MLP on MC labels (BCE)"]
     assert half["listwise"]["decisions"] == report["held_out_decisions"]
+    fallback = report["own_sample_failure"]
+    assert 0.0 <= fallback["decisions_where_it_fails"] <= 1.0
+    for key in (
+        "failure_auroc_held_out",
+        "random_copy_success_where_it_fails",
+        "best_copy_success_where_it_fails",
+    ):
+        assert fallback[key] is None or 0.0 <= fallback[key] <= 1.0
+    if fallback["best_copy_success_where_it_fails"] is not None:  # the best copy is one of the copies
+        assert fallback["best_copy_success_where_it_fails"] >= fallback["random_copy_success_where_it_fails"]
     # Decisions labelled otherwise are refused, not scored as if they matched.
     refused = _example_process(
         "candidate_scorer_probe.py", [*argv, "--candidates=4", f"--decisions_cache={cache}"], tmp_path
