@@ -156,16 +156,18 @@ def fit_scorer(
 
 
 def own_sample_failure(
-    train: Sequence[MonteCarloDecision], held: Sequence[MonteCarloDecision], args: argparse.Namespace
+    train: tuple[torch.Tensor, torch.Tensor],
+    held: tuple[torch.Tensor, torch.Tensor],
+    args: argparse.Namespace,
 ) -> dict[str, Any]:
     """Can a fallback tell when the policy's own sample (candidate 0) fails, and would a copy rescue it?
 
     An MLP on candidate 0's features (as the candidate scorers see them) is fit to its failure (mean success
     below 1/2) on the training decisions and read on the held-out ones by AUROC. Beside it: what switching
     can win there, a random copy's success where candidate 0 fails (and where it succeeds), and the best
-    copy's."""
+    copy's. ``train``, ``held``: the decisions' ``candidate_features``."""
     num = args.candidates
-    (x_train, y_train), (x_held, y_held) = candidate_features(train), candidate_features(held)
+    (x_train, y_train), (x_held, y_held) = train, held
     fails_train, fails_held = y_train[::num] < 0.5, y_held[::num] < 0.5
     success = y_held.reshape(-1, num).numpy()
     detector = fit_scorer(x_train[::num], fails_train.float(), 1, False, args)
@@ -340,7 +342,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "random_pick_success_mixed": float(success[mixed].mean()) if mixed.any() else None,
         "scorers": metrics,
         "learning_curve": learning_curve,
-        "own_sample_failure": own_sample_failure(train, held, args),
+        "own_sample_failure": own_sample_failure((x_train, y_train), (x_held, y_held), args),
         "seconds": time.perf_counter() - start,
     }
     print(

@@ -105,8 +105,8 @@ def run_lerobot_train(args: list[str], output_dir: Path, workers: int) -> Path:
     and ``--seed`` from an enclosing ``training_seed`` block); ``workers``: its ``--num_workers``. Returns
     the last checkpoint's ``pretrained_model``.
 
-    A run of the same flags that was interrupted after a checkpoint resumes from it with lerobot-train's
-    own ``--resume`` (weights, optimizer, scheduler, RNG and the sampler's position); anything else left
+    A run of the same flags and dataset that was interrupted after a checkpoint resumes from it with
+    lerobot-train's own ``--resume`` (weights, optimizer, scheduler, RNG and the sampler's position); anything else left
     in ``output_dir`` is removed first, since lerobot-train refuses to reuse it.
     """
     import draccus
@@ -123,7 +123,6 @@ def run_lerobot_train(args: list[str], output_dir: Path, workers: int) -> Path:
     if checkpoint is None:
         output_dir.parent.mkdir(parents=True, exist_ok=True)
         train_args_record(output_dir).write_text(json.dumps(training_record(args)))
-    if checkpoint is None:
         cfg = draccus.parse(TrainPipelineConfig, args=args)
     else:  # what lerobot-train --resume=true --config_path=<checkpoint> does: the checkpoint's own config
         cfg = TrainPipelineConfig.from_pretrained(checkpoint / "pretrained_model", cli_args=["--resume=true"])

@@ -68,9 +68,8 @@ def test_an_interrupted_run_resumes_from_its_last_checkpoint_and_ends_where_the_
     state = interrupted / "checkpoints" / "last" / "training_state"
     assert json.loads((state / "training_step.json").read_text())["step"] == 4
     assert json.loads((state / "scheduler_state.json").read_text())["last_epoch"] == 4
-    # It continued the full run's trajectory from step 2. Not bit for bit: measured 1.6e-6 from the full
-    # run's weights against their 3e-6 move from step 2 (lerobot-train's resume draws its own noise after
-    # restoring the RNG).
+    # It continued the full run's trajectory from step 2. Not bit for bit (the cause not traced): measured
+    # 1.6e-6 from the full run's weights against their 3e-6 move from step 2.
     full_weights, resumed = _weights(full), _weights(interrupted)
     floats = [name for name, tensor in full_weights.items() if tensor.is_floating_point()]
     assert full_weights.keys() == resumed.keys()
