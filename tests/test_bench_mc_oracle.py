@@ -197,3 +197,80 @@ def test_the_lookahead_leaves_the_live_rollout_unchanged(sim_checkpoints):
         evaluator.close()
     assert len(ranker.mc_decisions) > 0
     assert torch.equal(plain, looked_ahead)
+
+
+class _RowlessPolicy:
+    """Just what ``evaluate_mc_rows`` touches outside the ranker and the continuation it builds."""
+
+    def __init__(self) -> None:
+        self.guide = SimpleNamespace(candidate_ranker=None)
+
+    @classmethod
+    def from_pretrained(cls, checkpoint, config=None):
+        return cls()
+
+
+def test_mc_rows_kept_in_row_dir_are_not_run_again(tmp_path, monkeypatch):
+    """A run cut off between the two MC rows resumes from the second: the first, kept in ``row_dir``, is
+    read back and only the missing row is evaluated (and then kept too)."""
+    import json
+
+    from lerobot_fbwm.bench import oracle
+
+    class _Ranker:
+        def __init__(self, *args, **kwargs):
+            self.mc_decisions = []
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(oracle, "PolicyContinuation", lambda *args: SimpleNamespace(close=lambda: None))
+    monkeypatch.setattr(oracle, "MonteCarloRanker", _Ranker)
+    evaluated = []
+
+    def evaluate(setting, seeds, guidance):
+        evaluated.append(guidance["candidate_noise"])
+        return SimpleNamespace(successes=[True, False])
+
+    evaluator = SimpleNamespace(
+        policy=_RowlessPolicy(),
+        checkpoint="ckpt",
+        config=None,
+        env_configs={"ood": None},
+        env_processors={"ood": None},
+        envs={"ood": None},
+        preprocessor=None,
+        postprocessor=None,
+        evaluate=evaluate,
+    )
+    row_dir = tmp_path / "oracle_mc_ood.rows"
+    kept = {"successes": [False, False], "diagnostics": {"decisions": 7, "seconds_per_episode": 40.0}}
+    row_dir.mkdir()
+    (row_dir / "rank_mc_oracle.json").write_text(json.dumps(kept))
+    rows = oracle.evaluate_mc_rows(evaluator, "ood", [1, 2], {}, 4, 0.2, row_dir=row_dir)
+    assert rows["rank_mc_oracle"] == kept  # read back, not re-run
+    assert evaluated == [0.2]  # only the wide row ran
+    assert rows["rank_mc_oracle_wide"]["successes"] == [True, False]
+    assert json.loads((row_dir / "rank_mc_oracle_wide.json").read_text()) == rows["rank_mc_oracle_wide"]
+    assert sorted(p.name for p in row_dir.iterdir()) == ["rank_mc_oracle.json", "rank_mc_oracle_wide.json"]
+    with pytest.raises(ValueError, match="row_dir as JSON"):
+        oracle.evaluate_mc_rows(evaluator, "ood", [1, 2], {}, 4, 0.2, keep_candidates=True, row_dir=row_dir)
+
+
+def test_a_json_write_cut_off_leaves_no_file_that_reads_as_finished(tmp_path, monkeypatch):
+    from lerobot_fbwm.bench.schema import write_json_atomically
+
+    path = tmp_path / "stages" / "oracle_mc_id.json"
+    write_json_atomically(path, {"result": [1, 2]})
+    assert path.read_text() == '{"result": [1, 2]}' and list(path.parent.iterdir()) == [path]
+    write_text = Path.write_text
+
+    def killed_half_way(self, text):
+        write_text(self, text[: len(text) // 2])
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Path, "write_text", killed_half_way)
+    with pytest.raises(KeyboardInterrupt):
+        write_json_atomically(path, {"result": [3, 4]})
+    monkeypatch.undo()
+    assert path.read_text() == '{"result": [1, 2]}'  # the finished record is untouched

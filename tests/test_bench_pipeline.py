@@ -184,6 +184,12 @@ def test_monte_carlo_rows_and_value_rows(bench_run):
         assert found["decisions"] > 0 and found["seconds_per_episode"] > 0
         assert 0 <= found["all_succeed"] <= found["some_succeed"] <= 1
         assert 0 <= found["not_candidate_0"] <= 1
+        # Each row is also kept on its own as it finishes, so a run cut off between the rows resumes.
+        for split in ("id", "ood"):
+            kept = json.loads(
+                (output_dir / "stages" / f"oracle_mc_{split}.rows" / f"{name}.json").read_text()
+            )
+            assert kept["successes"] == row[split]["outcomes"]
     value = results["value"]
     rollouts = value["rollouts"]
     assert rollouts["id"]["seeds"] == [70000, 70001] and rollouts["ood"]["seeds"] == [75000, 75001]

@@ -36,10 +36,12 @@ from __future__ import annotations
 
 import copy
 import itertools
+import json
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -47,6 +49,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lerobot_fbwm.bench.schema import write_json_atomically
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 from lerobot_fbwm.envs._render import import_mujoco
 from lerobot_fbwm.guidance import FeedbackGuide, control_energy
@@ -900,10 +903,20 @@ def evaluate_mc_rows(
     horizon_chunks: int | None = None,
     rows: Sequence[OracleRow] = tuple(MC_ROWS.values()),
     keep_candidates: bool = False,
+    row_dir: Path | None = None,
 ) -> dict[str, dict[str, Any]]:
     """The Monte-Carlo rows on ``seeds`` of ``setting``: per row, the per-episode outcomes and
     ``mc_diagnostics``; with ``keep_candidates`` also its ``MonteCarloDecision`` list (``decisions``),
-    each with the candidates' latents and chunks."""
+    each with the candidates' latents and chunks.
+
+    With ``row_dir`` each finished row is kept there (``<row>.json``) and a row found there is not run
+    again: one row of a long task takes most of an hour on 2 cores, and a run cut off between its rows
+    resumes from the next one. The caller owns ``row_dir``'s match with this run's settings, as the
+    bench's stage cache does."""
+    if row_dir is not None and keep_candidates:
+        raise ValueError(
+            "evaluate_mc_rows keeps rows in row_dir as JSON, which the candidates' tensors are not."
+        )
     policy = evaluator.policy
     continuation = PolicyContinuation(
         type(policy).from_pretrained(evaluator.checkpoint, config=evaluator.config),
@@ -915,6 +928,10 @@ def evaluate_mc_rows(
     results = {}
     try:
         for row in rows:
+            kept = None if row_dir is None else Path(row_dir) / f"{row.name}.json"
+            if kept is not None and kept.exists():
+                results[row.name] = json.loads(kept.read_text())
+                continue
             ranker = MonteCarloRanker(
                 policy,
                 continuation,
@@ -942,6 +959,8 @@ def evaluate_mc_rows(
             }
             if keep_candidates:
                 results[row.name]["decisions"] = ranker.mc_decisions
+            if kept is not None:
+                write_json_atomically(kept, results[row.name])
     finally:
         continuation.close()
     return results

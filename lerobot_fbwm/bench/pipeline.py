@@ -56,7 +56,13 @@ from lerobot_fbwm.bench.presets import (
     BenchPreset,
     task_observations,
 )
-from lerobot_fbwm.bench.schema import SCHEMA_VERSION, BenchResults, check_results, check_stage
+from lerobot_fbwm.bench.schema import (
+    SCHEMA_VERSION,
+    BenchResults,
+    check_results,
+    check_stage,
+    write_json_atomically,
+)
 from lerobot_fbwm.bench.stats import (
     mcnemar_exact,
     mse_reduction,
@@ -155,7 +161,7 @@ class StageRunner:
                 "seconds": time.perf_counter() - start,
                 "schema_version": SCHEMA_VERSION,
             }
-            path.write_text(json.dumps(record))
+            write_json_atomically(path, record)
             self._log(f"{prefix}: finished in {record['seconds']:.1f} s")
         self.durations[name] = record["seconds"]
         return record["result"]
@@ -823,10 +829,15 @@ class Benchmark:
                 p.oracle_candidate_noise,
                 draws=p.mc_draws,
                 horizon_chunks=p.mc_horizon_chunks,
+                row_dir=self.mc_row_dir(setting),
             )
         finally:
             evaluator.close()
         return {"rows": rows, "self_check": check}
+
+    def mc_row_dir(self, setting: str) -> Path:
+        """Where the rows of stage ``oracle_mc_<setting>`` are kept as they finish (beside the stage cache)."""
+        return self.stages.dir / f"oracle_mc_{setting}.rows"
 
     def diagnostics(self, evaluations: dict) -> dict[str, Any]:
         """Per guided method: the ID and OOD diagnostics and the memory's residual autocorrelation."""

@@ -535,6 +535,15 @@ def check_stage(name: str, record: Mapping[str, Any], path: Path) -> None:
         )
 
 
+def write_json_atomically(path: Path, value: Any) -> None:
+    """``value`` as JSON at ``path``, through a temporary file: a run killed mid-write leaves no half file
+    that a resumed run would read as finished."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(json.dumps(value))
+    partial.replace(path)
+
+
 def load_results(path: Path | str) -> BenchResults:
     """Read and check a ``results.json``."""
     return check_results(json.loads(Path(path).read_text()), str(path))
