@@ -28,7 +28,7 @@ from typing import Any
 from lerobot_fbwm.bench.methods import METHODS
 from lerobot_fbwm.bench.schema import check_aggregate, is_aggregate, load_results
 from lerobot_fbwm.bench.stats import mcnemar_exact
-from lerobot_fbwm.bench.targets import OUTCOME_ORACLE_PREFIX, oracle_headroom
+from lerobot_fbwm.bench.targets import OUTCOME_ORACLE_PREFIX, base_rate_on_same_starts, oracle_headroom
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
@@ -132,13 +132,11 @@ def best_guided(results: Mapping[str, Any]) -> dict[str, Any]:
 
 def outcome_headroom(results: Mapping[str, Any]) -> str:
     """``rank_mc_oracle`` minus Base on the same OOD starts, or a dash."""
-    row = (results["oracle"] or {}).get("rank_mc_oracle")
-    base = ((results["oracle_config"] or {}).get("base") or {}).get("ood")
-    if row is None or base is None:
+    own = ((results["oracle"] or {}).get("rank_mc_oracle") or {}).get("ood")
+    if own is None:
         return "—"
-    return (
-        f"{100 * (row['ood']['rate'] - base['rate']):+.0f} points (p = {row['ood']['mcnemar_p_vs_base']:.2g})"
-    )
+    gain = own["rate"] - base_rate_on_same_starts(own)
+    return f"{100 * gain:+.0f} points (p = {own['mcnemar_p_vs_base']:.2g})"
 
 
 def table_row(results: Mapping[str, Any]) -> list[str]:

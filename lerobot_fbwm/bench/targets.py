@@ -254,6 +254,13 @@ def check_targets(results: Mapping[str, Any]) -> list[TargetCheck]:
 OUTCOME_ORACLE_PREFIX = "rank_mc_"
 
 
+def base_rate_on_same_starts(entry: Mapping[str, Any]) -> float:
+    """Base's success rate on the starts of one split of a row (``entry``: rate, episodes, won / lost
+    against Base), from the row's paired counts. A row run on fewer starts than the oracle's (the
+    Monte-Carlo rows' ``--mc_episodes``) is compared with Base on its own starts, not on the oracle's."""
+    return entry["rate"] - (entry["won_vs_base"] - entry["lost_vs_base"]) / entry["episodes"]
+
+
 def oracle_headroom(results: Mapping[str, Any], split: str = "ood") -> dict[str, Any] | None:
     """The decomposition's reading: Base on the oracle episodes, the best energy-oracle row (the headroom
     is its rate minus Base's: a perfect world model with the paper's energy) and the best deployable

@@ -17,7 +17,15 @@ from lerobot_fbwm.bench.tables import (
     render,
     success_cell,
 )
-from lerobot_fbwm.bench.targets import _TOLERANCE, MEASURED, MET, MISSED, NOT_EVALUATED, TargetCheck
+from lerobot_fbwm.bench.targets import (
+    _TOLERANCE,
+    MEASURED,
+    MET,
+    MISSED,
+    NOT_EVALUATED,
+    TargetCheck,
+    base_rate_on_same_starts,
+)
 
 # Targets of the value rows, as fractions.
 VALUE_GAIN_OVER_BASE = 0.15
@@ -100,21 +108,19 @@ def best_value_row(results: Mapping[str, Any], split: str = "ood") -> tuple[str,
 def value_targets(results: Mapping[str, Any]) -> list[TargetCheck]:
     """The targets of guiding toward success, each with its numbers; NOT EVALUATED where rows are absent."""
     checks: list[TargetCheck] = []
-    mc = _mc_rows(results)
-    base_oracle = ((results["oracle_config"] or {}).get("base") or {}).get("ood") or {}
-    own = _rate(mc.get("rank_mc_oracle"), "ood")
-    base_mc = base_oracle.get("rate")
-    if own is None or base_mc is None:
+    own = (_mc_rows(results).get("rank_mc_oracle") or {}).get("ood")
+    if own is None:
         checks.append(TargetCheck("Monte-Carlo own-sample headroom (OOD)", NOT_EVALUATED, "no MC rows"))
         headroom = None
     else:
-        headroom = own - base_mc
+        base_mc = base_rate_on_same_starts(own)
+        headroom = own["rate"] - base_mc
         checks.append(
             TargetCheck(
                 "Monte-Carlo own-sample headroom (OOD)",
                 MEASURED,
-                f"rank_mc_oracle {own:.2f} vs Base {base_mc:.2f} on {fmt(base_oracle.get('episodes'))} "
-                f"episodes: {100 * headroom:+.0f} points",
+                f"rank_mc_oracle {own['rate']:.2f} vs Base {base_mc:.2f} on {own['episodes']} episodes"
+                f": {100 * headroom:+.0f} points",
             )
         )
     value = results["value"] or {}
