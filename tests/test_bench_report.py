@@ -719,3 +719,35 @@ def test_rollout_reduction_counts_only_beyond_the_white_residual_reference(meeti
     entry.update(feedback=0.05, reduction=0.95)  # 1 - 0.05 / 0.331 = 84.9 %
     check = {c.name: c for c in report.check_targets(meeting_results)}[check.name]
     assert check.status == "MET" and "beyond it 84.9 %" in check.detail
+
+
+def test_the_mc_headroom_compares_with_base_on_the_mc_rows_own_starts():
+    """The Monte-Carlo rows may run on fewer starts than the oracle's (``--mc_episodes``): their headroom is
+    against Base on those starts. On the committed two-stage report the MC rows ran on 20 starts (Base
+    10/20 there) and the oracle on 50 (Base 21/50); on Fetch both on 50."""
+    from pathlib import Path
+
+    from lerobot_fbwm.bench.schema import load_results
+    from lerobot_fbwm.bench.targets import base_rate_on_same_starts
+    from lerobot_fbwm.bench.value_report import value_targets
+
+    results_dir = Path(__file__).resolve().parents[1] / "docs" / "results"
+    two_stage = load_results(results_dir / "regime_r1lite_two_stage" / "results.json")
+    own = two_stage["oracle"]["rank_mc_oracle"]["ood"]
+    assert (own["successes"], own["episodes"]) == (12, 20)
+    assert two_stage["oracle_config"]["base"]["ood"]["rate"] == 0.42
+    assert base_rate_on_same_starts(own) == pytest.approx(
+        sum(two_stage["methods"]["base"]["ood"]["outcomes"][:20]) / 20
+    )
+    checks = {c.name: c for c in value_targets(two_stage)}
+    assert checks["Monte-Carlo own-sample headroom (OOD)"].detail == (
+        "rank_mc_oracle 0.60 vs Base 0.50 on 20 episodes: +10 points"
+    )
+    assert checks["Learned value realises ≥ half of the MC own-sample headroom (OOD)"].detail.startswith(
+        "+4 of +10 points"
+    )
+    fetch = load_results(results_dir / "regime_fetch_pick_place_value" / "results.json")
+    checks = {c.name: c for c in value_targets(fetch)}
+    assert checks["Monte-Carlo own-sample headroom (OOD)"].detail == (
+        "rank_mc_oracle 0.60 vs Base 0.36 on 50 episodes: +24 points"
+    )

@@ -24,6 +24,7 @@ RERENDERED = (
     "regime_fetch_pick_place_images",
     "regime_fetch_pick_place_value",
     "regime_r1lite_pick_place_value",
+    "regime_r1lite_two_stage",
 )
 
 
