@@ -149,3 +149,20 @@ def test_readme_bench_commands_parse():
     for line in lines:
         command = line.split("lerobot-fbwm-bench", 1)[1].split("#", 1)[0].split("`", 1)[0]
         parse_config(shlex.split(command))  # as a shell reads it: --train_seeds='[0,1,2]' unquoted
+
+
+def test_the_monte_carlo_rows_are_named_from_the_oracle_table(tmp_path):
+    from lerobot_fbwm.bench.oracle import MC_ROWS
+    from lerobot_fbwm.bench.pipeline import Benchmark
+
+    # The main job runs the own-sample row only (its time); the long presets run both.
+    assert PRESETS["quick"].mc_rows == ["rank_mc_oracle"]
+    assert PRESETS["regime"].mc_rows == PRESETS["full"].mc_rows == list(MC_ROWS)
+    cfg = parse_config([f"--output_dir={tmp_path}", "--mc_rows=[rank_mc_oracle_wide]"])
+    assert cfg.resolved_preset().mc_rows == ["rank_mc_oracle_wide"]
+    for rows, reason in ((["rank_mc_wide"], "rank_mc_wide is not one"), ([], "needs one or more")):
+        preset = PRESETS["quick"].with_overrides(mc_rows=rows)
+        with pytest.raises(ValueError, match=reason):
+            Benchmark("r1lite_pick_place", "quick", preset, tmp_path, "cmd", progress=False)
+    off = PRESETS["quick"].with_overrides(mc_oracle=False, mc_rows=[])
+    assert "oracle_mc_ood" not in Benchmark("r1lite_pick_place", "quick", off, tmp_path, "cmd").stage_plan()

@@ -29,6 +29,7 @@ TINY = [
     "--value_episodes=2",
     "--value_steps=2",
     "--mc_episodes=2",
+    "--mc_rows=[rank_mc_oracle,rank_mc_oracle_wide]",
 ]
 PLOTS = (
     "latent_mse.png",
@@ -176,6 +177,9 @@ def test_monte_carlo_rows_and_value_rows(bench_run):
     for split in ("id", "ood"):
         check = mc["self_check"][split]
         assert check["exact"] and check["live_shape"]["max_action_deviation"] == 0.0
+        # The rows kept while the stage ran (for a resume) went once its record was written.
+        assert (output_dir / "stages" / f"oracle_mc_{split}.json").exists()
+        assert not (output_dir / "stages" / f"oracle_mc_{split}.rows").exists()
     for name in ("rank_mc_oracle", "rank_mc_oracle_wide"):
         row = results["oracle"][name]
         assert row["oracle"] is True
@@ -184,12 +188,6 @@ def test_monte_carlo_rows_and_value_rows(bench_run):
         assert found["decisions"] > 0 and found["seconds_per_episode"] > 0
         assert 0 <= found["all_succeed"] <= found["some_succeed"] <= 1
         assert 0 <= found["not_candidate_0"] <= 1
-        # Each row is also kept on its own as it finishes, so a run cut off between the rows resumes.
-        for split in ("id", "ood"):
-            kept = json.loads(
-                (output_dir / "stages" / f"oracle_mc_{split}.rows" / f"{name}.json").read_text()
-            )
-            assert kept["successes"] == row[split]["outcomes"]
     value = results["value"]
     rollouts = value["rollouts"]
     assert rollouts["id"]["seeds"] == [70000, 70001] and rollouts["ood"]["seeds"] == [75000, 75001]

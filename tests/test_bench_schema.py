@@ -136,6 +136,27 @@ def test_a_complete_unversioned_stage_is_read_and_new_stages_are_versioned(tmp_p
     assert record["schema_version"] == schema.SCHEMA_VERSION
 
 
+def test_a_stage_scratch_folder_outlives_a_failed_run_and_goes_with_the_record(tmp_path):
+    # A Monte-Carlo stage keeps its finished rows in a scratch folder: a run cut off keeps them for the
+    # resume, and once the stage's record exists they go, so that deleting the record recomputes it.
+    runner = StageRunner(tmp_path, ["oracle_mc_id"])
+    scratch = runner.dir / "oracle_mc_id.rows"
+
+    def cut_off() -> None:
+        scratch.mkdir()
+        (scratch / "rank_mc_oracle.json").write_text("{}")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        runner.run("oracle_mc_id", cut_off, scratch=scratch)
+    assert (scratch / "rank_mc_oracle.json").exists()
+    assert not (runner.dir / "oracle_mc_id.json").exists()
+    resumed = StageRunner(tmp_path, ["oracle_mc_id"])
+    assert resumed.run("oracle_mc_id", lambda: {"rows": 2}, scratch=scratch) == {"rows": 2}
+    assert not scratch.exists()
+    assert json.loads((runner.dir / "oracle_mc_id.json").read_text())["result"] == {"rows": 2}
+
+
 def test_the_progress_total_is_the_declared_plan_and_the_run_keeps_to_it(tmp_path):
     for name, preset in PRESETS.items():
         bench = Benchmark("fetch_pick_place", name, preset, tmp_path / name, "test", progress=False)

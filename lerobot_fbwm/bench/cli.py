@@ -78,9 +78,11 @@ class PresetOverrides:
     ensemble_steps: int | None = None
     ensemble_penalty: float | None = None
     ensemble_gate: float | None = None
-    # Monte-Carlo lookahead oracle rows: on or off, their test seeds per split (the preset's None: the
-    # oracle's), noise draws per candidate, continuation horizon in chunks (None: to the episode's end).
+    # Monte-Carlo lookahead oracle rows: on or off, which (rank_mc_oracle: own samples,
+    # rank_mc_oracle_wide: noisy copies), their test seeds per split (the preset's None: the oracle's),
+    # noise draws per candidate, continuation horizon in chunks (None: to the episode's end).
     mc_oracle: bool | None = None
+    mc_rows: list[str] | None = None
     mc_episodes: int | None = None
     mc_draws: int | None = None
     mc_horizon_chunks: int | None = None

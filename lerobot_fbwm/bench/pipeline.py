@@ -140,7 +140,10 @@ class StageRunner:
     def total(self) -> int:
         return len(self.plan)
 
-    def run(self, name: str, fn: Callable[[], Any]) -> Any:
+    def run(self, name: str, fn: Callable[[], Any], scratch: Path | None = None) -> Any:
+        """Stage ``name``'s result: the cached record's, or ``fn()``'s, cached. ``scratch`` is a folder
+        the stage keeps partial work in while it runs (a Monte-Carlo stage's finished rows); it goes once
+        the record is written, so that deleting the record recomputes the stage, as ``check_stage`` says."""
         # The progress total is the plan's length: a stage run out of the plan would make it wrong.
         if self.count >= len(self.plan) or self.plan[self.count] != name:
             expected = self.plan[self.count] if self.count < len(self.plan) else "the end of the plan"
@@ -162,6 +165,8 @@ class StageRunner:
                 "schema_version": SCHEMA_VERSION,
             }
             write_json_atomically(path, record)
+            if scratch is not None:
+                shutil.rmtree(scratch, ignore_errors=True)
             self._log(f"{prefix}: finished in {record['seconds']:.1f} s")
         self.durations[name] = record["seconds"]
         return record["result"]
@@ -260,6 +265,13 @@ class Benchmark:
         self.test_seeds = list(range(TEST_SEED, TEST_SEED + preset.eval_episodes))
         self.oracle_seeds = self.test_seeds[: preset.oracle_episodes or preset.eval_episodes]
         self.mc_seeds = self.test_seeds[: preset.mc_episodes or len(self.oracle_seeds)]
+        unknown = sorted(set(preset.mc_rows) - set(MC_ROWS))
+        if preset.mc_oracle and (unknown or not preset.mc_rows):
+            raise ValueError(
+                f"--mc_rows={list(preset.mc_rows)} needs one or more of {sorted(MC_ROWS)}"
+                + (f" ({', '.join(unknown)} is not one)" if unknown else "")
+                + "; --mc_oracle=false leaves the Monte-Carlo rows out."
+            )
         self.envs = {
             setting: make_env_config(task, noise, preset.image_size)
             for setting, noise in (("id", 0.0), ("ood", OOD_JOINT_NOISE_STD))
@@ -784,6 +796,7 @@ class Benchmark:
                 found = run(
                     f"oracle_mc_{setting}",
                     lambda s=setting: self.evaluate_mc_oracle(mc_checkpoint, oracle_settings, s),
+                    scratch=self.mc_row_dir(setting),
                 )
                 oracle[setting]["rows"].update(found["rows"])
                 oracle[setting].setdefault("mc_self_check", found["self_check"])
@@ -829,6 +842,7 @@ class Benchmark:
                 p.oracle_candidate_noise,
                 draws=p.mc_draws,
                 horizon_chunks=p.mc_horizon_chunks,
+                rows=[MC_ROWS[name] for name in p.mc_rows],
                 row_dir=self.mc_row_dir(setting),
             )
         finally:
@@ -836,7 +850,8 @@ class Benchmark:
         return {"rows": rows, "self_check": check}
 
     def mc_row_dir(self, setting: str) -> Path:
-        """Where the rows of stage ``oracle_mc_<setting>`` are kept as they finish (beside the stage cache)."""
+        """Where the rows of stage ``oracle_mc_<setting>`` are kept as they finish, until its record is
+        written."""
         return self.stages.dir / f"oracle_mc_{setting}.rows"
 
     def diagnostics(self, evaluations: dict) -> dict[str, Any]:

@@ -112,10 +112,12 @@ class BenchPreset:
     ensemble_steps: int | None = None
     ensemble_penalty: float = 1.0
     ensemble_gate: float | None = None
-    # The Monte-Carlo lookahead oracle rows (bench/oracle.py): on the first ``mc_episodes`` test seeds of
-    # each split (None: the oracle's), ``mc_draws`` noise draws per candidate, continuations to the
-    # episode's end or ``mc_horizon_chunks`` chunks; ``mc_oracle=False`` leaves them out.
+    # The Monte-Carlo lookahead oracle rows (bench/oracle.py): ``mc_rows`` of ``oracle.MC_ROWS`` on the
+    # first ``mc_episodes`` test seeds of each split (None: the oracle's), ``mc_draws`` noise draws per
+    # candidate, continuations to the episode's end or ``mc_horizon_chunks`` chunks; ``mc_oracle=False``
+    # leaves them out.
     mc_oracle: bool = True
+    mc_rows: list[str] = field(default_factory=lambda: ["rank_mc_oracle", "rank_mc_oracle_wide"])
     mc_episodes: int | None = None
     mc_draws: int = 1
     mc_horizon_chunks: int | None = None
@@ -193,6 +195,11 @@ PRESETS: dict[str, BenchPreset] = {
         # The oracle rows (decomposition and Monte-Carlo) on the first 8 test seeds of each split, one batch:
         # with 16 candidates per decision they cost more per episode than all the method rows together.
         oracle_episodes=8,
+        # The Monte-Carlo row of the policy's own samples only (the headroom a learned scorer can reach):
+        # each row plays every candidate out to the episode's end, mostly simulator time (61 % in mj_step),
+        # nearly whatever the number of episodes (4: 119 / 161 s ID / OOD, 8: 143 / 136 s), and the second
+        # row took the job past a quarter of an hour (965 s, fresh clone, 2 cores).
+        mc_rows=["rank_mc_oracle"],
     ),
     "full": BenchPreset(
         num_demos=100,
