@@ -175,11 +175,10 @@ REGIME_IMAGE_FLAGS = ["--policy.crop_shape=[56,56]"]
 
 PRESETS: dict[str, BenchPreset] = {
     # Quick: the main job, sized to a quarter of an hour on 2 cores. 100 demos, because training is bound by
-    # the data, not the steps; 2500 steps, because training is most of the job's time (3000 steps took
-    # 417-523 s of a 835-965 s job, from one fresh clone to the next on the same machine).
+    # the data, not the steps; 3000 steps, because training is most of the job's time.
     "quick": BenchPreset(
         num_demos=100,
-        train_steps=2500,
+        train_steps=3000,
         batch_size=32,
         eval_episodes=20,
         validation_episodes=10,
