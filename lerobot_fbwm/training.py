@@ -24,8 +24,13 @@ if TYPE_CHECKING:
 
 
 def loader_workers(steps: int) -> int:
-    """One loader worker overlaps data loading with compute; tiny runs skip its start-up."""
-    return 1 if steps >= 500 else 0
+    """Two loader workers overlap data loading with compute; tiny runs skip their start-up.
+
+    A state batch of 32 costs a worker ~0.15 s (LeRobotDataset reads each delta key through a new
+    datasets column, ~5 ms per item) against a ~0.1 s one-thread update, so one worker kept the update
+    waiting (data_s 0.05-0.06 s per step). With two, 300 quick-preset steps took 45-48 s against 48-53 s
+    (2 cores, alternated). The batches are the same: the sampler runs in the main process."""
+    return 2 if steps >= 500 else 0
 
 
 # The training seed of every ``lerobot-train`` run inside ``training_seed(k)`` (None: lerobot-train's own
@@ -131,7 +136,7 @@ def run_lerobot_train(args: list[str], output_dir: Path, workers: int) -> Path:
     argv = [sys.argv[0]] + (
         [] if checkpoint is None else [f"--config_path={checkpoint / 'pretrained_model'}"]
     )
-    # The loader worker takes a core: with torch's default one thread per core the two fight, and
+    # Each loader worker takes a core: with torch's default one thread per core they fight, and
     # OpenMP's spinning made the update 2x slower (2 cores, 1 worker: 0.41-0.46 s vs 0.19 s per update,
     # 200 steps in 130 s vs 91 s).
     threads = torch.get_num_threads()

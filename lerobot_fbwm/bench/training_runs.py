@@ -40,7 +40,7 @@ def train_args(
         f"--batch_size={preset.batch_size}",
         f"--save_freq={save_freq}",
         f"--log_freq={max(1, steps // 10)}",
-        # One loader worker overlaps data loading with compute on a 2-core machine; tiny runs skip its start-up.
+        # Loader workers overlap data loading with compute (training.loader_workers); tiny runs skip them.
         f"--num_workers={loader_workers(steps)}",
         "--env_eval_freq=0",
         "--wandb.enable=false",
