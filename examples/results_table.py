@@ -9,11 +9,15 @@ the best OOD success (every guided method, every deployable sample-and-rank row 
 the learned success value, with its exact McNemar p against Base on the same starts), the headroom a
 perfect world model would add OOD (the best simulator-oracle row with the paper's energy minus Base on
 the oracle's starts; bench/targets.py, ``oracle_headroom``), and the headroom of ranking the policy's own
-samples by their Monte-Carlo outcome (``rank_mc_oracle``, where the report has it).
+samples by their Monte-Carlo outcome (``rank_mc_oracle``, where the report has it). Beside each best
+guided row's p, its minimum detectable effect (MDE): the smallest OOD gain over Base that its pairs detect
+with power 0.8 at α = 0.05 at their observed discordance (``stats.minimum_detectable_effect``), so a "no
+gain" reads against the smallest gain the design could have seen.
 
 A folder whose ``results.json`` is a training-seed aggregate (``--train_seeds``, bench/aggregate.py) gives
 one row of pooled numbers: every rate over all seeds' episodes, each p the exact McNemar test on the pairs
-pooled over the seeds, each headroom a row's pooled rate minus Base's on the same pairs.
+pooled over the seeds, each headroom a row's pooled rate minus Base's on the same pairs; Base's rates and
+the best guided row's OOD rate carry their 95 % Wilson intervals.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from typing import Any
 
 from lerobot_fbwm.bench.methods import METHODS
 from lerobot_fbwm.bench.schema import check_aggregate, is_aggregate, load_results
-from lerobot_fbwm.bench.stats import mcnemar_exact
+from lerobot_fbwm.bench.stats import mcnemar_exact, minimum_detectable_effect
 from lerobot_fbwm.bench.targets import OUTCOME_ORACLE_PREFIX, base_rate_on_same_starts, oracle_headroom
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,7 +43,7 @@ HEADERS = [
     "task",
     "regime",
     "Base ID / OOD",
-    "best guided row: ID / OOD (p)",
+    "best guided row: ID / OOD (p; MDE)",
     "perfect-model headroom (OOD)",
     "outcome-ranking headroom (OOD)",
 ]
@@ -115,18 +119,28 @@ def guided_rows(
     return found
 
 
+def mde_text(mde: float | None) -> str:
+    """A minimum detectable effect in points; "none" where no gain reaches the power on those pairs."""
+    return "MDE none" if mde is None else f"MDE {100 * mde:+.0f}"
+
+
 def best_guided(results: Mapping[str, Any]) -> dict[str, Any]:
-    """The guided row with the highest OOD success (ties: higher ID, then table order), with its p."""
+    """The guided row with the highest OOD success (ties: higher ID, then table order), with its p and the
+    minimum detectable effect of its OOD pairs with Base."""
     base = results["methods"]["base"]
     candidates = results["oracle_config"]["candidates"] if results["oracle_config"] else 0
     rows = []
     value_rows = (results.get("value") or {}).get("rows") or {}
     for group, label, row in guided_rows(results["methods"], results["oracle"] or {}, value_rows, candidates):
         if group == "methods":
-            p = mcnemar_exact(row["ood"]["outcomes"], base["ood"]["outcomes"])["p_value"]
+            found = mcnemar_exact(row["ood"]["outcomes"], base["ood"]["outcomes"])
+            p, discordant = found["p_value"], found["a_only"] + found["b_only"]
         else:
             p = row["ood"]["mcnemar_p_vs_base"]
-        rows.append({"label": label, "id": row["id"]["rate"], "ood": row["ood"]["rate"], "p": p})
+            discordant = row["ood"]["won_vs_base"] + row["ood"]["lost_vs_base"]
+        pairs = row["ood"]["episodes"]
+        mde = minimum_detectable_effect(pairs, discordant / pairs)
+        rows.append({"label": label, "id": row["id"]["rate"], "ood": row["ood"]["rate"], "p": p, "mde": mde})
     return max(rows, key=lambda r: (r["ood"], r["id"]))  # max keeps the first of equal rows
 
 
@@ -152,7 +166,7 @@ def table_row(results: Mapping[str, Any]) -> list[str]:
         results["task"],
         regime(results),
         f"{base['id']['rate']:.2f} / {base['ood']['rate']:.2f}",
-        f"{best['label']}: {best['id']:.2f} / {best['ood']:.2f} (p = {best['p']:.2g})",
+        f"{best['label']}: {best['id']:.2f} / {best['ood']:.2f} (p = {best['p']:.2g}; {mde_text(best['mde'])})",
         room,
         outcome_headroom(results),
     ]
@@ -160,6 +174,12 @@ def table_row(results: Mapping[str, Any]) -> list[str]:
 
 def _pooled(split: Mapping[str, Any]) -> float:
     return split["pooled"]["rate"]
+
+
+def _pooled_text(split: Mapping[str, Any]) -> str:
+    """A pooled rate with its 95 % Wilson interval."""
+    low, high = split["pooled"]["ci95"]
+    return f"{_pooled(split):.2f} [{low:.2f}, {high:.2f}]"
 
 
 def aggregate_row(results: Mapping[str, Any], first_seed: Mapping[str, Any]) -> list[str]:
@@ -190,9 +210,9 @@ def aggregate_row(results: Mapping[str, Any], first_seed: Mapping[str, Any]) -> 
     return [
         results["task"],
         regime(first_seed, seeds=len(results["train_seeds"])),
-        f"{_pooled(base['id']):.2f} / {_pooled(base['ood']):.2f}",
-        f"{label}: {_pooled(best['id']):.2f} / {_pooled(best['ood']):.2f} "
-        f"(p = {best['ood']['vs_base']['p_value']:.2g})",
+        f"{_pooled_text(base['id'])} / {_pooled_text(base['ood'])}",
+        f"{label}: {_pooled(best['id']):.2f} / {_pooled_text(best['ood'])} "
+        f"(p = {best['ood']['vs_base']['p_value']:.2g}; {mde_text(best['ood']['vs_base']['mde'])})",
         room,
         outcome,
     ]

@@ -64,16 +64,17 @@ def test_the_readme_table_is_the_generated_one():
     assert module.readme_table(README.read_text()) == table
     rows = table.splitlines()[2:]
     assert len(rows) == len(list((ROOT / "docs" / "results").glob("*/results.json")))
-    # The regime report's row, recomputed from its outcomes: Base 56 / 32, Ours 63 / 34, p = 0.77.
+    # The regime report's row, recomputed from its outcomes: Base 56 / 32, Ours 63 / 34, p = 0.77; 12 of
+    # its 100 OOD pairs discordant, so a gain under +10 points (9.8) is not detected with power 0.8.
     assert (
         "| fetch_pick_place | regime, 40 varied demos, state, 100 episodes | 0.56 / 0.32 | "
-        "Ours: 0.63 / 0.34 (p = 0.77) | +4 points (rank 16 samples) | — |" in rows
+        "Ours: 0.63 / 0.34 (p = 0.77; MDE +10) | +4 points (rank 16 samples) | — |" in rows
     )
 
 
 def test_a_training_seed_aggregate_gets_one_row_of_pooled_numbers(tmp_path):
     from lerobot_fbwm.bench import aggregate
-    from lerobot_fbwm.bench.stats import mcnemar_exact
+    from lerobot_fbwm.bench.stats import mcnemar_exact, minimum_detectable_effect, wilson_interval
 
     module = _results_table_module()
     single = ROOT / "docs" / "results" / "regime_r1lite_pick_place_value" / "results.json"
@@ -94,12 +95,20 @@ def test_a_training_seed_aggregate_gets_one_row_of_pooled_numbers(tmp_path):
     pooled = next(row for row in rows if "training seeds" in row[1])
     alone = next(row for row in rows if "training seeds" not in row[1])
     assert pooled[1].endswith("2 training seeds × 100 episodes") and alone[1].endswith(", 100 episodes")
-    assert pooled[2] == alone[2] == "0.53 / 0.50"  # Base is the same run twice
-    # Ours: the second seed succeeds everywhere OOD, so it is the best guided row, with the pooled pairs' p.
+    # Base is the same run twice: the same rates, the pooled ones with the Wilson interval of 106/200, 100/200.
+    assert alone[2] == "0.53 / 0.50"
+    assert pooled[2] == "0.53 [0.46, 0.60] / 0.50 [0.43, 0.57]"
+    # Ours: the second seed succeeds everywhere OOD, so it is the best guided row, with the pooled pairs' p
+    # and their minimum detectable effect.
     ours, base = first["methods"]["ours"], first["methods"]["base"]
-    ood = (sum(ours["ood"]["outcomes"]) + 100) / 200
-    p = mcnemar_exact(ours["ood"]["outcomes"] + [1] * 100, base["ood"]["outcomes"] * 2)["p_value"]
-    assert pooled[3] == f"Ours: {ours['id']['rate']:.2f} / {ood:.2f} (p = {p:.2g})"
+    successes = sum(ours["ood"]["outcomes"]) + 100
+    low, high = wilson_interval(successes, 200)
+    found = mcnemar_exact(ours["ood"]["outcomes"] + [1] * 100, base["ood"]["outcomes"] * 2)
+    mde = minimum_detectable_effect(200, (found["a_only"] + found["b_only"]) / 200)
+    assert pooled[3] == (
+        f"Ours: {ours['id']['rate']:.2f} / {successes / 200:.2f} [{low:.2f}, {high:.2f}] "
+        f"(p = {found['p_value']:.2g}; MDE {100 * mde:+.0f})"
+    )
     # The headrooms are differences on the same pairs: equal to the single run's, with the pooled p.
     assert pooled[4] == alone[4] and pooled[5].startswith(alone[5].split(" (")[0])
 
