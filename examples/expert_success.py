@@ -1,6 +1,7 @@
 """Success of the scripted experts over N seeded episodes per task, in-distribution and at sigma = 0.1.
 
     python examples/expert_success.py [--episodes 100] [--output expert_success.json] [--demo_style varied]
+        [--scenes wide narrow fixed]
 
 Episode ``i`` uses seed ``seed0 + i`` for both sigmas, so the two rows of a task share their scenes and
 differ only in the initial-joint perturbation. ``--demo_style varied`` draws each episode's variation
@@ -23,13 +24,15 @@ import numpy as np  # noqa: E402
 
 import lerobot_fbwm.envs  # noqa: E402, F401  (registers the gym ids)
 from lerobot_fbwm.envs.experts import make_expert, rollout_expert  # noqa: E402
-from lerobot_fbwm.envs.spec import FETCH_TASKS, R1LITE_TASKS  # noqa: E402
+from lerobot_fbwm.envs.spec import FETCH_TASKS, R1LITE_TASKS, SCENES  # noqa: E402
 
 GYM_IDS = [t.gym_id for t in R1LITE_TASKS.values()] + [t.gym_id for t in FETCH_TASKS.values()]
 
 
-def evaluate(gym_id: str, sigma: float, episodes: int, seed0: int, style: str = "scripted") -> dict:
-    env = gym.make(gym_id, joint_noise_std=sigma)
+def evaluate(
+    gym_id: str, sigma: float, episodes: int, seed0: int, style: str = "scripted", scene: str = "wide"
+) -> dict:
+    env = gym.make(gym_id, joint_noise_std=sigma, scene=scene)
     expert = make_expert(env, style)
     start = time.perf_counter()
     results = []
@@ -43,6 +46,7 @@ def evaluate(gym_id: str, sigma: float, episodes: int, seed0: int, style: str = 
     return {
         "env": gym_id,
         "joint_noise_std": sigma,
+        "scene": scene,
         "episodes": episodes,
         "success_rate": float(np.mean(successes)),
         "failed_seeds": [seed0 + i for i, ok in enumerate(successes) if not ok],
@@ -61,20 +65,22 @@ def main() -> None:
     parser.add_argument("--sigmas", type=float, nargs="+", default=[0.0, 0.1])
     parser.add_argument("--output", default="expert_success.json")
     parser.add_argument("--demo_style", default="scripted", choices=["scripted", "varied"])
+    parser.add_argument("--scenes", nargs="+", default=["wide"], choices=list(SCENES))
     args = parser.parse_args()
     gym_ids = [g for g in GYM_IDS if args.demo_style == "scripted" or "Push" not in g]
     rows = []
-    print(f"{'env':38s} {'sigma':>5s} {'success':>8s} {'steps':>6s} {'s/ep':>6s}")
+    print(f"{'env':38s} {'scene':>6s} {'sigma':>5s} {'success':>8s} {'steps':>6s} {'s/ep':>6s}")
     for gym_id in gym_ids:
-        for sigma in args.sigmas:
-            row = evaluate(gym_id, sigma, args.episodes, args.seed0, args.demo_style)
-            rows.append(row)
-            steps = row["mean_steps_to_success"]
-            print(
-                f"{gym_id:38s} {sigma:5.2f} {row['success_rate']:8.1%} "
-                f"{steps if steps is None else round(steps, 1)!s:>6s} {row['sec_per_episode']:6.3f}",
-                flush=True,
-            )
+        for scene in args.scenes:
+            for sigma in args.sigmas:
+                row = evaluate(gym_id, sigma, args.episodes, args.seed0, args.demo_style, scene)
+                rows.append(row)
+                steps = row["mean_steps_to_success"]
+                print(
+                    f"{gym_id:38s} {scene:>6s} {sigma:5.2f} {row['success_rate']:8.1%} "
+                    f"{steps if steps is None else round(steps, 1)!s:>6s} {row['sec_per_episode']:6.3f}",
+                    flush=True,
+                )
     with open(args.output, "w") as f:
         json.dump(rows, f, indent=1)
     print(f"wrote {args.output}")

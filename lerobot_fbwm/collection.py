@@ -9,6 +9,7 @@ action space) and the frame records the executed action, world-model-only traini
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections import Counter
@@ -29,6 +30,15 @@ logger = logging.getLogger(__name__)
 
 # The bench policies' horizon (16 actions): every frame up to the success step can start a sample.
 DEFAULT_POST_SUCCESS_STEPS = 16
+# The env a collected dataset comes from (type, task, scene, OOD sigma, demo style), beside LeRobot's own
+# meta/info.json (which drops keys it does not know) so that it travels with the dataset to the Hub.
+ENV_METADATA_FILE = "meta/fbwm_env.json"
+
+
+def read_env_metadata(root: str | Path) -> dict[str, Any] | None:
+    """The env a dataset at ``root`` was collected in (``ENV_METADATA_FILE``); None for other datasets."""
+    path = Path(root) / ENV_METADATA_FILE
+    return json.loads(path.read_text()) if path.exists() else None
 
 
 @dataclass
@@ -182,6 +192,17 @@ def collect(
                 bar.set_postfix(attempted=attempted, success=f"{successes / attempted:.0%}")
         dataset.finalize()
         elapsed = time.perf_counter() - start
+        env_metadata = {
+            "type": env_cfg.type,
+            "task": str(env_cfg.task),
+            "scene": env_cfg.scene,
+            "joint_noise_std": env_cfg.joint_noise_std,
+            "obs_type": env_cfg.obs_type,
+            "demo_style": demo_style,
+            "action_noise_std": None if action_noise_std is None else np.asarray(action_noise_std).tolist(),
+            "seed": seed,
+        }
+        (Path(dataset.root) / ENV_METADATA_FILE).write_text(json.dumps(env_metadata, indent=2) + "\n")
     finally:
         env.close()
     if kept < num_episodes:

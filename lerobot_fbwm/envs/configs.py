@@ -44,6 +44,7 @@ from lerobot_fbwm.envs.spec import (
     r1lite_environment_state_names,
     r1lite_task,
     validate_env_arguments,
+    validate_scene,
 )
 
 
@@ -62,9 +63,13 @@ class SimEnvConfig(EnvConfig):
     joint_noise_std: float = 0.0  # sigma of the initial-joint perturbation (rad); paper: 0.1
     image_size: int = 96  # square camera images, at least 32 px
     episode_length: int | None = None  # None: the task's default cap
+    # How much of the scene is drawn per episode: wide (the task's own sampling), narrow (one goal, objects
+    # within +-3 cm: the paper's setting) or fixed (one scene); envs/spec.py SCENES.
+    scene: str = "wide"
 
     def __post_init__(self) -> None:
         self._resolve_task()
+        validate_scene(self.scene)
         validate_env_arguments(self.obs_type, "rgb_array", self.image_size, self.image_size)
         self.joint_noise_std = validate_noise_std(self.joint_noise_std)
         if self.fps != self.control_hz:
@@ -120,6 +125,7 @@ class SimEnvConfig(EnvConfig):
             "joint_noise_std": self.joint_noise_std,
             "image_height": self.image_size,
             "image_width": self.image_size,
+            "scene": self.scene,
         }
 
     @property

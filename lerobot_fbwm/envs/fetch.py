@@ -31,8 +31,10 @@ from lerobot_fbwm.envs.spec import (
     FETCH_CONTROL_HZ,
     FETCH_ENVIRONMENT_STATE_NAMES,
     FETCH_TASKS,
+    NARROW_OBJECT_HALF_RANGE_M,
     fetch_task_name,
     validate_env_arguments,
+    validate_scene,
 )
 
 mujoco = import_mujoco()
@@ -65,6 +67,12 @@ CLOSEUP_CAMERA = {
 _GRIP_POS, _OBJ_POS, _GRIPPER_STATE = slice(0, 3), slice(3, 6), slice(9, 11)
 _OBJ_ROT, _OBJ_VELP, _OBJ_VELR = slice(11, 14), slice(14, 17), slice(17, 20)
 _GRIP_VELP, _GRIPPER_VEL = slice(20, 23), slice(23, 25)
+# The one scene of ``narrow`` / ``fixed`` (envs/spec.py SCENES), relative to the initial gripper position as
+# gymnasium-robotics samples its own (object xy within +-15 cm, target within +-15 cm): the block 10 cm to
+# the gripper's right, the target 10 cm to its left, 15 cm above the table (PickAndPlace) or on it (Push).
+NOMINAL_OBJECT_OFFSET_XY = np.array([0.0, -0.10])
+NOMINAL_GOAL_OFFSET_XY = np.array([0.0, 0.10])
+NOMINAL_GOAL_HEIGHT_M = {"pick_and_place": 0.15, "push": 0.0}
 
 
 class _OODFetchMixin:
@@ -73,9 +81,12 @@ class _OODFetchMixin:
     model: Any
     data: Any
 
-    def __init__(self, joint_noise_std: float = 0.0, **kwargs: Any) -> None:
+    task_name: str
+
+    def __init__(self, joint_noise_std: float = 0.0, scene: str = "wide", **kwargs: Any) -> None:
         self.joint_perturbation = JointPerturbation(joint_noise_std)
         self.last_joint_offset = np.zeros(len(ARM_JOINT_NAMES))
+        self.scene = validate_scene(scene)
         super().__init__(**kwargs)
 
     def _initialize_simulation(self) -> None:
@@ -98,6 +109,8 @@ class _OODFetchMixin:
     def _reset_sim(self) -> bool:
         if not super()._reset_sim():  # type: ignore[misc]
             return False
+        if self.scene != "wide":
+            self._place_nominal_object()
         q = self.data.qpos[self._arm_qadr].copy()
         q_tilde, self.last_joint_offset = self.joint_perturbation.perturb(q, self.arm_lower, self.arm_upper)
         self.data.qpos[self._arm_qadr] = q_tilde
@@ -108,13 +121,38 @@ class _OODFetchMixin:
         mujoco.mj_forward(self.model, self.data)
         return True
 
+    def _place_nominal_object(self) -> None:
+        """``narrow`` / ``fixed``: the block at the nominal pose (``narrow``: within +-3 cm of it, drawn
+        from the env's seeded RNG after the wide draw the parent made)."""
+        xy = self.initial_gripper_xpos[:2] + NOMINAL_OBJECT_OFFSET_XY
+        if self.scene == "narrow":
+            half = NARROW_OBJECT_HALF_RANGE_M
+            xy = xy + self.np_random.uniform(-half, half, size=2)
+        qpos = mujoco_utils.get_joint_qpos(self.model, self.data, "object0:joint")
+        qpos[:2] = xy
+        mujoco_utils.set_joint_qpos(self.model, self.data, "object0:joint", qpos)
+        mujoco.mj_forward(self.model, self.data)
+
+    def _sample_goal(self) -> np.ndarray:
+        """The target: gymnasium-robotics' draw (``wide``), or the one nominal target."""
+        if self.scene == "wide":
+            return super()._sample_goal()  # type: ignore[misc]
+        goal = self.initial_gripper_xpos[:3].copy()
+        goal[:2] += NOMINAL_GOAL_OFFSET_XY
+        goal[2] = self.height_offset + NOMINAL_GOAL_HEIGHT_M[self.task_name]
+        return goal
+
 
 class OODFetchPickAndPlace(_OODFetchMixin, MujocoFetchPickAndPlaceEnv):
     """``FetchPickAndPlace-v4`` with the OOD start perturbation."""
 
+    task_name = "pick_and_place"
+
 
 class OODFetchPush(_OODFetchMixin, MujocoFetchPushEnv):
     """``FetchPush-v4`` with the OOD start perturbation."""
+
+    task_name = "push"
 
 
 _FETCH_CLASSES = {"pick_and_place": OODFetchPickAndPlace, "push": OODFetchPush}
@@ -133,6 +171,7 @@ class FetchOODEnv(gym.Env):
         image_height: int = 96,
         image_width: int = 96,
         render_mode: str | None = "rgb_array",
+        scene: str = "wide",
     ) -> None:
         self.task_name = fetch_task_name(task)
         validate_env_arguments(obs_type, render_mode, image_height, image_width)
@@ -144,12 +183,14 @@ class FetchOODEnv(gym.Env):
         self.task_max_episode_steps = FETCH_TASKS[self.task_name].max_episode_steps
         self.fetch = _FETCH_CLASSES[self.task_name](
             joint_noise_std=joint_noise_std,
+            scene=scene,
             render_mode="rgb_array",
             width=int(image_width),
             height=int(image_height),
             default_camera_config=CLOSEUP_CAMERA,
         )
         self.joint_noise_std = self.fetch.joint_perturbation.joint_noise_std
+        self.scene = self.fetch.scene
         self.action_names = FETCH_ACTION_NAMES
         self.action_space = gym.spaces.Box(-1.0, 1.0, (len(FETCH_ACTION_NAMES),), np.float32)
         spaces: dict[str, gym.spaces.Space] = {

@@ -45,6 +45,8 @@ import numpy as np
 from lerobot_fbwm.envs._render import import_mujoco, rendering_backend_error
 from lerobot_fbwm.envs.ood import JointPerturbation
 from lerobot_fbwm.envs.spec import (
+    NARROW_OBJECT_HALF_RANGE_M,
+    NARROW_YAW_HALF_RANGE_RAD,
     R1LITE_ACTION_NAMES,
     R1LITE_CAMERAS,
     R1LITE_CONTROL_HZ,
@@ -55,6 +57,7 @@ from lerobot_fbwm.envs.spec import (
     r1lite_environment_state_names,
     r1lite_task,
     validate_env_arguments,
+    validate_scene,
 )
 
 mujoco = import_mujoco()
@@ -77,6 +80,11 @@ CUBE_HALF = 0.025  # 5 cm cubes: about 7 px wide in the 96 px head view
 PAD_RADIUS = 0.04
 PLACE_TOLERANCE = 0.03  # cube centre within 3 cm (xy) of the pad centre
 GRIPPER_OPEN_THRESHOLD = 75.0  # stroke above which the fingers clear a 5 cm cube
+# The one scene of ``narrow`` / ``fixed`` (envs/spec.py SCENES), per number of cubes: cube and pad centres
+# (xy, m) inside the wide boxes, apart by more than the wide sampler's minimum distances even with the
+# narrow scene's +-3 cm, at yaw 0.
+NOMINAL_CUBES = {1: ((0.28, -0.09),), 2: ((0.24, -0.15), (0.33, -0.01))}
+NOMINAL_PADS = {1: ((0.28, 0.15),), 2: ((0.24, 0.11), (0.34, 0.20))}
 CUBE_COLORS = ("0.9 0.15 0.15 1", "0.15 0.3 0.9 1")  # red, blue (see the task descriptions)
 PAD_COLORS = ("0.1 0.7 0.2 1", "0.95 0.8 0.1 1")  # green, yellow
 
@@ -280,8 +288,10 @@ class R1LiteEnv(gym.Env):
         render_mode: str | None = "rgb_array",
         render_height: int | None = None,
         render_width: int | None = None,
+        scene: str = "wide",
     ) -> None:
         self.task_spec = r1lite_task(task)
+        self.scene = validate_scene(scene)
         self.action_names = r1lite_action_names(action_mode)
         validate_env_arguments(obs_type, render_mode, image_height, image_width)
         self.task, self.obs_type, self.action_mode, self.render_mode = (
@@ -427,12 +437,22 @@ class R1LiteEnv(gym.Env):
         return self._observation(), info
 
     def _place_objects(self) -> None:
-        """Sample cube poses and pad positions from the scene RNG (rejection keeps them apart)."""
+        """Cube poses and pad positions of this episode's scene, from the scene RNG: drawn over the wide
+        boxes (rejection keeps them apart), or around the one nominal scene (``narrow``, ``fixed``)."""
         n, rng = self.task_spec.num_objects, self.np_random
-        cubes = _sample_separated(rng, n, (0.20, 0.36), (-0.20, 0.02), min_distance=0.10)
-        pads = _sample_separated(rng, n, (0.20, 0.36), (0.08, 0.22), min_distance=0.11)
+        if self.scene == "wide":
+            cubes = _sample_separated(rng, n, (0.20, 0.36), (-0.20, 0.02), min_distance=0.10)
+            pads = _sample_separated(rng, n, (0.20, 0.36), (0.08, 0.22), min_distance=0.11)
+            yaws = [rng.uniform(-np.pi / 4, np.pi / 4) for _ in range(n)]
+        else:
+            cubes, pads = [np.array(c) for c in NOMINAL_CUBES[n]], [np.array(p) for p in NOMINAL_PADS[n]]
+            yaws = [0.0] * n
+            if self.scene == "narrow":
+                half, yaw_half = NARROW_OBJECT_HALF_RANGE_M, NARROW_YAW_HALF_RANGE_RAD
+                cubes = [c + rng.uniform(-half, half, size=2) for c in cubes]
+                yaws = [rng.uniform(-yaw_half, yaw_half) for _ in range(n)]
         for i in range(n):
-            yaw = rng.uniform(-np.pi / 4, np.pi / 4)
+            yaw = yaws[i]
             adr = self._cube_qadr[i]
             self.data.qpos[adr : adr + 3] = [*cubes[i], CUBE_HALF]
             self.data.qpos[adr + 3 : adr + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]

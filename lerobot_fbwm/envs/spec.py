@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import gymnasium as gym
+import numpy as np
 
 from lerobot_fbwm.envs._render import validate_image_size
 
@@ -127,6 +128,24 @@ def fetch_task_name(task: str) -> str:
         valid = sorted(t.upstream_id for t in FETCH_TASKS.values())
         raise ValueError(f"unknown fetch task {task!r}; choose one of {valid} (or pick_and_place / push)")
     return aliases[task]
+
+
+# ---------------------------------------------------------------------------------------- scenes
+# How much of the scene (objects, goals) is drawn per episode. ``wide``: each task's own sampling (Fetch's
+# object and target within +-15 cm, r1lite's cubes and pads over their boxes). ``narrow``: the paper's
+# Robomimic setting, where only the arm start is perturbed OOD: every goal at one pose, every object
+# within +-3 cm of one pose (r1lite's cube yaw within +-10 degrees), as Robomimic's Lift randomises its
+# cube. ``fixed``: one scene for every episode. The draws come from the env's seeded RNG, so a seed gives
+# the same scene in every row of a bench run.
+SCENES = ("wide", "narrow", "fixed")
+NARROW_OBJECT_HALF_RANGE_M = 0.03
+NARROW_YAW_HALF_RANGE_RAD = float(np.deg2rad(10.0))
+
+
+def validate_scene(scene: str) -> str:
+    if scene not in SCENES:
+        raise ValueError(f"unknown scene {scene!r}; choose one of {SCENES}")
+    return scene
 
 
 # ------------------------------------------------------------------------------ shared checks
