@@ -121,6 +121,35 @@ def held_out_distances(
     return torch.cat(distances)
 
 
+# Without an environment state, the episode context is this share of the latent dimensions, the ones the
+# actions move least (lowest raw controllability): what the arm cannot change within an episode.
+CONTEXT_LOW_CONTROLLABILITY_SHARE = 0.25
+
+
+def context_dims(config: FeedbackGuidedDiffusionConfig, raw_weights: Tensor) -> tuple[Tensor, str]:
+    """The latent dimensions of the episode context (the goal and the objects' start poses) and where
+    they come from: the ``observation.environment_state`` slice of psi (its last dims) where the policy
+    observes one, else the least controllable dims."""
+    latent_dim = config.latent_dim
+    if config.env_state_feature:
+        size = config.env_state_feature.shape[0]
+        return torch.arange(latent_dim - size, latent_dim), "observation.environment_state"
+    count = max(1, round(CONTEXT_LOW_CONTROLLABILITY_SHARE * latent_dim))
+    dims = raw_weights.detach().cpu().argsort()[:count].sort().values
+    return dims, f"the {count} least controllable latent dims (no observation.environment_state)"
+
+
+def demo_contexts(
+    latents: Tensor, episodes: Tensor, memory_episodes: Tensor, dims: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Each memory latent's demo (0 .. E-1 over the memory's episodes) and each demo's context: its first
+    frame's latent at ``dims`` (E, C)."""
+    demos = memory_episodes.unique(sorted=True)
+    frame_demo = torch.searchsorted(demos, memory_episodes)
+    first = torch.stack([(episodes == e).nonzero()[0, 0] for e in demos])
+    return frame_demo, latents[first.to(latents.device)][:, dims.to(latents.device)].cpu()
+
+
 def calibrate_on_rollouts(
     policy: CalibratedPolicy, latents: Tensor, residual_chains: list[Tensor], source: str
 ) -> dict[str, Any]:
@@ -216,6 +245,8 @@ def calibrate_policy(
                 for i, p in zip(state_index.tolist(), picks, strict=True)
             ]
         ).mean(0)
+        dims, context_source = context_dims(cfg, raw)
+        frame_demo, contexts = demo_contexts(latents, episodes, memory_episodes, dims)
         chains = demo_residual_chains(policy, latents, chunks, valid, episodes)
         gain = calibrate_gain(chains) if chains else None
         gate_distances = held_out_distances(latents, episodes, memory_latents, memory_episodes)
@@ -228,8 +259,10 @@ def calibrate_policy(
         "train_step": str(int(policy.train_step)),
         "gate_source": f"held-out demo frames of {dataset.repo_id}",
         "gain_source": f"demo residuals of {dataset.repo_id}",
+        "context_source": context_source,
     }
     policy.expert_memory.set(memory_latents, raw, metadata)
+    policy.expert_memory.set_context(frame_demo, contexts, dims)
     summary = {
         "memory_size": float(len(memory_latents)),
         "controllability_max_over_mean": float(raw.max() / raw.mean()),

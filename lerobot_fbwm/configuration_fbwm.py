@@ -44,7 +44,12 @@ GUIDANCE_FIELDS = (
     "value_horizon_chunks",
     "value_horizon_denoising_steps",
     "value_gate_threshold",
+    "expert_retrieval",
+    "context_demos",
 )
+# How the guidance energy finds its expert latent (expert_memory.py): the paper's nearest latent over the
+# whole memory, or the nearest among the frames of the demos nearest in episode context.
+EXPERT_RETRIEVALS = ("latent", "context")
 # `feedback_gain` value that selects the gain stored by calibration (feedback_gain.py).
 CALIBRATED_GAIN = "calibrated"
 POLICY_TYPE = "fbwm"
@@ -106,6 +111,12 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
             1 takes the U-Net's first x0 estimate, a coarse chunk at a tenth of the cost with DDIM-10.
         value_gate_threshold: guide only observations whose value V(z_t) is below this (predicted
             success is low); None guides always. Needs a value.
+        expert_retrieval: how E_ctrl finds its expert latent: ``latent`` (the paper's Eq. 5, the nearest
+            latent of the whole memory) or ``context`` (the nearest among the frames of the
+            ``context_demos`` demos whose episode context, the goal and the objects' start poses, is
+            nearest to the live episode's; for scenes drawn per episode). ``context`` needs a memory
+            built with contexts (this version's calibration).
+        context_demos: K, the demos context retrieval searches (1: the one nearest in context).
 
     World model f_theta(z_t, A_t) -> z_{t+1} (a small Transformer over latent + action tokens):
         wm_dim, wm_depth, wm_heads, wm_dropout: width, number of layers, attention heads, dropout.
@@ -208,6 +219,8 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     value_horizon_chunks: int = 0
     value_horizon_denoising_steps: int | None = 1
     value_gate_threshold: float | None = None
+    expert_retrieval: str = "latent"
+    context_demos: int = 1
 
     # Latent world model.
     wm_dim: int = 128
@@ -389,6 +402,12 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
                 f"`value_horizon_denoising_steps` must lie in [1, {self.resolved_num_inference_steps}] or be None, "
                 f"got {steps}."
             )
+        if self.expert_retrieval not in EXPERT_RETRIEVALS:
+            raise ValueError(
+                f"`expert_retrieval` must be one of {EXPERT_RETRIEVALS}, got {self.expert_retrieval!r}."
+            )
+        if self.context_demos < 1:
+            raise ValueError(f"`context_demos` must be >= 1, got {self.context_demos}.")
         if self.value_gate_threshold is not None and not 0.0 < self.value_gate_threshold <= 1.0:
             raise ValueError(
                 f"`value_gate_threshold` must lie in (0, 1] or be None, got {self.value_gate_threshold}."

@@ -1,6 +1,12 @@
 """Expert latent memory Z^E and its exact nearest-neighbour search (docs/method.md "Equations").
 
-    i* = argmin_i || z_fb(A) - z^E_i ||^2
+    i* = argmin_i || z_fb(A) - z^E_i ||^2                       (expert_retrieval=latent, the paper's)
+    i* = argmin_{i in demos(c)} || z_fb(A) - z^E_i ||^2         (expert_retrieval=context)
+
+With context retrieval the search runs over the frames of the demos whose episode context (the goal and
+the objects' start poses: ``context_dims`` of the demo's first latent) is nearest to the live episode's
+(``context_demos``), so that on a task whose goal is drawn per episode the energy pulls toward a demo of
+the same task, not toward the nearest frame of another goal.
 
 The memory holds psi(o) of every training frame (computed with the final encoder) and the raw
 controllability weights w_j; both are saved next to the policy as ``expert_memory.safetensors``.
@@ -34,6 +40,19 @@ CALIBRATE_HINT = (
 )
 
 
+# Optional tensors of the memory file for context retrieval: name -> what it holds.
+CONTEXT_TENSORS = {
+    "frame_demo": "the demo (0 .. E-1) each expert latent comes from",
+    "demo_contexts": "each demo's episode context: its first latent at context_dims, (E, C)",
+    "context_dims": "the latent dimensions of the episode context, (C,)",
+}
+CONTEXT_HINT = (
+    "Context retrieval needs the demos' episode contexts in the expert memory (written by this version's "
+    "calibration). Rebuild it with `lerobot-fbwm-calibrate --policy.path=<checkpoint> "
+    "--dataset.repo_id=<demos>`, or run with --policy.expert_retrieval=latent."
+)
+
+
 class ExpertLatentMemory(nn.Module):
     """Expert latents on the policy's device, with exact batched nearest-neighbour search.
 
@@ -50,10 +69,28 @@ class ExpertLatentMemory(nn.Module):
         self.register_buffer("controllability", torch.ones(latent_dim), persistent=False)
         for name in CALIBRATION_TENSORS:
             self.register_buffer(name, torch.empty(0), persistent=False)
+        self._clear_context()
+
+    def _clear_context(self) -> None:
+        device = self.latents.device
+        self.register_buffer("frame_demo", torch.empty(0, dtype=torch.long, device=device), persistent=False)
+        self.register_buffer("demo_contexts", torch.empty(0, 0, device=device), persistent=False)
+        self.register_buffer(
+            "context_dims", torch.empty(0, dtype=torch.long, device=device), persistent=False
+        )
 
     @property
     def is_empty(self) -> bool:
         return self.latents.shape[0] == 0
+
+    @property
+    def has_context(self) -> bool:
+        """The memory holds the demos' episode contexts (context retrieval can run)."""
+        return self.frame_demo.numel() > 0
+
+    @property
+    def num_demos(self) -> int:
+        return self.demo_contexts.shape[0]
 
     def __len__(self) -> int:
         return self.latents.shape[0]
@@ -77,6 +114,43 @@ class ExpertLatentMemory(nn.Module):
         self.metadata = dict(metadata or {})
         for name in CALIBRATION_TENSORS:
             setattr(self, name, torch.empty(0, device=device))
+        self._clear_context()
+
+    def set_context(self, frame_demo: Tensor, demo_contexts: Tensor, context_dims: Tensor) -> None:
+        """Store each latent's demo (N,), each demo's context (E, C) and the context's latent dims (C,)."""
+        frame_demo, context_dims = frame_demo.long().reshape(-1), context_dims.long().reshape(-1)
+        if frame_demo.numel() != len(self):
+            raise ValueError(
+                f"frame_demo must give one demo per expert latent ({len(self)}), got {frame_demo.numel()}."
+            )
+        if (
+            demo_contexts.ndim != 2
+            or demo_contexts.shape[1] != context_dims.numel()
+            or not context_dims.numel()
+        ):
+            raise ValueError(
+                f"demo_contexts must be (demos, {context_dims.numel()}) for {context_dims.numel()} context dims "
+                f"(at least one), got {tuple(demo_contexts.shape)}."
+            )
+        if frame_demo.min() < 0 or frame_demo.max() >= demo_contexts.shape[0]:
+            raise ValueError(f"frame_demo must index the {demo_contexts.shape[0]} demos, got values outside.")
+        if context_dims.min() < 0 or context_dims.max() >= self.latent_dim:
+            raise ValueError(f"context_dims must be latent dimensions in [0, {self.latent_dim}).")
+        if not torch.isfinite(demo_contexts).all():
+            raise ValueError("demo_contexts contains NaN or inf values.")
+        device = self.latents.device
+        self.frame_demo = frame_demo.to(device)
+        self.demo_contexts = demo_contexts.detach().to(device=device, dtype=torch.float32)
+        self.context_dims = context_dims.to(device)
+
+    def nearest_demos(self, start_latents: Tensor, count: int) -> Tensor:
+        """The ``count`` demos whose episode context is nearest to each live episode's, from the
+        episode's first latents (B, D): (B, min(count, E)) demo indices, nearest first."""
+        if not self.has_context:
+            raise RuntimeError(f"This policy's expert memory holds no episode contexts. {CONTEXT_HINT}")
+        context = start_latents.detach()[:, self.context_dims].to(self.demo_contexts.dtype)
+        distances = torch.cdist(context, self.demo_contexts)
+        return distances.topk(min(count, self.num_demos), dim=-1, largest=False).indices
 
     def set_calibration(self, **tensors: Tensor) -> None:
         """Store calibrated gain / residual autocorrelation / gate distances (see CALIBRATION_TENSORS)."""
@@ -114,11 +188,13 @@ class ExpertLatentMemory(nn.Module):
         _, nearest = self.nearest(query)
         return (query.to(nearest.dtype) - nearest).norm(dim=-1)
 
-    def nearest(self, query: Tensor) -> tuple[Tensor, Tensor]:
+    def nearest(self, query: Tensor, demos: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Exact nearest expert latent for each query row.
 
         Args:
             query: (..., D).
+            demos: None (search every latent), or (Q, K) demo indices per flattened query row: search
+                only the frames of those demos (context retrieval, ``nearest_demos``).
         Returns:
             (indices (...,), nearest latents (..., D)); the search itself is not differentiated.
         """
@@ -127,6 +203,11 @@ class ExpertLatentMemory(nn.Module):
         flat = query.detach().reshape(-1, self.latent_dim).to(self.latents.dtype)
         # ||q - z||^2 = ||q||^2 - 2 q.z + ||z||^2; ||q||^2 is constant per row and dropped for argmin.
         scores = torch.addmm(self.squared_norms[None, :], flat, self.latents.T, alpha=-2.0)
+        if demos is not None:
+            if demos.shape[0] != flat.shape[0]:
+                raise ValueError(f"demos gives {demos.shape[0]} rows for {flat.shape[0]} query rows.")
+            allowed = (self.frame_demo[None, None, :] == demos.to(self.frame_demo.device)[:, :, None]).any(1)
+            scores = scores.masked_fill(~allowed, float("inf"))
         indices = scores.argmin(dim=-1)
         return indices.reshape(query.shape[:-1]), self.latents[indices].reshape(query.shape)
 
@@ -140,7 +221,9 @@ class ExpertLatentMemory(nn.Module):
             "latent_dim": str(self.latent_dim),
         }
         extras = {
-            name: getattr(self, name).cpu() for name in CALIBRATION_TENSORS if getattr(self, name).numel()
+            name: getattr(self, name).cpu()
+            for name in (*CALIBRATION_TENSORS, *CONTEXT_TENSORS)
+            if getattr(self, name).numel()
         }
         save_file(
             {"latents": self.latents.cpu(), "controllability": self.controllability.cpu(), **extras},
@@ -170,7 +253,12 @@ class ExpertLatentMemory(nn.Module):
             )
         self.set(tensors["latents"], tensors["controllability"], metadata)
         extras = {name: tensors[name] for name in CALIBRATION_TENSORS if name in tensors}
+        context = [tensors.get(name) for name in CONTEXT_TENSORS]
         try:
             self.set_calibration(**extras)
+            if all(t is not None for t in context):
+                self.set_context(*context)
+            elif any(t is not None for t in context):
+                raise ValueError(f"holds only part of the context tensors {sorted(CONTEXT_TENSORS)}.")
         except ValueError as err:
             raise ValueError(f"Expert memory file {path}: {err} {CALIBRATE_HINT}") from err

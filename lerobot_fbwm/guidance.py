@@ -82,9 +82,12 @@ class CandidateRanker(Protocol):
 STEP_BACKTRACKS = 6
 
 
-def control_energy(prediction: Tensor, memory: ExpertLatentMemory, weights: Tensor) -> Tensor:
-    """E_ctrl: weighted squared distance of the predicted latent to its nearest expert latent."""
-    _, nearest = memory.nearest(prediction)
+def control_energy(
+    prediction: Tensor, memory: ExpertLatentMemory, weights: Tensor, demos: Tensor | None = None
+) -> Tensor:
+    """E_ctrl: weighted squared distance of the predicted latent (R, D) to its nearest expert latent,
+    searched over the whole memory or, with ``demos`` (R, K), over those demos' frames only."""
+    _, nearest = memory.nearest(prediction, demos)
     return (weights * (prediction - nearest) ** 2).sum(-1)
 
 
@@ -151,6 +154,10 @@ class FeedbackGuide:
         self.chunk_end = self.chunk_start + config.n_action_steps
         self.latent: Tensor | None = None
         self.gate: Tensor | None = None  # (B,) 1.0 where guidance acts, None = everywhere
+        # expert_retrieval=context: per env row, the demos nearest in episode context to the live
+        # episode's, chosen at its first chunk (the first latent carries the goal and the objects' start
+        # poses) and kept until reset.
+        self.episode_demos: Tensor | None = None
         # Evaluation-only work (one more nearest-neighbour search per chunk): the executed chunk's
         # energy and the nearest-expert distance of ungated chunks. Off at deployment.
         self.record = False
@@ -240,6 +247,12 @@ class FeedbackGuide:
         self._executed = None  # a report before the first chunk has nothing to update
         self.latent = self.current_latent(global_cond)
         self.observer.observe(self.latent)
+        # Context retrieval picks the episode's demos at its first chunk; an unguided policy without
+        # contexts in its memory has nothing to retrieve for.
+        new_episode = self.episode_demos is None or self.episode_demos.shape[0] != self.latent.shape[0]
+        wants_context = cfg.expert_retrieval == "context" and not self.memory.is_empty
+        if wants_context and new_episode and (self.memory.has_context or cfg.guidance != "off"):
+            self.episode_demos = self.memory.nearest_demos(self.latent, cfg.context_demos)
         self.gate = None
         gated = cfg.guidance_gate_quantile is not None
         if cfg.guidance != "off" and not self.memory.is_empty and (gated or self.record):
@@ -265,6 +278,17 @@ class FeedbackGuide:
 
     def gate_rows(self, num_rows: int) -> Tensor | None:
         return None if self.gate is None else self.rows(self.gate, num_rows)
+
+    def expert_energy(self, prediction: Tensor, weights: Tensor, env_rows: Tensor | None = None) -> Tensor:
+        """E_ctrl of next latents ``prediction`` (R, D) with the configured expert retrieval. Rows belong to
+        the env rows ``env_rows`` (None: all of them), each repeated R / len(env_rows) times."""
+        demos = None
+        if self.config.expert_retrieval == "context":
+            if self.episode_demos is None:
+                raise RuntimeError("Context retrieval has no live episode yet: begin_chunk picks its demos.")
+            demos = self.episode_demos if env_rows is None else self.episode_demos[env_rows]
+            demos = self.rows(demos, prediction.shape[0])
+        return control_energy(prediction, self.memory, weights, demos)
 
     def guidance_correction(self) -> Tensor:
         if self.config.guidance == "feedback":
@@ -296,13 +320,19 @@ class FeedbackGuide:
         return energy + cfg.disagreement_penalty * spread, spread
 
     def prediction_energy(
-        self, latent: Tensor, prediction: Tensor, weights: Tensor, horizon: int = 0
+        self,
+        latent: Tensor,
+        prediction: Tensor,
+        weights: Tensor,
+        horizon: int = 0,
+        env_rows: Tensor | None = None,
     ) -> Tensor:
-        """``energy``'s E of next latents ``prediction`` (R, D) reached from ``latent`` (B or R rows)."""
+        """``energy``'s E of next latents ``prediction`` (R, D) reached from ``latent`` (B or R rows) of
+        the env rows ``env_rows`` (None: all)."""
         cfg = self.config
         energy = torch.zeros(prediction.shape[:1], device=prediction.device, dtype=prediction.dtype)
         if cfg.energy != "value":
-            energy = control_energy(prediction, self.memory, weights)
+            energy = self.expert_energy(prediction, weights, env_rows)
         if cfg.energy != "ctrl":
             final = self.imagine(self.rows(latent, prediction.shape[0]), prediction, horizon)
             energy = energy - (1.0 if cfg.energy == "value" else cfg.value_weight) * self.value(final)
@@ -439,9 +469,10 @@ class FeedbackGuide:
         open_loop = members.mean(0)
         if members.shape[0] > 1 and not self.memory.is_empty:
             self.diagnostics.add("disagreement", disagreement(members, self.weights()))
-        if self.record and not self.memory.is_empty:
+        retrievable = self.config.expert_retrieval == "latent" or self.episode_demos is not None
+        if self.record and not self.memory.is_empty and retrievable:
             prediction = open_loop + self.guidance_correction()
-            self.last_chunk_energy = control_energy(prediction, self.memory, self.weights())
+            self.last_chunk_energy = self.expert_energy(prediction, self.weights())
         if self.deferred:
             self._pending = (self.latent, actions)
         else:
@@ -450,6 +481,7 @@ class FeedbackGuide:
     def reset(self) -> None:
         self._pending = None
         self._executed = None
+        self.episode_demos = None
         if self.candidate_ranker is not None:
             self.candidate_ranker.reset()
 

@@ -31,7 +31,7 @@ from lerobot_fbwm.configuration_fbwm import (
     POLICY_TYPE,
     FeedbackGuidedDiffusionConfig,
 )
-from lerobot_fbwm.expert_memory import CALIBRATE_HINT, EXPERT_MEMORY_FILE, ExpertLatentMemory
+from lerobot_fbwm.expert_memory import CALIBRATE_HINT, CONTEXT_HINT, EXPERT_MEMORY_FILE, ExpertLatentMemory
 from lerobot_fbwm.guidance import FeedbackGuide, GuidedDiffusionModel
 from lerobot_fbwm.observer import FeedbackObserver
 from lerobot_fbwm.processor_fbwm import check_inputs, make_fbwm_pre_post_processors
@@ -296,10 +296,21 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
             )
         candidate = dataclasses.replace(self.config, **fields)  # runs __post_init__ validation
         candidate.validate_features()
+        self._check_retrieval(candidate)
         for name, value in fields.items():
             setattr(self.config, name, value)
         self._rebuild_observer()
         self.reset()
+
+    def _check_retrieval(self, config: FeedbackGuidedDiffusionConfig) -> None:
+        """Context retrieval on a memory without the demos' contexts: refuse now, not at the first chunk."""
+        memory = self.expert_memory
+        guided = config.expert_retrieval == "context" and config.guidance != "off"
+        if guided and not memory.is_empty and not memory.has_context:
+            raise ValueError(
+                "expert_retrieval=context, but this policy's expert memory holds no episode contexts "
+                f"(memory written before context retrieval). {CONTEXT_HINT}"
+            )
 
     def _rebuild_observer(self) -> None:
         """A fresh observer with the configured gain (``calibrated``: the one the expert memory holds)."""
@@ -442,6 +453,7 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         if memory_file is not None:
             policy.expert_memory.load(memory_file)
             policy._memory_train_step = int(policy.train_step)
+            policy._check_retrieval(policy.config)
             policy._rebuild_observer()
         elif policy.config.guidance != "off":
             logging.warning(
