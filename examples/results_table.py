@@ -32,6 +32,7 @@ from typing import Any
 from lerobot_fbwm.bench.methods import METHODS
 from lerobot_fbwm.bench.schema import check_aggregate, is_aggregate, load_results
 from lerobot_fbwm.bench.stats import mcnemar_exact, minimum_detectable_effect
+from lerobot_fbwm.bench.tables import scene_phrase
 from lerobot_fbwm.bench.targets import OUTCOME_ORACLE_PREFIX, base_rate_on_same_starts, oracle_headroom
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,6 +64,7 @@ def regime(results: Mapping[str, Any], seeds: int | None = None) -> str:
     if results["regime"]:
         setting = results["regime"]
         parts.append(f"{setting['num_demos']} {setting['demo_style']} demos, {setting['observations']}")
+        parts.append(scene_phrase(setting, always_sigma=False))
     else:
         parts.append(f"{preset['num_demos']} demos")
     if preset.get("wm_data_episodes"):

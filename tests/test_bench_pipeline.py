@@ -30,6 +30,8 @@ TINY = [
     "--value_steps=2",
     "--mc_episodes=2",
     "--mc_rows=[rank_mc_oracle,rank_mc_oracle_wide]",
+    "--scene=narrow",
+    "--oracle_retrievals=[context]",
 ]
 PLOTS = (
     "latent_mse.png",
@@ -44,11 +46,65 @@ GUIDED = {"std_guidance", "feedback_wm", "ours", "rollout_guidance"}
 
 @pytest.fixture(scope="module")
 def bench_run(tmp_path_factory):
+    from lerobot_fbwm.envs.r1lite import R1LiteEnv
+
     output_dir = tmp_path_factory.mktemp("bench") / "quick"
     analysis = output_dir.parent / "analysis.md"
     analysis.write_text("Two demos and two training steps cannot make a policy.\n")
-    results = run_bench([*TINY, f"--output_dir={output_dir}", f"--analysis={analysis}"])
+    built = ENVS_BUILT.setdefault("scenes", [])
+    original = R1LiteEnv.__init__
+
+    def recording_init(self, *args, **kwargs):
+        original(self, *args, **kwargs)
+        built.append(self.scene)
+
+    # Every env of the run is built in this process (collection, calibration, tuning, evaluation,
+    # oracle and Monte-Carlo rows): each one's scene is recorded.
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(R1LiteEnv, "__init__", recording_init)
+        results = run_bench([*TINY, f"--output_dir={output_dir}", f"--analysis={analysis}"])
     return output_dir, results
+
+
+ENVS_BUILT: dict[str, list[str]] = {}
+
+
+def test_the_scene_reaches_every_env_and_the_records(bench_run):
+    output_dir, results = bench_run
+    scenes = ENVS_BUILT["scenes"]
+    assert len(scenes) > 10 and set(scenes) == {"narrow"}
+    assert results["regime"]["scene"] == "narrow" and results["regime"]["ood_joint_noise_std"] == 0.1
+    assert {env["scene"] for env in results["config"]["env"].values()} == {"narrow"}
+    assert results["config"]["preset"]["scene"] == "narrow"
+    demos = json.loads((output_dir / "stages" / "collect_demos.json").read_text())["result"]
+    recorded = json.loads((output_dir / "data" / "demos" / "meta" / "fbwm_env.json").read_text())
+    assert recorded["scene"] == "narrow" and recorded["type"] == "r1lite_sim"
+    assert recorded["demo_style"] == demos["demo_style"]
+    report = (output_dir / "report.md").read_text()
+    assert "Scene: narrow scene, OOD σ = 0.1 rad." in report.split("## Versions")[0]
+
+
+def test_context_retrieval_rows_and_the_retrieved_goal_error(bench_run):
+    from lerobot_fbwm.bench.oracle import ORACLE_ROWS
+
+    output_dir, results = bench_run
+    for name in ORACLE_ROWS:
+        row = results["oracle"][f"{name}@context"]
+        assert row["label"].endswith("[context retrieval]")
+        assert row["ood"]["episodes"] == 2
+    stage = json.loads((output_dir / "stages" / "oracle_context_ood.json").read_text())["result"]
+    assert all(r["guidance"]["expert_retrieval"] == "context" for r in stage["rows"].values())
+    retrieval = results["retrieval"]
+    assert set(retrieval) >= {"latent", "context"} and retrieval["context_demos"] == 1
+    assert retrieval["context_source"] == "observation.environment_state"
+    for name in ("latent", "context"):
+        entry = retrieval[name]
+        assert entry["latents"] > 0
+        # Narrow: the pads are fixed, so every expert frame shares the episode's goal.
+        assert (
+            entry["nearest_frame_goal_distance_m"] == 0.0 and entry["nearest_frame_other_goal_share"] == 0.0
+        )
+    assert "## Expert retrieval" in (output_dir / "report.md").read_text()
 
 
 def test_results_json_has_every_method_with_intervals(bench_run):
@@ -135,6 +191,7 @@ def test_oracle_rows_have_success_paired_tests_and_diagnostics(bench_run):
     variant_rows = {
         f"{row}@{variant}" for row in ("rank_wm", "rank_wm_wide") for variant in ("online", "ensemble")
     }
+    variant_rows |= {f"{row}@context" for row in ORACLE_ROWS}
     assert set(results["oracle"]) == set(ORACLE_ROWS) | variant_rows | {
         "rank_mc_oracle",
         "rank_mc_oracle_wide",

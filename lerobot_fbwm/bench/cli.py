@@ -97,6 +97,12 @@ class PresetOverrides:
     image_policy_flags: list[str] | None = None
     # lerobot-train --seed of every training run of a single run (default: lerobot-train's, 1000).
     train_seed: int | None = None
+    # Scene of every env (wide: the task's own sampling, narrow: one goal and objects within +-3 cm, fixed:
+    # one scene) and the OOD split's initial-joint sigma in rad (the preset's: wide, 0.1).
+    scene: str | None = None
+    ood_joint_noise_std: float | None = None
+    # Expert retrievals besides the policy's own whose decomposition rows the run adds, e.g. '[context]'.
+    oracle_retrievals: list[str] | None = None
 
     def overrides(self) -> dict[str, Any]:
         return {

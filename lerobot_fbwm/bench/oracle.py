@@ -52,7 +52,7 @@ from torch import Tensor
 from lerobot_fbwm.bench.schema import write_json_atomically
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 from lerobot_fbwm.envs._render import import_mujoco
-from lerobot_fbwm.guidance import FeedbackGuide, control_energy
+from lerobot_fbwm.guidance import FeedbackGuide
 from lerobot_fbwm.world_model import per_sample_loss
 
 mujoco = import_mujoco()
@@ -269,16 +269,16 @@ class SimulatorRanker:
         ]
         truth = self.encode(observations).to(energies)  # (a * N, D)
         weights = guide.weights()
-        true_energy = control_energy(truth, guide.memory, weights).reshape(len(active), num)
+        true_energy = guide.expert_energy(truth, weights, rows).reshape(len(active), num)
         predicted = guide.predict(guide.latent[rows], guide.guidance_correction()[rows], flat)
         wm_error = per_sample_loss(predicted, truth).reshape(len(active), num)
         if self.rank_by == "true":
             # The policy's own energy (E_ctrl, -V or both) of the outcome: a perfect one-chunk world model.
             scores[rows] = guide.prediction_energy(
-                guide.latent[rows], truth, weights, guide.config.value_horizon_chunks
+                guide.latent[rows], truth, weights, guide.config.value_horizon_chunks, rows
             ).reshape(len(active), num)
         chosen = scores[rows].argmin(1)
-        start_energy = control_energy(guide.latent[rows], guide.memory, weights)
+        start_energy = guide.expert_energy(guide.latent[rows], weights, rows)
         truth = truth.reshape(len(active), num, -1)
         executed = executed.reshape(len(active), num, -1)
         for i, row in enumerate(active):
@@ -416,13 +416,18 @@ WM_VARIANT_LABELS = {
     "online": "online-WM rounds",
     "ensemble": "WM ensemble, disagreement penalty / gate",
 }
+# The expert retrievals whose rows the bench adds the same way (``--oracle_retrievals``).
+RETRIEVAL_VARIANT_LABELS = {
+    "latent": "latent retrieval",
+    "context": "context retrieval",
+}
 
 
 def oracle_row_label(name: str) -> str:
     """``rank_wm_wide``, ``rank_wm_wide@online`` or ``rank_mc_oracle`` -> the table's label."""
     row, _, variant = name.partition("@")
     label = {**ORACLE_ROWS, **MC_ROWS}[row].label
-    return f"{label} [{WM_VARIANT_LABELS[variant]}]" if variant else label
+    return f"{label} [{(WM_VARIANT_LABELS | RETRIEVAL_VARIANT_LABELS)[variant]}]" if variant else label
 
 
 def oracle_guidance(
@@ -478,6 +483,7 @@ def evaluate_oracle_rows(
         results[row.name] = {
             "successes": outcome.successes,
             "diagnostics": ranking_diagnostics(ranker.decisions, episodes, outcome.successes, row.wide),
+            "guidance": guidance,
         }
     return results
 
@@ -790,7 +796,7 @@ class MonteCarloRanker(SimulatorRanker):
             for n in range(num)
         ]
         truth = self.encode(observations).to(energies)
-        true_energy = control_energy(truth, guide.memory, guide.weights()).reshape(len(active), num)
+        true_energy = guide.expert_energy(truth, guide.weights(), rows).reshape(len(active), num)
         value = predicted = None
         if guide.value is not None or self.keep_candidates:
             predicted = guide.predict(guide.latent[rows], guide.guidance_correction()[rows], flat)

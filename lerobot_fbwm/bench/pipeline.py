@@ -47,7 +47,6 @@ from lerobot_fbwm.bench.presets import (
     CALIBRATION_SEED,
     DEMO_SEED,
     ONLINE_SEED,
-    OOD_JOINT_NOISE_STD,
     ROLLOUT_SEED,
     TASKS,
     TEST_SEED,
@@ -102,7 +101,7 @@ PROBE_DESCRIPTION = (
 )
 
 
-def make_env_config(task: str, joint_noise_std: float, image_size: int | None = None):
+def make_env_config(task: str, joint_noise_std: float, image_size: int | None = None, scene: str = "wide"):
     """The env config of a bench task; ``image_size`` replaces an image task's camera size."""
     from lerobot.envs.configs import EnvConfig
 
@@ -110,7 +109,7 @@ def make_env_config(task: str, joint_noise_std: float, image_size: int | None = 
     env_cls = EnvConfig.get_choice_class(spec.pop("type"))
     if image_size is not None and task_observations(task) == "images":
         spec["image_size"] = image_size
-    return env_cls(**spec, joint_noise_std=joint_noise_std)
+    return env_cls(**spec, joint_noise_std=joint_noise_std, scene=scene)
 
 
 def package_versions() -> dict[str, str]:
@@ -272,9 +271,11 @@ class Benchmark:
                 + (f" ({', '.join(unknown)} is not one)" if unknown else "")
                 + "; --mc_oracle=false leaves the Monte-Carlo rows out."
             )
+        # Every env the bench makes (collection, calibration, tuning, evaluation, oracle and Monte-Carlo
+        # rows) is one of these two, so the scene and the OOD sigma reach them all.
         self.envs = {
-            setting: make_env_config(task, noise, preset.image_size)
-            for setting, noise in (("id", 0.0), ("ood", OOD_JOINT_NOISE_STD))
+            setting: make_env_config(task, noise, preset.image_size, preset.scene)
+            for setting, noise in (("id", 0.0), ("ood", preset.ood_joint_noise_std))
         }
         spec = TASKS[task]
         self.phase_classifier = phase_classifier(spec["type"], spec["task"])
@@ -308,7 +309,9 @@ class Benchmark:
         if p.ensemble_members > 1:
             plan += ["train_wm_ensemble", "calibrate_wm_ensemble"]
             variants.append("ensemble")
+        variants += p.oracle_retrievals
         plan += [f"oracle_{v}_{s}" for v in variants for s in ("id", "ood")]
+        plan += ["retrieval_goal_error"] if p.oracle_retrievals else []
         plan += value_stage_names() if p.value_episodes else []
         plan += ["oracle_mc_id", "oracle_mc_ood"] if p.mc_oracle else []
         plan += value_baseline_stage_names() if p.value_episodes and p.value_baselines else []
@@ -356,6 +359,8 @@ class Benchmark:
             "observations": task_observations(self.task),
             "num_demos": demos["kept"],
             "demo_style": demos["demo_style"],
+            "scene": self.preset.scene,
+            "ood_joint_noise_std": self.preset.ood_joint_noise_std,
         }
 
     def collect_world_model_data(self, demos: dict[str, Any]) -> dict[str, Any]:
@@ -772,17 +777,23 @@ class Benchmark:
             for setting in ("id", "ood")
         }
         variants, variant_summaries = self.world_model_variants(final, training_data, oracle_settings)
-        for variant, (checkpoint, fields) in variants.items():
+        # A world-model variant adds its learned rows; another expert retrieval every decomposition row.
+        variant_rows = {v: (c, f, VARIANT_ROWS) for v, (c, f) in variants.items()}
+        variant_rows |= {r: (final, {"expert_retrieval": r}, tuple(ORACLE_ROWS)) for r in p.oracle_retrievals}
+        for variant, (checkpoint, fields, rows) in variant_rows.items():
             for setting in ("id", "ood"):
                 found = run(
                     f"oracle_{variant}_{setting}",
-                    lambda c=checkpoint, f=fields, s=setting: self.evaluate_oracle(
-                        c, {**oracle_settings, **f}, s, VARIANT_ROWS
+                    lambda c=checkpoint, f=fields, s=setting, r=rows: self.evaluate_oracle(
+                        c, {**oracle_settings, **f}, s, r
                     ),
                 )
                 oracle[setting]["rows"].update(
                     {f"{name}@{variant}": row for name, row in found["rows"].items()}
                 )
+        goal_errors = None
+        if p.oracle_retrievals:
+            goal_errors = run("retrieval_goal_error", lambda: self.retrieval_goal_error(final, demos))
         value, value_checkpoints = None, {}
         value_stages = ValueStages(self)
         if p.value_episodes:
@@ -819,6 +830,25 @@ class Benchmark:
             wm_variants=variant_summaries or None,
             value=value,
             mc_setup=mc_setup,
+            retrieval=goal_errors,
+        )
+
+    def retrieval_goal_error(self, checkpoint: str, demos: dict[str, Any]) -> dict[str, Any] | None:
+        """The retrieved expert frame's goal error along Base's OOD rollouts on the oracle seeds, with the
+        policy's own retrieval and every ``oracle_retrievals`` one (bench/retrieval.py)."""
+        from lerobot.configs.policies import PreTrainedConfig
+
+        from lerobot_fbwm.bench.retrieval import retrieval_goal_errors
+
+        own = PreTrainedConfig.from_pretrained(checkpoint).expert_retrieval
+        retrievals = list(dict.fromkeys([own, *self.preset.oracle_retrievals]))
+        return retrieval_goal_errors(
+            Path(checkpoint),
+            self.envs["ood"],
+            demos,
+            self.oracle_seeds,
+            self.preset.eval_batch_size,
+            retrievals,
         )
 
     def evaluate_mc_oracle(self, checkpoint: str, settings: dict, setting: str) -> dict[str, Any]:
@@ -901,6 +931,7 @@ class Benchmark:
         wm_variants: dict[str, Any] | None = None,
         value: dict[str, Any] | None = None,
         mc_setup: dict[str, Any] | None = None,
+        retrieval: dict[str, Any] | None = None,
     ) -> BenchResults:
         """``results.json`` (``schema.BenchResults``, checked before it is returned)."""
         # Per method: success, and along its own test rollouts the world model's one-step error on the
@@ -962,7 +993,12 @@ class Benchmark:
             "config": {
                 "preset": self.preset.__dict__,
                 "env": {
-                    k: {"task": str(v.task), "joint_noise_std": v.joint_noise_std, "obs_type": v.obs_type}
+                    k: {
+                        "task": str(v.task),
+                        "joint_noise_std": v.joint_noise_std,
+                        "obs_type": v.obs_type,
+                        "scene": v.scene,
+                    }
                     for k, v in self.envs.items()
                 },
                 "demos": demos,
@@ -1001,5 +1037,6 @@ class Benchmark:
             "value": value,
             "stage_seconds": self.stages.durations,
             "analysis": None,  # the command line's --analysis
+            "retrieval": retrieval,
         }
         return check_results(results, "the assembled results")

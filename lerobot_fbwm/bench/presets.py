@@ -137,6 +137,14 @@ class BenchPreset:
     # lerobot-train --seed of every training run (model initialisation, data order); None: lerobot-train's
     # default (1000). ``--train_seeds`` sets it per seed directory.
     train_seed: int | None = None
+    # The scene of every env the bench makes (envs/spec.py SCENES: wide, narrow, fixed) and the OOD split's
+    # initial-joint sigma (rad; the paper's 0.1).
+    scene: str = "wide"
+    ood_joint_noise_std: float = OOD_JOINT_NOISE_STD
+    # Expert retrievals besides the policy's own (--policy.expert_retrieval, default latent) whose
+    # decomposition rows the run adds as ``<row>@<retrieval>`` on the same checkpoint with Ours' settings,
+    # with the retrieved frame's goal error along Base's OOD rollouts per retrieval (bench/retrieval.py).
+    oracle_retrievals: list[str] = field(default_factory=list)
 
     def with_overrides(self, **overrides: Any) -> BenchPreset:
         return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})

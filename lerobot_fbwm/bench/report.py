@@ -47,6 +47,7 @@ from lerobot_fbwm.bench.tables import (
     phase_table,
     render,
     rho_rows,
+    scene_phrase,
     success_rows,
     text_table,
 )
@@ -127,9 +128,11 @@ def _section_header(results: Mapping[str, Any]) -> list[str]:
     versions = results["versions"]
     version_keys = [*VERSION_KEYS, *(k for k in versions if k not in VERSION_KEYS)]
     seeds = results["seeds"]
+    scene = [f"Scene: {scene_phrase(results['regime'])}.", ""] if results["regime"] else []
     return [
         f"# FBWM benchmark: {results['task']} ({results['preset']} preset)",
         "",
+        *scene,
         *command_section(str(results["command"])),
         "## Versions",
         "",
@@ -159,7 +162,7 @@ def _regime_lines(results: Mapping[str, Any]) -> list[str]:
         "## Regime",
         "",
         f"- Observations: {regime['observations']} (+ proprioception); "
-        f"{regime['num_demos']} demos, {regime['demo_style']} style.",
+        f"{regime['num_demos']} demos, {regime['demo_style']} style; {scene_phrase(regime)}.",
     ]
     variety = results["config"]["demos"]["variety"]
     if variety:
@@ -372,6 +375,37 @@ def _section_decomposition(results: Mapping[str, Any]) -> list[str]:
         *_model_vs_truth_lines(oracle),
     ]
     return lines
+
+
+def _section_retrieval(results: Mapping[str, Any]) -> list[str]:
+    """The retrieved expert frame's goal error along Base's OOD rollouts, per expert retrieval."""
+    found = results.get("retrieval")
+    if not found:
+        return []
+    rows = [
+        [
+            name,
+            str(entry["latents"]),
+            f"{100 * entry['nearest_frame_goal_distance_m']:.1f}",
+            f"{100 * entry['nearest_frame_goal_distance_median_m']:.1f}",
+            f"{entry['nearest_frame_other_goal_share']:.0%}",
+            f"{100 * entry['closest_demo_goal_distance_m']:.1f}",
+        ]
+        for name, entry in found.items()
+        if isinstance(entry, Mapping)
+    ]
+    headers = ["retrieval", "latents", "goal error, mean (cm)", "median (cm)", "> 5 cm", "closest demo (cm)"]
+    return [
+        "## Expert retrieval",
+        "",
+        f"The goal of the expert frame E_ctrl retrieves for each latent Base visits on {found['episodes']} "
+        f"OOD episodes, against the episode's own (context: the {found['context_demos']} demo(s) nearest "
+        f"in {found['context_source']}); 'closest demo' is the frame whose goal is closest, the floor of any "
+        "retrieval.",
+        "",
+        markdown_table(headers, rows),
+        "",
+    ]
 
 
 def _section_weights_and_residual(results: Mapping[str, Any], images: Mapping[str, str]) -> list[str]:
@@ -600,6 +634,7 @@ def write_report(results: BenchResults, output_dir: Path) -> dict[str, Path]:
         *_section_header(results),
         *_section_results(results, methods, images),
         *_section_decomposition(results),
+        *_section_retrieval(results),
         *section_value(results),
         *_section_weights_and_residual(results, images),
         *_section_tuning(results, images),

@@ -244,6 +244,9 @@ class Regime(TypedDict):
     observations: str
     num_demos: int
     demo_style: str
+    # The envs' scene and the OOD split's sigma; runs before they were options have neither (wide, 0.1).
+    scene: NotRequired[str]
+    ood_joint_noise_std: NotRequired[float]
 
 
 class RunConfig(TypedDict):
@@ -285,6 +288,9 @@ class BenchResults(TypedDict):
     value: ValueResults | None
     stage_seconds: dict[str, float]
     analysis: str | None  # the run's analysis of missed targets (``--analysis``), quoted in the report
+    # The retrieved expert frame's goal error per expert retrieval (bench/retrieval.py), with
+    # ``--oracle_retrievals``; runs before it was measured have no key.
+    retrieval: NotRequired[dict[str, Any] | None]
 
 
 # ---------------------------------------------------------------------------------------------------

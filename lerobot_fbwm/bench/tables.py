@@ -25,6 +25,20 @@ HYPERPARAMETER_LABELS = {
 }
 
 
+# What a run that predates the scene and sigma options ran (bench/presets.py defaults).
+DEFAULT_SCENE, DEFAULT_OOD_SIGMA = "wide", 0.1
+
+
+def scene_phrase(regime: Mapping[str, Any], always_sigma: bool = True) -> str:
+    """``narrow scene, OOD σ = 0.1 rad``: the envs' scene and the OOD split's sigma of a run's regime
+    (``always_sigma=False`` leaves out the paper's sigma)."""
+    scene = regime.get("scene", DEFAULT_SCENE)
+    sigma = regime.get("ood_joint_noise_std", DEFAULT_OOD_SIGMA)
+    if always_sigma or sigma != DEFAULT_OOD_SIGMA:
+        return f"{scene} scene, OOD σ = {sigma:g} rad"
+    return f"{scene} scene"
+
+
 def fmt(value: Any) -> str:
     if value is None:
         return "—"

@@ -26,6 +26,7 @@ import torch
 from lerobot_fbwm.bench.methods import METHODS, STRENGTH, Method, guidance_for
 from lerobot_fbwm.bench.oracle import ORACLE_ROWS, auroc, oracle_guidance
 from lerobot_fbwm.bench.presets import VALUE_SEED
+from lerobot_fbwm.bench.retrieval import goal_layout, goal_mismatch
 from lerobot_fbwm.bench.stats import mcnemar_exact, success_summary
 from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy
 from lerobot_fbwm.online_world_model import record_guided_rollouts
@@ -133,50 +134,6 @@ def success_to_go(success: bool, last_step: int, chunk: int, discount: float, nu
     outcomes = EpisodeOutcomes(torch.tensor([last_step if success else -1]))
     starts = torch.arange(num_chunks) * chunk
     return outcomes.targets(torch.zeros_like(starts), starts, discount, chunk).double().tolist()
-
-
-# A Fetch goal counts as reached within 5 cm (gymnasium-robotics' distance_threshold).
-GOAL_REACHED_M = 0.05
-
-
-def goal_layout(env_config: Any, demos: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
-    """The latent dimensions of the episode's goal on a state task (ψ = [state, environment state]), and
-    half the demos' range of each in metres (MIN_MAX units -> metres); None without a goal."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
-    names = env_config.vector_names()
-    goals = [i for i, name in enumerate(names.get("environment_state", [])) if name.startswith("goal_")]
-    if not goals or env_config.obs_type != "state":
-        return None
-    stats = LeRobotDatasetMetadata(demos["repo_id"], root=demos["root"]).stats[
-        "observation.environment_state"
-    ]
-    half_range = (np.asarray(stats["max"]) - np.asarray(stats["min"]))[goals] / 2
-    return len(names["agent_pos"]) + np.asarray(goals), half_range
-
-
-def goal_mismatch(
-    latents: torch.Tensor, memory: Any, dims: np.ndarray, half_range: np.ndarray
-) -> dict[str, Any]:
-    """The regime report's hypothesis, measured: the nearest expert frame of a visited latent (the one
-    E_ctrl pulls toward) may carry another episode's goal. Per visited latent: the distance in metres
-    between its goal and that frame's, and the same for the demo frame whose goal is closest."""
-    with torch.no_grad():
-        _, nearest = memory.nearest(latents.to(memory.latents.device))
-    index = torch.as_tensor(dims)
-    scale = torch.as_tensor(half_range, dtype=torch.float64)
-    goal = latents[:, index].double().cpu() * scale
-    nearest_goal = nearest[:, index].double().cpu() * scale
-    expert_goals = memory.latents[:, index].double().cpu() * scale
-    gap = (goal - nearest_goal).norm(dim=-1)
-    closest = torch.cdist(goal, expert_goals).min(dim=1).values
-    return {
-        "latents": int(len(gap)),
-        "nearest_frame_goal_distance_m": float(gap.mean()),
-        "nearest_frame_other_goal_share": float((gap > GOAL_REACHED_M).double().mean()),
-        "closest_demo_goal_distance_m": float(closest.mean()),
-        "goal_dims": [int(d) for d in dims],
-    }
 
 
 def value_calibration(
