@@ -67,7 +67,7 @@ def test_the_readme_table_is_the_generated_one():
     # The regime report's row, recomputed from its outcomes: Base 56 / 32, Ours 63 / 34, p = 0.77; 12 of
     # its 100 OOD pairs discordant, so a gain under +10 points (9.8) is not detected with power 0.8.
     assert (
-        "| fetch_pick_place | regime, 40 varied demos, state, 100 episodes | 0.56 / 0.32 | "
+        "| fetch_pick_place | regime, 40 varied demos, state, wide scene, 100 episodes | 0.56 / 0.32 | "
         "Ours: 0.63 / 0.34 (p = 0.77; MDE +10) | +4 points (rank 16 samples) | — |" in rows
     )
 

@@ -30,6 +30,7 @@ import draccus
 from lerobot.configs import parser
 
 from lerobot_fbwm.bench.presets import PRESETS, TASKS, BenchPreset
+from lerobot_fbwm.extras import require_extra
 
 
 @dataclass
@@ -160,6 +161,7 @@ class BenchConfig(PresetOverrides):
 def run_benchmark(cfg: BenchConfig, command: str) -> dict:
     """Run the benchmark of ``cfg``, write results.json + report; returns the results (with
     ``--train_seeds``: every seed's run in ``seed_<k>/``, then the aggregate, which it returns)."""
+    require_extra("bench", "lerobot-fbwm-bench")
     preset = cfg.resolved_preset()
 
     from lerobot.utils.import_utils import register_third_party_plugins

@@ -11,8 +11,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
+
+try:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+except ModuleNotFoundError as err:
+    from lerobot_fbwm.extras import missing_extra_error
+
+    raise missing_extra_error("bench", "The benchmark's plots") from err
 
 from lerobot_fbwm.bench.stats import complete_summary, entry_reduction, fit_pca_plane, top_count, top_share
 

@@ -60,8 +60,12 @@ def import_mujoco() -> ModuleType:
     default_gl_backend()
     try:
         import mujoco
-    except ModuleNotFoundError:
-        raise
+    except ModuleNotFoundError as err:
+        if err.name != "mujoco":
+            raise
+        from lerobot_fbwm.extras import missing_extra_error
+
+        raise missing_extra_error("sim", "The simulated envs") from err
     except Exception as exc:  # PyOpenGL raises AttributeError/ImportError/OSError for a missing library
         raise rendering_backend_error(exc) from exc
     return mujoco

@@ -46,6 +46,7 @@ from lerobot_fbwm.envs.spec import (
     validate_env_arguments,
     validate_scene,
 )
+from lerobot_fbwm.extras import require_extra
 
 
 def make_sim_env(gym_id: str, max_episode_steps: int, kwargs: dict[str, Any]) -> gym.Env:
@@ -68,6 +69,7 @@ class SimEnvConfig(EnvConfig):
     scene: str = "wide"
 
     def __post_init__(self) -> None:
+        require_extra("sim", f"--env.type={self.type}")
         self._resolve_task()
         validate_scene(self.scene)
         validate_env_arguments(self.obs_type, "rgb_array", self.image_size, self.image_size)

@@ -39,9 +39,14 @@ from lerobot_fbwm.envs.spec import (
 
 mujoco = import_mujoco()
 
-from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv  # noqa: E402
-from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv  # noqa: E402
-from gymnasium_robotics.utils import mujoco_utils  # noqa: E402
+try:
+    from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv
+    from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
+    from gymnasium_robotics.utils import mujoco_utils
+except ModuleNotFoundError as err:
+    from lerobot_fbwm.extras import missing_extra_error
+
+    raise missing_extra_error("sim", "The Fetch envs (--env.type=fetch_ood)") from err
 
 ARM_JOINT_NAMES: tuple[str, ...] = tuple(
     f"robot0:{name}_joint"

@@ -50,7 +50,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import zmq
+try:
+    import zmq
+except ImportError as err:  # the robot link's transport: the [robot] extra
+    from lerobot_fbwm.extras import missing_extra_error
+
+    raise missing_extra_error("robot", "The r1lite_follower robot link") from err
 
 if __package__:  # imported as lerobot_fbwm.robots.bridge (console script, tests)
     from . import protocol as P

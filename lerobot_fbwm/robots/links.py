@@ -16,7 +16,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import zmq
+
+try:
+    import zmq
+except ImportError as err:  # the robot link's transport: the [robot] extra
+    from lerobot_fbwm.extras import missing_extra_error
+
+    raise missing_extra_error("robot", "The r1lite_follower robot link") from err
 
 from lerobot_fbwm.robots import protocol as P
 

@@ -10,7 +10,12 @@ import sys
 import time
 from pathlib import Path
 
-import zmq
+try:
+    import zmq
+except ImportError as err:  # the robot link's transport: the [robot] extra
+    from lerobot_fbwm.extras import missing_extra_error
+
+    raise missing_extra_error("robot", "The r1lite_follower robot link") from err
 
 from lerobot_fbwm.robots import protocol as P
 from lerobot_fbwm.robots.links import BridgeAuthError, BridgeClient
