@@ -369,7 +369,8 @@ def test_non_finite_and_out_of_limit_targets_sent_directly_are_refused_or_clampe
         assert backend.targets == []
         # Far outside the limits and far from the measured HOME: limits, then the 0.5 rad per-step cap.
         far = [10.0, -10.0, 10.0, 0.2, -0.2, 0.0]
-        assert _send_and_reply(sock, _raw_command(enc, json.dumps(far), "150.0")) is None  # no error
+        reply = _send_and_reply(sock, _raw_command(enc, json.dumps(far), "150.0"))
+        assert reply is not None and set(reply) == {"reply_to"}, reply  # an ack: executed, clamped
         assert _wait_until(lambda: backend.targets)
         q, g = backend.targets[-1]
         expected = make_safe_target(np.array(far), 150.0, HOME, P.DEFAULT_MAX_RELATIVE_TARGET)
@@ -489,7 +490,8 @@ def test_the_sim_arm_refuses_or_clamps_direct_targets_and_serves_one_operator(si
         np.testing.assert_allclose(_observer_state(sim_bridge), before, atol=1e-3)
         # Out of the limits and 3 rad away: the arm is sent at most 0.5 rad from where it is.
         far = list(before + np.array([3.0, -3.0, 0.0, 0.0, 0.0, 0.0]))
-        assert _send_and_reply(sock, _raw_command(enc, json.dumps(far))) is None
+        reply = _send_and_reply(sock, _raw_command(enc, json.dumps(far)))
+        assert reply is not None and set(reply) == {"reply_to"}, reply  # an ack: executed, clamped
         # A second operator is refused while this session holds the arm (a plugin: BridgeBusyError).
         robot = R1LiteFollower(_sim_robot_config(sim_bridge))
         with pytest.raises(BridgeBusyError):

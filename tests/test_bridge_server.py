@@ -26,6 +26,7 @@ from lerobot_fbwm.robots.links import (
     BridgeConnectionError,
     BridgeRejectedError,
     CommandNotDeliveredError,
+    CommandNotExecutedError,
     StateStream,
     WatchdogError,
 )
@@ -398,8 +399,11 @@ def test_a_stale_command_backlog_is_dropped_and_the_arm_holds():
             assert sock.poll(2000) and P.decode(sock.recv_multipart()).type == P.WELCOME
             fresh = _command_frames(enc, HOME + 0.1)
             sent = json.loads(fresh[0])["t"]
-            sock.send_multipart(fresh)  # executed
-            assert _wait_until(lambda: len(backend.targets) == 1)
+            sock.send_multipart(fresh)  # executed, and acknowledged with its seq
+            assert sock.poll(2000)
+            ack = P.decode(sock.recv_multipart())
+            assert ack.type == P.ACK and ack.body["reply_to"] == json.loads(fresh[0])["seq"], ack
+            assert len(backend.targets) == 1  # the ack comes after the backend has the target
             # A stalled network: the next command, sent right after, arrives a second late.
             time.sleep(1.0)
             sock.send_multipart(_command_frames(enc, HOME + 0.5, sent_at=sent + 0.01))
@@ -463,3 +467,94 @@ def test_a_latched_watchdog_reports_the_staleness_it_tripped_on(bridge):
         robot.get_observation()
     assert _reported_age(err.value) >= 0.3  # the staleness at the trip, not the fresh state's age
     robot.disconnect()
+
+
+# ---- every recorded frame's command was executed: the bridge acknowledges each command -----------------
+
+
+class StallableBackend(FakeBackend):
+    """A fake backend whose ``tick`` can block the bridge's whole loop, like SIGSTOP of the process."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.running = threading.Event()
+        self.running.set()
+        self.stalled = threading.Event()  # set once the bridge's loop is blocked
+
+    def tick(self) -> float:
+        if not self.running.is_set():
+            self.stalled.set()
+            self.running.wait()
+            self.stalled.clear()
+        return super().tick()
+
+    def stall(self) -> None:
+        """Block the bridge's loop; returns once it is blocked (nothing is read from then on)."""
+        self.running.clear()
+        assert self.stalled.wait(DEADLINE_S)
+
+
+def test_send_action_returns_once_the_arm_has_the_command_and_raises_when_it_is_not_confirmed():
+    backend = StallableBackend()
+    server = ServerThread(backend, command_timeout_s=5.0)
+    try:
+        robot = R1LiteFollower(server.robot_config(cameras={}, watchdog_timeout_s=0.3))
+        robot.connect()
+        robot.send_action(target_to_action(HOME + 0.05, 30.0))
+        assert len(backend.targets) == 1  # no wait: send_action returned after the bridge's ack
+        backend.stall()  # the bridge stalls, as under SIGSTOP or a stalled network
+        started = time.monotonic()
+        with pytest.raises(CommandNotExecutedError, match="did not confirm command seq") as err:
+            robot.send_action(target_to_action(HOME + 0.1, 30.0))
+        assert err.value.reason == "unconfirmed"
+        assert time.monotonic() - started >= 0.3  # it waited the watchdog window for the ack
+        assert "within 0.30 s" in str(err.value)
+        time.sleep(0.05)  # the command is now older than the window
+        backend.running.set()
+        # The backlog is older than the window when the bridge resumes: dropped, never executed.
+        assert _wait_until(lambda: len(backend.targets) >= 2)  # the bridge's hold
+        assert not any(np.allclose(q, HOME + 0.1) for q, _ in backend.targets), backend.targets
+        with pytest.raises(CommandNotExecutedError):  # latched until the robot reconnects
+            robot.get_observation()
+        robot.disconnect()
+    finally:
+        backend.running.set()
+        server.stop()
+
+
+def test_a_command_the_bridge_drops_as_stale_raises_at_once():
+    backend = StallableBackend()
+    server = ServerThread(backend, command_timeout_s=0.2)  # the bridge's own window is the shorter one
+    try:
+        robot = R1LiteFollower(server.robot_config(cameras={}, watchdog_timeout_s=3.0))
+        robot.connect()
+        backend.stall()
+        threading.Timer(0.6, backend.running.set).start()  # a 0.6 s stall: the command arrives stale
+        with pytest.raises(CommandNotExecutedError, match="dropped command seq .* as stale") as err:
+            robot.send_action(target_to_action(HOME + 0.1, 30.0))
+        assert err.value.reason == "stale" and "not executed" in str(err.value)
+        assert not any(np.allclose(q, HOME + 0.1) for q, _ in backend.targets), backend.targets
+        robot.disconnect()
+    finally:
+        backend.running.set()
+        server.stop()
+
+
+def test_the_plugin_refuses_to_command_through_a_bridge_that_does_not_confirm_commands(monkeypatch):
+    """A bridge.py from before command acks (still on the robot): a commanding robot says what to copy."""
+    original = BridgeServer._reply
+
+    def old_bridge_reply(self, identity: bytes, msg_type: str, body: dict) -> None:
+        if msg_type == P.WELCOME:
+            body = {k: v for k, v in body.items() if k != "command_acks"}
+        original(self, identity, msg_type, body)
+
+    monkeypatch.setattr(BridgeServer, "_reply", old_bridge_reply)
+    server = ServerThread(FakeBackend())
+    try:
+        robot = R1LiteFollower(server.robot_config(cameras={}))
+        with pytest.raises(BridgeConnectionError, match="does not confirm the commands") as err:
+            robot.connect()
+        assert "bridge.py and protocol.py to the robot" in str(err.value) and not robot.is_connected
+    finally:
+        server.stop()

@@ -19,9 +19,16 @@ pytestmark = [pytest.mark.slow, pytest.mark.soak]
 
 WATCHDOG_S = 0.5
 FPS = 10
-# What a fault may legitimately end a session with: the robot's watchdog or lost link, or the scripted
+# What a fault may legitimately end a session with: the robot's watchdog or lost link, a command the bridge
+# did not confirm (it was frozen, died with the command, or dropped it as stale), or the scripted
 # teleoperator's request timing out (never an ImportError, a crash in LeRobot, or a hang).
-FAULT_ERRORS = {"WatchdogError", "CommandNotDeliveredError", "TimeoutError", "BridgeConnectionError"}
+FAULT_ERRORS = {
+    "WatchdogError",
+    "CommandNotDeliveredError",
+    "CommandNotExecutedError",
+    "TimeoutError",
+    "BridgeConnectionError",
+}
 
 
 def _assert_dataset_intact(report: dict) -> None:
@@ -49,6 +56,10 @@ def _assert_faults_and_sessions(report: dict, faults: int) -> None:
 def _assert_no_stale_command(report: dict) -> None:
     commands = report["commands"]
     assert commands["commands_executed"] > 0
+    # Every saved frame's command was executed by the arm, by the bridge's own log, in complete and
+    # interrupted episodes alike: send_action returns only once the bridge has acknowledged the command.
+    assert report["frames_never_executed"] == 0, report["frame_details"]
+    assert report["command_confirm_ms"]["p50"] is not None
     assert commands["command_age_max_ms"] <= 1000 * WATCHDOG_S, commands
     assert commands["stale_acting_max_s"] <= WATCHDOG_S, commands
 
@@ -78,8 +89,6 @@ def test_recording_through_bridge_faults_loses_and_corrupts_nothing(record_repor
     _assert_dataset_intact(report)
     _assert_faults_and_sessions(report, faults=3)
     assert report["fault_kinds"]["kill"] >= 1 and report["fault_kinds"]["stall"] >= 1
-    # Every saved frame's command reached the arm: nothing was recorded after the bridge stopped answering.
-    assert report["frames_never_executed"] == 0, report["frame_details"]
     _assert_no_stale_command(report)
 
 
@@ -116,13 +125,6 @@ def test_rollout_through_bridge_faults_resets_the_observer_and_sends_no_stale_co
     # Every episode start, the first of each session after a fault included, began from one latent.
     assert observer["belief_carried_over"] == []
     assert observer["episode_starts_checked"] >= report["episodes_on_disk"]
-    # LeRobot's episodic rollout keeps the episode a fault interrupted: a frame whose command never reached
-    # the arm can only be one of those, recorded inside the watchdog window before the fault was noticed.
-    interrupted = {e["index"] for e in report["episode_checks"] if e["interrupted"]}
-    never = report["frame_details"]["never_executed"]
-    assert all(f["episode"] in interrupted for f in never), never
-    for episode in interrupted:
-        assert sum(f["episode"] == episode for f in never) <= WATCHDOG_S * FPS + 2, never
 
 
 def test_serving_through_reconnects_and_a_restart_stays_flat(checkpoint, tmp_path, monkeypatch):

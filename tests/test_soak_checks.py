@@ -97,13 +97,39 @@ def test_command_ages_stale_targets_and_unexecuted_frames():
     frames = [checks.ProbeFrame(1.0, 0, 0, None, None, obs_t=0.95, seq=1, sid="plugin")]
     frames.append(checks.ProbeFrame(3.0, 0, 1, None, None, obs_t=2.95, seq=3, sid="plugin"))
     episode = checks.ProbeEpisode(0, 0, frames, 4.0, interrupted=True)
+    # A complete episode whose last frame's command (seq 4) the bridge never logged as applied.
+    tail = [checks.ProbeFrame(5.0, 1, 0, None, None, obs_t=4.95, seq=4, sid="plugin")]
+    complete = checks.ProbeEpisode(0, 1, tail, 6.0, interrupted=False)
     found = checks.unanswered_frames(
-        [episode], report["applied"], [{"kind": "kill", "start": 2.9, "end": 3.5}]
+        [episode, complete], report["applied"], [{"kind": "kill", "start": 2.9, "end": 3.5}]
     )
-    assert found["never_executed"] == [{"episode": 0, "index": 1, "interrupted": True}]
+    assert found["never_executed"] == [
+        {"episode": 0, "index": 1, "interrupted": True},
+        {"episode": 1, "index": 0, "interrupted": False},
+    ]
+    assert found["never_executed_in_complete_episodes"] == [{"episode": 1, "index": 0, "interrupted": False}]
     assert found["captured_during_fault"] == [
         {"episode": 0, "index": 1, "interrupted": True, "fault": "kill"}
     ]
+
+
+def test_the_probe_events_pair_each_frame_with_its_confirmed_command():
+    events = [
+        {"event": "session", "t": 0.0, "pid": 7},
+        {"event": "connect", "t": 0.1, "sid": "plugin"},
+        {"event": "obs", "t": 0.2, "state_received": 0.19},
+        {"event": "send", "t": 0.21, "seq": 5, "confirm_s": 0.004},
+        {"event": "frame", "t": 0.22, "episode": 0, "index": 0, "state": [0.0], "action": [1.0]},
+        {"event": "obs", "t": 0.3, "state_received": 0.29},
+        {"event": "send_error", "t": 0.8, "error": "CommandNotExecutedError: ... seq 6 ..."},
+        {"event": "save", "t": 0.9, "episode": 0, "length": 1, "during_exception": "CommandNotExecutedError"},
+        {"event": "exit", "t": 1.0, "error": "CommandNotExecutedError: ..."},
+    ]
+    (session,) = checks.parse_probe(events)
+    (episode,) = session.episodes
+    (frame,) = episode.frames  # the tick whose command was not confirmed added no frame
+    assert (frame.seq, frame.sid, frame.confirm_s, frame.obs_t) == (5, "plugin", 0.004, 0.2)
+    assert episode.interrupted and session.send_errors == ["CommandNotExecutedError: ... seq 6 ..."]
 
 
 def test_a_belief_carried_into_an_episode_is_flagged():

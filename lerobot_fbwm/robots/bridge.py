@@ -890,6 +890,7 @@ class BridgeServer:
                 "cameras": list(self.backend.cameras),
                 "joint_names": list(ARM_JOINT_NAMES),
                 "rate_hz": float(self.backend.rate_hz),
+                "command_acks": True,
             },
         )
         logger.info("hello from %s (%s); state available: %s", body["client"], msg.sid, state is not None)
@@ -938,6 +939,8 @@ class BridgeServer:
         self._target_sent, self._target_max_age = received_mono - age, max_age
         self._held = False
         self.events.write("command", sid=msg.sid, seq=msg.seq, age=age, applied=True, clamped=clamped)
+        # The plugin records the frame of this command only once it has this: never a frame the arm did not get.
+        self._reply(identity, P.ACK, {"reply_to": msg.seq})
 
     def _hold(self, why: str) -> None:
         if self.backend.hold():

@@ -68,6 +68,22 @@ class CommandNotDeliveredError(LinkError):
         self.detected_at = time.monotonic()
 
 
+class CommandNotExecutedError(LinkError):
+    """The bridge did not confirm that the arm got a command: it dropped it as stale (``reason``
+    ``"stale"``), or no confirmation came within the watchdog window (``"unconfirmed"``: the bridge or the
+    network stalled, or the bridge died after taking it).
+
+    Raised by ``send_action`` before it returns, so LeRobot records no frame for that command; the robot
+    stays faulted (latched) until it reconnects. ``seq``: the command's sequence number; ``detected_at``
+    as for :class:`WatchdogError`.
+    """
+
+    def __init__(self, message: str, seq: int, reason: str) -> None:
+        super().__init__(message)
+        self.seq, self.reason = seq, reason
+        self.detected_at = time.monotonic()
+
+
 @dataclass
 class TeleopSample:
     q: np.ndarray
@@ -119,7 +135,11 @@ class Link(abc.ABC):
 
     @abc.abstractmethod
     def send_targets(self, q: np.ndarray, gripper: float) -> int:
-        """Send absolute targets; returns the command's sequence number."""
+        """Send absolute targets and return once the arm has them; returns the command's sequence number.
+
+        Raises a ``LinkError`` (``CommandNotExecutedError``, ``CommandNotDeliveredError``) when the arm
+        may not have got them: the caller must then not record the action as executed.
+        """
 
     @abc.abstractmethod
     def describe(self) -> str: ...
@@ -220,13 +240,58 @@ class BridgeClient:
             error = BridgeBusyError if msg.body["code"] == P.ERR_BUSY else BridgeRejectedError
             raise error(f"bridge at {self.endpoint} refused: {msg.body['message']} ({msg.body['code']})")
 
+    def _drain(self) -> None:
+        while self._sock.poll(timeout=0):
+            msg = self._recv()
+            self._raise_if_error(msg)
+            logger.debug("ignoring late %s reply", msg.type)
+
     def drain(self) -> None:
         """Raise for any error the bridge sent about earlier one-way messages."""
         with self._lock:
-            while self._sock.poll(timeout=0):
+            self._drain()
+
+    def command(self, body: dict[str, Any], timeout_s: float) -> int | None:
+        """Send a ``command`` and wait until the bridge confirms it executed it (its ``ack``).
+
+        Returns the command's seq, or None when the bridge is not connected (nothing was sent). Raises
+        :class:`CommandNotExecutedError` when the bridge dropped it as stale or sent no confirmation within
+        ``timeout_s`` of the send (the bridge executes no command older than the session's window, so the
+        caller passes that window), and ``BridgeRejectedError`` (``BridgeBusyError``) when it refused it.
+        Only the ``ack`` counts as executed: never an inference from timing.
+        """
+        with self._lock:
+            self._drain()  # an error about an earlier message (a refused hold) is raised first
+            sent_at = time.monotonic()
+            seq = self._send(P.COMMAND, body)
+            if seq is None:
+                return None
+            while (remaining := sent_at + timeout_s - time.monotonic()) > 0:
+                if not self._sock.poll(timeout=remaining * 1000):
+                    break
                 msg = self._recv()
+                if msg.body.get("reply_to") != seq:
+                    self._raise_if_error(msg)  # about an earlier message
+                    continue  # a late reply to an earlier request
+                if msg.type == P.ACK:
+                    return seq
+                if msg.type == P.ERROR and msg.body["code"] == P.ERR_STALE:
+                    raise CommandNotExecutedError(
+                        f"the bridge at {self.endpoint} dropped command seq {seq} as stale: "
+                        f"{msg.body['message']}",
+                        seq,
+                        "stale",
+                    )
                 self._raise_if_error(msg)
-                logger.debug("ignoring late %s reply", msg.type)
+                raise BridgeRejectedError(
+                    f"unexpected reply {msg.type!r} to command seq {seq} from {self.endpoint}"
+                )
+        raise CommandNotExecutedError(
+            f"the bridge at {self.endpoint} did not confirm command seq {seq} within {timeout_s:.2f} s "
+            "(the watchdog window): the bridge or the network stalled, or the bridge died",
+            seq,
+            "unconfirmed",
+        )
 
     def request(self, msg_type: str, body: dict[str, Any] | None = None, timeout_s: float = 2.0) -> P.Message:
         """Send a request and wait for its reply (retrying the send while the bridge is unreachable)."""
@@ -462,6 +527,13 @@ class ZmqLink(Link):
                 max_command_age_s=self.watchdog_timeout_s,
                 control=self.mode == P.MODE_COMMAND,
             )
+            if self.mode == P.MODE_COMMAND and not welcome.get("command_acks", False):
+                raise BridgeConnectionError(
+                    f"{self.describe()} does not confirm the commands it executes (a bridge.py older than "
+                    "this plugin), so a recording could keep frames whose command the arm never got. Copy "
+                    "this version's lerobot_fbwm/robots/bridge.py and protocol.py to the robot and restart "
+                    "the bridge (docs/real_robot.md, section 1)."
+                )
             missing = [c for c in self.cameras if c not in welcome["cameras"]]
             if missing:
                 raise BridgeConnectionError(
@@ -549,8 +621,8 @@ class ZmqLink(Link):
 
     def send_targets(self, q: np.ndarray, gripper: float) -> int:
         client, _ = self._require()
-        client.drain()
-        seq = client.send_oneway(P.COMMAND, {"q": [float(x) for x in q], "gripper": float(gripper)})
+        body = {"q": [float(x) for x in q], "gripper": float(gripper)}
+        seq = client.command(body, self.watchdog_timeout_s)  # returns once the bridge executed it
         if seq is None:
             raise CommandNotDeliveredError(
                 f"could not send the command: {self.describe()} is not connected (the bridge stopped or the "

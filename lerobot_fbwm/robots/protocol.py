@@ -11,9 +11,9 @@ Transport (ZeroMQ, two sockets, both bound by the bridge, on 127.0.0.1 unless to
 * ``state`` stream: bridge ``PUB`` -> plugin ``SUB`` (default port ``DEFAULT_STATE_PORT``, 5555).
   Carries ``state`` and ``image`` messages as fast as the bridge gets them.
 * ``command`` channel: plugin ``DEALER`` -> bridge ``ROUTER`` (default port ``DEFAULT_CMD_PORT``,
-  5556). Carries requests (``hello``, ``expert``, ``reset``), which get exactly one reply each, and
-  the one-way messages ``command``, ``hold`` and ``bye``, which get a reply only when the bridge rejects
-  them (an ``error``).
+  5556). Carries requests (``hello``, ``expert``, ``reset``, and ``command``: an ``ack`` once executed,
+  an ``error`` when not), which get exactly one reply each, and the one-way messages ``hold`` and
+  ``bye``, which get a reply only when the bridge rejects them (an ``error``).
   DEALER/ROUTER rather than REQ/REP, because a REQ socket wedges when the peer dies mid-request.
 
 Security: with ``--server-key`` / ``--allowed-clients`` both sockets use ZeroMQ's CURVE mechanism
@@ -48,8 +48,10 @@ source time of the data, e.g. the ROS header stamp):
   that arrive older than that and holds once its target is older than that, see ``CommandClock``), and
   ``control`` (bool, default true in command mode): the session claims the arm (see below).
 * ``welcome`` (reply to ``hello``): ``backend`` (str), ``mode`` (str), ``cameras`` (list of str),
-  ``joint_names`` (list of str), ``rate_hz`` (float, nominal state rate).
-* ``command``: ``q`` (6 floats), ``gripper`` (float): absolute targets.
+  ``joint_names`` (list of str), ``rate_hz`` (float, nominal state rate), optionally ``command_acks``
+  (bool: the bridge answers every executed ``command`` with an ``ack``; bridges before it did not, and
+  the plugin refuses to command through them).
+* ``command``: ``q`` (6 floats), ``gripper`` (float): absolute targets; reply ``ack`` once executed.
 * ``hold``: no body: command the last measured position (used when the plugin disconnects).
 * ``bye``: no body: the session gives the arm up (sent when the plugin disconnects).
 * ``expert`` (sim backend only): no body; reply ``expert_action`` = ``q``, ``gripper``, ``done``
@@ -57,9 +59,11 @@ source time of the data, e.g. the ROS header stamp):
 * ``reset`` (sim backend only): ``seed`` (int or null); reply ``ack``.
 * ``ack``: ``reply_to`` (int). ``error``: ``reply_to`` (int or null), ``code`` (str), ``message`` (str).
 
-Replies carry ``reply_to`` = the request's ``seq``. A ``command`` that arrives later than the session's
-maximum command age (a stalled network delivering a backlog) is not executed: the bridge holds and answers
-``error`` with code ``stale``. ``NaN``/``inf`` can never be encoded (JSON is
+Replies carry ``reply_to`` = the request's ``seq``. A ``command`` the bridge executed (handed to the arm's
+controller, after the clamp) is answered with ``ack``; the plugin's ``send_action`` returns only once it has
+it, so LeRobot never records a frame whose command the arm did not get. A ``command`` that arrives later
+than the session's maximum command age (a stalled network delivering a backlog) is not executed: the bridge
+holds and answers ``error`` with code ``stale``. ``NaN``/``inf`` can never be encoded (JSON is
 written with ``allow_nan=False``) so a non-finite target cannot reach the robot by accident; a hand-made
 one is refused on decoding (``NonFiniteValueError``; the bridge answers ``unsafe``).
 
@@ -229,7 +233,7 @@ _SCHEMAS: dict[str, tuple[dict[str, Any], dict[str, Any], int]] = {
             "joint_names": _str_list,
             "rate_hz": _finite_number,
         },
-        {},
+        {"command_acks": lambda x: isinstance(x, bool)},
         0,
     ),
     COMMAND: ({"q": _joint_vector, "gripper": _finite_number}, {}, 0),

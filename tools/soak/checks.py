@@ -48,6 +48,7 @@ class ProbeFrame:
     state_received: float | None = None  # when the state it used arrived from the bridge
     seq: int | None = None  # the command sent in this tick (None: send_action sent nothing)
     sid: str | None = None  # the bridge-client session that sent it
+    confirm_s: float | None = None  # from sending the command to the bridge's ack of it
 
 
 @dataclass
@@ -116,7 +117,7 @@ def parse_probe(events: list[dict[str, Any]]) -> list[Session]:
             if last_obs is not None:
                 frame.obs_t, frame.state_received = last_obs["t"], last_obs.get("state_received")
             if last_send is not None:
-                frame.seq = last_send["seq"]
+                frame.seq, frame.confirm_s = last_send["seq"], last_send.get("confirm_s")
             buffer.append(frame)
         elif kind == "save":
             current.episodes.append(
@@ -329,7 +330,8 @@ def unanswered_frames(
     episodes: list[ProbeEpisode], applied: set[tuple[str, int]], faults: list[dict[str, Any]]
 ) -> dict[str, Any]:
     """Saved frames whose command the arm never executed (the bridge was gone, frozen or dropped it as
-    stale), and saved frames captured while the bridge was down or frozen."""
+    stale), by the bridge's own event log, not by what the plugin believed; those of them in complete
+    (not interrupted) episodes; and saved frames captured while the bridge was down or frozen."""
     windows = [(f["start"], f["end"] or f["start"], f["kind"]) for f in faults]
     never_executed, during_fault = [], []
     for episode in episodes:
@@ -341,7 +343,11 @@ def unanswered_frames(
             for start, end, kind in windows:
                 if start < t < end:
                     during_fault.append({**where, "fault": kind})
-    return {"never_executed": never_executed, "captured_during_fault": during_fault}
+    return {
+        "never_executed": never_executed,
+        "never_executed_in_complete_episodes": [f for f in never_executed if not f["interrupted"]],
+        "captured_during_fault": during_fault,
+    }
 
 
 def observer_report(sessions: list[Session]) -> dict[str, Any]:

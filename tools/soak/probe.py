@@ -12,7 +12,8 @@ once, so a crash loses nothing already logged; ``t`` is ``time.time()``):
 ``connect``     the robot connected: ``sid`` (its bridge-client sender id), ``watchdog_s``
 ``obs``         ``get_observation`` returned: ``state_received`` (wall time the state arrived),
                 ``state_stamp`` (the bridge's sample time), ``cmd_seq`` (last command the state reflects)
-``send``        ``send_action`` sent command ``seq``; ``state_age`` of the state the safety checks used
+``send``        ``send_action`` sent command ``seq`` and the bridge confirmed it; ``state_age`` of the state
+                the safety checks used, ``confirm_s`` from the send to the bridge's ``ack``
 ``send_error``  ``send_action`` raised ``error``
 ``frame``       ``add_frame``: ``episode``, ``index``, ``state`` / ``action`` (the values given to LeRobot)
 ``save``        ``save_episode`` done: ``episode``, ``length``, ``during_exception`` (saved by a ``finally``
@@ -129,8 +130,9 @@ def install(events: EventWriter) -> None:
 
     def send_targets(original):
         def probe(self, q, gripper):
-            seq = original(self, q, gripper)
-            self._probe_seq = seq
+            start = time.monotonic()
+            seq = original(self, q, gripper)  # returns once the bridge confirmed the command
+            self._probe_seq, self._probe_confirm_s = seq, time.monotonic() - start
             return seq
 
         return probe
@@ -147,7 +149,10 @@ def install(events: EventWriter) -> None:
             seq = getattr(self.link, "_probe_seq", None)
             if seq is not None:
                 events.write(
-                    "send", seq=seq, state_age=None if state is None else time.monotonic() - state.received
+                    "send",
+                    seq=seq,
+                    state_age=None if state is None else time.monotonic() - state.received,
+                    confirm_s=getattr(self.link, "_probe_confirm_s", None),
                 )
             return sent
 

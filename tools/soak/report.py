@@ -109,6 +109,7 @@ def summarize_recording(
         for a, b in zip(episode.frames, episode.frames[1:], strict=False)
         if a.obs_t is not None and b.obs_t is not None
     ]
+    confirm = [f.confirm_s for episode in saved for f in episode.frames if f.confirm_s is not None]
     complete = [e for e in saved if not e.interrupted]
     lengths = [len(e.frames) for e in complete]
     errors: dict[str, int] = {}
@@ -141,9 +142,15 @@ def summarize_recording(
         "frames_saved": sum(len(e.frames) for e in saved),
         "frames_discarded": sum(s.discarded_frames for s in sessions),
         "frames_never_executed": len(frames["never_executed"]),
+        "frames_never_executed_in_complete_episodes": len(frames["never_executed_in_complete_episodes"]),
         "frames_captured_during_fault": len(frames["captured_during_fault"]),
         "frame_details": frames,
         "max_frame_gap_s": max(gaps) if gaps else None,
+        "command_confirm_ms": {
+            "p50": 1000 * checks.percentile(confirm, 50) if confirm else None,
+            "p99": 1000 * checks.percentile(confirm, 99) if confirm else None,
+            "max": 1000 * max(confirm) if confirm else None,
+        },
         "commands": bridge_view,
         "watchdog_s": watchdog_s,
         "recorder_rss_per_session": [summarize_rss(s.rss_mb) for s in sessions if s.rss_mb],
@@ -186,7 +193,11 @@ def recording_rows(report: dict[str, Any]) -> list[tuple[str, Any]]:
             "frames saved / discarded with their episode",
             f"{report['frames_saved']} / {report['frames_discarded']}",
         ),
-        ("saved frames whose command never reached the arm", report["frames_never_executed"]),
+        (
+            "saved frames whose command never reached the arm (in complete episodes)",
+            f"{report['frames_never_executed']} ({report['frames_never_executed_in_complete_episodes']})",
+        ),
+        ("send_action's wait for the bridge's ack p50 / p99 / max", _ms(report["command_confirm_ms"])),
         ("saved frames captured while the bridge was down/frozen", report["frames_captured_during_fault"]),
         ("longest wall-clock gap between saved frames", "-" if gap is None else f"{gap * 1000:.0f} ms"),
         ("commands executed (dropped as stale)", f"{c['commands_executed']} ({c['commands_dropped_stale']})"),
@@ -195,6 +206,12 @@ def recording_rows(report: dict[str, Any]) -> list[tuple[str, Any]]:
         ("watchdog window", f"{report['watchdog_s'] * 1000:.0f} ms"),
         ("bridge RSS first -> last", rss_text(report["bridge_rss_mb"])),
     ]
+
+
+def _ms(stats: dict[str, float | None]) -> str:
+    if stats["p50"] is None:
+        return "-"
+    return f"{stats['p50']:.1f} / {stats['p99']:.1f} / {stats['max']:.1f} ms"
 
 
 def print_rows(title: str, rows: list[tuple[str, Any]]) -> None:
