@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import json
+import os
+import time
 
 import numpy as np
 import pytest
@@ -11,6 +13,7 @@ import pytest
 from tests.fbwm_helpers import make_synthetic_dataset
 from tools.soak import checks
 from tools.soak.faults import make_plan
+from tools.soak.runner import LoadSampler, cpu_hog
 
 
 @pytest.fixture(scope="module")
@@ -157,3 +160,24 @@ def test_the_fault_plan_is_seeded_and_checks_its_input():
         make_plan(0, 2, 4, 1.0, kinds=("kill", "reboot"))
     with pytest.raises(ValueError, match="attempts > 0"):
         make_plan(0, 2, 0, 1.0)
+
+
+def test_the_cpu_hog_runs_beside_the_block_at_its_niceness_and_is_gone_after():
+    with cpu_hog(2, nice=19) as hogs:
+        assert len(hogs) == 2 and all(hog.poll() is None for hog in hogs)
+        # `nice -n 19` execs the hog: the same pid, at niceness 19 once it runs.
+        assert _wait(lambda: [os.getpriority(os.PRIO_PROCESS, hog.pid) for hog in hogs] == [19, 19])
+        sampler = LoadSampler(period_s=0.05)
+        assert _wait(lambda: len(sampler.samples) >= 2)
+        sampler.stop()
+    assert all(hog.returncode is not None for hog in hogs)  # killed and reaped
+    assert all(isinstance(load, float) and load >= 0 for _, load in sampler.samples)
+
+
+def _wait(condition, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True

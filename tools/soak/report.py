@@ -44,6 +44,12 @@ def add_bridge_soak_arguments(
         "--torch_threads", type=int, default=1, help="torch threads of the child processes (OMP_NUM_THREADS)"
     )
     p.add_argument("--nice", type=int, default=0, help=f"run the {sessions} sessions under nice -n N")
+    p.add_argument(
+        "--cpu_hog",
+        type=int,
+        default=0,
+        help=f"N busy-looping processes beside the {sessions} sessions (a loaded host; at --nice)",
+    )
     p.add_argument("--skip_frame_loading", action="store_true", help="check the tables, decode no frame")
 
 
@@ -60,6 +66,8 @@ def bridge_soak_problems(args: argparse.Namespace, min_image_size: int, why: str
         problems.append(f"--image_size must be >= {min_image_size}{why}, got {args.image_size}")
     if args.torch_threads < 1:
         problems.append(f"--torch_threads must be >= 1, got {args.torch_threads}")
+    if args.cpu_hog < 0:
+        problems.append(f"--cpu_hog must be >= 0, got {args.cpu_hog}")
     return problems
 
 
@@ -74,6 +82,13 @@ def summarize_rss(samples: list[float]) -> dict[str, Any] | None:
         "max_mb": max(samples),
         "drift": samples[-1] / first - 1,
     }
+
+
+def summarize_load(samples: list[float]) -> dict[str, float] | None:
+    """Least, median and largest 1-minute load average sampled during the sessions."""
+    if not samples:
+        return None
+    return {"min": min(samples), "median": checks.percentile(samples, 50), "max": max(samples)}
 
 
 def rss_text(rss: dict[str, Any] | None) -> str:
@@ -155,6 +170,7 @@ def summarize_recording(
         "watchdog_s": watchdog_s,
         "recorder_rss_per_session": [summarize_rss(s.rss_mb) for s in sessions if s.rss_mb],
         "bridge_rss_mb": summarize_rss([v for _, _, v in soak.bridge_rss]),
+        "host_load_1min": summarize_load([v for _, v in soak.host_load]),
         "episode_checks": dataset.get("episodes", []),
         "session_results": [vars(s) for s in soak.sessions],
     }
@@ -205,6 +221,7 @@ def recording_rows(report: dict[str, Any]) -> list[tuple[str, Any]]:
         ("longest time on a target older than the watchdog", f"{c['stale_acting_max_s'] * 1000:.1f} ms"),
         ("watchdog window", f"{report['watchdog_s'] * 1000:.0f} ms"),
         ("bridge RSS first -> last", rss_text(report["bridge_rss_mb"])),
+        ("host load average (1 min) min / median / max", _load_text(report["host_load_1min"])),
     ]
 
 
@@ -212,6 +229,10 @@ def _ms(stats: dict[str, float | None]) -> str:
     if stats["p50"] is None:
         return "-"
     return f"{stats['p50']:.1f} / {stats['p99']:.1f} / {stats['max']:.1f} ms"
+
+
+def _load_text(load: dict[str, float] | None) -> str:
+    return "-" if not load else f"{load['min']:.1f} / {load['median']:.1f} / {load['max']:.1f}"
 
 
 def print_rows(title: str, rows: list[tuple[str, Any]]) -> None:

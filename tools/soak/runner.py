@@ -9,6 +9,7 @@ planned episode attempts (:func:`tools.soak.faults.make_plan`).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -16,7 +17,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,26 +58,65 @@ class EventTail:
         return out
 
 
-class RssSampler:
-    """Samples a process's resident memory every ``period_s`` in a thread (``pid`` may change)."""
+class PeriodicSampler:
+    """Calls ``_sample()`` every ``period_s`` in a thread; keeps ``(t, *row)`` of every row it returns."""
 
-    def __init__(self, pid: Callable[[], int | None], period_s: float = 1.0) -> None:
-        self._pid, self.period_s = pid, period_s
-        self.samples: list[tuple[float, int, float]] = []  # (t, pid, MiB)
+    def __init__(self, period_s: float = 1.0) -> None:
+        self.period_s = period_s
+        self.samples: list[tuple[Any, ...]] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
 
+    def _sample(self) -> tuple[Any, ...] | None:
+        raise NotImplementedError
+
     def _run(self) -> None:
         while not self._stop.wait(self.period_s):
-            pid = self._pid()
-            value = rss_mb(pid) if pid is not None else None
-            if value is not None:
-                self.samples.append((time.time(), pid, value))
+            row = self._sample()
+            if row is not None:
+                self.samples.append((time.time(), *row))
 
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5)
+
+
+class RssSampler(PeriodicSampler):
+    """A process's resident memory, ``samples`` = (t, pid, MiB) (``pid`` may change)."""
+
+    def __init__(self, pid: Callable[[], int | None], period_s: float = 1.0) -> None:
+        self._pid = pid
+        super().__init__(period_s)
+
+    def _sample(self) -> tuple[int, float] | None:
+        pid = self._pid()
+        value = rss_mb(pid) if pid is not None else None
+        return None if value is None else (pid, value)
+
+
+class LoadSampler(PeriodicSampler):
+    """The host's 1-minute load average, ``samples`` = (t, load): how busy the machine was."""
+
+    def _sample(self) -> tuple[float]:
+        return (os.getloadavg()[0],)
+
+
+@contextlib.contextmanager
+def cpu_hog(processes: int, nice: int = 0) -> Iterator[list[subprocess.Popen]]:
+    """``processes`` busy-looping processes beside the block (a CPU-bound neighbour, like
+    ``stress-ng --cpu N``), under ``nice -n nice``; killed when the block ends. Yields them."""
+    cmd = [sys.executable, "-c", "while True: pass"]
+    if nice:
+        cmd = ["nice", "-n", str(nice), *cmd]
+    hogs = [subprocess.Popen(cmd) for _ in range(processes)]
+    try:
+        yield hogs
+    finally:
+        for hog in hogs:
+            hog.kill()
+        for hog in hogs:
+            hog.wait()
 
 
 @dataclass
@@ -100,10 +140,11 @@ class SoakRun:
     faults_done: int = 0
     unplanned_bridge_exits: int = 0
     bridge_rss: list[tuple[float, int, float]] = field(default_factory=list)
+    host_load: list[tuple[float, float]] = field(default_factory=list)  # (t, 1-minute load average)
     seconds: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
-        return {**asdict(self), "bridge_rss": None}
+        return {**asdict(self), "bridge_rss": None, "host_load": None}
 
 
 def _error_tail(log: Path, n: int = 1500) -> str:
@@ -138,6 +179,7 @@ def run_soak(
     due: list[tuple[float, FaultSpec]] = []
     started = time.monotonic()
     sampler = RssSampler(lambda: bridge.pid if bridge.is_running() else None)
+    load = LoadSampler(period_s=2.0)
     tail = EventTail(events_path)
     # The probe runs as ``python -m tools.soak.probe``: the checkout's root goes on the sessions' path so
     # that it resolves whatever the caller's working directory.
@@ -208,7 +250,8 @@ def run_soak(
         injector.wait()
     finally:
         sampler.stop()
-        run.bridge_rss = sampler.samples
+        load.stop()
+        run.bridge_rss, run.host_load = sampler.samples, load.samples
         run.seconds = time.monotonic() - started
     return run
 
@@ -224,7 +267,8 @@ def bridge_soak(
 ) -> tuple[SoakRun, list[FaultSpec]]:
     """A record or rollout soak: the sim bridge, the seeded fault plan of ``args`` (``seed``, ``faults``,
     ``episodes``, ``episode_time_s``, ``stall_s``, ``downtime_s``, ``image_size``, ``nice``) and the
-    sessions of ``make_argv(bridge, resume, episodes)`` until ``remaining()`` is 0."""
+    sessions of ``make_argv(bridge, resume, episodes)`` until ``remaining()`` is 0, with ``cpu_hog``
+    busy processes beside them (at the sessions' niceness)."""
     # CURVE keys on, as on a real robot: the robot gets them as options, the scripted teleop from the env.
     bridge = SimBridgeProcess(
         f"--sim-image-size={args.image_size}x{args.image_size}",
@@ -238,22 +282,23 @@ def bridge_soak(
     )
     injector = FaultInjector(bridge, logs / "faults.jsonl")
     per_episode_s = args.episode_time_s * 3 + 10  # a loaded 2-core machine saves slowly
-    bridge.start()
-    try:
-        soak = run_soak(
-            bridge,
-            injector,
-            plan,
-            logs / "probe.jsonl",
-            lambda resume, n: [*make_argv(bridge, resume, n), *bridge.robot_flags()],
-            remaining=remaining,
-            resume_possible=resume_possible,
-            log_dir=logs,
-            session_timeout_s=lambda n: base_timeout_s + n * per_episode_s,
-            max_sessions=args.faults + 10,
-            nice=args.nice,
-            env={**(threads_env or {}), **bridge.client_env()},
-        )
-    finally:
-        bridge.stop()
+    with cpu_hog(args.cpu_hog, args.nice):
+        bridge.start()
+        try:
+            soak = run_soak(
+                bridge,
+                injector,
+                plan,
+                logs / "probe.jsonl",
+                lambda resume, n: [*make_argv(bridge, resume, n), *bridge.robot_flags()],
+                remaining=remaining,
+                resume_possible=resume_possible,
+                log_dir=logs,
+                session_timeout_s=lambda n: base_timeout_s + n * per_episode_s,
+                max_sessions=args.faults + 10,
+                nice=args.nice,
+                env={**(threads_env or {}), **bridge.client_env()},
+            )
+        finally:
+            bridge.stop()
     return soak, plan
