@@ -5,7 +5,10 @@ the configured cameras (HxWx3 uint8). Action: the same 7 names, as absolute targ
 
 Safety lives here, for every transport: actions with NaN/inf or wrong keys are refused, targets are
 clamped to the URDF joint limits and to ``max_relative_target`` of the measured position, and a
-state watchdog stops commanding (and raises) when the state goes stale. The bridge applies the same
+state watchdog stops commanding (and raises) when the state goes stale. ``send_action`` returns only once
+the bridge has acknowledged the command (it executed it); a command it dropped as stale or did not confirm
+within the watchdog window raises ``CommandNotExecutedError``, so LeRobot records no frame whose command
+the arm never got (docs/real_robot.md, section 6). The bridge applies the same
 limits again on the robot, and serves one commanding session at a time: ``connect()`` and later
 commands raise ``BridgeBusyError`` while another session holds the arm, and ``BridgeAuthError`` names
 the key to check when the CURVE handshake fails.
