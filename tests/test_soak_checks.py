@@ -13,7 +13,7 @@ import pytest
 from tests.fbwm_helpers import make_synthetic_dataset
 from tools.soak import checks
 from tools.soak.faults import make_plan
-from tools.soak.runner import LoadSampler, cpu_hog
+from tools.soak.runner import LoadSampler, cpu_hog, session_deadline
 
 
 @pytest.fixture(scope="module")
@@ -181,3 +181,13 @@ def _wait(condition, timeout_s: float = 10.0) -> bool:
             return False
         time.sleep(0.01)
     return True
+
+
+def test_a_slow_start_is_not_a_hang_but_a_session_that_never_connects_is():
+    # A loaded host: LeRobot took 180 s to connect the robot; the episodes' 154 s count from there.
+    assert (
+        session_deadline(started=0.0, connected_at=180.0, session_timeout_s=154.0, startup_timeout_s=600.0)
+        == 334.0
+    )
+    # Never connected: hung once the start-up limit has passed, whatever the episodes' budget.
+    assert session_deadline(0.0, None, 154.0, 600.0) == 600.0

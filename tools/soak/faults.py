@@ -83,6 +83,9 @@ class FaultInjector:
     bridge: SimBridgeProcess
     log_path: Path | None = None
     records: list[FaultRecord] = field(default_factory=list)
+    # How long a (re)started bridge may take to answer: 24-76 s measured for a restart at a load average
+    # of 5-11 on 2 cores (importing mujoco and the plugin), 2-5 s on an idle machine.
+    ready_timeout_s: float = 300.0
 
     def __post_init__(self) -> None:
         self._thread: threading.Thread | None = None
@@ -99,8 +102,11 @@ class FaultInjector:
         self._thread = threading.Thread(target=self._run, args=(spec, delay_s), daemon=True)
         self._thread.start()
 
-    def wait(self, timeout_s: float = 120.0) -> None:
-        """Block until the fault in progress is over (the bridge answers again)."""
+    def wait(self, timeout_s: float | None = None) -> None:
+        """Block until the fault in progress is over (the bridge answers again); by default at most the
+        bridge's ``ready_timeout_s`` and a minute more (the longest downtime or stall)."""
+        if timeout_s is None:
+            timeout_s = self.ready_timeout_s + 60.0
         if self._thread is not None:
             self._thread.join(timeout_s)
             if self._thread.is_alive():
@@ -114,7 +120,7 @@ class FaultInjector:
             if spec.kind == "kill":
                 self.bridge.kill()
                 time.sleep(spec.duration_s)
-                self.bridge.start()  # returns once the new bridge answers hello
+                self.bridge.start(self.ready_timeout_s)  # returns once the new bridge answers hello
             else:
                 self.bridge.pause()
                 time.sleep(spec.duration_s)

@@ -119,6 +119,21 @@ def cpu_hog(processes: int, nice: int = 0) -> Iterator[list[subprocess.Popen]]:
             hog.wait()
 
 
+# LeRobot's start-up until the robot connects: 155-185 s measured at a load average of 9-12 on 2 cores
+# (imports, the dataset, the policy), 5-20 s on an idle machine.
+STARTUP_TIMEOUT_S = 600.0
+
+
+def session_deadline(
+    started: float, connected_at: float | None, session_timeout_s: float, startup_timeout_s: float
+) -> float:
+    """When a session counts as hung: ``startup_timeout_s`` after its process ``started`` while its robot
+    has not connected, else ``session_timeout_s`` after it connected (both ``time.monotonic()``)."""
+    if connected_at is None:
+        return started + startup_timeout_s
+    return connected_at + session_timeout_s
+
+
 @dataclass
 class SessionResult:
     index: int
@@ -167,12 +182,16 @@ def run_soak(
     nice: int = 0,
     on_session_end: Callable[[SessionResult], None] | None = None,
     env: dict[str, str] | None = None,
+    startup_timeout_s: float = STARTUP_TIMEOUT_S,
 ) -> SoakRun:
     """Run sessions until ``remaining()`` is 0 (or ``max_sessions``), injecting ``plan`` on the way.
 
     ``make_argv(resume, episodes)`` builds the CLI's argv (starting with ``lerobot-record`` or
     ``lerobot-rollout``); ``resume_possible()`` says whether the dataset exists yet; ``env`` is added to
-    the sessions' environment.
+    the sessions' environment. A session hangs when its robot has not connected ``startup_timeout_s``
+    after the process started (LeRobot's imports, dataset and policy loading), or has not ended
+    ``session_timeout_s(episodes)`` after the robot connected: the episodes' own clock starts there, so a
+    slow start on a loaded host is not taken for a hang in the recording.
     """
     run = SoakRun(faults_planned=len(plan))
     pending = sorted(plan, key=lambda s: s.attempt)
@@ -186,8 +205,12 @@ def run_soak(
     path = os.pathsep.join(p for p in (str(REPO_ROOT), os.environ.get("PYTHONPATH")) if p)
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": path, **(env or {})}
 
+    connected: list[float] = []  # when the running session's robot connected (monotonic)
+
     def poll_events() -> None:
         for ev in tail.read():
+            if ev["event"] == "connect":
+                connected.append(time.monotonic())
             if ev["event"] == "frame" and ev["index"] == 0:  # a new episode attempt starts recording
                 while pending and pending[0].attempt == run.attempts:
                     spec = pending.pop(0)
@@ -208,7 +231,7 @@ def run_soak(
             injector.wait()  # the bridge answers again before a person restarts the recording
             if not bridge.is_running():
                 run.unplanned_bridge_exits += 1
-                bridge.start()
+                bridge.start(injector.ready_timeout_s)
             resume = resume_possible()
             argv = make_argv(resume, left)
             log = log_dir / f"session_{index:03d}.log"
@@ -219,11 +242,14 @@ def run_soak(
             with open(log, "wb") as out:
                 proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
             hung = False
-            deadline = t0 + session_timeout_s(left)
+            connected.clear()
             while proc.poll() is None:
                 poll_events()
                 fire_due()
-                if time.monotonic() > deadline:
+                connected_at = connected[0] if connected else None
+                if time.monotonic() > session_deadline(
+                    t0, connected_at, session_timeout_s(left), startup_timeout_s
+                ):
                     hung = True
                     proc.send_signal(signal.SIGINT)  # what a person does first: Ctrl-C
                     try:
@@ -283,7 +309,7 @@ def bridge_soak(
     injector = FaultInjector(bridge, logs / "faults.jsonl")
     per_episode_s = args.episode_time_s * 3 + 10  # a loaded 2-core machine saves slowly
     with cpu_hog(args.cpu_hog, args.nice):
-        bridge.start()
+        bridge.start(injector.ready_timeout_s)
         try:
             soak = run_soak(
                 bridge,
