@@ -494,7 +494,7 @@ class StallableBackend(FakeBackend):
         assert self.stalled.wait(DEADLINE_S)
 
 
-def test_send_action_returns_once_the_arm_has_the_command_and_raises_when_it_is_not_confirmed():
+def test_send_action_returns_once_the_arm_has_the_command_and_a_stall_records_nothing():
     backend = StallableBackend()
     server = ServerThread(backend, command_timeout_s=5.0)
     try:
@@ -504,21 +504,54 @@ def test_send_action_returns_once_the_arm_has_the_command_and_raises_when_it_is_
         assert len(backend.targets) == 1  # no wait: send_action returned after the bridge's ack
         backend.stall()  # the bridge stalls, as under SIGSTOP or a stalled network
         started = time.monotonic()
-        with pytest.raises(CommandNotExecutedError, match="did not confirm command seq") as err:
+        # No ack, and no state: the state watchdog ends the wait, or the window does, whichever is first.
+        with pytest.raises((WatchdogError, CommandNotExecutedError)):
             robot.send_action(target_to_action(HOME + 0.1, 30.0))
-        assert err.value.reason == "unconfirmed"
-        assert time.monotonic() - started >= 0.3  # it waited the watchdog window for the ack
-        assert "within 0.30 s" in str(err.value)
+        assert time.monotonic() - started < 0.3 + 0.25  # within the watchdog window (and a poll)
         time.sleep(0.05)  # the command is now older than the window
         backend.running.set()
         # The backlog is older than the window when the bridge resumes: dropped, never executed.
         assert _wait_until(lambda: len(backend.targets) >= 2)  # the bridge's hold
         assert not any(np.allclose(q, HOME + 0.1) for q, _ in backend.targets), backend.targets
-        with pytest.raises(CommandNotExecutedError):  # latched until the robot reconnects
+        with pytest.raises((WatchdogError, CommandNotExecutedError)):  # latched until the robot reconnects
             robot.get_observation()
         robot.disconnect()
     finally:
         backend.running.set()
+        server.stop()
+
+
+def test_only_the_ack_counts_a_command_without_one_raises_and_latches(monkeypatch):
+    """The state keeps coming, the arm even gets the target, but no ack arrives (lost, or the bridge died
+    after taking it): send_action cannot know, so it raises and LeRobot records no frame for it."""
+    original = BridgeServer._reply
+
+    def reply_without_acks(self, identity: bytes, msg_type: str, body: dict) -> None:
+        if msg_type != P.ACK:
+            original(self, identity, msg_type, body)
+
+    monkeypatch.setattr(BridgeServer, "_reply", reply_without_acks)
+    server = ServerThread(FakeBackend())
+    try:
+        robot = R1LiteFollower(server.robot_config(cameras={}, watchdog_timeout_s=0.3))
+        robot.connect()
+        started = time.monotonic()
+        with pytest.raises(CommandNotExecutedError, match="did not confirm command seq") as err:
+            robot.send_action(target_to_action(HOME + 0.05, 30.0))
+        assert time.monotonic() - started >= 0.3  # it waited the watchdog window for the ack
+        assert err.value.reason == "unconfirmed"
+        text = str(err.value)
+        for needle in (
+            "within 0.30 s",
+            f"tcp://127.0.0.1:{server.state_port}",
+            "stopped commanding",
+            "--resume",
+        ):
+            assert needle in text, text
+        with pytest.raises(CommandNotExecutedError):  # latched until the robot reconnects
+            robot.get_observation()
+        robot.disconnect()
+    finally:
         server.stop()
 
 

@@ -19,7 +19,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 from lerobot_fbwm.robots import protocol as P
-from lerobot_fbwm.robots.links import CommandNotDeliveredError, WatchdogError
+from lerobot_fbwm.robots.links import CommandNotDeliveredError, CommandNotExecutedError, WatchdogError
 from lerobot_fbwm.robots.loopback import SimBridgeProcess
 from lerobot_fbwm.robots.safety import ACTION_KEYS, JOINT_LOWER, JOINT_UPPER
 from tests.fbwm_helpers import TINY_POLICY_FLAGS, TINY_TRAIN_FLAGS, pretrained_dir, run_cli, run_lerobot_train
@@ -243,8 +243,9 @@ def test_killing_the_bridge_mid_rollout_fails_fast_and_keeps_saved_episodes(chec
     try:
         with (
             patch.object(LeRobotDataset, "save_episode", save_and_schedule_kill),
-            # The state watchdog, or the first command that finds the bridge gone: whichever comes first.
-            pytest.raises((WatchdogError, CommandNotDeliveredError)) as err,
+            # The state watchdog, the first command that finds the bridge gone, or a command the dead bridge
+            # never confirmed: whichever comes first.
+            pytest.raises((WatchdogError, CommandNotDeliveredError, CommandNotExecutedError)) as err,
         ):
             run_cli(lerobot_rollout.main, _rollout_argv(checkpoint, bridge, root, episodes=3, seconds=3.0))
     finally:

@@ -11,7 +11,7 @@ import io
 import logging
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -173,6 +173,9 @@ def resolve_keys(keys: P.ClientKeys | None | str) -> P.ClientKeys | None:
 class BridgeClient:
     """Request/reply and one-way messages on the bridge's command channel (DEALER -> ROUTER)."""
 
+    # How often a command's wait for its ack looks at the caller's ``check`` (the state watchdog).
+    COMMAND_CHECK_S = 0.02
+
     def __init__(
         self,
         ctx: zmq.Context | None,
@@ -251,14 +254,17 @@ class BridgeClient:
         with self._lock:
             self._drain()
 
-    def command(self, body: dict[str, Any], timeout_s: float) -> int | None:
+    def command(
+        self, body: dict[str, Any], timeout_s: float, check: Callable[[], object] | None = None
+    ) -> int | None:
         """Send a ``command`` and wait until the bridge confirms it executed it (its ``ack``).
 
         Returns the command's seq, or None when the bridge is not connected (nothing was sent). Raises
         :class:`CommandNotExecutedError` when the bridge dropped it as stale or sent no confirmation within
         ``timeout_s`` of the send (the bridge executes no command older than the session's window, so the
         caller passes that window), and ``BridgeRejectedError`` (``BridgeBusyError``) when it refused it.
-        Only the ``ack`` counts as executed: never an inference from timing.
+        ``check`` is called every ``COMMAND_CHECK_S`` while waiting; whatever it raises (the state
+        watchdog) ends the wait. Only the ``ack`` counts as executed: never an inference from timing.
         """
         with self._lock:
             self._drain()  # an error about an earlier message (a refused hold) is raised first
@@ -267,8 +273,10 @@ class BridgeClient:
             if seq is None:
                 return None
             while (remaining := sent_at + timeout_s - time.monotonic()) > 0:
-                if not self._sock.poll(timeout=remaining * 1000):
-                    break
+                if not self._sock.poll(timeout=min(remaining, self.COMMAND_CHECK_S) * 1000):
+                    if check is not None:
+                        check()
+                    continue
                 msg = self._recv()
                 if msg.body.get("reply_to") != seq:
                     self._raise_if_error(msg)  # about an earlier message
@@ -622,7 +630,18 @@ class ZmqLink(Link):
     def send_targets(self, q: np.ndarray, gripper: float) -> int:
         client, _ = self._require()
         body = {"q": [float(x) for x in q], "gripper": float(gripper)}
-        seq = client.command(body, self.watchdog_timeout_s)  # returns once the bridge executed it
+        try:
+            # Returns once the bridge executed it; a tripped state watchdog ends the wait at once.
+            seq = client.command(body, self.watchdog_timeout_s, check=self.fresh_state)
+        except CommandNotExecutedError as e:
+            raise CommandNotExecutedError(
+                f"{e}; stopped commanding {self.describe()}, and LeRobot records no frame for this command. "
+                f"Check that the bridge process is still running and the network link to {self.host}, then "
+                "reconnect (restart the LeRobot command, with --resume=true to keep recording into the same "
+                "dataset).",
+                e.seq,
+                e.reason,
+            ) from e
         if seq is None:
             raise CommandNotDeliveredError(
                 f"could not send the command: {self.describe()} is not connected (the bridge stopped or the "
