@@ -508,7 +508,8 @@ def test_send_action_returns_once_the_arm_has_the_command_and_a_stall_records_no
         with pytest.raises((WatchdogError, CommandNotExecutedError)):
             robot.send_action(target_to_action(HOME + 0.1, 30.0))
         assert time.monotonic() - started < 0.3 + 0.25  # within the watchdog window (and a poll)
-        time.sleep(0.05)  # the command is now older than the window
+        # The state watchdog may end the wait before the window: resume once the command is older than it.
+        time.sleep(max(0.0, started + 0.35 - time.monotonic()))
         backend.running.set()
         # The backlog is older than the window when the bridge resumes: dropped, never executed.
         assert _wait_until(lambda: len(backend.targets) >= 2)  # the bridge's hold
