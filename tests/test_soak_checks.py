@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import json
+import os
+import time
 
 import numpy as np
 import pytest
@@ -11,6 +13,7 @@ import pytest
 from tests.fbwm_helpers import make_synthetic_dataset
 from tools.soak import checks
 from tools.soak.faults import make_plan
+from tools.soak.runner import LoadSampler, cpu_hog, session_deadline
 
 
 @pytest.fixture(scope="module")
@@ -97,13 +100,39 @@ def test_command_ages_stale_targets_and_unexecuted_frames():
     frames = [checks.ProbeFrame(1.0, 0, 0, None, None, obs_t=0.95, seq=1, sid="plugin")]
     frames.append(checks.ProbeFrame(3.0, 0, 1, None, None, obs_t=2.95, seq=3, sid="plugin"))
     episode = checks.ProbeEpisode(0, 0, frames, 4.0, interrupted=True)
+    # A complete episode whose last frame's command (seq 4) the bridge never logged as applied.
+    tail = [checks.ProbeFrame(5.0, 1, 0, None, None, obs_t=4.95, seq=4, sid="plugin")]
+    complete = checks.ProbeEpisode(0, 1, tail, 6.0, interrupted=False)
     found = checks.unanswered_frames(
-        [episode], report["applied"], [{"kind": "kill", "start": 2.9, "end": 3.5}]
+        [episode, complete], report["applied"], [{"kind": "kill", "start": 2.9, "end": 3.5}]
     )
-    assert found["never_executed"] == [{"episode": 0, "index": 1, "interrupted": True}]
+    assert found["never_executed"] == [
+        {"episode": 0, "index": 1, "interrupted": True},
+        {"episode": 1, "index": 0, "interrupted": False},
+    ]
+    assert found["never_executed_in_complete_episodes"] == [{"episode": 1, "index": 0, "interrupted": False}]
     assert found["captured_during_fault"] == [
         {"episode": 0, "index": 1, "interrupted": True, "fault": "kill"}
     ]
+
+
+def test_the_probe_events_pair_each_frame_with_its_confirmed_command():
+    events = [
+        {"event": "session", "t": 0.0, "pid": 7},
+        {"event": "connect", "t": 0.1, "sid": "plugin"},
+        {"event": "obs", "t": 0.2, "state_received": 0.19},
+        {"event": "send", "t": 0.21, "seq": 5, "confirm_s": 0.004},
+        {"event": "frame", "t": 0.22, "episode": 0, "index": 0, "state": [0.0], "action": [1.0]},
+        {"event": "obs", "t": 0.3, "state_received": 0.29},
+        {"event": "send_error", "t": 0.8, "error": "CommandNotExecutedError: ... seq 6 ..."},
+        {"event": "save", "t": 0.9, "episode": 0, "length": 1, "during_exception": "CommandNotExecutedError"},
+        {"event": "exit", "t": 1.0, "error": "CommandNotExecutedError: ..."},
+    ]
+    (session,) = checks.parse_probe(events)
+    (episode,) = session.episodes
+    (frame,) = episode.frames  # the tick whose command was not confirmed added no frame
+    assert (frame.seq, frame.sid, frame.confirm_s, frame.obs_t) == (5, "plugin", 0.004, 0.2)
+    assert episode.interrupted and session.send_errors == ["CommandNotExecutedError: ... seq 6 ..."]
 
 
 def test_a_belief_carried_into_an_episode_is_flagged():
@@ -131,3 +160,34 @@ def test_the_fault_plan_is_seeded_and_checks_its_input():
         make_plan(0, 2, 4, 1.0, kinds=("kill", "reboot"))
     with pytest.raises(ValueError, match="attempts > 0"):
         make_plan(0, 2, 0, 1.0)
+
+
+def test_the_cpu_hog_runs_beside_the_block_at_its_niceness_and_is_gone_after():
+    with cpu_hog(2, nice=19) as hogs:
+        assert len(hogs) == 2 and all(hog.poll() is None for hog in hogs)
+        # `nice -n 19` execs the hog: the same pid, at niceness 19 once it runs.
+        assert _wait(lambda: [os.getpriority(os.PRIO_PROCESS, hog.pid) for hog in hogs] == [19, 19])
+        sampler = LoadSampler(period_s=0.05)
+        assert _wait(lambda: len(sampler.samples) >= 2)
+        sampler.stop()
+    assert all(hog.returncode is not None for hog in hogs)  # killed and reaped
+    assert all(isinstance(load, float) and load >= 0 for _, load in sampler.samples)
+
+
+def _wait(condition, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def test_a_slow_start_is_not_a_hang_but_a_session_that_never_connects_is():
+    # A loaded host: LeRobot took 180 s to connect the robot; the episodes' 154 s count from there.
+    assert (
+        session_deadline(started=0.0, connected_at=180.0, session_timeout_s=154.0, startup_timeout_s=600.0)
+        == 334.0
+    )
+    # Never connected: hung once the start-up limit has passed, whatever the episodes' budget.
+    assert session_deadline(0.0, None, 154.0, 600.0) == 600.0

@@ -44,6 +44,12 @@ def add_bridge_soak_arguments(
         "--torch_threads", type=int, default=1, help="torch threads of the child processes (OMP_NUM_THREADS)"
     )
     p.add_argument("--nice", type=int, default=0, help=f"run the {sessions} sessions under nice -n N")
+    p.add_argument(
+        "--cpu_hog",
+        type=int,
+        default=0,
+        help=f"N busy-looping processes beside the {sessions} sessions (a loaded host; at --nice)",
+    )
     p.add_argument("--skip_frame_loading", action="store_true", help="check the tables, decode no frame")
 
 
@@ -60,6 +66,8 @@ def bridge_soak_problems(args: argparse.Namespace, min_image_size: int, why: str
         problems.append(f"--image_size must be >= {min_image_size}{why}, got {args.image_size}")
     if args.torch_threads < 1:
         problems.append(f"--torch_threads must be >= 1, got {args.torch_threads}")
+    if args.cpu_hog < 0:
+        problems.append(f"--cpu_hog must be >= 0, got {args.cpu_hog}")
     return problems
 
 
@@ -74,6 +82,13 @@ def summarize_rss(samples: list[float]) -> dict[str, Any] | None:
         "max_mb": max(samples),
         "drift": samples[-1] / first - 1,
     }
+
+
+def summarize_load(samples: list[float]) -> dict[str, float] | None:
+    """Least, median and largest 1-minute load average sampled during the sessions."""
+    if not samples:
+        return None
+    return {"min": min(samples), "median": checks.percentile(samples, 50), "max": max(samples)}
 
 
 def rss_text(rss: dict[str, Any] | None) -> str:
@@ -109,6 +124,7 @@ def summarize_recording(
         for a, b in zip(episode.frames, episode.frames[1:], strict=False)
         if a.obs_t is not None and b.obs_t is not None
     ]
+    confirm = [f.confirm_s for episode in saved for f in episode.frames if f.confirm_s is not None]
     complete = [e for e in saved if not e.interrupted]
     lengths = [len(e.frames) for e in complete]
     errors: dict[str, int] = {}
@@ -141,13 +157,20 @@ def summarize_recording(
         "frames_saved": sum(len(e.frames) for e in saved),
         "frames_discarded": sum(s.discarded_frames for s in sessions),
         "frames_never_executed": len(frames["never_executed"]),
+        "frames_never_executed_in_complete_episodes": len(frames["never_executed_in_complete_episodes"]),
         "frames_captured_during_fault": len(frames["captured_during_fault"]),
         "frame_details": frames,
         "max_frame_gap_s": max(gaps) if gaps else None,
+        "command_confirm_ms": {
+            "p50": 1000 * checks.percentile(confirm, 50) if confirm else None,
+            "p99": 1000 * checks.percentile(confirm, 99) if confirm else None,
+            "max": 1000 * max(confirm) if confirm else None,
+        },
         "commands": bridge_view,
         "watchdog_s": watchdog_s,
         "recorder_rss_per_session": [summarize_rss(s.rss_mb) for s in sessions if s.rss_mb],
         "bridge_rss_mb": summarize_rss([v for _, _, v in soak.bridge_rss]),
+        "host_load_1min": summarize_load([v for _, v in soak.host_load]),
         "episode_checks": dataset.get("episodes", []),
         "session_results": [vars(s) for s in soak.sessions],
     }
@@ -186,7 +209,11 @@ def recording_rows(report: dict[str, Any]) -> list[tuple[str, Any]]:
             "frames saved / discarded with their episode",
             f"{report['frames_saved']} / {report['frames_discarded']}",
         ),
-        ("saved frames whose command never reached the arm", report["frames_never_executed"]),
+        (
+            "saved frames whose command never reached the arm (in complete episodes)",
+            f"{report['frames_never_executed']} ({report['frames_never_executed_in_complete_episodes']})",
+        ),
+        ("send_action's wait for the bridge's ack p50 / p99 / max", _ms(report["command_confirm_ms"])),
         ("saved frames captured while the bridge was down/frozen", report["frames_captured_during_fault"]),
         ("longest wall-clock gap between saved frames", "-" if gap is None else f"{gap * 1000:.0f} ms"),
         ("commands executed (dropped as stale)", f"{c['commands_executed']} ({c['commands_dropped_stale']})"),
@@ -194,7 +221,18 @@ def recording_rows(report: dict[str, Any]) -> list[tuple[str, Any]]:
         ("longest time on a target older than the watchdog", f"{c['stale_acting_max_s'] * 1000:.1f} ms"),
         ("watchdog window", f"{report['watchdog_s'] * 1000:.0f} ms"),
         ("bridge RSS first -> last", rss_text(report["bridge_rss_mb"])),
+        ("host load average (1 min) min / median / max", _load_text(report["host_load_1min"])),
     ]
+
+
+def _ms(stats: dict[str, float | None]) -> str:
+    if stats["p50"] is None:
+        return "-"
+    return f"{stats['p50']:.1f} / {stats['p99']:.1f} / {stats['max']:.1f} ms"
+
+
+def _load_text(load: dict[str, float] | None) -> str:
+    return "-" if not load else f"{load['min']:.1f} / {load['median']:.1f} / {load['max']:.1f}"
 
 
 def print_rows(title: str, rows: list[tuple[str, Any]]) -> None:
