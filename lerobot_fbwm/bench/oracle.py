@@ -12,9 +12,10 @@ simulator, so its rows are oracles that cannot be deployed.
 
 * ``copy_sim_state`` copies an env's whole simulator state: the full ``MjData`` (``mj_copyData``:
   Fetch's action step reads body positions left by the previous step, so the integration state of
-  ``mj_setState`` is not enough), the model's site positions (r1lite's pads, rewritten at every reset;
-  Fetch's goal marker) and the Python attributes that step() reads (r1lite's placement stage and order
-  flag, Fetch's goal). ``verify_state_copy`` is its self-check.
+  ``mj_setState`` is not enough), the model's arrays that resets rewrite (r1lite's pads and Fetch's goal
+  marker: site positions; MetaWorld's goal sites and object bodies) and the Python attributes that step()
+  reads (r1lite's placement stage and order flag, Fetch's goal, MetaWorld's whole env state but the
+  arrays that view MuJoCo's memory, its RNG included). ``verify_state_copy`` is its self-check.
 * ``SimulatorRanker`` is the policy's ``guide.candidate_ranker`` during an oracle row: it scores every
   candidate by its true energy (``rank_by="true"``) or leaves the learned energy in charge
   (``"learned"``) and, either way, records both energies, the candidates' spread and the world model's
@@ -68,6 +69,8 @@ class _SimHandles:
     data: Any
     # (object, attribute) pairs of the Python state that step() reads.
     attributes: tuple[tuple[Any, str], ...]
+    # The model's arrays that resets rewrite.
+    model_fields: tuple[str, ...] = ("site_pos",)
 
 
 def _sim_handles(env: gym.Env) -> _SimHandles:
@@ -80,17 +83,31 @@ def _sim_handles(env: gym.Env) -> _SimHandles:
     if isinstance(sim, FetchOODEnv):
         fetch = sim.fetch
         return _SimHandles(fetch.model, fetch.data, ((fetch, "goal"), (sim, "_raw")))
-    raise TypeError(f"No simulator-state copy for {type(sim).__name__}: r1lite_sim and fetch_ood envs only.")
+    if type(sim).__name__ == "MetaWorldOODEnv":  # without importing MetaWorld for the other envs
+        from lerobot_fbwm.envs.metaworld_ood import RESET_MODEL_FIELDS
+
+        sawyer = sim.sawyer
+        return _SimHandles(sawyer.model, sawyer.data, tuple(sim.copied_attributes()), RESET_MODEL_FIELDS)
+    raise TypeError(
+        f"No simulator-state copy for {type(sim).__name__}: r1lite_sim, fetch_ood and metaworld_ood envs only."
+    )
 
 
 def copy_sim_state(source: gym.Env, target: gym.Env) -> None:
     """Make ``target`` (an env of the same task) continue exactly as ``source`` would: its full
-    ``MjData``, the model's site positions and the Python attributes step() reads (module docstring)."""
+    ``MjData``, the model arrays resets rewrite and the Python attributes step() reads (module docstring)."""
     src, dst = _sim_handles(source), _sim_handles(target)
     mujoco.mj_copyData(dst.data, dst.model, src.data)
-    dst.model.site_pos[:] = src.model.site_pos
-    for (src_obj, name), (dst_obj, _) in zip(src.attributes, dst.attributes, strict=True):
-        setattr(dst_obj, name, copy.deepcopy(getattr(src_obj, name)))
+    for field in src.model_fields:
+        getattr(dst.model, field)[:] = getattr(src.model, field)
+    # By owner type and name: MetaWorld's list is read from each env's own attributes.
+    targets = {(type(obj), name): obj for obj, name in dst.attributes}
+    for src_obj, name in src.attributes:
+        if (type(src_obj), name) not in targets:
+            raise ValueError(
+                f"the target env has no attribute {name!r} of {type(src_obj).__name__}: copy between envs of one task"
+            )
+        setattr(targets[type(src_obj), name], name, copy.deepcopy(getattr(src_obj, name)))
 
 
 def flatten_observation(observation: Mapping[str, Any]) -> np.ndarray:

@@ -1,6 +1,6 @@
-"""LeRobot env configs: ``--env.type=r1lite_sim`` and ``--env.type=fetch_ood``.
+"""LeRobot env configs: ``--env.type=r1lite_sim``, ``--env.type=fetch_ood`` and ``--env.type=metaworld_ood``.
 
-Both build their vector envs directly (no ``gym_<type>`` package lookup) and declare ``features`` /
+All three build their vector envs directly (no ``gym_<type>`` package lookup) and declare ``features`` /
 ``features_map`` that match both what ``preprocess_observation`` produces at eval time and what
 ``lerobot-fbwm-collect`` writes into datasets:
 
@@ -12,7 +12,7 @@ env observation key    LeRobot key                          when
 ``pixels/<cam>``       ``observation.images.<cam>``         ``obs_type=pixels_agent_pos``
 =====================  ===================================  ==========================
 
-Cameras: ``head`` and ``wrist`` (r1lite_sim), ``front`` (fetch_ood). In ``state`` mode the privileged
+Cameras: ``head`` and ``wrist`` (r1lite_sim), ``front`` (fetch_ood), ``corner2`` (metaworld_ood). In ``state`` mode the privileged
 object state replaces the images (LeRobot's diffusion policy needs one of the two).
 """
 
@@ -36,14 +36,22 @@ from lerobot_fbwm.envs.spec import (
     FETCH_CONTROL_HZ,
     FETCH_ENVIRONMENT_STATE_NAMES,
     FETCH_TASKS,
+    METAWORLD_ACTION_NAMES,
+    METAWORLD_AGENT_POS_NAMES,
+    METAWORLD_CAMERAS,
+    METAWORLD_CONTROL_HZ,
+    METAWORLD_ENVIRONMENT_STATE_NAMES,
     R1LITE_CAMERAS,
     R1LITE_CONTROL_HZ,
     R1LITE_STATE_NAMES,
     fetch_task_name,
+    metaworld_task,
     r1lite_action_names,
     r1lite_environment_state_names,
     r1lite_task,
+    require_metaworld,
     validate_env_arguments,
+    validate_metaworld_scene,
 )
 
 
@@ -231,4 +239,46 @@ class FetchOODEnvConfig(SimEnvConfig):
             "agent_pos": list(FETCH_AGENT_POS_NAMES),
             "environment_state": list(FETCH_ENVIRONMENT_STATE_NAMES),
             ACTION: list(FETCH_ACTION_NAMES),
+        }
+
+
+@EnvConfig.register_subclass("metaworld_ood")
+@dataclass
+class MetaWorldOODEnvConfig(SimEnvConfig):
+    """Any MetaWorld v3 task with OOD starts (``lerobot_fbwm.envs.metaworld_ood``):
+    ``--env.task=pick-place-v3`` or LeRobot's ``metaworld-pick-place-v3``; ``--env.scene=mt1`` (MetaWorld's
+    seeded object and goal sampling every episode) or ``fixed`` (MT1's variation ``--env.scene_index``
+    in every episode). Needs the ``[metaworld]`` extra."""
+
+    task: str | None = "pick-place-v3"
+    fps: int = METAWORLD_CONTROL_HZ
+    scene: str = "mt1"  # "mt1" | "fixed"
+    scene_index: int = 0  # the variation of scene=fixed, 0..49
+
+    control_hz: ClassVar[int] = METAWORLD_CONTROL_HZ
+    cameras: ClassVar[tuple[str, ...]] = METAWORLD_CAMERAS
+
+    def __post_init__(self) -> None:
+        require_metaworld()
+        validate_metaworld_scene(self.scene, self.scene_index)
+        super().__post_init__()
+
+    def _resolve_task(self) -> None:
+        self._task = metaworld_task(str(self.task))
+        self._task_name = self._task.name
+
+    @property
+    def gym_kwargs(self) -> dict[str, Any]:
+        return {
+            **super().gym_kwargs,
+            "task": self._task_name,
+            "scene": self.scene,
+            "scene_index": self.scene_index,
+        }
+
+    def vector_names(self) -> dict[str, list[str]]:
+        return {
+            "agent_pos": list(METAWORLD_AGENT_POS_NAMES),
+            "environment_state": list(METAWORLD_ENVIRONMENT_STATE_NAMES),
+            ACTION: list(METAWORLD_ACTION_NAMES),
         }

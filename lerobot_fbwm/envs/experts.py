@@ -66,6 +66,8 @@ def make_expert(env: gym.Env, style: str = "scripted") -> Expert:
                 raise ValueError("FetchPush has only the scripted demo style")
             return FetchPushExpert(base)
         return FetchPickAndPlaceExpert(base, style)
+    if type(base).__name__ == "MetaWorldOODEnv":  # without importing MetaWorld for the other envs
+        return MetaWorldExpert(base, style)
     raise TypeError(f"no scripted expert for {type(base).__name__}")
 
 
@@ -544,3 +546,96 @@ class FetchPushExpert(_FetchExpert):
             action[:3] = np.clip((target - grip) * 6.0, -0.7, 0.7) * min(1.0, distance / 0.08 + 0.2)
             action[:2] -= np.clip(sideways * 15.0, -0.4, 0.4)
         return action
+
+
+# ------------------------------------------------------------------------------------- MetaWorld
+@dataclass(frozen=True)
+class MetaWorldVariation:
+    """What one MetaWorld demo varies around MetaWorld's scripted policy; the defaults are that policy.
+
+    MetaWorld's 50 policies are memoryless functions of the state, so the variation is applied to their
+    output, the same way for every task: ``via_point``: offset (m) from the start of the hand of a point
+    visited first (at most ``via_steps`` steps, gripper as the policy commands); ``speed``: scale of the
+    hand displacement; ``noise_std``: Gaussian noise on the displacement, per step; ``pause_share``: the
+    chance, per step, of a 1-3 step pause (hand still, gripper held).
+    """
+
+    via_point: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    via_steps: int = 0
+    speed: float = 1.0
+    noise_std: float = 0.0
+    pause_share: float = 0.0
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator) -> MetaWorldVariation:
+        """A proficient teleoperator's episode (docs/envs.md has the measured success)."""
+        angle = rng.uniform(0.0, 2 * np.pi)
+        radius = rng.uniform(0.02, 0.06) if rng.random() < 0.7 else 0.0
+        return cls(
+            via_point=(radius * np.cos(angle), radius * np.sin(angle), float(rng.uniform(0.0, 0.04)))
+            if radius
+            else (0.0, 0.0, 0.0),
+            via_steps=12 if radius else 0,
+            speed=float(rng.uniform(0.7, 1.0)),
+            noise_std=float(rng.uniform(0.0, 0.1)),
+            pause_share=0.02,
+        )
+
+
+class MetaWorldExpert:
+    """MetaWorld's own scripted policy of the task (``metaworld.policies.ENV_POLICY_MAP``), clipped to
+    the action space. ``style="varied"`` draws a :class:`MetaWorldVariation` per episode from the seed given
+    to :meth:`seed` (call it before :meth:`reset`); ``"scripted"`` is MetaWorld's policy as it is."""
+
+    VIA_TOLERANCE = 0.01  # m
+    VIA_GAIN = 10.0  # MetaWorld's policies use 10-25
+
+    def __init__(self, env: Any, style: str = "scripted") -> None:
+        from metaworld.policies import ENV_POLICY_MAP
+
+        self.env = env.unwrapped
+        self.action_names = self.env.action_names
+        self.style = check_demo_style(style)
+        self.policy = ENV_POLICY_MAP[self.env.task_name]()
+        self._rng = np.random.default_rng(0)
+        self.variation = MetaWorldVariation()
+        self.reset()
+
+    def seed(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        if self.style == "varied":
+            self.variation = MetaWorldVariation.draw(self._rng)
+        self._via: np.ndarray | None = None
+        self._via_steps, self._pause, self._gripper = 0, 0, 0.0
+        self._phase = "policy"
+
+    @property
+    def phase_name(self) -> str:
+        return self._phase
+
+    def act(self, observation: Any = None) -> np.ndarray:
+        state = self.env.privileged_state()  # a copy: the door-open policy edits its input in place
+        action = np.clip(np.asarray(self.policy.get_action(state), dtype=np.float64), -1.0, 1.0)
+        v, hand = self.variation, state[:3]
+        if self._via is None:
+            self._via = hand + np.asarray(v.via_point)
+        if self._pause:  # hold still, gripper as it was
+            self._pause -= 1
+            self._phase = "pause"
+            return np.array([0.0, 0.0, 0.0, self._gripper], dtype=np.float32)
+        if self._via_steps < v.via_steps and np.linalg.norm(self._via - hand) > self.VIA_TOLERANCE:
+            self._via_steps += 1
+            self._phase = "via"
+            action[:3] = np.clip((self._via - hand) * self.VIA_GAIN, -1.0, 1.0)
+        else:
+            self._via_steps = v.via_steps  # passed: the policy from here on
+            self._phase = "policy"
+        action[:3] *= v.speed
+        if v.noise_std:
+            action[:3] += v.noise_std * self._rng.standard_normal(3)
+        if v.pause_share and self._rng.random() < v.pause_share:
+            self._pause = int(self._rng.integers(1, 4))
+        self._gripper = float(action[3])
+        return np.clip(action, -1.0, 1.0).astype(np.float32)

@@ -6,7 +6,11 @@ being built, so they live here rather than in the modules that import mujoco / g
 
 from __future__ import annotations
 
+import functools
+import importlib.util
+import json
 from dataclasses import dataclass
+from importlib import resources
 
 import gymnasium as gym
 
@@ -129,6 +133,95 @@ def fetch_task_name(task: str) -> str:
     return aliases[task]
 
 
+# -------------------------------------------------------------------------------------- MetaWorld
+# MetaWorld v3 (``lerobot_fbwm.envs.metaworld``): frame_skip 5 x 2.5 ms = 80 Hz, LeRobot's metaworld fps.
+METAWORLD_CONTROL_HZ = 80
+METAWORLD_MAX_EPISODE_STEPS = 500  # MetaWorld's max_path_length, LeRobot's episode length
+METAWORLD_GYM_ID = "lerobot_fbwm/MetaWorld-v3"
+METAWORLD_CAMERAS: tuple[str, ...] = ("corner2",)  # LeRobot's metaworld camera
+METAWORLD_SCENES = ("mt1", "fixed")
+METAWORLD_NUM_VARIATIONS = 50  # task variations per task of MetaWorld's MT1 benchmark (its _N_GOALS)
+# The MetaWorld release the env is built and tested on, installed without its mujoco pin beside the mujoco
+# minor release every committed report records (pyproject.toml's [metaworld] extra says why).
+METAWORLD_VERSION = "3.1.2"
+METAWORLD_MUJOCO = "3.11"
+METAWORLD_EXTRA_HINT = (
+    "the metaworld_ood env needs MetaWorld: install this package's [metaworld] extra, "
+    f"`pip install 'lerobot_policy_fbwm[metaworld]'`, then `pip install --no-deps metaworld=={METAWORLD_VERSION}` "
+    f"(it pins mujoco==3.3.0; this project runs mujoco {METAWORLD_MUJOCO}, see pyproject.toml), "
+    "or run `bash .ci/setup` in a checkout"
+)
+METAWORLD_ACTION_NAMES: tuple[str, ...] = ("dx", "dy", "dz", "gripper")
+# LeRobot's metaworld ``agent_pos``: the first 4 of MetaWorld's 39 state dims.
+METAWORLD_AGENT_POS_NAMES: tuple[str, ...] = ("hand_x", "hand_y", "hand_z", "gripper_opening")
+_OBJECT_NAMES = tuple(f"object{i}_{k}" for i in range(2) for k in ("x", "y", "z", "q0", "q1", "q2", "q3"))
+# The other 35 dims of MetaWorld's state, in its order: up to two objects (position, quaternion; zero
+# padded), the previous frame's hand, gripper and objects (MetaWorld's frame stack), the goal.
+METAWORLD_ENVIRONMENT_STATE_NAMES: tuple[str, ...] = (
+    *_OBJECT_NAMES,
+    *(f"prev_{name}" for name in (*METAWORLD_AGENT_POS_NAMES, *_OBJECT_NAMES)),
+    "goal_x",
+    "goal_y",
+    "goal_z",
+)
+
+
+@dataclass(frozen=True)
+class MetaWorldTask:
+    name: str  # MetaWorld's, e.g. pick-place-v3
+    gym_id: str
+    max_episode_steps: int
+    description: str
+
+
+@functools.cache
+def metaworld_task_descriptions() -> dict[str, str]:
+    """The 50 MetaWorld v3 task names and their descriptions, from LeRobot's own metaworld env config
+    (``lerobot/envs/metaworld_config.json``; readable without MetaWorld installed)."""
+    text = resources.files("lerobot.envs").joinpath("metaworld_config.json").read_text()
+    return dict(json.loads(text)["TASK_DESCRIPTIONS"])
+
+
+def metaworld_task_name(task: str) -> str:
+    """MetaWorld's v3 name (``pick-place-v3``) for LeRobot's name (``metaworld-pick-place-v3``) or a bare one."""
+    valid = metaworld_task_descriptions()
+    name = task.removeprefix("metaworld-")
+    if name not in valid:
+        raise ValueError(
+            f"unknown MetaWorld task {task!r}; choose one of the {len(valid)} v3 tasks "
+            f"(bare or with LeRobot's 'metaworld-' prefix): {sorted(valid)}"
+        )
+    return name
+
+
+def metaworld_task(task: str) -> MetaWorldTask:
+    name = metaworld_task_name(task)
+    return MetaWorldTask(
+        name, METAWORLD_GYM_ID, METAWORLD_MAX_EPISODE_STEPS, metaworld_task_descriptions()[name]
+    )
+
+
+def validate_metaworld_scene(scene: str, scene_index: int) -> None:
+    if scene not in METAWORLD_SCENES:
+        raise ValueError(f"unknown MetaWorld scene {scene!r}; choose one of {METAWORLD_SCENES}")
+    if not 0 <= int(scene_index) < METAWORLD_NUM_VARIATIONS:
+        raise ValueError(
+            f"scene_index must be in [0, {METAWORLD_NUM_VARIATIONS}) (one of MT1's task variations), "
+            f"got {scene_index}"
+        )
+    if scene == "mt1" and scene_index != 0:
+        raise ValueError(
+            f"scene_index={scene_index} picks the variation of scene=fixed; scene=mt1 draws a new one "
+            "every episode (leave scene_index at 0)"
+        )
+
+
+def require_metaworld() -> None:
+    """Raise an ImportError naming the extra when MetaWorld is not installed."""
+    if importlib.util.find_spec("metaworld") is None:
+        raise ImportError(METAWORLD_EXTRA_HINT)
+
+
 # ------------------------------------------------------------------------------ shared checks
 def validate_env_arguments(
     obs_type: str, render_mode: str | None, image_height: int, image_width: int
@@ -157,3 +250,9 @@ def register_gym_envs() -> None:
                     max_episode_steps=task.max_episode_steps,
                     kwargs={"task": name},
                 )
+    if METAWORLD_GYM_ID not in gym.registry:  # one id for every task: ``task`` is a constructor argument
+        gym.register(
+            METAWORLD_GYM_ID,
+            entry_point="lerobot_fbwm.envs.metaworld_ood:MetaWorldOODEnv",
+            max_episode_steps=METAWORLD_MAX_EPISODE_STEPS,
+        )
