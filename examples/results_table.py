@@ -32,6 +32,7 @@ from typing import Any
 from lerobot_fbwm.bench.methods import METHODS
 from lerobot_fbwm.bench.schema import check_aggregate, is_aggregate, load_results
 from lerobot_fbwm.bench.stats import mcnemar_exact, minimum_detectable_effect
+from lerobot_fbwm.bench.tables import task_label
 from lerobot_fbwm.bench.targets import OUTCOME_ORACLE_PREFIX, base_rate_on_same_starts, oracle_headroom
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -163,7 +164,7 @@ def table_row(results: Mapping[str, Any]) -> list[str]:
         label = rank_label(best_oracle["row"], best_oracle, results["oracle_config"]["candidates"])
         room = f"{100 * headroom['headroom']:+.0f} points ({label})"
     return [
-        results["task"],
+        task_label(results),
         regime(results),
         f"{base['id']['rate']:.2f} / {base['ood']['rate']:.2f}",
         f"{best['label']}: {best['id']:.2f} / {best['ood']:.2f} (p = {best['p']:.2g}; {mde_text(best['mde'])})",
@@ -208,7 +209,7 @@ def aggregate_row(results: Mapping[str, Any], first_seed: Mapping[str, Any]) -> 
         outcome = f"{100 * versus['difference']:+.0f} points (p = {versus['p_value']:.2g})"
     base = results["methods"]["base"]
     return [
-        results["task"],
+        task_label(first_seed),
         regime(first_seed, seeds=len(results["train_seeds"])),
         f"{_pooled_text(base['id'])} / {_pooled_text(base['ood'])}",
         f"{label}: {_pooled(best['id']):.2f} / {_pooled_text(best['ood'])} "

@@ -3,7 +3,6 @@ the statistics of its diagnostics, on real envs and on constructed inputs."""
 
 from __future__ import annotations
 
-import copy
 from types import SimpleNamespace
 
 import numpy as np
@@ -15,6 +14,8 @@ from lerobot_fbwm.bench.oracle import (
     STATE_COPY_TOLERANCE,
     Decision,
     SimulatorRanker,
+    _copy_attributes,
+    _copy_model_fields,
     _sim_handles,
     auroc,
     oracle_guidance,
@@ -28,14 +29,17 @@ from lerobot_fbwm.guidance import control_energy
 from tests.fbwm_helpers import observation, tiny_policy
 
 # The parts of a complete copy (bench/oracle.py's copy_sim_state); "integration" (mj_setState with
-# mjSTATE_INTEGRATION) in place of "data" copies less than the full MjData.
-COMPLETE = ("data", "site_pos", "attributes")
+# mjSTATE_INTEGRATION) in place of "data" copies less than the full MjData; "model_fields": the model
+# arrays resets rewrite (site positions; MetaWorld's also its object bodies).
+COMPLETE = ("data", "model_fields", "attributes")
 # (env type, task, the parts of an incomplete copy that must fail the check on that env)
 ENV_VARIANTS = [
     ("r1lite_sim", "pick_place", ("integration", "attributes")),  # the pads live in model.site_pos
     ("r1lite_sim", "two_stage", ("data", "attributes")),
-    ("fetch_ood", "FetchPickAndPlace-v4", ("integration", "site_pos", "attributes")),  # mj_setState only
-    ("fetch_ood", "FetchPush-v4", ("data", "site_pos")),  # the goal is a Python attribute
+    ("fetch_ood", "FetchPickAndPlace-v4", ("integration", "model_fields", "attributes")),  # mj_setState only
+    ("fetch_ood", "FetchPush-v4", ("data", "model_fields")),  # the goal is a Python attribute
+    ("metaworld_ood", "drawer-open-v3", ("data", "attributes")),  # the drawer is a model body
+    ("metaworld_ood", "pick-place-v3", ("data", "model_fields")),  # the goal is a Python attribute
 ]
 
 
@@ -58,11 +62,10 @@ def copy_parts(parts: tuple[str, ...]):
             state = np.empty(mujoco.mj_stateSize(src.model, spec))
             mujoco.mj_getState(src.model, src.data, state, spec)
             mujoco.mj_setState(dst.model, dst.data, state, spec)
-        if "site_pos" in parts:
-            dst.model.site_pos[:] = src.model.site_pos
+        if "model_fields" in parts:
+            _copy_model_fields(src, dst)
         if "attributes" in parts:
-            for (src_obj, name), (dst_obj, _) in zip(src.attributes, dst.attributes, strict=True):
-                setattr(dst_obj, name, copy.deepcopy(getattr(src_obj, name)))
+            _copy_attributes(src, dst)
 
     return copy_state
 

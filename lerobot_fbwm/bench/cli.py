@@ -29,7 +29,7 @@ from typing import Any
 import draccus
 from lerobot.configs import parser
 
-from lerobot_fbwm.bench.presets import PRESETS, TASKS, BenchPreset
+from lerobot_fbwm.bench.presets import PRESETS, BenchPreset, task_spec
 
 
 @dataclass
@@ -113,7 +113,7 @@ class BenchConfig(PresetOverrides):
     # Preset: quick, full or regime (40 varied demos, every method row, CPU-sized images).
     preset: str = "quick"
     # Task: r1lite_pick_place, r1lite_two_stage, fetch_pick_place, r1lite_pick_place_images,
-    # fetch_pick_place_images.
+    # fetch_pick_place_images, or metaworld:<task> for any MetaWorld v3 task (metaworld:pick-place-v3).
     task: str = "r1lite_pick_place"
     # JSON file with preset overrides (the flags above win).
     config: Path | None = None
@@ -131,8 +131,10 @@ class BenchConfig(PresetOverrides):
             raise ValueError("lerobot-fbwm-bench needs --output_dir=<directory>.")
         if self.preset not in PRESETS:
             raise ValueError(f"Unknown --preset={self.preset!r}; choose one of {sorted(PRESETS)}.")
-        if self.task not in TASKS:
-            raise ValueError(f"Unknown --task={self.task!r}; choose one of {sorted(TASKS)}.")
+        try:
+            task_spec(self.task)
+        except ValueError as exc:
+            raise ValueError(f"Unknown --task={self.task!r}: {exc}") from exc
         self.output_dir = Path(self.output_dir)
         if self.train_seeds is not None:
             seeds = list(self.train_seeds)

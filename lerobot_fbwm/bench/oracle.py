@@ -98,8 +98,16 @@ def copy_sim_state(source: gym.Env, target: gym.Env) -> None:
     ``MjData``, the model arrays resets rewrite and the Python attributes step() reads (module docstring)."""
     src, dst = _sim_handles(source), _sim_handles(target)
     mujoco.mj_copyData(dst.data, dst.model, src.data)
+    _copy_model_fields(src, dst)
+    _copy_attributes(src, dst)
+
+
+def _copy_model_fields(src: _SimHandles, dst: _SimHandles) -> None:
     for field in src.model_fields:
         getattr(dst.model, field)[:] = getattr(src.model, field)
+
+
+def _copy_attributes(src: _SimHandles, dst: _SimHandles) -> None:
     # By owner type and name: MetaWorld's list is read from each env's own attributes.
     targets = {(type(obj), name): obj for obj, name in dst.attributes}
     for src_obj, name in src.attributes:

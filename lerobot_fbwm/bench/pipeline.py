@@ -49,12 +49,12 @@ from lerobot_fbwm.bench.presets import (
     ONLINE_SEED,
     OOD_JOINT_NOISE_STD,
     ROLLOUT_SEED,
-    TASKS,
     TEST_SEED,
     VALIDATION_SEED,
     WORLD_MODEL_DATA_SEED,
     BenchPreset,
     task_observations,
+    task_spec,
 )
 from lerobot_fbwm.bench.schema import (
     SCHEMA_VERSION,
@@ -106,7 +106,7 @@ def make_env_config(task: str, joint_noise_std: float, image_size: int | None = 
     """The env config of a bench task; ``image_size`` replaces an image task's camera size."""
     from lerobot.envs.configs import EnvConfig
 
-    spec = dict(TASKS[task])
+    spec = task_spec(task)
     env_cls = EnvConfig.get_choice_class(spec.pop("type"))
     if image_size is not None and task_observations(task) == "images":
         spec["image_size"] = image_size
@@ -252,8 +252,7 @@ class Benchmark:
         command: str,
         progress: bool = True,
     ):
-        if task not in TASKS:
-            raise ValueError(f"Unknown task {task!r}; choose one of {sorted(TASKS)}.")
+        spec = task_spec(task)  # validates
         if task_observations(task) == "images" and preset.image_policy_flags:
             preset = preset.with_overrides(policy_flags=[*preset.policy_flags, *preset.image_policy_flags])
         self.task, self.preset_name, self.preset = task, preset_name, preset
@@ -276,7 +275,6 @@ class Benchmark:
             setting: make_env_config(task, noise, preset.image_size)
             for setting, noise in (("id", 0.0), ("ood", OOD_JOINT_NOISE_STD))
         }
-        spec = TASKS[task]
         self.phase_classifier = phase_classifier(spec["type"], spec["task"])
         self.methods = methods_to_run(preset.rollout_baselines)
         self.stages = StageRunner(self.output_dir, self.stage_plan())
@@ -962,7 +960,12 @@ class Benchmark:
             "config": {
                 "preset": self.preset.__dict__,
                 "env": {
-                    k: {"task": str(v.task), "joint_noise_std": v.joint_noise_std, "obs_type": v.obs_type}
+                    k: {
+                        "task": str(v.task),
+                        "joint_noise_std": v.joint_noise_std,
+                        "obs_type": v.obs_type,
+                        **({"scene": v.scene} if hasattr(v, "scene") else {}),
+                    }
                     for k, v in self.envs.items()
                 },
                 "demos": demos,

@@ -55,9 +55,29 @@ TASKS: dict[str, dict[str, Any]] = {
 }
 
 
+# ``--task=metaworld:<name>``: any MetaWorld v3 task (``lerobot_fbwm.envs.metaworld_ood``), state observations,
+# MetaWorld's own object and goal sampling per episode (the env's default scene).
+METAWORLD_TASK_PREFIX = "metaworld:"
+
+
+def task_spec(task: str) -> dict[str, Any]:
+    """The env config fields of a bench task: a ``TASKS`` entry or ``metaworld:<MetaWorld v3 task>``."""
+    if task in TASKS:
+        return dict(TASKS[task])
+    if task.startswith(METAWORLD_TASK_PREFIX):
+        from lerobot_fbwm.envs.spec import metaworld_task_name
+
+        name = metaworld_task_name(task.removeprefix(METAWORLD_TASK_PREFIX))
+        return {"type": "metaworld_ood", "task": name, "obs_type": "state", "scene": "mt1"}
+    raise ValueError(
+        f"Unknown task {task!r}; choose one of {sorted(TASKS)} or {METAWORLD_TASK_PREFIX}<task> for a "
+        f"MetaWorld v3 task (e.g. {METAWORLD_TASK_PREFIX}pick-place-v3)."
+    )
+
+
 def task_observations(task: str) -> str:
     """``images`` or ``state``: what a bench task's policy observes besides proprioception."""
-    return "state" if TASKS[task]["obs_type"] == "state" else "images"
+    return "state" if task_spec(task)["obs_type"] == "state" else "images"
 
 
 @dataclass

@@ -48,6 +48,7 @@ from lerobot_fbwm.bench.tables import (
     render,
     rho_rows,
     success_rows,
+    task_label,
     text_table,
 )
 from lerobot_fbwm.bench.targets import (
@@ -99,7 +100,7 @@ def format_table(results: BenchResults) -> str:
     results = require_version(results)
     methods = summarised_methods(results)
     lines = [
-        f"{results['task']} ({results['preset']} preset): "
+        f"{task_label(results)} ({results['preset']} preset): "
         "success rate, rate (successes/episodes) [95% Wilson CI]",
         text_table(SUCCESS_HEADERS, success_rows(methods)) if methods else "No method was evaluated.",
     ]
@@ -128,7 +129,7 @@ def _section_header(results: Mapping[str, Any]) -> list[str]:
     version_keys = [*VERSION_KEYS, *(k for k in versions if k not in VERSION_KEYS)]
     seeds = results["seeds"]
     return [
-        f"# FBWM benchmark: {results['task']} ({results['preset']} preset)",
+        f"# FBWM benchmark: {task_label(results)} ({results['preset']} preset)",
         "",
         *command_section(str(results["command"])),
         "## Versions",

@@ -25,6 +25,12 @@ HYPERPARAMETER_LABELS = {
 }
 
 
+def task_label(results: Mapping[str, Any]) -> str:
+    """A run's task as its report and the README's table name it: with the scene where its env has one."""
+    scene = results["config"]["env"].get("id", {}).get("scene")
+    return f"{results['task']} ({scene} scene)" if scene else str(results["task"])
+
+
 def fmt(value: Any) -> str:
     if value is None:
         return "—"
