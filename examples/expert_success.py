@@ -1,11 +1,13 @@
 """Success of the scripted experts over N seeded episodes per task, in-distribution and at sigma = 0.1.
 
     python examples/expert_success.py [--episodes 100] [--output expert_success.json] [--demo_style varied]
+    python examples/expert_success.py --metaworld all [--scenes mt1 fixed] --episodes 20   # MetaWorld v3 tasks
 
 Episode ``i`` uses seed ``seed0 + i`` for both sigmas, so the two rows of a task share their scenes and
 differ only in the initial-joint perturbation. ``--demo_style varied`` draws each episode's variation
 from its seed (FetchPickAndPlace and the R1-Lite tasks; FetchPush has the scripted style only). Success = ``info["is_success"]`` when the episode ends
-(the envs terminate on success; gymnasium's TimeLimit truncates at the task's cap).
+(the envs terminate on success; gymnasium's TimeLimit truncates at the task's cap). ``--metaworld`` runs
+MetaWorld's scripted experts on the named v3 tasks (``all``: the 50) in each ``--scenes`` scene instead.
 """
 
 from __future__ import annotations
@@ -23,13 +25,21 @@ import numpy as np  # noqa: E402
 
 import lerobot_fbwm.envs  # noqa: E402, F401  (registers the gym ids)
 from lerobot_fbwm.envs.experts import make_expert, rollout_expert  # noqa: E402
-from lerobot_fbwm.envs.spec import FETCH_TASKS, R1LITE_TASKS  # noqa: E402
+from lerobot_fbwm.envs.spec import (  # noqa: E402
+    FETCH_TASKS,
+    METAWORLD_GYM_ID,
+    R1LITE_TASKS,
+    metaworld_task_descriptions,
+    metaworld_task_name,
+)
 
 GYM_IDS = [t.gym_id for t in R1LITE_TASKS.values()] + [t.gym_id for t in FETCH_TASKS.values()]
 
 
-def evaluate(gym_id: str, sigma: float, episodes: int, seed0: int, style: str = "scripted") -> dict:
-    env = gym.make(gym_id, joint_noise_std=sigma)
+def evaluate(
+    gym_id: str, sigma: float, episodes: int, seed0: int, style: str = "scripted", **env_kwargs: str
+) -> dict:
+    env = gym.make(gym_id, joint_noise_std=sigma, **env_kwargs)
     expert = make_expert(env, style)
     start = time.perf_counter()
     results = []
@@ -42,6 +52,7 @@ def evaluate(gym_id: str, sigma: float, episodes: int, seed0: int, style: str = 
     steps = [n for ok, n in results if ok]
     return {
         "env": gym_id,
+        **env_kwargs,
         "joint_noise_std": sigma,
         "episodes": episodes,
         "success_rate": float(np.mean(successes)),
@@ -61,17 +72,29 @@ def main() -> None:
     parser.add_argument("--sigmas", type=float, nargs="+", default=[0.0, 0.1])
     parser.add_argument("--output", default="expert_success.json")
     parser.add_argument("--demo_style", default="scripted", choices=["scripted", "varied"])
+    parser.add_argument("--metaworld", nargs="+", help="MetaWorld v3 tasks instead (all: the 50)")
+    parser.add_argument("--scenes", nargs="+", default=["mt1"], help="MetaWorld scenes: mt1, fixed")
     args = parser.parse_args()
-    gym_ids = [g for g in GYM_IDS if args.demo_style == "scripted" or "Push" not in g]
+    runs: list[tuple[str, dict]] = [
+        (g, {}) for g in GYM_IDS if args.demo_style == "scripted" or "Push" not in g
+    ]
+    if args.metaworld:
+        names = sorted(metaworld_task_descriptions()) if args.metaworld == ["all"] else args.metaworld
+        runs = [
+            (METAWORLD_GYM_ID, {"task": metaworld_task_name(n), "scene": s})
+            for n in names
+            for s in args.scenes
+        ]
     rows = []
     print(f"{'env':38s} {'sigma':>5s} {'success':>8s} {'steps':>6s} {'s/ep':>6s}")
-    for gym_id in gym_ids:
+    for gym_id, env_kwargs in runs:
         for sigma in args.sigmas:
-            row = evaluate(gym_id, sigma, args.episodes, args.seed0, args.demo_style)
+            row = evaluate(gym_id, sigma, args.episodes, args.seed0, args.demo_style, **env_kwargs)
             rows.append(row)
             steps = row["mean_steps_to_success"]
+            name = " ".join([env_kwargs.get("task", gym_id), env_kwargs.get("scene", "")]).strip()
             print(
-                f"{gym_id:38s} {sigma:5.2f} {row['success_rate']:8.1%} "
+                f"{name:38s} {sigma:5.2f} {row['success_rate']:8.1%} "
                 f"{steps if steps is None else round(steps, 1)!s:>6s} {row['sec_per_episode']:6.3f}",
                 flush=True,
             )

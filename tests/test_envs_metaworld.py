@@ -13,11 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # .ci/setup installs MetaWorld (the [metaworld] extra)
 
 from lerobot_fbwm.bench.oracle import verify_state_copy
 from lerobot_fbwm.envs import MetaWorldOODEnvConfig
 from lerobot_fbwm.envs import spec as env_spec
 from lerobot_fbwm.envs.experts import make_expert, rollout_expert
+from lerobot_fbwm.envs.metaworld_ood import MT1_SEED, MetaWorldOODEnv, mt1_tasks
 from lerobot_fbwm.envs.spec import (
     METAWORLD_AGENT_POS_NAMES,
     METAWORLD_ENVIRONMENT_STATE_NAMES,
@@ -28,11 +30,6 @@ from lerobot_fbwm.envs.spec import (
 from lerobot_fbwm.scripts import collect as collect_script
 from lerobot_fbwm.value import SUCCESS_KEY
 from tests.fbwm_helpers import run_cli
-
-pytest.importorskip("metaworld")  # .ci/setup installs it; test_installed_versions says which
-from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # noqa: E402
-
-from lerobot_fbwm.envs.metaworld_ood import MT1_SEED, MetaWorldOODEnv, mt1_tasks  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 GOAL = slice(-3, None)  # the goal inside environment_state

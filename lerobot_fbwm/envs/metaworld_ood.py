@@ -8,8 +8,8 @@ physics, object and goal sampling, scripted experts (``metaworld.policies``) and
   (hand xyz, gripper opening 0..1); ``environment_state`` (obs_type ``state``): the other 35 (objects,
   the previous frame MetaWorld stacks, the goal; ``spec.METAWORLD_ENVIRONMENT_STATE_NAMES``);
   ``pixels = {"corner2": HxWx3}`` (obs_type ``pixels_agent_pos``): LeRobot's camera, pose and image
-  orientation, rendered at the image's size without shadows, reflections or anti-aliasing (measured on 2
-  CPU cores: ~10 ms per 96 px frame, 170-200 ms with MetaWorld's defaults).
+  orientation, rendered at the image's size without shadows, reflections or anti-aliasing (a 96 px frame:
+  10 ms on an unloaded CPU core, 170-200 ms with MetaWorld's defaults; docs/envs.md).
 * action: 4-D, hand displacement (x 1 cm) + gripper effort, in [-1, 1]. 80 Hz. The episode terminates on
   success; gymnasium's TimeLimit truncates at 500 steps (MetaWorld's own limit is lifted, so the
   collector's post-success tail and longer ``episode_length`` run).
