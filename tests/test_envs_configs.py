@@ -16,7 +16,7 @@ from lerobot.configs import FeatureType
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.utils import env_to_policy_features, preprocess_observation
 
-from lerobot_fbwm.envs import FetchOODEnvConfig, R1LiteSimEnvConfig
+from lerobot_fbwm.envs import FetchOODEnvConfig, MetaWorldOODEnvConfig, R1LiteSimEnvConfig
 
 
 @dataclass
@@ -56,6 +56,8 @@ def test_cli_flags_select_and_configure_the_envs() -> None:
         R1LiteSimEnvConfig(task="two_stage", obs_type="pixels_agent_pos", image_size=48),
         FetchOODEnvConfig(),
         FetchOODEnvConfig(task="FetchPush-v4", obs_type="pixels_agent_pos", image_size=64),
+        MetaWorldOODEnvConfig(task="metaworld-door-open-v3", scene="fixed", scene_index=3),
+        MetaWorldOODEnvConfig(obs_type="pixels_agent_pos", image_size=48),
     ],
     ids=lambda c: f"{c.type}-{c.task}-{c.obs_type}",
 )

@@ -8,7 +8,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import lerobot_fbwm.envs  # noqa: F401  (registers the gym ids)
-from lerobot_fbwm.envs.spec import FETCH_TASKS, R1LITE_TASKS
+from lerobot_fbwm.envs.spec import FETCH_TASKS, METAWORLD_GYM_ID, R1LITE_TASKS
 
 # gym id -> (agent_pos size, environment_state size, cameras, max steps, render fps)
 EXPECTED = {
@@ -16,6 +16,7 @@ EXPECTED = {
     R1LITE_TASKS["two_stage"].gym_id: (7, 15, ("head", "wrist"), 160, 10),
     FETCH_TASKS["pick_and_place"].gym_id: (10, 15, ("front",), 50, 25),
     FETCH_TASKS["push"].gym_id: (10, 15, ("front",), 50, 25),
+    METAWORLD_GYM_ID: (4, 35, ("corner2",), 500, 80),  # its default task, pick-place-v3
 }
 
 

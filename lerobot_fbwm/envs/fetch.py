@@ -32,6 +32,7 @@ from lerobot_fbwm.envs.spec import (
     FETCH_ENVIRONMENT_STATE_NAMES,
     FETCH_TASKS,
     fetch_task_name,
+    observation_space,
     validate_env_arguments,
 )
 
@@ -152,17 +153,9 @@ class FetchOODEnv(gym.Env):
         self.joint_noise_std = self.fetch.joint_perturbation.joint_noise_std
         self.action_names = FETCH_ACTION_NAMES
         self.action_space = gym.spaces.Box(-1.0, 1.0, (len(FETCH_ACTION_NAMES),), np.float32)
-        spaces: dict[str, gym.spaces.Space] = {
-            "agent_pos": gym.spaces.Box(-np.inf, np.inf, (len(FETCH_AGENT_POS_NAMES),), np.float32),
-        }
-        if obs_type == "state":
-            spaces["environment_state"] = gym.spaces.Box(
-                -np.inf, np.inf, (len(FETCH_ENVIRONMENT_STATE_NAMES),), np.float32
-            )
-        else:
-            image = gym.spaces.Box(0, 255, (int(image_height), int(image_width), 3), np.uint8)
-            spaces["pixels"] = gym.spaces.Dict({cam: image for cam in FETCH_CAMERAS})
-        self.observation_space = gym.spaces.Dict(spaces)
+        sizes = (len(FETCH_AGENT_POS_NAMES), len(FETCH_ENVIRONMENT_STATE_NAMES))
+        image_size = (int(image_height), int(image_width))
+        self.observation_space = observation_space(obs_type, *sizes, FETCH_CAMERAS, image_size)
         self._raw: dict[str, np.ndarray] = {}
 
     def environment_state_names(self) -> list[str]:

@@ -41,6 +41,7 @@ from lerobot_fbwm.envs.spec import (
     METAWORLD_MAX_EPISODE_STEPS,
     metaworld_task,
     metaworld_task_name,
+    observation_space,
     require_metaworld,
     validate_env_arguments,
     validate_metaworld_scene,
@@ -129,17 +130,8 @@ class MetaWorldOODEnv(gym.Env):
         self.last_joint_offset = np.zeros(len(ARM_JOINT_NAMES))
         self.action_names = METAWORLD_ACTION_NAMES
         self.action_space = gym.spaces.Box(-1.0, 1.0, (len(METAWORLD_ACTION_NAMES),), np.float32)
-        spaces: dict[str, gym.spaces.Space] = {
-            "agent_pos": gym.spaces.Box(-np.inf, np.inf, (len(METAWORLD_AGENT_POS_NAMES),), np.float32),
-        }
-        if obs_type == "state":
-            spaces["environment_state"] = gym.spaces.Box(
-                -np.inf, np.inf, (len(METAWORLD_ENVIRONMENT_STATE_NAMES),), np.float32
-            )
-        else:
-            image = gym.spaces.Box(0, 255, (*self.image_size, 3), np.uint8)
-            spaces["pixels"] = gym.spaces.Dict({cam: image for cam in METAWORLD_CAMERAS})
-        self.observation_space = gym.spaces.Dict(spaces)
+        sizes = (len(METAWORLD_AGENT_POS_NAMES), len(METAWORLD_ENVIRONMENT_STATE_NAMES))
+        self.observation_space = observation_space(obs_type, *sizes, METAWORLD_CAMERAS, self.image_size)
         self._raw = np.zeros(4 + len(METAWORLD_ENVIRONMENT_STATE_NAMES))
 
     # ------------------------------------------------------------------ privileged state

@@ -51,6 +51,7 @@ from lerobot_fbwm.envs.spec import (
     R1LITE_JOINT_NAMES,
     R1LITE_STATE_NAMES,
     R1LITE_TASKS,
+    observation_space,
     r1lite_action_names,
     r1lite_environment_state_names,
     r1lite_task,
@@ -341,17 +342,8 @@ class R1LiteEnv(gym.Env):
         )
 
     def _make_observation_space(self) -> gym.spaces.Dict:
-        spaces: dict[str, gym.spaces.Space] = {
-            "agent_pos": gym.spaces.Box(-np.inf, np.inf, (len(STATE_NAMES),), np.float32)
-        }
-        if self.obs_type == "state":
-            spaces["environment_state"] = gym.spaces.Box(
-                -np.inf, np.inf, (len(self.environment_state_names()),), np.float32
-            )
-        else:
-            image = gym.spaces.Box(0, 255, (*self.image_size, 3), np.uint8)
-            spaces["pixels"] = gym.spaces.Dict({cam: image for cam in CAMERA_NAMES})
-        return gym.spaces.Dict(spaces)
+        sizes = (len(STATE_NAMES), len(self.environment_state_names()))
+        return observation_space(self.obs_type, *sizes, CAMERA_NAMES, self.image_size)
 
     def environment_state_names(self) -> list[str]:
         """Names of the ``environment_state`` entries (used as dataset feature names)."""

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from importlib import resources
 
 import gymnasium as gym
+import numpy as np
 
 from lerobot_fbwm.envs._render import validate_image_size
 
@@ -232,6 +233,26 @@ def validate_env_arguments(
     if render_mode not in (None, "rgb_array"):
         raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
     validate_image_size(image_height, image_width)
+
+
+def observation_space(
+    obs_type: str,
+    agent_pos_size: int,
+    environment_state_size: int,
+    cameras: tuple[str, ...],
+    image_size: tuple[int, int],
+) -> gym.spaces.Dict:
+    """Every env's observation space: ``agent_pos``, then ``environment_state`` (obs_type ``state``) or
+    ``pixels = {camera: HxWx3 uint8}``."""
+    spaces: dict[str, gym.spaces.Space] = {
+        "agent_pos": gym.spaces.Box(-np.inf, np.inf, (agent_pos_size,), np.float32)
+    }
+    if obs_type == "state":
+        spaces["environment_state"] = gym.spaces.Box(-np.inf, np.inf, (environment_state_size,), np.float32)
+    else:
+        image = gym.spaces.Box(0, 255, (*image_size, 3), np.uint8)
+        spaces["pixels"] = gym.spaces.Dict({cam: image for cam in cameras})
+    return gym.spaces.Dict(spaces)
 
 
 # ---------------------------------------------------------------------------------- registration
