@@ -16,8 +16,9 @@ from tests.test_bench_seeds import SMALL, _refusal
 
 TASK = "metaworld:reach-v3"
 # MetaWorld's 500-step episodes would make every failed test episode of a 2-step policy 500 steps long;
-# the bench's own episodes are MetaWorld's, this CI run caps them.
-EPISODE_CAP = 40
+# the bench's own episodes are MetaWorld's, this CI run caps them where the varied reach expert still
+# succeeds (46-89 steps scripted, slower varied).
+EPISODE_CAP = 120
 
 
 def test_metaworld_tasks_resolve_and_bad_names_are_refused(tmp_path):

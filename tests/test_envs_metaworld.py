@@ -15,7 +15,7 @@ import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # .ci/setup installs MetaWorld (the [metaworld] extra)
 
-from lerobot_fbwm.bench.oracle import verify_state_copy
+from lerobot_fbwm.bench.oracle import copy_sim_state, flatten_observation, verify_state_copy
 from lerobot_fbwm.envs import MetaWorldOODEnvConfig
 from lerobot_fbwm.envs import spec as env_spec
 from lerobot_fbwm.envs.experts import make_expert, rollout_expert
@@ -199,6 +199,22 @@ def test_the_state_copy_is_exact_over_100_steps(task: str) -> None:
     for scene, sigma in (("mt1", 0.1), ("fixed", 0.0)):
         cfg = MetaWorldOODEnvConfig(task=task, scene=scene, joint_noise_std=sigma)
         assert verify_state_copy(cfg.make_env, seed=11, num_chunks=13, chunk=8) == 0.0  # 104 steps
+    # Into an env that has only been reset (the oracle's shadow), from one 20 steps into its episode.
+    cfg = MetaWorldOODEnvConfig(task=task, joint_noise_std=0.1)
+    live, fresh = cfg.make_env(), cfg.make_env()
+    try:
+        live.reset(seed=1)
+        fresh.reset(seed=2)
+        actions = np.random.default_rng(0).uniform(-1, 1, (120, 4)).astype(np.float32)
+        for action in actions[:20]:
+            live.step(action)
+        copy_sim_state(live, fresh)
+        for action in actions[20:]:
+            expected, got = live.unwrapped.step(action)[0], fresh.unwrapped.step(action)[0]
+            np.testing.assert_array_equal(flatten_observation(got), flatten_observation(expected))
+    finally:
+        live.close()
+        fresh.close()
 
 
 @pytest.mark.slow

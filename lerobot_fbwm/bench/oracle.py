@@ -108,14 +108,13 @@ def _copy_model_fields(src: _SimHandles, dst: _SimHandles) -> None:
 
 
 def _copy_attributes(src: _SimHandles, dst: _SimHandles) -> None:
-    # By owner type and name: MetaWorld's list is read from each env's own attributes.
-    targets = {(type(obj), name): obj for obj, name in dst.attributes}
+    # Onto the target's object of the same type: MetaWorld's list is each env's own attributes, and the
+    # target may not have computed all of them yet (a cached property, say).
+    owners = {type(obj): obj for obj, _ in dst.attributes}
     for src_obj, name in src.attributes:
-        if (type(src_obj), name) not in targets:
-            raise ValueError(
-                f"the target env has no attribute {name!r} of {type(src_obj).__name__}: copy between envs of one task"
-            )
-        setattr(targets[type(src_obj), name], name, copy.deepcopy(getattr(src_obj, name)))
+        if type(src_obj) not in owners:
+            raise ValueError(f"the target env has no {type(src_obj).__name__}: copy between envs of one task")
+        setattr(owners[type(src_obj)], name, copy.deepcopy(getattr(src_obj, name)))
 
 
 def flatten_observation(observation: Mapping[str, Any]) -> np.ndarray:
