@@ -14,11 +14,11 @@ from lerobot_fbwm.bench.presets import task_observations, task_spec
 from lerobot_fbwm.envs import spec as env_spec
 from tests.test_bench_seeds import SMALL, _refusal
 
-TASK = "metaworld:reach-v3"
+TASK = "metaworld:coffee-button-v3"
 # MetaWorld's 500-step episodes would make every failed test episode of a 2-step policy 500 steps long;
-# the bench's own episodes are MetaWorld's, this CI run caps them where the varied reach expert still
-# succeeds (46-89 steps scripted, slower varied).
-EPISODE_CAP = 120
+# the bench's own episodes are MetaWorld's, this CI run caps them where the expert of this task still
+# succeeds (27-35 steps, docs/envs.md).
+EPISODE_CAP = 60
 
 
 def test_metaworld_tasks_resolve_and_bad_names_are_refused(tmp_path):
@@ -41,7 +41,7 @@ def metaworld_bench(tmp_path_factory):
     argv = [a for a in SMALL if not a.startswith("--task=")]
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(env_spec, "METAWORLD_MAX_EPISODE_STEPS", EPISODE_CAP)
-        results = run_bench([*argv, f"--task={TASK}", "--demo_style=varied", f"--output_dir={output_dir}"])
+        results = run_bench([*argv, f"--task={TASK}", f"--output_dir={output_dir}"])
     return output_dir, results
 
 
@@ -51,13 +51,13 @@ def test_the_tiny_bench_runs_on_a_metaworld_task(metaworld_bench):
     saved = json.loads((output_dir / "results.json").read_text())
     assert saved["task"] == TASK
     assert saved["config"]["env"]["ood"] == {
-        "task": "reach-v3",
+        "task": "coffee-button-v3",
         "joint_noise_std": 0.1,
         "obs_type": "state",
         "scene": "mt1",
     }
     demos = saved["config"]["demos"]
-    assert demos["kept"] == 2 and demos["demo_style"] == "varied" and demos["expert_success_rate"] > 0.5
+    assert demos["kept"] == 2 and demos["expert_success_rate"] > 0.5
     assert set(saved["methods"]) == {"base", "std_guidance", "feedback_wm", "ours"}
     for method in saved["methods"].values():
         assert method["id"]["episodes"] == method["ood"]["episodes"] == 2
