@@ -210,7 +210,7 @@ def aggregate_row(results: Mapping[str, Any], first_seed: Mapping[str, Any]) -> 
         outcome = f"{100 * versus['difference']:+.0f} points (p = {versus['p_value']:.2g})"
     base = results["methods"]["base"]
     return [
-        results["task"],
+        first_seed["task"],
         regime(first_seed, seeds=len(results["train_seeds"])),
         f"{_pooled_text(base['id'])} / {_pooled_text(base['ood'])}",
         f"{label}: {_pooled(best['id']):.2f} / {_pooled_text(best['ood'])} "

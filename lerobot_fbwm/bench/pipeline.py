@@ -48,12 +48,12 @@ from lerobot_fbwm.bench.presets import (
     DEMO_SEED,
     ONLINE_SEED,
     ROLLOUT_SEED,
-    TASKS,
     TEST_SEED,
     VALIDATION_SEED,
     WORLD_MODEL_DATA_SEED,
     BenchPreset,
     task_observations,
+    task_spec,
 )
 from lerobot_fbwm.bench.schema import (
     SCHEMA_VERSION,
@@ -101,15 +101,20 @@ PROBE_DESCRIPTION = (
 )
 
 
-def make_env_config(task: str, joint_noise_std: float, image_size: int | None = None, scene: str = "wide"):
-    """The env config of a bench task; ``image_size`` replaces an image task's camera size."""
+def make_env_config(
+    task: str, joint_noise_std: float, image_size: int | None = None, scene: str | None = None
+):
+    """The env config of a bench task; ``image_size`` replaces an image task's camera size, ``scene`` the
+    task's default scene."""
     from lerobot.envs.configs import EnvConfig
 
-    spec = dict(TASKS[task])
+    spec = task_spec(task)
     env_cls = EnvConfig.get_choice_class(spec.pop("type"))
     if image_size is not None and task_observations(task) == "images":
         spec["image_size"] = image_size
-    return env_cls(**spec, joint_noise_std=joint_noise_std, scene=scene)
+    if scene is not None:
+        spec["scene"] = scene
+    return env_cls(**spec, joint_noise_std=joint_noise_std)
 
 
 def package_versions() -> dict[str, str]:
@@ -251,8 +256,7 @@ class Benchmark:
         command: str,
         progress: bool = True,
     ):
-        if task not in TASKS:
-            raise ValueError(f"Unknown task {task!r}; choose one of {sorted(TASKS)}.")
+        spec = task_spec(task)  # validates
         if task_observations(task) == "images" and preset.image_policy_flags:
             preset = preset.with_overrides(policy_flags=[*preset.policy_flags, *preset.image_policy_flags])
         self.task, self.preset_name, self.preset = task, preset_name, preset
@@ -277,7 +281,6 @@ class Benchmark:
             setting: make_env_config(task, noise, preset.image_size, preset.scene)
             for setting, noise in (("id", 0.0), ("ood", preset.ood_joint_noise_std))
         }
-        spec = TASKS[task]
         self.phase_classifier = phase_classifier(spec["type"], spec["task"])
         self.methods = methods_to_run(preset.rollout_baselines)
         self.stages = StageRunner(self.output_dir, self.stage_plan())
@@ -359,7 +362,7 @@ class Benchmark:
             "observations": task_observations(self.task),
             "num_demos": demos["kept"],
             "demo_style": demos["demo_style"],
-            "scene": self.preset.scene,
+            "scene": self.envs["id"].scene,
             "ood_joint_noise_std": self.preset.ood_joint_noise_std,
         }
 
