@@ -11,9 +11,10 @@ from pathlib import Path
 import pytest
 
 from lerobot_fbwm.bench import schema
-from lerobot_fbwm.bench.pipeline import Benchmark, StageRunner
+from lerobot_fbwm.bench.pipeline import Benchmark
 from lerobot_fbwm.bench.presets import PRESETS
 from lerobot_fbwm.bench.report import write_report
+from lerobot_fbwm.bench.stages import Stage, StageRunner
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
 COMMITTED = sorted(RESULTS.glob("*/results.json"))
@@ -118,20 +119,24 @@ def _evaluation_stage() -> dict:
 
 
 def test_a_stage_cached_by_an_older_bench_is_refused_with_how_to_rerun_it(tmp_path):
-    runner = StageRunner(tmp_path, ["eval_base_id", "eval_base_ood"])
+    stage = Stage("eval_base_id", lambda r: pytest.fail("a cached stage does not run"))
+    runner = StageRunner(tmp_path, [stage])
     stale = _evaluation_stage()
     del stale["visited_distance"]  # what an evaluation cached before that key existed holds
     (runner.dir / "eval_base_id.json").write_text(json.dumps({"result": stale, "seconds": 1.0}))
     with pytest.raises(schema.SchemaError, match=r"visited_distance.*delete .*eval_base_id\.json"):
-        runner.run("eval_base_id", lambda: pytest.fail("a cached stage does not run"))
+        runner.run(stage)
 
 
 def test_a_complete_unversioned_stage_is_read_and_new_stages_are_versioned(tmp_path):
-    runner = StageRunner(tmp_path, ["eval_base_id", "train_fbwm"])
+    stages = [
+        Stage("eval_base_id", lambda r: pytest.fail("a cached stage does not run")),
+        Stage("train_fbwm", lambda r: "checkpoint"),
+    ]
+    runner = StageRunner(tmp_path, stages)
     complete = _evaluation_stage()
     (runner.dir / "eval_base_id.json").write_text(json.dumps({"result": complete, "seconds": 1.0}))
-    assert runner.run("eval_base_id", lambda: pytest.fail("a cached stage does not run")) == complete
-    assert runner.run("train_fbwm", lambda: "checkpoint") == "checkpoint"
+    assert runner.run_all() == {"eval_base_id": complete, "train_fbwm": "checkpoint"}
     record = json.loads((runner.dir / "train_fbwm.json").read_text())
     assert record["schema_version"] == schema.SCHEMA_VERSION
 
@@ -139,32 +144,29 @@ def test_a_complete_unversioned_stage_is_read_and_new_stages_are_versioned(tmp_p
 def test_a_stage_scratch_folder_outlives_a_failed_run_and_goes_with_the_record(tmp_path):
     # A Monte-Carlo stage keeps its finished rows in a scratch folder: a run cut off keeps them for the
     # resume, and once the stage's record exists they go, so that deleting the record recomputes it.
-    runner = StageRunner(tmp_path, ["oracle_mc_id"])
-    scratch = runner.dir / "oracle_mc_id.rows"
+    scratch = tmp_path / "stages" / "oracle_mc_id.rows"
 
-    def cut_off() -> None:
-        scratch.mkdir()
+    def cut_off(upstream) -> None:
         (scratch / "rank_mc_oracle.json").write_text("{}")
         raise KeyboardInterrupt
 
+    def resume(upstream) -> dict:
+        assert (scratch / "rank_mc_oracle.json").exists()  # the same inputs: the kept row is kept
+        return {"rows": 2}
+
     with pytest.raises(KeyboardInterrupt):
-        runner.run("oracle_mc_id", cut_off, scratch=scratch)
+        StageRunner(tmp_path, [Stage("oracle_mc_id", cut_off, scratch=scratch)]).run_all()
     assert (scratch / "rank_mc_oracle.json").exists()
-    assert not (runner.dir / "oracle_mc_id.json").exists()
-    resumed = StageRunner(tmp_path, ["oracle_mc_id"])
-    assert resumed.run("oracle_mc_id", lambda: {"rows": 2}, scratch=scratch) == {"rows": 2}
+    assert not (tmp_path / "stages" / "oracle_mc_id.json").exists()
+    resumed = StageRunner(tmp_path, [Stage("oracle_mc_id", resume, scratch=scratch)])
+    assert resumed.run_all() == {"oracle_mc_id": {"rows": 2}}
     assert not scratch.exists()
-    assert json.loads((runner.dir / "oracle_mc_id.json").read_text())["result"] == {"rows": 2}
+    assert json.loads((resumed.dir / "oracle_mc_id.json").read_text())["result"] == {"rows": 2}
 
 
-def test_the_progress_total_is_the_declared_plan_and_the_run_keeps_to_it(tmp_path):
+def test_the_progress_total_is_the_declared_plan(tmp_path):
     for name, preset in PRESETS.items():
         bench = Benchmark("fetch_pick_place", name, preset, tmp_path / name, "test", progress=False)
         plan = bench.stage_plan()
-        assert bench.stages.total == len(plan) and plan[0] == "collect_demos"
-    runner = StageRunner(tmp_path / "plan", ["collect_demos"])
-    with pytest.raises(RuntimeError, match="stage plan has 'collect_demos'"):
-        runner.run("train_fbwm", lambda: None)
-    runner.run("collect_demos", lambda: {})
-    with pytest.raises(RuntimeError, match="the end of the plan"):
-        runner.run("train_fbwm", lambda: None)
+        declared = [s.name for s in bench.declared_stages() if s.enabled]
+        assert bench.stages.total == len(plan) and plan == declared and plan[0] == "collect_demos"

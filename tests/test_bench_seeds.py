@@ -1,10 +1,13 @@
 """``lerobot-fbwm-bench --train_seeds``: one complete run per training seed in ``seed_<k>/`` (each
 ``lerobot-train --seed=k``), resumed per seed, and the aggregate at the top. The end-to-end tests share
-one seconds-scale bench: first ``--train_seeds=[0]``, then ``--train_seeds=[0,1]`` in the same directory."""
+one seconds-scale bench: first ``--train_seeds=[0]``, then ``--train_seeds=[0,1]`` in the same directory;
+a copy of its seed-0 run is re-run with other test episodes and another tuning grid (the stage cache)."""
 
 from __future__ import annotations
 
 import json
+import re
+import shutil
 from pathlib import Path
 
 import pytest
@@ -144,3 +147,52 @@ def test_rerunning_with_more_seeds_skips_the_finished_seeds_stages(seeded_bench)
     assert not _ran(resumed)
     # Seed 1 ran every stage once.
     assert _ran((output_dir / "seed_1" / "stage_log.txt").read_text()) == _ran(log_after_first)
+
+
+@pytest.mark.slow
+def test_a_rerun_with_other_test_episodes_and_grid_reruns_tuning_and_evaluation_only(
+    seeded_bench, tmp_path, capsys
+):
+    output_dir = seeded_bench[0]
+    copy = tmp_path / "rerun"
+    shutil.copytree(output_dir / "seed_0", copy)
+    before = json.loads((copy / "results.json").read_text())
+    changed = [flag for flag in SMALL if not flag.startswith(("--eval_episodes=", "--guidance_strengths="))]
+    capsys.readouterr()
+    results = run_bench(
+        [
+            *changed,
+            "--eval_episodes=3",
+            "--guidance_strengths=[0,0.2]",
+            "--train_seed=0",
+            f"--output_dir={copy}",
+        ]
+    )
+    out = capsys.readouterr().out
+    rerun = dict(re.findall(r"\] (\S+): inputs changed \(([^)]*)\), re-running", out))
+    skipped = set(re.findall(r"\] (\S+): done earlier, skipped", out))
+    # Collection, training and the policy's calibration are read back; what reads the test episodes or
+    # the tuning re-runs, and says why.
+    assert skipped == {"collect_demos", "train_fbwm", "calibrate_own_rollouts"}
+    evaluations = {
+        f"eval_{m}_{s}" for m in ("base", "std_guidance", "feedback_wm", "ours") for s in ("id", "ood")
+    }
+    assert set(rerun) == {
+        "tune_guidance",
+        "oracle_id",
+        "oracle_ood",
+        "oracle_mc_id",
+        "oracle_mc_ood",
+        *evaluations,
+    }
+    assert rerun["tune_guidance"] == "guidance_strengths"
+    assert rerun["eval_base_id"] == "eval_episodes, tune_guidance"
+    assert not re.search(r"\] \S+: running", out)
+    # The report agrees with its config: 3 test episodes per row, the new grid.
+    assert before["methods"]["base"]["ood"]["episodes"] == 2
+    assert results["config"]["preset"]["eval_episodes"] == 3
+    for method in results["methods"].values():
+        assert method["id"]["episodes"] == method["ood"]["episodes"] == 3
+    for tuning in results["tuning"]["methods"].values():
+        assert [point["guidance_step"] for point in tuning["grid"]] == [0.0, 0.2]
+    assert results["oracle"]["rank_oracle"]["ood"]["episodes"] == 3  # oracle_episodes None: every test seed

@@ -1,17 +1,20 @@
 """The benchmark pipeline: demos -> train -> (rollout baselines) -> tune -> evaluate -> report.
 
-Every stage writes ``stages/<name>.json`` in the output directory when it finishes; a re-run skips
-finished stages, so an interrupted benchmark resumes where it stopped.
+The run is one declared list of stages (``Benchmark.declared_stages``): each names the preset fields and
+the upstream stages it reads, and writes ``stages/<name>.json`` in the output directory when it
+finishes. A re-run skips a finished stage whose inputs are unchanged and re-runs one whose inputs
+changed, with everything downstream of it (``bench/stages.py``), so an interrupted benchmark resumes
+where it stopped and a changed flag never leaves a stale row behind.
 """
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import platform
 import shutil
-import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -52,16 +55,23 @@ from lerobot_fbwm.bench.presets import (
     TASKS,
     TEST_SEED,
     VALIDATION_SEED,
+    VALUE_SEED,
     WORLD_MODEL_DATA_SEED,
     BenchPreset,
     task_observations,
 )
-from lerobot_fbwm.bench.schema import (
-    SCHEMA_VERSION,
-    BenchResults,
-    check_results,
-    check_stage,
-    write_json_atomically,
+from lerobot_fbwm.bench.schema import SCHEMA_VERSION, BenchResults, check_results
+from lerobot_fbwm.bench.stages import (
+    BASE_STAGES,
+    EVAL_FIELDS,
+    MC_FIELDS,
+    ORACLE_FIELDS,
+    RETRAIN_FIELDS,
+    TRAIN_FIELDS,
+    TUNE_FIELDS,
+    PresetView,
+    Stage,
+    StageRunner,
 )
 from lerobot_fbwm.bench.stats import (
     mcnemar_exact,
@@ -72,7 +82,7 @@ from lerobot_fbwm.bench.stats import (
 )
 from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy
 from lerobot_fbwm.bench.tuning import coordinate_search, search_size
-from lerobot_fbwm.bench.value_rows import ValueStages, value_baseline_stage_names, value_stage_names
+from lerobot_fbwm.bench.value_rows import ValueStages
 from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
 from lerobot_fbwm.envs.phases import phase_classifier
 from lerobot_fbwm.rollouts import (
@@ -121,61 +131,6 @@ def package_versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             versions[name] = "not installed"
     return versions
-
-
-class StageRunner:
-    """Runs the declared stages (``plan``: their names in order, a name once per run) once each; results
-    are cached as JSON so re-runs resume, and a cached stage in another schema is refused
-    (``schema.check_stage``)."""
-
-    def __init__(self, output_dir: Path, plan: list[str]):
-        self.dir = output_dir / "stages"
-        self.dir.mkdir(parents=True, exist_ok=True)
-        self.log_path = output_dir / "stage_log.txt"
-        self.plan = plan
-        self.count = 0
-        self.durations: dict[str, float] = {}
-
-    @property
-    def total(self) -> int:
-        return len(self.plan)
-
-    def run(self, name: str, fn: Callable[[], Any], scratch: Path | None = None) -> Any:
-        """Stage ``name``'s result: the cached record's, or ``fn()``'s, cached. ``scratch`` is a folder
-        the stage keeps partial work in while it runs (a Monte-Carlo stage's finished rows); it goes once
-        the record is written, so that deleting the record recomputes the stage, as ``check_stage`` says."""
-        # The progress total is the plan's length: a stage run out of the plan would make it wrong.
-        if self.count >= len(self.plan) or self.plan[self.count] != name:
-            expected = self.plan[self.count] if self.count < len(self.plan) else "the end of the plan"
-            raise RuntimeError(f"Stage {name!r} runs where the bench's stage plan has {expected!r}.")
-        self.count += 1
-        path = self.dir / f"{name}.json"
-        prefix = f"[stage {self.count}/{self.total}] {name}"
-        if path.exists():
-            record = json.loads(path.read_text())
-            check_stage(name, record, path)
-            self._log(f"{prefix}: done earlier, skipped")
-        else:
-            self._log(f"{prefix}: running")
-            start = time.perf_counter()
-            result = fn()
-            record = {
-                "result": result,
-                "seconds": time.perf_counter() - start,
-                "schema_version": SCHEMA_VERSION,
-            }
-            write_json_atomically(path, record)
-            if scratch is not None:
-                shutil.rmtree(scratch, ignore_errors=True)
-            self._log(f"{prefix}: finished in {record['seconds']:.1f} s")
-        self.durations[name] = record["seconds"]
-        return record["result"]
-
-    def _log(self, line: str) -> None:
-        stamped = f"{time.strftime('%H:%M:%S')} {line}"
-        print(stamped, flush=True)
-        with self.log_path.open("a") as handle:
-            handle.write(stamped + "\n")
 
 
 def checkpoint_dirs(train_dir: Path) -> list[Path]:
@@ -242,6 +197,11 @@ def calibrated_one_step(result: EpisodeBatchResult, memory: Any) -> dict[str, An
     }
 
 
+def ours_settings(results: Mapping[str, Any]) -> dict[str, Any]:
+    """The guidance settings tuned for Ours (``tune_guidance``'s): those of every ranked row."""
+    return results["tune_guidance"]["methods"]["ours"]["chosen"]
+
+
 class Benchmark:
     def __init__(
         self,
@@ -261,10 +221,6 @@ class Benchmark:
         self.output_dir.mkdir(parents=True, exist_ok=True)
         self.command = command
         self.progress = progress
-        self.validation_seeds = list(range(VALIDATION_SEED, VALIDATION_SEED + preset.validation_episodes))
-        self.test_seeds = list(range(TEST_SEED, TEST_SEED + preset.eval_episodes))
-        self.oracle_seeds = self.test_seeds[: preset.oracle_episodes or preset.eval_episodes]
-        self.mc_seeds = self.test_seeds[: preset.mc_episodes or len(self.oracle_seeds)]
         unknown = sorted(set(preset.mc_rows) - set(MC_ROWS))
         if preset.mc_oracle and (unknown or not preset.mc_rows):
             raise ValueError(
@@ -279,40 +235,265 @@ class Benchmark:
         spec = TASKS[task]
         self.phase_classifier = phase_classifier(spec["type"], spec["task"])
         self.methods = methods_to_run(preset.rollout_baselines)
-        self.stages = StageRunner(self.output_dir, self.stage_plan())
+        self.value_stages = ValueStages(self)
+        self.stages = StageRunner(
+            self.output_dir, self.declared_stages(), self.context(), preset, self.reading
+        )
+
+    # The seeds follow from the preset (read through a stage's ``PresetView``, so they enter its inputs).
+    @property
+    def validation_seeds(self) -> list[int]:
+        return list(range(VALIDATION_SEED, VALIDATION_SEED + self.preset.validation_episodes))
+
+    @property
+    def test_seeds(self) -> list[int]:
+        return list(range(TEST_SEED, TEST_SEED + self.preset.eval_episodes))
+
+    @property
+    def oracle_seeds(self) -> list[int]:
+        return self.test_seeds[: self.preset.oracle_episodes or self.preset.eval_episodes]
+
+    @property
+    def mc_seeds(self) -> list[int]:
+        return self.test_seeds[: self.preset.mc_episodes or len(self.oracle_seeds)]
+
+    def context(self) -> dict[str, Any]:
+        """What every stage reads besides its preset fields and upstream records, part of every stage's
+        inputs: the task, its env configs (scene, joint noise, camera size, ...) and the seed ranges."""
+        return {
+            "task": self.task,
+            "envs": {s: {"type": c.type, **dataclasses.asdict(c)} for s, c in self.envs.items()},
+            "seeds": {
+                "demo": DEMO_SEED,
+                "rollout": ROLLOUT_SEED,
+                "calibration": CALIBRATION_SEED,
+                "world_model_data": WORLD_MODEL_DATA_SEED,
+                "online": ONLINE_SEED,
+                "online_unperturbed_share": ONLINE_UNPERTURBED_SHARE,
+                "value": VALUE_SEED,
+                "validation": VALIDATION_SEED,
+                "test": TEST_SEED,
+            },
+        }
+
+    @contextmanager
+    def reading(self, view: PresetView) -> Iterator[None]:
+        """Inside the block the bench's preset is ``view`` (a stage's declared fields)."""
+        full, self.preset = self.preset, view
+        try:
+            yield
+        finally:
+            self.preset = full
 
     def stage_plan(self) -> list[str]:
-        """Every stage ``run`` runs, in order, for this preset: the progress total and the check that
-        ``run`` keeps to it (``StageRunner``)."""
+        """The stages this run runs, in order (``declared_stages``, the enabled ones): the progress total."""
+        return self.stages.plan
+
+    def declared_stages(self) -> list[Stage]:
+        """Every stage of the bench, in the order it runs, with what it reads and whether it runs here."""
         p = self.preset
-        plan = ["collect_demos"]
-        plan += ["collect_wm_data", "merge_wm_data"] if p.wm_data_episodes else []
-        plan += ["train_fbwm", "calibrate_own_rollouts"]
-        if p.rollout_baselines:
-            baselines = rollout_baselines()
-            plan.append("record_rollouts")
-            plan += [
-                stage
-                for which, stage in MERGE_STAGES.items()
-                if any(m.retraining.data == which for m in baselines)
-            ]
-            plan += [f"train_{m.name}" for m in baselines]
-            plan += [f"calibrate_{m.name}" for m in baselines if m.retraining.calibrate_on_demos]
-        plan.append("tune_guidance")
-        plan += [f"eval_{m.name}_{s}" for m in self.methods for s in ("id", "ood")]
-        plan += ["oracle_id", "oracle_ood"]
-        variants = []
-        if p.online_rounds:
-            plan.append("online_wm")
-            variants.append("online")
-        if p.ensemble_members > 1:
-            plan += ["train_wm_ensemble", "calibrate_wm_ensemble"]
-            variants.append("ensemble")
-        plan += [f"oracle_{v}_{s}" for v in variants for s in ("id", "ood")]
-        plan += value_stage_names() if p.value_episodes else []
-        plan += ["oracle_mc_id", "oracle_mc_ood"] if p.mc_oracle else []
-        plan += value_baseline_stage_names() if p.value_episodes and p.value_baselines else []
-        return plan
+        # The base policy's training data.
+        data = "merge_wm_data" if p.wm_data_episodes else "collect_demos"
+        demos, tuning = "collect_demos", "tune_guidance"
+        stages = [
+            Stage(demos, lambda r: self.collect_demos(), ("num_demos", "demo_style")),
+            Stage(
+                "collect_wm_data",
+                lambda r: self.collect_world_model_data(r[demos]),
+                ("wm_data_episodes", "wm_data_noise"),
+                (demos,),
+                enabled=bool(p.wm_data_episodes),
+            ),
+            Stage(
+                "merge_wm_data",
+                lambda r: self.merge_world_model_data(r[demos], r["collect_wm_data"]),
+                after=(demos, "collect_wm_data"),
+                enabled=bool(p.wm_data_episodes),
+            ),
+            Stage("train_fbwm", lambda r: self.train_base(r[data]), TRAIN_FIELDS, (data,)),
+            Stage(
+                "calibrate_own_rollouts",
+                lambda r: self.calibrate_own_rollouts(r["train_fbwm"]),
+                ("calibration_episodes", "eval_batch_size"),
+                ("train_fbwm",),
+            ),
+            *self.rollout_baseline_stages(),
+            Stage(tuning, lambda r: self.tune(r["train_fbwm"]), TUNE_FIELDS, BASE_STAGES),
+        ]
+        for method in self.methods:
+            checkpoint = self.checkpoint_stages(method)
+            for setting in ("id", "ood"):
+                stages.append(
+                    Stage(
+                        f"eval_{method.name}_{setting}",
+                        lambda r, m=method, c=checkpoint[0], s=setting: self.evaluate_method(
+                            r[c], m, r[tuning]["methods"][m.settings_from]["chosen"], s
+                        ),
+                        EVAL_FIELDS,
+                        (*checkpoint, tuning),
+                    )
+                )
+        # Ranked with the settings tuned for Ours (its beta and gain shape the learned energy).
+        stages += [
+            Stage(
+                f"oracle_{setting}",
+                lambda r, s=setting: self.evaluate_oracle(r["train_fbwm"], ours_settings(r), s),
+                ORACLE_FIELDS,
+                (*BASE_STAGES, tuning),
+            )
+            for setting in ("id", "ood")
+        ]
+        stages += self.world_model_variant_stages(data)
+        stages += self.value_stages.stages()
+        # On the value checkpoint where there is one: the same policy, and V's ranking of the very
+        # candidates the lookahead scores.
+        mc_checkpoint = ("train_value_mixed",) if p.value_episodes else ()
+        stages += [
+            Stage(
+                f"oracle_mc_{setting}",
+                lambda r, s=setting: self.evaluate_mc_oracle(
+                    r[mc_checkpoint[0]] if mc_checkpoint else r["train_fbwm"], ours_settings(r), s
+                ),
+                MC_FIELDS,
+                (*BASE_STAGES, *mc_checkpoint, tuning),
+                enabled=p.mc_oracle,
+                scratch=self.mc_row_dir(setting),
+            )
+            for setting in ("id", "ood")
+        ]
+        # After the Monte-Carlo rows: the longest stages come last.
+        return stages + self.value_stages.baseline_stages()
+
+    def checkpoint_stages(self, method: Method) -> tuple[str, ...]:
+        """The stages that make ``method``'s checkpoint, the one whose result is its path first."""
+        if method.checkpoint == BASE_CHECKPOINT:
+            return BASE_STAGES
+        calibrated = (f"calibrate_{method.name}",) if method.retraining.calibrate_on_demos else ()
+        return (f"train_{method.name}", *calibrated)
+
+    def rollout_baseline_stages(self) -> list[Stage]:
+        """The rollout-data baselines (``--rollout_baselines``): rollouts of the base policy's intermediate
+        checkpoints, the augmented data sets, each baseline's training and its demo-only memory."""
+        enabled = bool(self.preset.rollout_baselines)
+        baselines = rollout_baselines()
+        merges = {
+            which: stage
+            for which, stage in MERGE_STAGES.items()
+            if any(m.retraining.data == which for m in baselines)
+        }
+        stages = [
+            Stage(
+                "record_rollouts",
+                lambda r: self.record_rollouts(self.intermediate_checkpoints(r["train_fbwm"])),
+                ("rollout_checkpoints", "rollout_episodes", "eval_batch_size"),
+                BASE_STAGES,
+                enabled,
+            ),
+            *(
+                Stage(
+                    stage,
+                    lambda r, which=which: self.merge(r["collect_demos"], r["record_rollouts"], which),
+                    after=("collect_demos", "record_rollouts"),
+                    enabled=enabled,
+                )
+                for which, stage in merges.items()
+            ),
+        ]
+        # Each baseline starts from the final base checkpoint (policy and world model) and trains
+        # `retrain_steps` more on its augmented set, so it never gets less training than Base.
+        stages += [
+            Stage(
+                f"train_{m.name}",
+                lambda r, m=m: self.train_baseline(m, r[MERGE_STAGES[m.retraining.data]], r["train_fbwm"]),
+                RETRAIN_FIELDS,
+                (MERGE_STAGES[m.retraining.data], *BASE_STAGES),
+                enabled,
+            )
+            for m in baselines
+        ]
+        # Guidance pulls towards *expert* latents: rebuild those memories from the demos alone.
+        stages += [
+            Stage(
+                f"calibrate_{m.name}",
+                lambda r, m=m: calibrate_on_demos(r[f"train_{m.name}"], r["collect_demos"]),
+                after=(f"train_{m.name}", "collect_demos"),
+                enabled=enabled and m.retraining.calibrate_on_demos,
+            )
+            for m in baselines
+        ]
+        return stages
+
+    def world_model_variant_stages(self, data: str) -> list[Stage]:
+        """The world-model variants (``online``, ``ensemble``) and their decomposition rows."""
+        p, tuning = self.preset, "tune_guidance"
+        online, ensemble = bool(p.online_rounds), p.ensemble_members > 1
+        stages = [
+            Stage(
+                "online_wm",
+                lambda r: self.online_world_model(
+                    r["train_fbwm"],
+                    r[data],
+                    oracle_guidance(
+                        ORACLE_ROWS["rank_wm_wide"],
+                        ours_settings(r),
+                        self.preset.oracle_candidates,
+                        self.preset.oracle_candidate_noise,
+                    ),
+                ),
+                (
+                    "oracle_candidates",
+                    "oracle_candidate_noise",
+                    "online_rounds",
+                    "online_episodes",
+                    "online_steps",
+                    "batch_size",
+                    "eval_batch_size",
+                    "calibration_episodes",
+                    "train_seed",
+                ),
+                (*BASE_STAGES, data, tuning),
+                online,
+            ),
+            Stage(
+                "train_wm_ensemble",
+                lambda r: self.train_ensemble(r["train_fbwm"], r[data]),
+                ("ensemble_members", "ensemble_steps", "train_steps", "batch_size", "train_seed"),
+                (*BASE_STAGES, data),
+                ensemble,
+            ),
+            Stage(
+                "calibrate_wm_ensemble",
+                lambda r: self.calibrate_own_rollouts(r["train_wm_ensemble"]),
+                ("calibration_episodes", "eval_batch_size"),
+                ("train_wm_ensemble",),
+                ensemble,
+            ),
+        ]
+        stages += [
+            Stage(
+                f"oracle_online_{setting}",
+                lambda r, s=setting: self.evaluate_oracle(
+                    r["online_wm"]["checkpoint"], ours_settings(r), s, VARIANT_ROWS
+                ),
+                ORACLE_FIELDS,
+                ("online_wm", tuning),
+                online,
+            )
+            for setting in ("id", "ood")
+        ]
+        stages += [
+            Stage(
+                f"oracle_ensemble_{setting}",
+                lambda r, s=setting: self.evaluate_oracle(
+                    r["train_wm_ensemble"], {**ours_settings(r), **self.ensemble_fields()}, s, VARIANT_ROWS
+                ),
+                (*ORACLE_FIELDS, "ensemble_penalty", "ensemble_gate"),
+                ("train_wm_ensemble", "calibrate_wm_ensemble", tuning),
+                ensemble,
+            )
+            for setting in ("id", "ood")
+        ]
+        return stages
 
     # ---------------------------------------------------------------- stages
     def _collect(self, name: str, episodes: int, seed: int, **options: Any) -> tuple[str, Path, Any]:
@@ -609,34 +790,27 @@ class Benchmark:
         return {"rows": found, "state_copy_max_deviation": deviation}
 
     # ---------------------------------------------------------------- world-model variants
-    def world_model_variants(
-        self, final: str, training_data: dict[str, Any], settings: dict
-    ) -> tuple[dict[str, tuple[str, dict]], dict[str, Any]]:
-        """The variants' checkpoints and the guidance fields their rows add, and what their stages
-        measured (``wm_variants`` in results.json)."""
-        p, run = self.preset, self.stages.run
-        variants: dict[str, tuple[str, dict]] = {}
-        summaries: dict[str, Any] = {}
+    def ensemble_fields(self) -> dict[str, Any]:
+        """The guidance fields the ensemble's rows add: its disagreement penalty and gate."""
+        return {
+            "disagreement_penalty": self.preset.ensemble_penalty,
+            "disagreement_gate": self.preset.ensemble_gate,
+        }
+
+    def world_model_variants(self, results: Mapping[str, Any]) -> dict[str, Any]:
+        """What the variants' stages measured (``wm_variants`` in results.json)."""
+        p, summaries = self.preset, {}
         if p.online_rounds:
-            guidance = oracle_guidance(
-                ORACLE_ROWS["rank_wm_wide"], settings, p.oracle_candidates, p.oracle_candidate_noise
-            )
-            online = run("online_wm", lambda: self.online_world_model(final, training_data, guidance))
-            variants["online"] = (online["checkpoint"], {})
-            summaries["online"] = online
+            summaries["online"] = results["online_wm"]
         if p.ensemble_members > 1:
-            ensemble = run("train_wm_ensemble", lambda: self.train_ensemble(final, training_data))
-            calibration = run("calibrate_wm_ensemble", lambda: self.calibrate_own_rollouts(ensemble))
-            fields = {"disagreement_penalty": p.ensemble_penalty, "disagreement_gate": p.ensemble_gate}
-            variants["ensemble"] = (ensemble, fields)
             summaries["ensemble"] = {
-                "checkpoint": ensemble,
+                "checkpoint": results["train_wm_ensemble"],
                 "members": p.ensemble_members,
                 "steps": p.ensemble_steps or p.train_steps,
-                **fields,
-                "calibration": calibration,
+                **self.ensemble_fields(),
+                "calibration": results["calibrate_wm_ensemble"],
             }
-        return variants, summaries
+        return summaries
 
     def online_world_model(self, checkpoint: str, training_data: dict[str, Any], guidance: dict) -> dict:
         """``lerobot-fbwm-online-wm``'s rounds: rank_wm_wide's guided rollouts on their own seeds (half ID,
@@ -692,134 +866,74 @@ class Benchmark:
             return self._run()
 
     def _run(self) -> dict[str, Any]:
-        p, run = self.preset, self.stages.run
-        demos = run("collect_demos", self.collect_demos)
-        training_data, training_flags = demos, []
-        if p.wm_data_episodes:
-            world_model = run("collect_wm_data", lambda: self.collect_world_model_data(demos))
-            training_data = run("merge_wm_data", lambda: self.merge_world_model_data(demos, world_model))
-            training_flags = [
-                f"--policy.world_model_only_from_episode={training_data['world_model_only_from_episode']}"
-            ]
-        train_dir = self.output_dir / "train" / "fbwm"
-        final = str(
-            run(
-                "train_fbwm",
-                lambda: str(
-                    train_policy(
-                        (training_data["repo_id"], Path(training_data["root"])),
-                        train_dir,
-                        p.train_steps,
-                        p,
-                        training_flags,
-                    )
-                ),
-            )
-        )
-        checkpoints = {BASE_CHECKPOINT: final}
-        # The OOD gate and the calibrated feedback gain from the base policy's own unguided rollouts.
-        calibration = run("calibrate_own_rollouts", lambda: self.calibrate_own_rollouts(final))
-
-        if p.rollout_baselines:
-            # The first ``rollout_checkpoints`` saves before the final one (bench/training_runs.py).
-            saved = checkpoint_dirs(train_dir)[:-1][: p.rollout_checkpoints]
-            intermediate = [str(c) for c in saved] or [final]
-            rollouts = run("record_rollouts", lambda: self.record_rollouts(intermediate))
-            augmented = {
-                which: run(stage, lambda which=which: self.merge(demos, rollouts, which))
-                for which, stage in MERGE_STAGES.items()
-                if any(m.retraining.data == which for m in rollout_baselines())
-            }
-            # Each baseline starts from the final base checkpoint (policy and world model) and trains
-            # `retrain_steps` more on its augmented set, so it never gets less training than Base.
-            steps = p.retrain_steps or p.train_steps
-            warm_start = [f"--policy.base_policy_path={final}", "--policy.load_base_world_model=true"]
-            for method in rollout_baselines():
-                data, out = augmented[method.retraining.data], self.output_dir / "train" / method.name
-                extra = [*warm_start, *method.retraining.flags]
-                checkpoints[method.name] = str(
-                    run(
-                        f"train_{method.name}",
-                        lambda data=data, out=out, extra=extra: str(
-                            train_policy((data["repo_id"], Path(data["root"])), out, steps, p, extra)
-                        ),
-                    )
-                )
-            # Guidance pulls towards *expert* latents: rebuild those memories from the demos alone.
-            for method in rollout_baselines():
-                if method.retraining.calibrate_on_demos:
-                    run(
-                        f"calibrate_{method.name}",
-                        lambda c=checkpoints[method.name]: calibrate_on_demos(c, demos),
-                    )
-
-        tuning = run("tune_guidance", lambda: self.tune(final))
-        evaluations: dict[tuple[str, str], dict[str, Any]] = {}
-        for method in self.methods:
-            checkpoint = checkpoints[method.checkpoint]
-            chosen = tuning["methods"][method.settings_from]["chosen"]
-            for setting in ("id", "ood"):
-                evaluations[(method.name, setting)] = run(
-                    f"eval_{method.name}_{setting}",
-                    lambda m=method, c=checkpoint, s=setting, g=chosen: self.evaluate_method(c, m, g, s),
-                )
-        # Ranked with the settings tuned for Ours (its beta and gain shape the learned energy).
-        oracle_settings = tuning["methods"]["ours"]["chosen"]
-        oracle = {
-            setting: run(
-                f"oracle_{setting}", lambda s=setting: self.evaluate_oracle(final, oracle_settings, s)
-            )
+        p, results = self.preset, self.stages.run_all()
+        evaluations = {
+            (m.name, setting): results[f"eval_{m.name}_{setting}"]
+            for m in self.methods
             for setting in ("id", "ood")
         }
-        variants, variant_summaries = self.world_model_variants(final, training_data, oracle_settings)
-        for variant, (checkpoint, fields) in variants.items():
+        oracle = {
+            setting: {**results[f"oracle_{setting}"], "rows": dict(results[f"oracle_{setting}"]["rows"])}
+            for setting in ("id", "ood")
+        }
+        variants = self.world_model_variants(results)
+        for variant in variants:
             for setting in ("id", "ood"):
-                found = run(
-                    f"oracle_{variant}_{setting}",
-                    lambda c=checkpoint, f=fields, s=setting: self.evaluate_oracle(
-                        c, {**oracle_settings, **f}, s, VARIANT_ROWS
-                    ),
-                )
-                oracle[setting]["rows"].update(
-                    {f"{name}@{variant}": row for name, row in found["rows"].items()}
-                )
-        value, value_checkpoints = None, {}
-        value_stages = ValueStages(self)
-        if p.value_episodes:
-            value, value_checkpoints = value_stages.run(final, demos, tuning, evaluations)
+                found = results[f"oracle_{variant}_{setting}"]["rows"]
+                oracle[setting]["rows"].update({f"{name}@{variant}": row for name, row in found.items()})
+        value = self.value_stages.assemble(results) if p.value_episodes else None
         mc_setup = None
         if p.mc_oracle:
-            # On the value checkpoint where there is one: the same policy, and V's ranking of the very
-            # candidates the lookahead scores.
-            mc_checkpoint = value_checkpoints.get("mixed", final)
             for setting in ("id", "ood"):
-                found = run(
-                    f"oracle_mc_{setting}",
-                    lambda s=setting: self.evaluate_mc_oracle(mc_checkpoint, oracle_settings, s),
-                    scratch=self.mc_row_dir(setting),
-                )
+                found = results[f"oracle_mc_{setting}"]
                 oracle[setting]["rows"].update(found["rows"])
-                oracle[setting].setdefault("mc_self_check", found["self_check"])
+                oracle[setting]["mc_self_check"] = found["self_check"]
             mc_setup = {
-                "checkpoint": mc_checkpoint,
+                "checkpoint": results["train_value_mixed"] if p.value_episodes else results["train_fbwm"],
                 "episodes": len(self.mc_seeds),
                 "draws": p.mc_draws,
                 "horizon_chunks": p.mc_horizon_chunks,
                 "self_check": {s: oracle[s]["mc_self_check"] for s in ("id", "ood")},
             }
-        # After the Monte-Carlo rows: the longest stages come last.
-        if value is not None and p.value_baselines:
-            value_stages.run_baselines(final, demos, tuning, evaluations, value)
         return self.assemble(
-            demos,
-            tuning,
+            results["collect_demos"],
+            results["tune_guidance"],
             evaluations,
-            calibration,
+            results["calibrate_own_rollouts"],
             oracle,
-            wm_variants=variant_summaries or None,
+            wm_variants=variants or None,
             value=value,
             mc_setup=mc_setup,
         )
+
+    def train_base(self, data: dict[str, Any]) -> str:
+        """The base policy's ``lerobot-train`` run on its training data (the demos, or the demos and the
+        world-model-only episodes after them)."""
+        p = self.preset
+        flags = []
+        if "world_model_only_from_episode" in data:
+            flags = [f"--policy.world_model_only_from_episode={data['world_model_only_from_episode']}"]
+        dataset = (data["repo_id"], Path(data["root"]))
+        return str(train_policy(dataset, self.output_dir / "train" / "fbwm", p.train_steps, p, flags))
+
+    def intermediate_checkpoints(self, final: str) -> list[str]:
+        """The first ``rollout_checkpoints`` saves of the base run before the final one
+        (bench/training_runs.py); the final one where there are none."""
+        saved = checkpoint_dirs(self.output_dir / "train" / "fbwm")[:-1][: self.preset.rollout_checkpoints]
+        return [str(c) for c in saved] or [final]
+
+    def train_baseline(self, method: Method, data: dict[str, Any], final: str) -> str:
+        """A rollout-data baseline: the final base checkpoint (policy and world model) trained
+        ``retrain_steps`` more on its augmented data set."""
+        p = self.preset
+        extra = [
+            f"--policy.base_policy_path={final}",
+            "--policy.load_base_world_model=true",
+            *method.retraining.flags,
+        ]
+        out = self.output_dir / "train" / method.name
+        dataset = (data["repo_id"], Path(data["root"]))
+        return str(train_policy(dataset, out, p.retrain_steps or p.train_steps, p, extra))
 
     def evaluate_mc_oracle(self, checkpoint: str, settings: dict, setting: str) -> dict[str, Any]:
         """The Monte-Carlo rows on the MC seeds of ``setting``, after the lookahead's self-check (in the
@@ -851,8 +965,8 @@ class Benchmark:
 
     def mc_row_dir(self, setting: str) -> Path:
         """Where the rows of stage ``oracle_mc_<setting>`` are kept as they finish, until its record is
-        written."""
-        return self.stages.dir / f"oracle_mc_{setting}.rows"
+        written (``Stage.scratch``)."""
+        return self.output_dir / "stages" / f"oracle_mc_{setting}.rows"
 
     def diagnostics(self, evaluations: dict) -> dict[str, Any]:
         """Per guided method: the ID and OOD diagnostics and the memory's residual autocorrelation."""

@@ -26,6 +26,14 @@ import torch
 from lerobot_fbwm.bench.methods import METHODS, STRENGTH, Method, guidance_for
 from lerobot_fbwm.bench.oracle import ORACLE_ROWS, auroc, oracle_guidance
 from lerobot_fbwm.bench.presets import VALUE_SEED
+from lerobot_fbwm.bench.stages import (
+    BASE_STAGES,
+    EVAL_FIELDS,
+    ORACLE_FIELDS,
+    RETRAIN_FIELDS,
+    TUNE_FIELDS,
+    Stage,
+)
 from lerobot_fbwm.bench.stats import mcnemar_exact, success_summary
 from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy
 from lerobot_fbwm.online_world_model import record_guided_rollouts
@@ -79,35 +87,6 @@ VALUE_BASELINES = ("filtered_bc", "rollout_guidance")
 # or the world model's prediction is what fails to rank a decision's candidates.
 VALUE_ORACLE_ROW = "rank_value_oracle"
 VALUE_ROW_LABELS[VALUE_ORACLE_ROW] = "policy's N samples, learned value of the true next latent (oracle)"
-
-
-def value_stage_names() -> list[str]:
-    """The stages of ``ValueStages.run``, in order: the rollouts, then per variant its merge, training,
-    two calibrations, the rank rows (``RANK_VALUE_ROWS``), the perfect-model row and Ours + value (tune, two evaluations),
-    two evaluations a row."""
-    names = ["record_value_rollouts"]
-    for variant in VALUE_VARIANTS:
-        names += [f"merge_value_all_{variant}", f"train_value_{variant}"]
-        names += [f"value_calibration_{variant}_{s}" for s in ("id", "ood")]
-        for row in RANK_VALUE_ROWS:
-            names += [f"eval_{row}@{variant}_{s}" for s in ("id", "ood")]
-        names += [f"oracle_value@{variant}_{s}" for s in ("id", "ood")]
-        names += [f"tune_ours_value@{variant}", *(f"eval_ours_value@{variant}_{s}" for s in ("id", "ood"))]
-    return names
-
-
-def value_baseline_stage_names() -> list[str]:
-    """The stages of ``ValueStages.run_baselines``, in order: per variant and baseline its merge (the
-    variant's own merge again for Rollout guidance: cached, but run), training, calibration where the
-    method has one, and two evaluations."""
-    names = []
-    for variant in VALUE_VARIANTS:
-        for name in VALUE_BASELINES:
-            retraining = METHODS[name].retraining
-            names += [f"merge_value_{retraining.data}_{variant}", f"train_{name}@{variant}"]
-            names += [f"calibrate_{name}@{variant}"] if retraining.calibrate_on_demos else []
-            names += [f"eval_{name}@{variant}_{s}" for s in ("id", "ood")]
-    return names
 
 
 def value_row_label(name: str) -> str:
@@ -239,12 +218,16 @@ def paired_entry(successes: list[bool], base_outcomes: list[int]) -> dict[str, A
 
 
 class ValueStages:
-    """The value's stages of one ``Benchmark`` run (bench/pipeline.py calls ``run``)."""
+    """The value's stages of one ``Benchmark`` run: declared by ``stages`` and ``baseline_stages`` (the
+    pipeline runs them in its list), their results read by ``assemble``."""
 
     def __init__(self, bench: Any):
         self.bench = bench
-        self.preset = bench.preset
-        self.run_stage = bench.stages.run
+
+    @property
+    def preset(self) -> Any:
+        """The bench's preset (inside a stage: the fields it declared)."""
+        return self.bench.preset
 
     # ------------------------------------------------------------------ data
     def record(self, checkpoint: str) -> dict[str, Any]:
@@ -324,41 +307,10 @@ class ValueStages:
         return str(trained)
 
     # ------------------------------------------------------------------ rows
-    def evaluate_row(self, checkpoint: str, name: str, guidance: dict, base: Mapping[str, dict]) -> dict:
-        """One value row on the test seeds of both splits, paired with Base."""
+    def evaluate(self, checkpoint: str, name: str, guidance: dict, setting: str) -> dict[str, Any]:
+        """One value row's test episodes of ``setting`` (``Benchmark.evaluate_method``)."""
         method = Method(name, VALUE_ROW_LABELS[name.partition("@")[0]], guidance, tuning_source="ours")
-        entry: dict[str, Any] = {"label": value_row_label(name), "guidance": guidance}
-        for setting in ("id", "ood"):
-            found = self.run_stage(
-                f"eval_{name}_{setting}",
-                lambda s=setting: self.bench.evaluate_method(checkpoint, method, {}, s),
-            )
-            entry[setting] = paired_entry(
-                [bool(o) for o in found["summary"]["outcomes"]], base[setting]["summary"]["outcomes"]
-            )
-            if found.get("diagnostics"):
-                entry[f"diagnostics_{setting}"] = found["diagnostics"]
-        return entry
-
-    def evaluate_oracle_row(
-        self, checkpoint: str, variant: str, settings: dict, base: Mapping[str, dict]
-    ) -> dict:
-        """``VALUE_ORACLE_ROW`` on the oracle seeds of both splits (the simulator ranks), paired with Base."""
-        p = self.preset
-        guidance = value_guidance("rank_value", settings, p.oracle_candidates, p.oracle_candidate_noise)
-        name = f"{VALUE_ORACLE_ROW}@{variant}"
-        entry: dict[str, Any] = {"label": value_row_label(name), "guidance": guidance}
-        for setting in ("id", "ood"):
-            found = self.run_stage(
-                f"oracle_value@{variant}_{setting}",
-                lambda s=setting: self.bench.evaluate_oracle(checkpoint, guidance, s, rows=("rank_oracle",)),
-            )
-            row = found["rows"]["rank_oracle"]
-            entry[setting] = paired_entry(
-                [bool(o) for o in row["successes"]], base[setting]["summary"]["outcomes"]
-            )
-            entry[f"diagnostics_{setting}"] = row["diagnostics"]
-        return entry
+        return self.bench.evaluate_method(checkpoint, method, {}, setting)
 
     def tune_ours_value(self, checkpoint: str) -> dict[str, Any]:
         evaluator = PolicyEvaluator(
@@ -369,95 +321,265 @@ class ValueStages:
         finally:
             evaluator.close()
 
-    def baseline(self, name: str, final: str, demos: dict, rollouts: dict, variant: ValueVariant) -> str:
+    def oracle_guidance(self, tuning: Mapping[str, Any]) -> dict:
+        """``VALUE_ORACLE_ROW``'s guidance: rank_value's candidates, ranked by the simulator."""
+        p = self.preset
+        ours = tuning["methods"]["ours"]["chosen"]
+        return value_guidance("rank_value", ours, p.oracle_candidates, p.oracle_candidate_noise)
+
+    # ------------------------------------------------------------------ the declared stages
+    def stages(self) -> list[Stage]:
+        """The value's data, training, calibration and rows (``value_episodes`` > 0), in order: the rollouts,
+        then per variant its merge, training, two calibrations, the rank rows (``RANK_VALUE_ROWS``), the
+        perfect-model row and Ours + value (tune, two evaluations), two evaluations a row."""
+        enabled, demos, tuning = bool(self.preset.value_episodes), "collect_demos", "tune_guidance"
+        rank_fields = (*EVAL_FIELDS, "oracle_candidates", "oracle_candidate_noise")
+        stages = [
+            Stage(
+                "record_value_rollouts",
+                lambda r: self.record(r[BASE_STAGES[0]]),
+                ("value_episodes", "eval_batch_size"),
+                BASE_STAGES,
+                enabled,
+            )
+        ]
+        for variant in VALUE_VARIANTS.values():
+            v, merged, trained = (
+                variant.name,
+                f"merge_value_all_{variant.name}",
+                f"train_value_{variant.name}",
+            )
+            stages += [
+                Stage(
+                    merged,
+                    lambda r, variant=variant: self.merge(r[demos], r["record_value_rollouts"], variant),
+                    after=(demos, "record_value_rollouts"),
+                    enabled=enabled,
+                ),
+                Stage(
+                    trained,
+                    lambda r, variant=variant, merged=merged: self.train(
+                        r[BASE_STAGES[0]], r[merged], variant
+                    ),
+                    ("value_steps", "batch_size", "train_seed"),
+                    (merged, *BASE_STAGES),
+                    enabled,
+                ),
+            ]
+            stages += [
+                Stage(
+                    f"value_calibration_{v}_{setting}",
+                    lambda r, trained=trained, s=setting: value_calibration(
+                        Path(r[trained]),
+                        self.bench.envs[s],
+                        self.bench.test_seeds,
+                        self.preset.eval_batch_size,
+                        goal_layout(self.bench.envs[s], r[demos]),
+                    ),
+                    EVAL_FIELDS,
+                    (trained, demos),
+                    enabled,
+                )
+                for setting in ("id", "ood")
+            ]
+            stages += [
+                Stage(
+                    f"eval_{row}@{v}_{setting}",
+                    lambda r, trained=trained, row=row, v=v, s=setting: self.evaluate(
+                        r[trained],
+                        f"{row}@{v}",
+                        value_guidance(
+                            row,
+                            r[tuning]["methods"]["ours"]["chosen"],
+                            self.preset.oracle_candidates,
+                            self.preset.oracle_candidate_noise,
+                        ),
+                        s,
+                    ),
+                    rank_fields,
+                    (trained, tuning),
+                    enabled,
+                )
+                for row in RANK_VALUE_ROWS
+                for setting in ("id", "ood")
+            ]
+            stages += [
+                Stage(
+                    f"oracle_value@{v}_{setting}",
+                    lambda r, trained=trained, s=setting: self.bench.evaluate_oracle(
+                        r[trained], self.oracle_guidance(r[tuning]), s, rows=("rank_oracle",)
+                    ),
+                    ORACLE_FIELDS,
+                    (trained, tuning),
+                    enabled,
+                )
+                for setting in ("id", "ood")
+            ]
+            tuned = f"tune_ours_value@{v}"
+            stages.append(
+                Stage(
+                    tuned,
+                    lambda r, trained=trained: self.tune_ours_value(r[trained]),
+                    TUNE_FIELDS,
+                    (trained,),
+                    enabled,
+                )
+            )
+            stages += [
+                Stage(
+                    f"eval_ours_value@{v}_{setting}",
+                    lambda r, trained=trained, tuned=tuned, v=v, s=setting: self.evaluate(
+                        r[trained],
+                        f"ours_value@{v}",
+                        guidance_for(OURS_VALUE, r[tuned]["chosen"]),
+                        s,
+                    ),
+                    EVAL_FIELDS,
+                    (trained, tuned),
+                    enabled,
+                )
+                for setting in ("id", "ood")
+            ]
+        return stages
+
+    def baseline_stages(self) -> list[Stage]:
+        """Filtered BC and Rollout guidance retrained on each variant's rollouts (``value_baselines``), in
+        order: per variant and baseline its merge (Rollout guidance trains on the variant's own merge),
+        its training from the final base checkpoint, its calibration on the demos where the method has
+        one, and two evaluations."""
+        p = self.preset
+        enabled, demos = bool(p.value_episodes and p.value_baselines), "collect_demos"
+        stages = []
+        for variant in VALUE_VARIANTS.values():
+            for name in VALUE_BASELINES:
+                method = METHODS[name]
+                merged = f"merge_value_{method.retraining.data}_{variant.name}"
+                if method.retraining.data == "success":
+                    stages.append(
+                        Stage(
+                            merged,
+                            lambda r, variant=variant: self.merge(
+                                r[demos], r["record_value_rollouts"], variant, successes_only=True
+                            ),
+                            after=(demos, "record_value_rollouts"),
+                            enabled=enabled,
+                        )
+                    )
+                trained = f"train_{name}@{variant.name}"
+                stages.append(
+                    Stage(
+                        trained,
+                        lambda r, name=name, variant=variant, merged=merged: self.train_baseline(
+                            name, r[BASE_STAGES[0]], r[merged], variant
+                        ),
+                        RETRAIN_FIELDS,
+                        (merged, *BASE_STAGES),
+                        enabled,
+                    )
+                )
+                checkpoint = (trained,)
+                if method.retraining.calibrate_on_demos:
+                    calibrated = f"calibrate_{name}@{variant.name}"
+                    stages.append(
+                        Stage(
+                            calibrated,
+                            lambda r, trained=trained: calibrate_on_demos(r[trained], r[demos]),
+                            after=(trained, demos),
+                            enabled=enabled,
+                        )
+                    )
+                    checkpoint = (trained, calibrated)
+                source = "std_guidance" if name == "rollout_guidance" else "ours"
+                stages += [
+                    Stage(
+                        f"eval_{name}@{variant.name}_{setting}",
+                        lambda r, name=name, v=variant.name, trained=trained, source=source, s=setting: (
+                            self.evaluate(
+                                r[trained],
+                                f"{name}@{v}",
+                                guidance_for(METHODS[name], r["tune_guidance"]["methods"][source]["chosen"]),
+                                s,
+                            )
+                        ),
+                        EVAL_FIELDS,
+                        (*checkpoint, "tune_guidance"),
+                        enabled,
+                    )
+                    for setting in ("id", "ood")
+                ]
+        return stages
+
+    def train_baseline(self, name: str, final: str, data: dict, variant: ValueVariant) -> str:
         """A rollout-data baseline's checkpoint, retrained on the variant's rollouts as the bench's own."""
-        method, p = METHODS[name], self.preset
-        successes_only = method.retraining.data == "success"
-        data = self.run_stage(
-            f"merge_value_{method.retraining.data}_{variant.name}",
-            lambda: self.merge(demos, rollouts, variant, successes_only),
-        )
+        p = self.preset
         out = self.bench.output_dir / "train" / f"{name}_value_{variant.name}"
         extra = [
             f"--policy.base_policy_path={final}",
             "--policy.load_base_world_model=true",
-            *method.retraining.flags,
+            *METHODS[name].retraining.flags,
         ]
-        checkpoint = str(
-            self.run_stage(
-                f"train_{name}@{variant.name}",
-                lambda: str(
-                    train_policy(
-                        (data["repo_id"], Path(data["root"])), out, p.retrain_steps or p.train_steps, p, extra
-                    )
-                ),
-            )
-        )
-        if method.retraining.calibrate_on_demos:
-            self.run_stage(f"calibrate_{name}@{variant.name}", lambda: calibrate_on_demos(checkpoint, demos))
-        return checkpoint
+        dataset = (data["repo_id"], Path(data["root"]))
+        return str(train_policy(dataset, out, p.retrain_steps or p.train_steps, p, extra))
 
-    # ------------------------------------------------------------------ all of it
-    def run(
-        self, final: str, demos: dict, tuning: dict, evaluations: dict
-    ) -> tuple[dict[str, Any], dict[str, str]]:
-        """The value's data, training, calibration and rows (the baselines follow in ``run_baselines``);
-        returns ``results["value"]`` and the value checkpoint of each variant."""
+    # ------------------------------------------------------------------ results.json's value section
+    def row_entry(self, results: Mapping[str, Any], name: str) -> dict[str, Any]:
+        """One value row from its two evaluation stages, paired with Base on the same test seeds."""
+        entry: dict[str, Any] = {"label": value_row_label(name)}
+        for setting in ("id", "ood"):
+            found = results[f"eval_{name}_{setting}"]
+            entry.setdefault("guidance", found["guidance"])
+            entry[setting] = paired_entry(
+                [bool(o) for o in found["summary"]["outcomes"]],
+                results[f"eval_base_{setting}"]["summary"]["outcomes"],
+            )
+            if found.get("diagnostics"):
+                entry[f"diagnostics_{setting}"] = found["diagnostics"]
+        return entry
+
+    def oracle_row_entry(self, results: Mapping[str, Any], variant: str) -> dict[str, Any]:
+        """``VALUE_ORACLE_ROW`` of ``variant`` from its two stages, paired with Base."""
+        name = f"{VALUE_ORACLE_ROW}@{variant}"
+        entry: dict[str, Any] = {
+            "label": value_row_label(name),
+            "guidance": self.oracle_guidance(results["tune_guidance"]),
+        }
+        for setting in ("id", "ood"):
+            row = results[f"oracle_value@{variant}_{setting}"]["rows"]["rank_oracle"]
+            entry[setting] = paired_entry(
+                [bool(o) for o in row["successes"]], results[f"eval_base_{setting}"]["summary"]["outcomes"]
+            )
+            entry[f"diagnostics_{setting}"] = row["diagnostics"]
+        return entry
+
+    def assemble(self, results: Mapping[str, Any]) -> dict[str, Any]:
+        """``results["value"]`` from the value's stages (and the baselines' where they ran)."""
         p = self.preset
-        base = {setting: evaluations[("base", setting)] for setting in ("id", "ood")}
-        ours = tuning["methods"]["ours"]["chosen"]
-        rollouts = self.run_stage("record_value_rollouts", lambda: self.record(final))
-        checkpoints: dict[str, str] = {}
+        rollouts = results["record_value_rollouts"]
         variants: dict[str, Any] = {}
         rows: dict[str, Any] = {}
         oracle_rows: dict[str, Any] = {}
         for variant in VALUE_VARIANTS.values():
-            data = self.run_stage(
-                f"merge_value_all_{variant.name}", lambda v=variant: self.merge(demos, rollouts, v)
-            )
-            checkpoint = str(
-                self.run_stage(
-                    f"train_value_{variant.name}", lambda d=data, v=variant: self.train(final, d, v)
-                )
-            )
-            checkpoints[variant.name] = checkpoint
-            variants[variant.name] = {
+            v = variant.name
+            variants[v] = {
                 "label": variant.label,
                 "starts": list(variant.settings),
-                "checkpoint": checkpoint,
+                "checkpoint": results[f"train_value_{v}"],
                 "rollout_episodes": sum(rollouts[s]["episodes"] for s in variant.settings),
                 "rollout_successes": sum(rollouts[s]["successes"] for s in variant.settings),
-                "held_out": {
-                    setting: self.run_stage(
-                        f"value_calibration_{variant.name}_{setting}",
-                        lambda c=checkpoint, s=setting: value_calibration(
-                            Path(c),
-                            self.bench.envs[s],
-                            self.bench.test_seeds,
-                            p.eval_batch_size,
-                            goal_layout(self.bench.envs[s], demos),
-                        ),
-                    )
-                    for setting in ("id", "ood")
-                },
+                "held_out": {s: results[f"value_calibration_{v}_{s}"] for s in ("id", "ood")},
             }
             for row in RANK_VALUE_ROWS:
-                guidance = value_guidance(row, ours, p.oracle_candidates, p.oracle_candidate_noise)
-                rows[f"{row}@{variant.name}"] = self.evaluate_row(
-                    checkpoint, f"{row}@{variant.name}", guidance, base
-                )
-            oracle_rows[f"{VALUE_ORACLE_ROW}@{variant.name}"] = self.evaluate_oracle_row(
-                checkpoint, variant.name, ours, base
-            )
-            tuned = self.run_stage(
-                f"tune_ours_value@{variant.name}", lambda c=checkpoint: self.tune_ours_value(c)
-            )
-            name = f"ours_value@{variant.name}"
-            rows[name] = {
-                **self.evaluate_row(checkpoint, name, guidance_for(OURS_VALUE, tuned["chosen"]), base),
-                "tuning": tuned,
+                rows[f"{row}@{v}"] = self.row_entry(results, f"{row}@{v}")
+            oracle_rows[f"{VALUE_ORACLE_ROW}@{v}"] = self.oracle_row_entry(results, v)
+            rows[f"ours_value@{v}"] = {
+                **self.row_entry(results, f"ours_value@{v}"),
+                "tuning": results[f"tune_ours_value@{v}"],
             }
-        result = {
+        if p.value_baselines:
+            for v in VALUE_VARIANTS:
+                for name in VALUE_BASELINES:
+                    rows[f"{name}@{v}"] = self.row_entry(results, f"{name}@{v}")
+        return {
             "config": {
                 "episodes_per_split": p.value_episodes,
                 "seeds": {s: rollouts[s]["seeds"] for s in rollouts},
@@ -469,16 +591,3 @@ class ValueStages:
             "rows": rows,
             "oracle_rows": oracle_rows,
         }
-        return result, checkpoints
-
-    def run_baselines(self, final: str, demos: dict, tuning: dict, evaluations: dict, value: dict) -> None:
-        """Filtered BC and Rollout guidance retrained on each variant's rollouts, into ``value["rows"]``."""
-        base = {setting: evaluations[("base", setting)] for setting in ("id", "ood")}
-        ours, std_settings = tuning["methods"]["ours"]["chosen"], tuning["methods"]["std_guidance"]["chosen"]
-        for variant in VALUE_VARIANTS.values():
-            for name in VALUE_BASELINES:
-                checkpoint = self.baseline(name, final, demos, value["rollouts"], variant)
-                guidance = guidance_for(METHODS[name], std_settings if name == "rollout_guidance" else ours)
-                value["rows"][f"{name}@{variant.name}"] = self.evaluate_row(
-                    checkpoint, f"{name}@{variant.name}", guidance, base
-                )
