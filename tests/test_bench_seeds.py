@@ -162,7 +162,7 @@ def test_a_rerun_with_other_test_episodes_and_grid_reruns_tuning_and_evaluation_
     results = run_bench(
         [
             *changed,
-            "--eval_episodes=3",
+            "--eval_episodes=1",
             "--guidance_strengths=[0,0.2]",
             "--train_seed=0",
             f"--output_dir={copy}",
@@ -188,11 +188,12 @@ def test_a_rerun_with_other_test_episodes_and_grid_reruns_tuning_and_evaluation_
     assert rerun["tune_guidance"] == "guidance_strengths"
     assert rerun["eval_base_id"] == "eval_episodes, tune_guidance"
     assert not re.search(r"\] \S+: running", out)
-    # The report agrees with its config: 3 test episodes per row, the new grid.
+    # The report agrees with its config: 1 test episode per row (the fewest: the re-run's cost), the grid.
     assert before["methods"]["base"]["ood"]["episodes"] == 2
-    assert results["config"]["preset"]["eval_episodes"] == 3
+    assert results["config"]["preset"]["eval_episodes"] == 1
     for method in results["methods"].values():
-        assert method["id"]["episodes"] == method["ood"]["episodes"] == 3
+        assert method["id"]["episodes"] == method["ood"]["episodes"] == 1
     for tuning in results["tuning"]["methods"].values():
         assert [point["guidance_step"] for point in tuning["grid"]] == [0.0, 0.2]
-    assert results["oracle"]["rank_oracle"]["ood"]["episodes"] == 3  # oracle_episodes None: every test seed
+    assert results["oracle"]["rank_oracle"]["ood"]["episodes"] == 1  # the first oracle_episodes test seeds
+    assert results["oracle"]["rank_mc_oracle"]["ood"]["episodes"] == 1

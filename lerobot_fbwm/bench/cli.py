@@ -7,13 +7,14 @@
 Stages: collect in-distribution expert demos -> train fbwm (diffusion policy + world model) ->
 [rollout-data baselines] -> tune guidance on validation seeds -> evaluate every method ID and OOD
 (sigma = 0.1 rad) on the same seeded test starts -> the decomposition (oracle) rows -> results.json,
-report.md and plots. Finished
-stages are skipped when the command is re-run with the same --output_dir. ``--train_seeds='[0,1,2]'``
-runs all of it once per training seed in ``<output_dir>/seed_<k>/`` (``lerobot-train --seed=k``; the
-same demos, validation and test seeds) and writes the aggregate over the seeds (``bench/aggregate.py``)
-at ``<output_dir>``; each seed resumes on its own. Every preset value
-(``BenchPreset``) can be overridden by its flag (lists as ``'[a,b]'``), or from a JSON file
-(``--config``); flags win over the file.
+report.md and plots. Re-run with the same --output_dir, a finished stage is read back when its inputs
+(the preset fields it reads, the env config, the records it reads) are unchanged; one whose inputs
+changed re-runs, with every stage downstream of it, and its log line says which inputs
+(``bench/stages.py``). ``--train_seeds='[0,1,2]'`` runs all of it once per training seed in
+``<output_dir>/seed_<k>/`` (``lerobot-train --seed=k``; the same demos, validation and test seeds) and
+writes the aggregate over the seeds (``bench/aggregate.py``) at ``<output_dir>``; each seed resumes on
+its own. Every preset value (``BenchPreset``) can be overridden by its flag (lists as ``'[a,b]'``), or
+from a JSON file (``--config``); flags win over the file.
 """
 
 # No `from __future__ import annotations`: draccus reads real annotation types.

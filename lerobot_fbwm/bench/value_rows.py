@@ -321,11 +321,12 @@ class ValueStages:
         finally:
             evaluator.close()
 
-    def oracle_guidance(self, tuning: Mapping[str, Any]) -> dict:
-        """``VALUE_ORACLE_ROW``'s guidance: rank_value's candidates, ranked by the simulator."""
+    def rank_guidance(self, row: str, tuning: Mapping[str, Any]) -> dict:
+        """A rank row's guidance (``value_guidance``) on Ours' tuned settings (``tune_guidance``'s);
+        ``VALUE_ORACLE_ROW`` ranks rank_value's candidates by the simulator."""
         p = self.preset
         ours = tuning["methods"]["ours"]["chosen"]
-        return value_guidance("rank_value", ours, p.oracle_candidates, p.oracle_candidate_noise)
+        return value_guidance(row, ours, p.oracle_candidates, p.oracle_candidate_noise)
 
     # ------------------------------------------------------------------ the declared stages
     def stages(self) -> list[Stage]:
@@ -386,15 +387,7 @@ class ValueStages:
                 Stage(
                     f"eval_{row}@{v}_{setting}",
                     lambda r, trained=trained, row=row, v=v, s=setting: self.evaluate(
-                        r[trained],
-                        f"{row}@{v}",
-                        value_guidance(
-                            row,
-                            r[tuning]["methods"]["ours"]["chosen"],
-                            self.preset.oracle_candidates,
-                            self.preset.oracle_candidate_noise,
-                        ),
-                        s,
+                        r[trained], f"{row}@{v}", self.rank_guidance(row, r[tuning]), s
                     ),
                     rank_fields,
                     (trained, tuning),
@@ -407,7 +400,7 @@ class ValueStages:
                 Stage(
                     f"oracle_value@{v}_{setting}",
                     lambda r, trained=trained, s=setting: self.bench.evaluate_oracle(
-                        r[trained], self.oracle_guidance(r[tuning]), s, rows=("rank_oracle",)
+                        r[trained], self.rank_guidance("rank_value", r[tuning]), s, rows=("rank_oracle",)
                     ),
                     ORACLE_FIELDS,
                     (trained, tuning),
@@ -541,7 +534,7 @@ class ValueStages:
         name = f"{VALUE_ORACLE_ROW}@{variant}"
         entry: dict[str, Any] = {
             "label": value_row_label(name),
-            "guidance": self.oracle_guidance(results["tune_guidance"]),
+            "guidance": self.rank_guidance("rank_value", results["tune_guidance"]),
         }
         for setting in ("id", "ood"):
             row = results[f"oracle_value@{variant}_{setting}"]["rows"]["rank_oracle"]
