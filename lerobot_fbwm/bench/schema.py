@@ -229,7 +229,7 @@ class ValueConfig(TypedDict):
 
 
 class ValueResults(TypedDict):
-    """``value_rows.ValueStages.run``: the learned value's rollouts, variants and rows."""
+    """``value_rows.ValueStages.assemble``: the learned value's rollouts, variants and rows."""
 
     config: ValueConfig
     rollouts: dict[str, dict[str, Any]]
