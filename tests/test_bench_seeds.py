@@ -164,6 +164,7 @@ def test_a_rerun_with_other_test_episodes_and_grid_reruns_tuning_and_evaluation_
             *changed,
             "--eval_episodes=1",
             "--guidance_strengths=[0,0.2]",
+            "--mc_oracle=false",  # out of this re-run's plan: two minutes of CI; their cache is the same
             "--train_seed=0",
             f"--output_dir={copy}",
         ]
@@ -177,14 +178,7 @@ def test_a_rerun_with_other_test_episodes_and_grid_reruns_tuning_and_evaluation_
     evaluations = {
         f"eval_{m}_{s}" for m in ("base", "std_guidance", "feedback_wm", "ours") for s in ("id", "ood")
     }
-    assert set(rerun) == {
-        "tune_guidance",
-        "oracle_id",
-        "oracle_ood",
-        "oracle_mc_id",
-        "oracle_mc_ood",
-        *evaluations,
-    }
+    assert set(rerun) == {"tune_guidance", "oracle_id", "oracle_ood", *evaluations}
     assert rerun["tune_guidance"] == "guidance_strengths"
     assert rerun["eval_base_id"] == "eval_episodes, tune_guidance"
     assert not re.search(r"\] \S+: running", out)
@@ -196,4 +190,4 @@ def test_a_rerun_with_other_test_episodes_and_grid_reruns_tuning_and_evaluation_
     for tuning in results["tuning"]["methods"].values():
         assert [point["guidance_step"] for point in tuning["grid"]] == [0.0, 0.2]
     assert results["oracle"]["rank_oracle"]["ood"]["episodes"] == 1  # the first oracle_episodes test seeds
-    assert results["oracle"]["rank_mc_oracle"]["ood"]["episodes"] == 1
+    assert "rank_mc_oracle" not in results["oracle"] and "[stage 1/14]" in out

@@ -123,9 +123,10 @@ class StageRunner:
     """Runs the declared ``stages`` (the enabled ones, in order) once each into ``<output_dir>/stages``.
 
     ``context``: what every stage reads besides its fields and upstream records (the env configs, the
-    seed ranges); ``preset``: the run's preset, of which a stage sees its declared fields only while
-    ``reading(stage)`` (a context manager, given the stage's ``PresetView``) is entered around it. A
-    cached stage in another schema is refused (``schema.check_stage``).
+    seed ranges; a change of it re-runs every stage, reported as ``context``); ``preset``: the run's
+    preset, of which a stage sees its declared fields only: ``reading(view)``, a context manager given the
+    stage's ``PresetView``, is entered around its function. A cached stage in another schema is refused
+    (``schema.check_stage``).
     """
 
     def __init__(
