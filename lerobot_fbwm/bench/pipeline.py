@@ -50,7 +50,6 @@ from lerobot_fbwm.bench.presets import (
     CALIBRATION_SEED,
     DEMO_SEED,
     ONLINE_SEED,
-    OOD_JOINT_NOISE_STD,
     ROLLOUT_SEED,
     TASKS,
     TEST_SEED,
@@ -112,7 +111,7 @@ PROBE_DESCRIPTION = (
 )
 
 
-def make_env_config(task: str, joint_noise_std: float, image_size: int | None = None):
+def make_env_config(task: str, joint_noise_std: float, image_size: int | None = None, scene: str = "wide"):
     """The env config of a bench task; ``image_size`` replaces an image task's camera size."""
     from lerobot.envs.configs import EnvConfig
 
@@ -120,7 +119,7 @@ def make_env_config(task: str, joint_noise_std: float, image_size: int | None = 
     env_cls = EnvConfig.get_choice_class(spec.pop("type"))
     if image_size is not None and task_observations(task) == "images":
         spec["image_size"] = image_size
-    return env_cls(**spec, joint_noise_std=joint_noise_std)
+    return env_cls(**spec, joint_noise_std=joint_noise_std, scene=scene)
 
 
 def package_versions() -> dict[str, str]:
@@ -228,9 +227,11 @@ class Benchmark:
                 + (f" ({', '.join(unknown)} is not one)" if unknown else "")
                 + "; --mc_oracle=false leaves the Monte-Carlo rows out."
             )
+        # Every env the bench makes (collection, calibration, tuning, evaluation, oracle and Monte-Carlo
+        # rows) is one of these two, so the scene and the OOD sigma reach them all.
         self.envs = {
-            setting: make_env_config(task, noise, preset.image_size)
-            for setting, noise in (("id", 0.0), ("ood", OOD_JOINT_NOISE_STD))
+            setting: make_env_config(task, noise, preset.image_size, preset.scene)
+            for setting, noise in (("id", 0.0), ("ood", preset.ood_joint_noise_std))
         }
         spec = TASKS[task]
         self.phase_classifier = phase_classifier(spec["type"], spec["task"])
@@ -493,6 +494,31 @@ class Benchmark:
             )
             for setting in ("id", "ood")
         ]
+        # Another expert retrieval: every decomposition row on the base checkpoint with that retrieval.
+        stages += [
+            Stage(
+                f"oracle_{retrieval}_{setting}",
+                lambda r, retrieval=retrieval, s=setting: self.evaluate_oracle(
+                    r["train_fbwm"],
+                    {**ours_settings(r), "expert_retrieval": retrieval},
+                    s,
+                    tuple(ORACLE_ROWS),
+                ),
+                ORACLE_FIELDS,
+                (*BASE_STAGES, tuning),
+            )
+            for retrieval in p.oracle_retrievals
+            for setting in ("id", "ood")
+        ]
+        stages.append(
+            Stage(
+                "retrieval_goal_error",
+                lambda r: self.retrieval_goal_error(r["train_fbwm"], r["collect_demos"]),
+                (*ORACLE_FIELDS, "oracle_retrievals"),
+                (*BASE_STAGES, "collect_demos"),
+                bool(p.oracle_retrievals),
+            )
+        )
         return stages
 
     # ---------------------------------------------------------------- stages
@@ -537,6 +563,8 @@ class Benchmark:
             "observations": task_observations(self.task),
             "num_demos": demos["kept"],
             "demo_style": demos["demo_style"],
+            "scene": self.preset.scene,
+            "ood_joint_noise_std": self.preset.ood_joint_noise_std,
         }
 
     def collect_world_model_data(self, demos: dict[str, Any]) -> dict[str, Any]:
@@ -881,6 +909,10 @@ class Benchmark:
             for setting in ("id", "ood"):
                 found = results[f"oracle_{variant}_{setting}"]["rows"]
                 oracle[setting]["rows"].update({f"{name}@{variant}": row for name, row in found.items()})
+        for retrieval in p.oracle_retrievals:
+            for setting in ("id", "ood"):
+                found = results[f"oracle_{retrieval}_{setting}"]["rows"]
+                oracle[setting]["rows"].update({f"{name}@{retrieval}": row for name, row in found.items()})
         value = self.value_stages.assemble(results) if p.value_episodes else None
         mc_setup = None
         if p.mc_oracle:
@@ -904,6 +936,25 @@ class Benchmark:
             wm_variants=variants or None,
             value=value,
             mc_setup=mc_setup,
+            retrieval=results["retrieval_goal_error"] if p.oracle_retrievals else None,
+        )
+
+    def retrieval_goal_error(self, checkpoint: str, demos: dict[str, Any]) -> dict[str, Any] | None:
+        """The retrieved expert frame's goal error along Base's OOD rollouts on the oracle seeds, with the
+        policy's own retrieval and every ``oracle_retrievals`` one (bench/retrieval.py)."""
+        from lerobot.configs.policies import PreTrainedConfig
+
+        from lerobot_fbwm.bench.retrieval import retrieval_goal_errors
+
+        own = PreTrainedConfig.from_pretrained(checkpoint).expert_retrieval
+        retrievals = list(dict.fromkeys([own, *self.preset.oracle_retrievals]))
+        return retrieval_goal_errors(
+            Path(checkpoint),
+            self.envs["ood"],
+            demos,
+            self.oracle_seeds,
+            self.preset.eval_batch_size,
+            retrievals,
         )
 
     def train_base(self, data: dict[str, Any]) -> str:
@@ -1015,6 +1066,7 @@ class Benchmark:
         wm_variants: dict[str, Any] | None = None,
         value: dict[str, Any] | None = None,
         mc_setup: dict[str, Any] | None = None,
+        retrieval: dict[str, Any] | None = None,
     ) -> BenchResults:
         """``results.json`` (``schema.BenchResults``, checked before it is returned)."""
         # Per method: success, and along its own test rollouts the world model's one-step error on the
@@ -1076,7 +1128,12 @@ class Benchmark:
             "config": {
                 "preset": self.preset.__dict__,
                 "env": {
-                    k: {"task": str(v.task), "joint_noise_std": v.joint_noise_std, "obs_type": v.obs_type}
+                    k: {
+                        "task": str(v.task),
+                        "joint_noise_std": v.joint_noise_std,
+                        "obs_type": v.obs_type,
+                        "scene": v.scene,
+                    }
                     for k, v in self.envs.items()
                 },
                 "demos": demos,
@@ -1115,5 +1172,6 @@ class Benchmark:
             "value": value,
             "stage_seconds": self.stages.durations,
             "analysis": None,  # the command line's --analysis
+            "retrieval": retrieval,
         }
         return check_results(results, "the assembled results")
