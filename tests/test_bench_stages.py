@@ -185,14 +185,23 @@ def test_a_stage_reads_only_its_declared_fields_and_upstream_results(tmp_path):
 def test_every_bench_stage_reads_stages_that_run_before_it(name, tmp_path):
     # Every option on: the declared list is checked when the runner is built (StageRunner).
     preset = PRESETS[name].with_overrides(
-        wm_data_episodes=2, online_rounds=1, ensemble_members=2, value_episodes=2, rollout_baselines=True
+        wm_data_episodes=2,
+        online_rounds=1,
+        ensemble_members=2,
+        value_episodes=2,
+        rollout_baselines=True,
+        oracle_retrievals=["context"],
     )
     bench = Benchmark("r1lite_pick_place", name, preset, tmp_path, "test", progress=False)
     plan = bench.stage_plan()
     assert len(plan) == len(set(plan)) and plan[0] == "collect_demos" and plan[-1].startswith("eval_")
-    assert {"merge_wm_data", "online_wm", "train_wm_ensemble", "oracle_mc_ood", "train_value_mixed"} <= set(
-        plan
-    )
+    assert {
+        "merge_wm_data",
+        "online_wm",
+        "train_wm_ensemble",
+        "oracle_context_ood",
+        "retrieval_goal_error",
+    } <= set(plan)
     off = PRESETS[name].with_overrides(mc_oracle=False, rollout_baselines=False, value_episodes=0)
     fewer = Benchmark("r1lite_pick_place", name, off, tmp_path / "off", "test", progress=False).stage_plan()
     assert not {"oracle_mc_id", "record_rollouts", "record_value_rollouts"} & set(fewer)
