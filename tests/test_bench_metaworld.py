@@ -66,4 +66,4 @@ def test_the_tiny_bench_runs_on_a_metaworld_task(metaworld_bench):
     for split in ("id", "ood"):  # the Monte-Carlo lookahead replays the live rollout in its copies
         assert saved["oracle_config"]["mc"]["self_check"][split]["exact"]
     report = (output_dir / "report.md").read_text()
-    assert report.startswith(f"# FBWM benchmark: {TASK} (mt1 scene) (quick preset)")
+    assert report.startswith(f"# FBWM benchmark: {TASK} (quick preset)\n\nScene: mt1 scene, OOD σ = 0.1 rad.")

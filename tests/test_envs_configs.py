@@ -42,7 +42,9 @@ def test_cli_flags_select_and_configure_the_envs() -> None:
         "joint_noise_std": 0.1,
         "image_height": 64,
         "image_width": 64,
+        "scene": "wide",
     }
+    assert _parse_env(["--type=r1lite_sim", "--scene=narrow"]).gym_kwargs["scene"] == "narrow"
     fetch = _parse_env(["--type=fetch_ood", "--task=FetchPush-v4"])
     assert isinstance(fetch, FetchOODEnvConfig)
     assert (fetch.gym_id, fetch.max_episode_steps, fetch.fps) == ("lerobot_fbwm/FetchPush-v4", 50, 25)
