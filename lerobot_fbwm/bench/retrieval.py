@@ -85,11 +85,12 @@ def retrieval_goal_errors(
     evaluator = PolicyEvaluator(checkpoint, {"eval": env_config}, batch_size)
     policy, chunk = evaluator.policy, evaluator.policy.config.n_action_steps
     memory = policy.expert_memory
-    if "context" in retrievals and not memory.has_context:
-        evaluator.close()
-        raise ValueError(f"{checkpoint}: its expert memory holds no episode contexts for context retrieval.")
     visited, episode_demos = [], []
     try:
+        if "context" in retrievals and not memory.has_context:
+            raise ValueError(
+                f"{checkpoint}: its expert memory holds no episode contexts for context retrieval."
+            )
         policy.configure_guidance(guidance="off")
         for batch_seeds, _, last_step in evaluator.rollout_batches("eval", seeds):
             history = policy.observer.history
