@@ -33,9 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_fbwm.robots import protocol as P
-from lerobot_fbwm.robots.links import ZmqLink
-from lerobot_fbwm.robots.loopback import SimBridgeProcess
+from lerobot_fbwm.robot import protocol as P
+from lerobot_fbwm.robot.links import ZmqLink
+from lerobot_fbwm.robot.loopback import SimBridgeProcess
 
 VARIANTS = ("plain", "curve")
 CURVE_TARGET = 1.10

@@ -40,7 +40,7 @@ def evaluate_once(
     from lerobot.policies import make_pre_post_processors
     from lerobot.scripts.lerobot_eval import eval_policy_all
 
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     env_cfg = EnvConfig.get_choice_class(env_type)(task=task, joint_noise_std=0.1, **env_args)
     policy = FeedbackGuidedDiffusionPolicy.from_pretrained(checkpoint).eval()

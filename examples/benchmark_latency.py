@@ -28,8 +28,8 @@ from pathlib import Path
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
-from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+from lerobot_fbwm.policy.configuration_fbwm import FeedbackGuidedDiffusionConfig
+from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
 MEMORY_SIZE = 100_000
 # Every mode sets every field it depends on, so the order of the modes does not matter.

@@ -129,7 +129,7 @@ def build_checkpoint(work: Path, demo_episodes: int, train_steps: int, episode_t
 
 
 def robot_config(seed: int, tag: str):
-    from lerobot_fbwm.robots.config_r1lite_follower import R1LiteCameraConfig, R1LiteFollowerConfig
+    from lerobot_fbwm.robot.config_r1lite_follower import R1LiteCameraConfig, R1LiteFollowerConfig
 
     cameras = {"head": R1LiteCameraConfig(width=IMAGE, height=IMAGE)}
     return R1LiteFollowerConfig(transport="sim", cameras=cameras, sim_id=f"{tag}{seed}", sim_seed=seed)
@@ -142,7 +142,7 @@ def run_synchronous(checkpoint: Path, seed: int, steps: int) -> dict:
     from lerobot.robots import make_robot_from_config
     from lerobot.utils.feature_utils import build_dataset_frame, hw_to_dataset_features
 
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     policy = FeedbackGuidedDiffusionPolicy.from_pretrained(checkpoint).eval()
     policy.record_evaluation()
@@ -178,7 +178,7 @@ class _Lines(logging.Handler):
 
 
 def start_local_server(replay: bool, align: bool, repeat: bool):
-    from lerobot_fbwm.serving import FeedbackPolicyServerConfig, start_server
+    from lerobot_fbwm.robot.serving import FeedbackPolicyServerConfig, start_server
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))

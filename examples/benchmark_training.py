@@ -29,8 +29,8 @@ import torch
 
 
 def collect_demos(root: Path, episodes: int) -> Path:
-    from lerobot_fbwm.collection import collect
-    from lerobot_fbwm.envs.configs import R1LiteSimEnvConfig
+    from lerobot_fbwm.sim.collection import collect
+    from lerobot_fbwm.sim.envs.configs import R1LiteSimEnvConfig
 
     collect(R1LiteSimEnvConfig(task="pick_place"), episodes, "local/bench_train", root, progress=False)
     return root
@@ -92,8 +92,8 @@ def breakdown(data: Path, batch_size: int, repeats: int) -> dict[str, float]:
     from lerobot.policies.factory import make_policy
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
-    from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
-    from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
+    from lerobot_fbwm.policy.configuration_fbwm import FeedbackGuidedDiffusionConfig
+    from lerobot_fbwm.policy.processor_fbwm import make_fbwm_pre_post_processors
 
     meta = LeRobotDatasetMetadata("local/bench_train", root=data)
     features = dataset_to_policy_features(meta.features)

@@ -5,7 +5,7 @@
         [--mc_draws 1] [--mc_horizon_chunks H] [--decisions_cache PATH] \
         [--output outputs/benchmarks/candidate_scorer_probe.json]
 
-The MC oracle row (bench/oracle.py) runs on the value seeds (never the validation or test seeds): the
+The MC oracle row (bench/studies/oracle.py) runs on the value seeds (never the validation or test seeds): the
 first ``train_episodes`` label the candidates of every decision with the outcome of the base policy's
 continuation, the next ``held_out_episodes`` test the scorers. A scorer ranks one decision's N candidates;
 it is read on the held-out decisions where some but not all candidates succeed ("mixed"), by the success
@@ -36,11 +36,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from lerobot_fbwm.bench.oracle import MC_ROWS, MonteCarloDecision, auroc, evaluate_mc_rows
 from lerobot_fbwm.bench.pipeline import make_env_config
 from lerobot_fbwm.bench.presets import OOD_JOINT_NOISE_STD, VALUE_SEED
-from lerobot_fbwm.bench.value_rows import VALUE_SPLIT_OFFSET
-from lerobot_fbwm.rollouts import PolicyEvaluator
+from lerobot_fbwm.bench.studies.oracle import MC_ROWS, MonteCarloDecision, auroc, evaluate_mc_rows
+from lerobot_fbwm.bench.studies.value_rows import VALUE_SPLIT_OFFSET
+from lerobot_fbwm.sim.rollouts import PolicyEvaluator
 
 
 def within_concordance(scores: np.ndarray, labels: np.ndarray) -> float | None:

@@ -18,8 +18,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "1")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from lerobot_fbwm.collection import collect  # noqa: E402
-from lerobot_fbwm.envs import R1LiteSimEnvConfig  # noqa: E402
+from lerobot_fbwm.sim.collection import collect  # noqa: E402
+from lerobot_fbwm.sim.envs import R1LiteSimEnvConfig  # noqa: E402
 
 
 def main() -> None:

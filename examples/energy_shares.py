@@ -90,9 +90,9 @@ def main() -> None:
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.policies import make_pre_post_processors
 
-    from lerobot_fbwm.calibration import encode_demonstrations, open_demo_dataset
-    from lerobot_fbwm.controllability import action_aware_weights
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.calibration import encode_demonstrations, open_demo_dataset
+    from lerobot_fbwm.policy.controllability import action_aware_weights
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy_path", required=True)

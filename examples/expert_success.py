@@ -24,9 +24,9 @@ os.environ.setdefault("LP_NUM_THREADS", "1")
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
-import lerobot_fbwm.envs  # noqa: E402, F401  (registers the gym ids)
-from lerobot_fbwm.envs.experts import make_expert, rollout_expert  # noqa: E402
-from lerobot_fbwm.envs.spec import (  # noqa: E402
+import lerobot_fbwm.sim.envs  # noqa: E402, F401  (registers the gym ids)
+from lerobot_fbwm.sim.envs.experts import make_expert, rollout_expert  # noqa: E402
+from lerobot_fbwm.sim.envs.spec import (  # noqa: E402
     FETCH_TASKS,
     METAWORLD_GYM_ID,
     R1LITE_TASKS,

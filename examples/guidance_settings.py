@@ -28,8 +28,8 @@ import torch
 from lerobot_fbwm.bench.pipeline import make_env_config, mean_mse
 from lerobot_fbwm.bench.presets import OOD_JOINT_NOISE_STD, TASKS
 from lerobot_fbwm.bench.stats import mcnemar_exact
-from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
-from lerobot_fbwm.rollouts import PolicyEvaluator
+from lerobot_fbwm.policy.configuration_fbwm import FeedbackGuidedDiffusionConfig
+from lerobot_fbwm.sim.rollouts import PolicyEvaluator
 
 DEFAULT_SETTINGS = {
     "off": {"guidance": "off"},

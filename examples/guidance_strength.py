@@ -22,8 +22,8 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import ACTION
 
-from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
-from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+from lerobot_fbwm.policy.configuration_fbwm import STRENGTH_FIELD
+from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
 STRENGTHS = {"score": [0.5, 4.0, 50.0, 500.0], "step": [0.01, 0.03, 0.1, 0.3, 1.0]}
 

@@ -48,7 +48,7 @@ HEADERS = [
     "perfect-model headroom (OOD)",
     "outcome-ranking headroom (OOD)",
 ]
-# Guided rows of the learned success value (bench/value_rows.py); its rollout baselines are not guidance.
+# Guided rows of the learned success value (bench/studies/value_rows.py); its rollout baselines are not guidance.
 VALUE_GUIDED = {
     "rank_value": "rank {n} samples by V",
     "rank_value_wide": "rank 1 + {m} copies by V",
@@ -81,7 +81,7 @@ def regime(results: Mapping[str, Any], seeds: int | None = None) -> str:
     return ", ".join(parts)
 
 
-# Short names of the sample-and-rank rows (bench/oracle.py) for N candidates; a row not listed keeps its
+# Short names of the sample-and-rank rows (bench/studies/oracle.py) for N candidates; a row not listed keeps its
 # report label.
 RANK_ROWS = {
     "rank_wm": "rank {n} samples",

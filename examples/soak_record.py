@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
-from lerobot_fbwm.robots.loopback import SimBridgeProcess  # noqa: E402
+from lerobot_fbwm.robot.loopback import SimBridgeProcess  # noqa: E402
 from tools.soak.checkpoint import torch_threads_env  # noqa: E402
 from tools.soak.report import (  # noqa: E402
     add_bridge_soak_arguments,

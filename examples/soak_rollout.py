@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
-from lerobot_fbwm.robots.loopback import SimBridgeProcess  # noqa: E402
+from lerobot_fbwm.robot.loopback import SimBridgeProcess  # noqa: E402
 from tools.soak import checks  # noqa: E402
 from tools.soak.checkpoint import TASK, build_checkpoint, cameras, torch_threads_env  # noqa: E402
 from tools.soak.report import (  # noqa: E402

@@ -143,7 +143,7 @@ class ServerProcess:
     def start(self, timeout_s: float = 120.0) -> None:
         log = self.work / f"server_{len(self.logs)}.log"
         self.logs.append(log)
-        argv = [sys.executable, "-m", "lerobot_fbwm.serving", "--host=127.0.0.1", f"--port={self.port}"]
+        argv = [sys.executable, "-m", "lerobot_fbwm.robot.serving", "--host=127.0.0.1", f"--port={self.port}"]
         argv += [f"--fps={self.fps}", "--inference_latency=0", "--obs_queue_timeout=1"]
         if self.nice:
             argv = ["nice", "-n", str(self.nice), *argv]
@@ -202,7 +202,7 @@ class ClientRun:
         from lerobot.transport import services_pb2_grpc
         from lerobot.transport.utils import grpc_channel_options
 
-        from lerobot_fbwm.robots.config_r1lite_follower import R1LiteCameraConfig, R1LiteFollowerConfig
+        from lerobot_fbwm.robot.config_r1lite_follower import R1LiteCameraConfig, R1LiteFollowerConfig
 
         robot = R1LiteFollowerConfig(
             transport="sim",

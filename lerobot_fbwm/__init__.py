@@ -7,8 +7,11 @@ Importing this package registers, with LeRobot's registries:
 - the processor step ``fbwm_clamp_normalized_inputs`` that saved fbwm pipelines name.
 """
 
-from lerobot_fbwm import envs, processor_fbwm, robots, teleoperators  # noqa: F401  (registration side effects)
-from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
+# Registration side effects, one import per role (no mujoco, zmq or bench import).
+from lerobot_fbwm.policy import processor_fbwm  # noqa: F401
+from lerobot_fbwm.policy.configuration_fbwm import FeedbackGuidedDiffusionConfig
+from lerobot_fbwm.robot import teleoperators  # noqa: F401
+from lerobot_fbwm.sim import envs  # noqa: F401
 
 __all__ = ["FeedbackGuidedDiffusionConfig", "FeedbackGuidedDiffusionPolicy"]
 __version__ = "0.1.0"
@@ -17,7 +20,7 @@ __version__ = "0.1.0"
 def __getattr__(name: str):
     # The policy class pulls in torch/diffusers; load it on first use only.
     if name == "FeedbackGuidedDiffusionPolicy":
-        from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+        from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
         return FeedbackGuidedDiffusionPolicy
     raise AttributeError(name)

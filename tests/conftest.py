@@ -38,7 +38,7 @@ SLOW_FIXTURES = frozenset({"sim_checkpoints"})
 TRAINING_NAMES = frozenset(
     {
         "train_tiny",  # tests/fbwm_helpers.py
-        "run_lerobot_train",  # tests/fbwm_helpers.py and lerobot_fbwm/training.py
+        "run_lerobot_train",  # tests/fbwm_helpers.py and lerobot_fbwm/bench/training.py
         "lerobot_train",  # `from lerobot.scripts import lerobot_train`
         "build_checkpoint",  # the soak's tiny checkpoint (records demos, then lerobot-train)
         "train_world_model",  # the online world-model rounds
@@ -215,7 +215,7 @@ def sim_checkpoints(tmp_path_factory) -> dict[tuple[str, str], dict[str, str]]:
     trained two steps on them."""
     from lerobot.envs.configs import EnvConfig
 
-    from lerobot_fbwm.collection import collect
+    from lerobot_fbwm.sim.collection import collect
     from tests.fbwm_helpers import train_tiny
 
     checkpoints = {}

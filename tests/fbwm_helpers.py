@@ -85,7 +85,7 @@ def make_synthetic_dataset(
 
 
 def tiny_config(image_size: int | None = None, **overrides):
-    from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
+    from lerobot_fbwm.policy.configuration_fbwm import FeedbackGuidedDiffusionConfig
 
     inputs = {
         "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
@@ -121,7 +121,7 @@ def tiny_policy(
 
     ``record``: keep the evaluation-only records (observer history, chunk energy) as the bench does.
     """
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     torch.manual_seed(seed)
     policy = FeedbackGuidedDiffusionPolicy(tiny_config(image_size, **overrides))

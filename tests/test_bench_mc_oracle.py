@@ -1,4 +1,4 @@
-"""The Monte-Carlo lookahead oracle (bench/oracle.py): its ranking on a constructed case, its self-check on
+"""The Monte-Carlo lookahead oracle (bench/studies/oracle.py): its ranking on a constructed case, its self-check on
 every env variant, and the live rollout's random numbers left as they were."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_fbwm.bench.oracle import (
+from lerobot_fbwm.bench.studies.oracle import (
     MC_ROWS,
     Lookahead,
     MonteCarloRanker,
@@ -133,7 +133,7 @@ def test_mc_rows_are_oracles_with_labels():
 def test_the_lookahead_reproduces_the_live_rollout_on_every_env_variant(sim_checkpoints, env_type, task):
     from lerobot.envs.configs import EnvConfig
 
-    from lerobot_fbwm.rollouts import PolicyEvaluator
+    from lerobot_fbwm.sim.rollouts import PolicyEvaluator
 
     cfg = EnvConfig.get_choice_class(env_type)(task=task, obs_type="state", joint_noise_std=0.1)
     evaluator = PolicyEvaluator(Path(sim_checkpoints[(env_type, task)]["checkpoint"]), {"ood": cfg}, 2)
@@ -151,8 +151,8 @@ def test_the_lookahead_leaves_the_live_rollout_unchanged(sim_checkpoints):
     every decision and then ignored: the executed actions are identical."""
     from lerobot.envs.configs import EnvConfig
 
-    from lerobot_fbwm.bench.oracle import PolicyContinuation
-    from lerobot_fbwm.rollouts import PolicyEvaluator
+    from lerobot_fbwm.bench.studies.oracle import PolicyContinuation
+    from lerobot_fbwm.sim.rollouts import PolicyEvaluator
 
     env_type, task = "fetch_ood", "FetchPickAndPlace-v4"
     cfg = EnvConfig.get_choice_class(env_type)(task=task, obs_type="state", joint_noise_std=0.1)
@@ -215,7 +215,7 @@ def test_mc_rows_kept_in_row_dir_are_not_run_again(tmp_path, monkeypatch):
     read back and only the missing row is evaluated (and then kept too)."""
     import json
 
-    from lerobot_fbwm.bench import oracle
+    from lerobot_fbwm.bench.studies import oracle
 
     class _Ranker:
         def __init__(self, *args, **kwargs):

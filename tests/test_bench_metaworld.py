@@ -9,9 +9,9 @@ import json
 import pytest
 
 from lerobot_fbwm.bench.cli import parse_config, run_bench
-from lerobot_fbwm.bench.oracle import STATE_COPY_TOLERANCE
 from lerobot_fbwm.bench.presets import task_observations, task_spec
-from lerobot_fbwm.envs import spec as env_spec
+from lerobot_fbwm.bench.studies.oracle import STATE_COPY_TOLERANCE
+from lerobot_fbwm.sim.envs import spec as env_spec
 from tests.test_bench_seeds import SMALL, _refusal
 
 TASK = "metaworld:coffee-button-v3"

@@ -1,4 +1,4 @@
-"""The simulator as a perfect world model (bench/oracle.py): exact state copies, the oracle ranking and
+"""The simulator as a perfect world model (bench/studies/oracle.py): exact state copies, the oracle ranking and
 the statistics of its diagnostics, on real envs and on constructed inputs."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_fbwm.bench.oracle import (
+from lerobot_fbwm.bench.studies.oracle import (
     ORACLE_ROWS,
     STATE_COPY_TOLERANCE,
     Decision,
@@ -24,11 +24,11 @@ from lerobot_fbwm.bench.oracle import (
     spearman,
     verify_state_copy,
 )
-from lerobot_fbwm.envs._render import import_mujoco
-from lerobot_fbwm.guidance import control_energy
+from lerobot_fbwm.policy.guidance import control_energy
+from lerobot_fbwm.sim.envs._render import import_mujoco
 from tests.fbwm_helpers import observation, tiny_policy
 
-# The parts of a complete copy (bench/oracle.py's copy_sim_state); "integration" (mj_setState with
+# The parts of a complete copy (bench/studies/oracle.py's copy_sim_state); "integration" (mj_setState with
 # mjSTATE_INTEGRATION) in place of "data" copies less than the full MjData; "model_fields": the model
 # arrays resets rewrite (site positions; MetaWorld's also its object bodies).
 COMPLETE = ("data", "model_fields", "attributes")

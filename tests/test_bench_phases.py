@@ -1,13 +1,13 @@
-"""Task phases of test episodes, from their replayed object states (envs/phases.py)."""
+"""Task phases of test episodes, from their replayed object states (sim/envs/phases.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from lerobot_fbwm.envs.phases import SUCCESS, fetch_phase, phase_classifier, r1lite_phase
-from lerobot_fbwm.envs.r1lite import CUBE_HALF
-from lerobot_fbwm.envs.spec import FETCH_ENVIRONMENT_STATE_NAMES, r1lite_environment_state_names
+from lerobot_fbwm.sim.envs.phases import SUCCESS, fetch_phase, phase_classifier, r1lite_phase
+from lerobot_fbwm.sim.envs.r1lite import CUBE_HALF
+from lerobot_fbwm.sim.envs.spec import FETCH_ENVIRONMENT_STATE_NAMES, r1lite_environment_state_names
 
 
 def _r1lite(cube_path: list[tuple[float, float, float]], pad=(0.3, 0.1), num_objects=1, stage=0.0):
@@ -85,7 +85,7 @@ def test_image_episodes_replay_to_their_own_states(task: str) -> None:
     """The phases of an image task come from replaying its seed and executed actions: exactly the
     states the episode went through, although its observations never held them."""
     from lerobot_fbwm.bench.pipeline import make_env_config
-    from lerobot_fbwm.envs.phases import replayed_environment_states
+    from lerobot_fbwm.sim.envs.phases import replayed_environment_states
 
     images = make_env_config(task, 0.1, image_size=32)
     env = images.make_env()

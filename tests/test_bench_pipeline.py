@@ -46,7 +46,7 @@ GUIDED = {"std_guidance", "feedback_wm", "ours", "rollout_guidance"}
 
 @pytest.fixture(scope="module")
 def bench_run(tmp_path_factory):
-    from lerobot_fbwm.envs.r1lite import R1LiteEnv
+    from lerobot_fbwm.sim.envs.r1lite import R1LiteEnv
 
     output_dir = tmp_path_factory.mktemp("bench") / "quick"
     analysis = output_dir.parent / "analysis.md"
@@ -85,7 +85,7 @@ def test_the_scene_reaches_every_env_and_the_records(bench_run):
 
 
 def test_context_retrieval_rows_and_the_retrieved_goal_error(bench_run):
-    from lerobot_fbwm.bench.oracle import ORACLE_ROWS
+    from lerobot_fbwm.bench.studies.oracle import ORACLE_ROWS
 
     output_dir, results = bench_run
     for name in ORACLE_ROWS:
@@ -179,7 +179,7 @@ def test_latent_mse_and_residual_are_consistent(bench_run):
 
 
 def test_oracle_rows_have_success_paired_tests_and_diagnostics(bench_run):
-    from lerobot_fbwm.bench.oracle import ORACLE_ROWS, STATE_COPY_TOLERANCE
+    from lerobot_fbwm.bench.studies.oracle import ORACLE_ROWS, STATE_COPY_TOLERANCE
 
     output_dir, results = bench_run
     setup = results["oracle_config"]
@@ -225,8 +225,8 @@ def test_oracle_rows_have_success_paired_tests_and_diagnostics(bench_run):
 
 
 def test_monte_carlo_rows_and_value_rows(bench_run):
-    from lerobot_fbwm.bench.value_rows import VALUE_VARIANTS
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.bench.studies.value_rows import VALUE_VARIANTS
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     output_dir, results = bench_run
     mc = results["oracle_config"]["mc"]
@@ -256,7 +256,7 @@ def test_monte_carlo_rows_and_value_rows(bench_run):
     # The rollouts carry LeRobot's per-frame success label, consistent with their outcomes.
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_fbwm.value import SUCCESS_KEY, EpisodeOutcomes
+    from lerobot_fbwm.policy.value import SUCCESS_KEY, EpisodeOutcomes
 
     for part in rollouts.values():
         recorded = LeRobotDataset(part["repo_id"], root=part["root"])
@@ -308,7 +308,7 @@ def test_monte_carlo_rows_and_value_rows(bench_run):
 
 
 def test_world_model_variants_have_their_own_checkpoints(bench_run):
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     output_dir, results = bench_run
     variants = results["wm_variants"]
@@ -328,7 +328,7 @@ def test_world_model_variants_have_their_own_checkpoints(bench_run):
 def test_world_model_data_is_appended_and_kept_from_the_policy(bench_run):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     output_dir, _ = bench_run
     stages = output_dir / "stages"
@@ -438,7 +438,7 @@ def test_methods_share_the_diffusion_noise_on_the_same_starts(bench_run):
     import numpy as np
 
     from lerobot_fbwm.bench.pipeline import make_env_config
-    from lerobot_fbwm.rollouts import PolicyEvaluator
+    from lerobot_fbwm.sim.rollouts import PolicyEvaluator
 
     output_dir, _ = bench_run
     checkpoint = output_dir / "train" / "fbwm" / "checkpoints" / "last" / "pretrained_model"
@@ -479,7 +479,7 @@ def test_first_chunk_probe_is_exactly_zero_unguided_and_scales_to_physical_units
     from lerobot.utils.constants import ACTION
 
     from lerobot_fbwm.bench.pipeline import make_env_config
-    from lerobot_fbwm.rollouts import PolicyEvaluator
+    from lerobot_fbwm.sim.rollouts import PolicyEvaluator
 
     output_dir, _ = bench_run
     checkpoint = output_dir / "train" / "fbwm" / "checkpoints" / "last" / "pretrained_model"
@@ -512,11 +512,11 @@ def test_calibrate_takes_the_gate_and_the_gain_from_the_policys_own_unguided_rol
 ):
     import torch
 
-    from lerobot_fbwm.envs.configs import R1LiteSimEnvConfig
-    from lerobot_fbwm.feedback_gain import calibrate_gain
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
-    from lerobot_fbwm.rollouts import PolicyEvaluator
+    from lerobot_fbwm.policy.feedback_gain import calibrate_gain
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
     from lerobot_fbwm.scripts import calibrate
+    from lerobot_fbwm.sim.envs.configs import R1LiteSimEnvConfig
+    from lerobot_fbwm.sim.rollouts import PolicyEvaluator
     from tests.fbwm_helpers import run_cli
 
     output_dir, _ = bench_run

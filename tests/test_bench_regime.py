@@ -23,12 +23,13 @@ TINY_REGIME = [
     "--guidance_strengths=[0,0.1]",
     "--rollout_baselines=false",
     "--calibration_episodes=1",
+    # What these tests check is the regime's data, camera and policy inputs: the decomposition, Monte-Carlo
+    # and value stages (the preset's 100 value rollouts per split made this the suite's longest file) are
+    # left to test_bench_pipeline.py, which checks them.
     "--oracle_candidates=2",
-    # The preset's value stages at a seconds scale too (its 100 rollouts per split and 1000-step value and
-    # baseline retraining made this the suite's longest file).
-    "--value_episodes=2",
-    "--value_steps=2",
-    "--retrain_steps=2",
+    "--oracle_episodes=1",
+    "--mc_oracle=false",
+    "--value_episodes=0",
 ]
 
 
@@ -41,7 +42,13 @@ def regime_run(tmp_path_factory):
 def test_regime_is_written_with_the_demo_variety(regime_run):
     output_dir, results = regime_run
     saved = json.loads((output_dir / "results.json").read_text())
-    assert saved["regime"] == {"observations": "images", "num_demos": 2, "demo_style": "varied"}
+    assert saved["regime"] == {
+        "observations": "images",
+        "num_demos": 2,
+        "demo_style": "varied",
+        "scene": "wide",
+        "ood_joint_noise_std": 0.1,
+    }
     variety = saved["config"]["demos"]["variety"]
     assert variety["episodes"] == 2 and variety["steps"]["mean"] > 0
     assert {"hover", "descend", "close", "carry"} <= set(variety["phase_steps"])

@@ -728,8 +728,8 @@ def test_the_mc_headroom_compares_with_base_on_the_mc_rows_own_starts():
     from pathlib import Path
 
     from lerobot_fbwm.bench.schema import load_results
+    from lerobot_fbwm.bench.studies.value_report import value_targets
     from lerobot_fbwm.bench.targets import base_rate_on_same_starts
-    from lerobot_fbwm.bench.value_report import value_targets
 
     results_dir = Path(__file__).resolve().parents[1] / "docs" / "results"
     two_stage = load_results(results_dir / "regime_r1lite_two_stage" / "results.json")

@@ -14,8 +14,8 @@ import pytest
 
 from lerobot_fbwm.bench.cli import parse_config, run_bench
 from lerobot_fbwm.bench.presets import PRESETS
+from lerobot_fbwm.bench.training import seeded_args, training_seed
 from lerobot_fbwm.bench.training_runs import train_args
-from lerobot_fbwm.training import seeded_args, training_seed
 from tests.fbwm_helpers import TINY_BENCH
 
 # The pipeline test's tiny bench without the stages that do not change with the seed: no rollout

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from lerobot_fbwm.robots import R1LiteCameraConfig, R1LiteFollowerConfig
-from lerobot_fbwm.robots import protocol as P
-from lerobot_fbwm.robots.bridge import (
+from lerobot_fbwm.robot import R1LiteCameraConfig, R1LiteFollowerConfig
+from lerobot_fbwm.robot import protocol as P
+from lerobot_fbwm.robot.bridge import (
     ARM_JOINT_NAMES,
     TOPIC_ARM_FEEDBACK,
     TOPIC_ARM_TARGET,
@@ -26,9 +26,9 @@ from lerobot_fbwm.robots.bridge import (
     RosBackend,
     RosTopics,
 )
-from lerobot_fbwm.robots.loopback import free_port
-from lerobot_fbwm.robots.r1lite_follower import R1LiteFollower
-from lerobot_fbwm.robots.safety import ACTION_KEYS, target_to_action
+from lerobot_fbwm.robot.loopback import free_port
+from lerobot_fbwm.robot.r1lite_follower import R1LiteFollower
+from lerobot_fbwm.robot.safety import ACTION_KEYS, target_to_action
 
 HEAD_TOPIC = "/hdas/camera_head/left_raw/image_raw_color/compressed"
 

@@ -21,18 +21,18 @@ import pytest
 import zmq
 import zmq.auth
 
-from lerobot_fbwm.robots import bridge
-from lerobot_fbwm.robots import protocol as P
-from lerobot_fbwm.robots.links import (
+from lerobot_fbwm.robot import bridge
+from lerobot_fbwm.robot import protocol as P
+from lerobot_fbwm.robot.links import (
     BridgeAuthError,
     BridgeBusyError,
     BridgeClient,
     BridgeConnectionError,
     StateStream,
 )
-from lerobot_fbwm.robots.loopback import SimBridgeProcess, free_port
-from lerobot_fbwm.robots.r1lite_follower import R1LiteFollower
-from lerobot_fbwm.robots.safety import (
+from lerobot_fbwm.robot.loopback import SimBridgeProcess, free_port
+from lerobot_fbwm.robot.r1lite_follower import R1LiteFollower
+from lerobot_fbwm.robot.safety import (
     ACTION_KEYS,
     JOINT_LOWER,
     JOINT_UPPER,
@@ -162,7 +162,7 @@ def test_the_key_tool_writes_zmq_auth_certificates(tmp_path, capsys):
 
 
 def test_robot_config_takes_both_key_files_or_neither(keys):
-    from lerobot_fbwm.robots import R1LiteFollowerConfig
+    from lerobot_fbwm.robot import R1LiteFollowerConfig
 
     with pytest.raises(ValueError, match="go together"):
         R1LiteFollowerConfig(server_public_key=str(keys.server_public))
@@ -392,8 +392,8 @@ def test_non_finite_and_out_of_limit_targets_sent_directly_are_refused_or_clampe
 
 def test_the_clamp_has_one_source():
     """safety.py's arrays are protocol.py's numbers, and the plugin's clamp is the bridge's."""
-    from lerobot_fbwm.robots import safety
-    from lerobot_fbwm.robots.config_r1lite_follower import R1LiteFollowerConfig
+    from lerobot_fbwm.robot import safety
+    from lerobot_fbwm.robot.config_r1lite_follower import R1LiteFollowerConfig
 
     assert tuple(safety.JOINT_LOWER) == P.JOINT_LOWER and tuple(safety.JOINT_UPPER) == P.JOINT_UPPER
     assert R1LiteFollowerConfig().max_relative_target == P.DEFAULT_MAX_RELATIVE_TARGET
@@ -511,7 +511,7 @@ def test_the_sim_arm_refuses_or_clamps_direct_targets_and_serves_one_operator(si
 
 
 def _sim_robot_config(sim: SimBridgeProcess):
-    from lerobot_fbwm.robots import R1LiteFollowerConfig
+    from lerobot_fbwm.robot import R1LiteFollowerConfig
 
     return R1LiteFollowerConfig(
         state_port=sim.state_port,
@@ -532,8 +532,8 @@ def _connects(robot: R1LiteFollower) -> bool:
 
 
 def test_the_scripted_teleop_takes_its_own_key_options(sim_bridge, other_keys):
-    from lerobot_fbwm.teleoperators.config_r1lite import R1LiteScriptedConfig
-    from lerobot_fbwm.teleoperators.r1lite import R1LiteScripted
+    from lerobot_fbwm.robot.teleoperators.config_r1lite import R1LiteScriptedConfig
+    from lerobot_fbwm.robot.teleoperators.r1lite import R1LiteScripted
 
     keys = sim_bridge.keys
     teleop = R1LiteScripted(

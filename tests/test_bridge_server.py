@@ -18,10 +18,10 @@ import pytest
 import zmq
 from PIL import Image
 
-from lerobot_fbwm.robots import R1LiteCameraConfig, R1LiteFollowerConfig
-from lerobot_fbwm.robots import protocol as P
-from lerobot_fbwm.robots.bridge import ArmState, Backend, BridgeServer, Frame, ImageData, Target, check_bridge
-from lerobot_fbwm.robots.links import (
+from lerobot_fbwm.robot import R1LiteCameraConfig, R1LiteFollowerConfig
+from lerobot_fbwm.robot import protocol as P
+from lerobot_fbwm.robot.bridge import ArmState, Backend, BridgeServer, Frame, ImageData, Target, check_bridge
+from lerobot_fbwm.robot.links import (
     BridgeClient,
     BridgeConnectionError,
     BridgeRejectedError,
@@ -30,11 +30,11 @@ from lerobot_fbwm.robots.links import (
     StateStream,
     WatchdogError,
 )
-from lerobot_fbwm.robots.loopback import free_port
-from lerobot_fbwm.robots.r1lite_follower import R1LiteFollower
-from lerobot_fbwm.robots.safety import ACTION_KEYS, target_to_action
-from lerobot_fbwm.teleoperators import R1LitePassthroughConfig
-from lerobot_fbwm.teleoperators.r1lite import R1LitePassthrough
+from lerobot_fbwm.robot.loopback import free_port
+from lerobot_fbwm.robot.r1lite_follower import R1LiteFollower
+from lerobot_fbwm.robot.safety import ACTION_KEYS, target_to_action
+from lerobot_fbwm.robot.teleoperators import R1LitePassthroughConfig
+from lerobot_fbwm.robot.teleoperators.r1lite import R1LitePassthrough
 
 HOME = np.array([0.0, 1.5, -1.5, 0.0, 0.0, 0.0])
 # Conditions are polled, never slept for: a slow (or busy) machine only makes a test take longer.

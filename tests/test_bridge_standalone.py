@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_fbwm.robots import bridge
+from lerobot_fbwm.robot import bridge
 
 ROBOT_FILES = [Path(bridge.__file__), Path(bridge.__file__).with_name("protocol.py")]
 
@@ -100,9 +100,9 @@ except ImportError as e:
 
 
 def test_plain_script_bridge_serves_the_sim_backend(tmp_path):
-    # `python bridge.py --backend=sim` (as lerobot_fbwm.robots.loopback runs it) finds sim_backend.py.
-    from lerobot_fbwm.robots import protocol as P
-    from lerobot_fbwm.robots.loopback import SimBridgeProcess
+    # `python bridge.py --backend=sim` (as lerobot_fbwm.robot.loopback runs it) finds sim_backend.py.
+    from lerobot_fbwm.robot import protocol as P
+    from lerobot_fbwm.robot.loopback import SimBridgeProcess
 
     with SimBridgeProcess("--no-cameras", log_path=tmp_path / "bridge.log") as sim_bridge:
         report = bridge.check_bridge(

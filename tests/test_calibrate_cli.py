@@ -8,10 +8,10 @@ import json
 
 import pytest
 
-from lerobot_fbwm.calibration import open_demo_dataset
-from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
-from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
-from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
+from lerobot_fbwm.policy.calibration import open_demo_dataset
+from lerobot_fbwm.policy.expert_memory import EXPERT_MEMORY_FILE
+from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+from lerobot_fbwm.policy.processor_fbwm import make_fbwm_pre_post_processors
 from tests.fbwm_helpers import run_cli, tiny_policy
 
 

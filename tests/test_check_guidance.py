@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from lerobot_fbwm.calibration import encode_demonstrations, open_demo_dataset
-from lerobot_fbwm.controllability import action_aware_weights
-from lerobot_fbwm.guidance import control_energy
-from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
+from lerobot_fbwm.policy.calibration import encode_demonstrations, open_demo_dataset
+from lerobot_fbwm.policy.controllability import action_aware_weights
+from lerobot_fbwm.policy.guidance import control_energy
+from lerobot_fbwm.policy.processor_fbwm import make_fbwm_pre_post_processors
 from lerobot_fbwm.scripts.check_guidance import (
     OneStepError,
     check_dataset_features,

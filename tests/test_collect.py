@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_fbwm.collection import collect
-from lerobot_fbwm.envs import FetchOODEnvConfig, R1LiteSimEnvConfig
 from lerobot_fbwm.scripts import collect as collect_script
+from lerobot_fbwm.sim.collection import collect
+from lerobot_fbwm.sim.envs import FetchOODEnvConfig, R1LiteSimEnvConfig
 from tests.fbwm_helpers import TINY_TRAIN_FLAGS, pretrained_dir, run_cli, run_lerobot_train
 from tests.test_eval_e2e import POLICY_TRAIN_FLAGS
 
@@ -168,7 +168,7 @@ def test_every_expert_phase_is_a_training_sample_with_the_tail(post_success_step
     """LeRobot's sampler drops the last drop_n_last_frames frames as sample starts (bench: 7)."""
     from lerobot.datasets.sampler import EpisodeAwareSampler
 
-    from lerobot_fbwm.envs.experts import make_expert, rollout_expert
+    from lerobot_fbwm.sim.envs.experts import make_expert, rollout_expert
 
     env = R1LiteSimEnvConfig().make_env()
     recorder = _PhaseRecorder(make_expert(env))

@@ -8,10 +8,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import lerobot_fbwm.envs  # noqa: F401  (registers the gym ids)
-from lerobot_fbwm.collection import collect
-from lerobot_fbwm.envs.configs import FetchOODEnvConfig
-from lerobot_fbwm.envs.experts import (
+import lerobot_fbwm.sim.envs  # noqa: F401  (registers the gym ids)
+from lerobot_fbwm.sim.collection import collect
+from lerobot_fbwm.sim.envs.configs import FetchOODEnvConfig
+from lerobot_fbwm.sim.envs.experts import (
     FetchPickVariation,
     R1LiteVariation,
     make_expert,

@@ -16,9 +16,9 @@ import torch
 from lerobot.policies import make_pre_post_processors
 from safetensors.torch import load_file
 
-from lerobot_fbwm.calibration import open_demo_dataset
-from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
-from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+from lerobot_fbwm.policy.calibration import open_demo_dataset
+from lerobot_fbwm.policy.expert_memory import EXPERT_MEMORY_FILE
+from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 from tests.fbwm_helpers import (
     TINY_POLICY_FLAGS,
     TINY_TRAIN_FLAGS,

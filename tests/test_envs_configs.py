@@ -16,7 +16,7 @@ from lerobot.configs import FeatureType
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.utils import env_to_policy_features, preprocess_observation
 
-from lerobot_fbwm.envs import FetchOODEnvConfig, MetaWorldOODEnvConfig, R1LiteSimEnvConfig
+from lerobot_fbwm.sim.envs import FetchOODEnvConfig, MetaWorldOODEnvConfig, R1LiteSimEnvConfig
 
 
 @dataclass
@@ -167,8 +167,8 @@ def test_missing_rendering_backend_says_what_to_install() -> None:
     # GLFW without a display is what an unconfigured headless machine gets
     out = _run_python(
         """
-        from lerobot_fbwm.envs.r1lite import R1LiteEnv
-        from lerobot_fbwm.envs._render import RenderingBackendError
+        from lerobot_fbwm.sim.envs.r1lite import R1LiteEnv
+        from lerobot_fbwm.sim.envs._render import RenderingBackendError
         try:
             R1LiteEnv(obs_type="pixels_agent_pos").reset(seed=0)
         except RenderingBackendError as e:
@@ -190,7 +190,7 @@ def test_import_is_light_and_pixels_default_to_egl_when_mujoco_gl_is_unset() -> 
         import lerobot_fbwm
         # registration must stay cheap: mujoco / gymnasium-robotics load when an env is built
         assert "mujoco" not in sys.modules and "gymnasium_robotics" not in sys.modules
-        from lerobot_fbwm.envs import R1LiteSimEnvConfig
+        from lerobot_fbwm.sim.envs import R1LiteSimEnvConfig
         cfg = R1LiteSimEnvConfig(obs_type="pixels_agent_pos", image_size=32)
         env = cfg.make_env()
         obs, _ = env.reset(seed=0)

@@ -6,9 +6,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import lerobot_fbwm.envs  # noqa: F401  (registers the gym ids)
-from lerobot_fbwm.envs.experts import R1LiteExpert, make_expert, rollout_expert
-from lerobot_fbwm.envs.spec import FETCH_TASKS, R1LITE_TASKS
+import lerobot_fbwm.sim.envs  # noqa: F401  (registers the gym ids)
+from lerobot_fbwm.sim.envs.experts import R1LiteExpert, make_expert, rollout_expert
+from lerobot_fbwm.sim.envs.spec import FETCH_TASKS, R1LITE_TASKS
 
 GYM_IDS = [t.gym_id for t in R1LITE_TASKS.values()] + [t.gym_id for t in FETCH_TASKS.values()]
 SEEDS = (11, 12, 13)
@@ -53,7 +53,7 @@ def test_make_expert_refuses_an_env_without_one() -> None:
 
 
 def test_rollout_ends_at_the_task_cap_without_a_time_limit_wrapper() -> None:
-    from lerobot_fbwm.envs.fetch import FetchOODEnv
+    from lerobot_fbwm.sim.envs.fetch import FetchOODEnv
 
     env = FetchOODEnv(task="push")  # built directly: no gymnasium TimeLimit
     expert = make_expert(env)

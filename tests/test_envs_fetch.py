@@ -7,7 +7,7 @@ import warnings
 import numpy as np
 import pytest
 
-from lerobot_fbwm.envs.fetch import FetchOODEnv
+from lerobot_fbwm.sim.envs.fetch import FetchOODEnv
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*infinity:UserWarning")
 GOAL = slice(12, 15)  # desired goal inside environment_state
@@ -65,7 +65,7 @@ def test_async_vector_env_passes_lerobots_attribute_check_and_steps() -> None:
     import gymnasium as gym
     from lerobot.envs.utils import check_env_attributes_and_types
 
-    from lerobot_fbwm.envs.configs import FetchOODEnvConfig
+    from lerobot_fbwm.sim.envs.configs import FetchOODEnvConfig
 
     cfg = FetchOODEnvConfig(task="FetchPush-v4", joint_noise_std=0.1)
     vec = cfg.create_envs(n_envs=2, use_async_envs=True)[cfg.type][0]

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import lerobot_fbwm.envs  # noqa: F401  (registers the gym ids)
-from lerobot_fbwm.envs.spec import FETCH_TASKS, METAWORLD_GYM_ID, R1LITE_TASKS
+import lerobot_fbwm.sim.envs  # noqa: F401  (registers the gym ids)
+from lerobot_fbwm.sim.envs.spec import FETCH_TASKS, METAWORLD_GYM_ID, R1LITE_TASKS
 
 # gym id -> (agent_pos size, environment_state size, cameras, max steps, render fps)
 EXPECTED = {

@@ -15,20 +15,20 @@ import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # .ci/setup installs MetaWorld (the [metaworld] extra)
 
-from lerobot_fbwm.bench.oracle import copy_sim_state, flatten_observation, verify_state_copy
-from lerobot_fbwm.envs import MetaWorldOODEnvConfig
-from lerobot_fbwm.envs import spec as env_spec
-from lerobot_fbwm.envs.experts import make_expert, rollout_expert
-from lerobot_fbwm.envs.metaworld_ood import MT1_SEED, MetaWorldOODEnv, mt1_tasks
-from lerobot_fbwm.envs.spec import (
+from lerobot_fbwm.bench.studies.oracle import copy_sim_state, flatten_observation, verify_state_copy
+from lerobot_fbwm.policy.value import SUCCESS_KEY
+from lerobot_fbwm.scripts import collect as collect_script
+from lerobot_fbwm.sim.envs import MetaWorldOODEnvConfig
+from lerobot_fbwm.sim.envs import spec as env_spec
+from lerobot_fbwm.sim.envs.experts import make_expert, rollout_expert
+from lerobot_fbwm.sim.envs.metaworld_ood import MT1_SEED, MetaWorldOODEnv, mt1_tasks
+from lerobot_fbwm.sim.envs.spec import (
     METAWORLD_AGENT_POS_NAMES,
     METAWORLD_ENVIRONMENT_STATE_NAMES,
     METAWORLD_MUJOCO,
     METAWORLD_VERSION,
     metaworld_task_descriptions,
 )
-from lerobot_fbwm.scripts import collect as collect_script
-from lerobot_fbwm.value import SUCCESS_KEY
 from tests.fbwm_helpers import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]

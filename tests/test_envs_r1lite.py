@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lerobot_fbwm.envs.ood import JointPerturbation
-from lerobot_fbwm.envs.r1lite import CUBE_HALF, JOINT_LOWER, JOINT_UPPER, MAX_DELTA_RAD, R1LiteEnv
+from lerobot_fbwm.sim.envs.ood import JointPerturbation
+from lerobot_fbwm.sim.envs.r1lite import CUBE_HALF, JOINT_LOWER, JOINT_UPPER, MAX_DELTA_RAD, R1LiteEnv
 
 
 @pytest.mark.parametrize("task", ["pick_place", "two_stage"])
@@ -196,7 +196,7 @@ class _CentreFirstRng:
 
 
 def test_object_sampling_redraws_when_the_first_pad_leaves_no_room() -> None:
-    from lerobot_fbwm.envs.r1lite import _sample_separated
+    from lerobot_fbwm.sim.envs.r1lite import _sample_separated
 
     # Two-stage pads: from the centre of this box every point is < 0.11 away, so the second pad can
     # only be placed by drawing the first one again (this used to loop forever in an autoreset).

@@ -5,16 +5,16 @@ from __future__ import annotations
 import pytest
 import torch
 
-from lerobot_fbwm.controllability import (
+from lerobot_fbwm.policy.controllability import (
     action_aware_weights,
     controllability_weights,
     normalize_weights,
     uniformly_spaced_indices,
 )
-from lerobot_fbwm.expert_memory import ExpertLatentMemory
-from lerobot_fbwm.guidance import control_energy
-from lerobot_fbwm.observer import FeedbackObserver, check_feedback_gain
-from lerobot_fbwm.world_model import LatentWorldModel
+from lerobot_fbwm.policy.expert_memory import ExpertLatentMemory
+from lerobot_fbwm.policy.guidance import control_energy
+from lerobot_fbwm.policy.observer import FeedbackObserver, check_feedback_gain
+from lerobot_fbwm.policy.world_model import LatentWorldModel
 
 
 def test_observer_first_observation_sets_belief_and_zero_residual():

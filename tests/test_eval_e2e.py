@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_fbwm.collection import collect
-from lerobot_fbwm.envs import R1LiteSimEnvConfig
+from lerobot_fbwm.sim.collection import collect
+from lerobot_fbwm.sim.envs import R1LiteSimEnvConfig
 from tests.fbwm_helpers import TINY_POLICY_FLAGS, TINY_TRAIN_FLAGS, pretrained_dir, run_cli, run_lerobot_train
 
 # lerobot-train flags for a tiny CPU policy of each type (lerobot notes §4.6).
@@ -103,7 +103,7 @@ def test_lerobot_eval_resets_fbwm_observer_for_every_batch(demos, tmp_path, monk
 
     from lerobot.scripts import lerobot_eval
 
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     train_dir, eval_dir = _train_tiny("fbwm", demos, tmp_path), tmp_path / "eval"
     resets: list[dict] = []

@@ -257,7 +257,7 @@ def test_guidance_settings_compares_off_and_the_defaults_on_shared_seeds(sim_che
 
 def test_candidate_ranking_metrics_read_the_first_ranked_candidate_and_the_within_auroc():
     from examples.candidate_scorer_probe import candidate_features, ranking_metrics
-    from lerobot_fbwm.bench.oracle import MonteCarloDecision
+    from lerobot_fbwm.bench.studies.oracle import MonteCarloDecision
 
     success = np.array([[1, 0, 0, 1], [0, 0, 0, 0], [1, 1, 1, 1], [0, 1, 0, 0]], float)
     scores = np.array([[0.9, 0.1, 0.2, 0.3], [1, 0, 0, 0], [0, 0, 0, 1], [0.5, 0.4, 0.6, 0.1]])
@@ -288,7 +288,7 @@ def test_candidate_ranking_metrics_read_the_first_ranked_candidate_and_the_withi
 
 def test_within_concordance_is_the_auroc_for_binary_labels_and_grades_mean_labels():
     from examples.candidate_scorer_probe import ranking_metrics, within_concordance
-    from lerobot_fbwm.bench.oracle import auroc
+    from lerobot_fbwm.bench.studies.oracle import auroc
 
     scores = np.array([0.3, 0.9, 0.1, 0.9])
     binary = np.array([1.0, 0.0, 0.0, 1.0])
@@ -305,7 +305,7 @@ def test_within_concordance_is_the_auroc_for_binary_labels_and_grades_mean_label
 
 def test_the_split_half_ceiling_ranks_by_some_draws_and_reads_the_others():
     from examples.candidate_scorer_probe import split_half_metrics
-    from lerobot_fbwm.bench.oracle import MonteCarloDecision
+    from lerobot_fbwm.bench.studies.oracle import MonteCarloDecision
 
     def decision(draws: list[list[int]]) -> MonteCarloDecision:
         found = np.array(draws, float)

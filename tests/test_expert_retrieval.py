@@ -6,9 +6,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from lerobot_fbwm.calibration import context_dims, demo_contexts
-from lerobot_fbwm.expert_memory import ExpertLatentMemory
-from lerobot_fbwm.guidance import control_energy
+from lerobot_fbwm.policy.calibration import context_dims, demo_contexts
+from lerobot_fbwm.policy.expert_memory import ExpertLatentMemory
+from lerobot_fbwm.policy.guidance import control_energy
 from tests.fbwm_helpers import STATE_DIM, observation, tiny_config, tiny_policy
 
 
@@ -118,7 +118,7 @@ def test_a_guided_policy_with_context_retrieval_searches_its_episode_demos_only(
 
 
 def test_context_retrieval_on_a_memory_without_contexts_is_refused(tmp_path):
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     policy = tiny_policy()
     assert not policy.expert_memory.has_context

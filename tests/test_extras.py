@@ -61,10 +61,10 @@ def test_the_policy_loads_and_guides_without_any_extra():
 
 # What a user asks for, and the extra it needs.
 ASKED = {
-    "from lerobot_fbwm.envs.configs import R1LiteSimEnvConfig; R1LiteSimEnvConfig()": "sim",
-    "from lerobot_fbwm.envs.configs import FetchOODEnvConfig; FetchOODEnvConfig()": "sim",
+    "from lerobot_fbwm.sim.envs.configs import R1LiteSimEnvConfig; R1LiteSimEnvConfig()": "sim",
+    "from lerobot_fbwm.sim.envs.configs import FetchOODEnvConfig; FetchOODEnvConfig()": "sim",
     "from lerobot_fbwm.bench.cli import run_bench; run_bench(['--output_dir=/tmp/never'])": "bench",
-    "import lerobot_fbwm.robots.r1lite_follower": "robot",
+    "import lerobot_fbwm.robot.r1lite_follower": "robot",
 }
 
 

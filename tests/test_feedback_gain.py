@@ -5,14 +5,14 @@ from __future__ import annotations
 import pytest
 import torch
 
-from lerobot_fbwm.feedback_gain import (
+from lerobot_fbwm.policy.feedback_gain import (
     ar1_one_step_error,
     calibrate_gain,
     one_step_errors,
     optimal_scaled_gain,
     residual_chains,
 )
-from lerobot_fbwm.observer import FeedbackObserver, check_feedback_gain
+from lerobot_fbwm.policy.observer import FeedbackObserver, check_feedback_gain
 
 
 def _ar1_chains(
@@ -86,8 +86,8 @@ def test_zero_gain_allowed_per_dimension_all_zero_only_when_calibrated():
 def test_rollout_calibration_refits_the_gain_and_gate_on_rollout_residuals():
     from types import SimpleNamespace
 
-    from lerobot_fbwm.calibration import calibrate_on_rollouts
-    from lerobot_fbwm.expert_memory import ExpertLatentMemory
+    from lerobot_fbwm.policy.calibration import calibrate_on_rollouts
+    from lerobot_fbwm.policy.expert_memory import ExpertLatentMemory
 
     dim = 3
     memory = ExpertLatentMemory(dim)

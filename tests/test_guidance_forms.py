@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from lerobot_fbwm.calibration import held_out_distances
-from lerobot_fbwm.expert_memory import ExpertLatentMemory
+from lerobot_fbwm.policy.calibration import held_out_distances
+from lerobot_fbwm.policy.expert_memory import ExpertLatentMemory
 from tests.fbwm_helpers import last_action_of_two_chunks, observation, tiny_policy
 
 BATCH = 4

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
+from lerobot_fbwm.policy.processor_fbwm import make_fbwm_pre_post_processors
 from tests.fbwm_helpers import GOAL_DIM, STATE_DIM, tiny_config
 
 STATS = {

@@ -1,12 +1,12 @@
-"""The sim bridge's readiness check (robots/loopback.py): a handshake that is not through yet when one
+"""The sim bridge's readiness check (robot/loopback.py): a handshake that is not through yet when one
 try gives up is retried; a refused one is final."""
 
 from __future__ import annotations
 
 import pytest
 
-from lerobot_fbwm.robots import loopback
-from lerobot_fbwm.robots.links import BridgeAuthError
+from lerobot_fbwm.robot import loopback
+from lerobot_fbwm.robot.links import BridgeAuthError
 
 
 class _Running:

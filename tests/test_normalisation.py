@@ -10,7 +10,7 @@ import torch
 from lerobot.configs import NormalizationMode
 from safetensors.torch import load_file
 
-from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
+from lerobot_fbwm.policy.processor_fbwm import make_fbwm_pre_post_processors
 from tests.fbwm_helpers import tiny_config
 
 STATS = {

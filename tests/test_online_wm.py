@@ -10,13 +10,13 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from lerobot_fbwm.online_world_model import (
+from lerobot_fbwm.bench.studies.online_world_model import (
     check_round_counts,
     rollout_envs,
     run_online_rounds,
     world_model_error,
 )
-from lerobot_fbwm.training import demo_episode_count, world_model_training_flags
+from lerobot_fbwm.bench.training import demo_episode_count, world_model_training_flags
 
 EPISODES, STEPS = 2, 40
 GUIDED = {  # the deployable ranking: 1 sample + 2 noisy copies, ranked by the learned energy
@@ -29,7 +29,7 @@ GUIDED = {  # the deployable ranking: 1 sample + 2 noisy copies, ranked by the l
 
 
 def _env(joint_noise_std: float = 0.1):
-    from lerobot_fbwm.envs.configs import R1LiteSimEnvConfig
+    from lerobot_fbwm.sim.envs.configs import R1LiteSimEnvConfig
 
     return R1LiteSimEnvConfig(task="pick_place", joint_noise_std=joint_noise_std, episode_length=30)
 
@@ -90,7 +90,7 @@ def test_each_round_adds_its_guided_rollouts_and_lowers_the_world_model_error_on
 
 
 def test_the_policy_stays_frozen_and_the_memory_stays_the_demos(two_rounds):
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     run, _, result = two_rounds
     start, final = run["checkpoint"], result["checkpoint"]

@@ -12,7 +12,7 @@ PACKAGE_DIR = Path(lerobot_fbwm.__file__).parent
 # The one allowed back edge: bridge.py is copied alone to the robot (standard library + pyzmq), so its
 # optional simulated backend, which needs the full install, lives in a module that subclasses its
 # Backend and is imported lazily, only for --backend=sim.
-OPTIONAL_EXTENSIONS = {("lerobot_fbwm.robots.bridge", "lerobot_fbwm.robots.sim_backend")}
+OPTIONAL_EXTENSIONS = {("lerobot_fbwm.robot.bridge", "lerobot_fbwm.robot.sim_backend")}
 
 
 def _module_name(path: Path) -> str:
@@ -69,17 +69,14 @@ def test_the_cycle_finder_finds_a_cycle():
 
 def test_package_imports_have_no_cycle():
     graph = import_graph()
-    assert "lerobot_fbwm.calibration" in graph["lerobot_fbwm.modeling_fbwm"]
+    assert "lerobot_fbwm.policy.calibration" in graph["lerobot_fbwm.policy.modeling_fbwm"]
     assert find_cycle(graph) is None, find_cycle(graph)
 
 
 def package_of(module: str) -> str:
-    """The sub-package a module belongs to (``lerobot_fbwm.bench``, ...); the top-level modules form the
-    core, ``lerobot_fbwm``."""
-    parts = module.split(".")
-    if len(parts) > 2 or (PACKAGE_DIR / parts[-1] / "__init__.py").exists():
-        return ".".join(parts[:2])
-    return parts[0]
+    """The role a module belongs to: its sub-package under ``lerobot_fbwm`` (``lerobot_fbwm.policy``,
+    ``lerobot_fbwm.bench`` for ``bench.studies.oracle`` too); the root ``__init__`` is ``lerobot_fbwm``."""
+    return ".".join(module.split(".")[:2])
 
 
 def package_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
@@ -97,8 +94,8 @@ def package_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
 
 def test_package_of_groups_modules_by_sub_package():
     assert package_of("lerobot_fbwm.bench.pipeline") == "lerobot_fbwm.bench"
-    assert package_of("lerobot_fbwm.bench") == "lerobot_fbwm.bench"
-    assert package_of("lerobot_fbwm.rollouts") == "lerobot_fbwm"
+    assert package_of("lerobot_fbwm.bench.studies.oracle") == "lerobot_fbwm.bench"
+    assert package_of("lerobot_fbwm.sim.rollouts") == "lerobot_fbwm.sim"
     cyclic = {
         "lerobot_fbwm.bench.a": {"lerobot_fbwm.scripts.b"},
         "lerobot_fbwm.scripts.b": {"lerobot_fbwm.bench.c"},
@@ -110,12 +107,38 @@ def test_package_of_groups_modules_by_sub_package():
     ]
 
 
-def test_sub_packages_import_each_other_without_cycles():
+# The layout by role: what each sub-package may import. The policy (what a LeRobot user installs) imports
+# no sim, robot, bench or command-line code; the sims import the policy only for rollouts of it; the robot
+# side may drive the simulated arm; the bench (the researcher's harness) and the command-line tools sit on
+# top. ``extras`` names a missing optional install and imports nothing of the package.
+ALLOWED_IMPORTS = {
+    "lerobot_fbwm.extras": set(),
+    "lerobot_fbwm.policy": {"lerobot_fbwm.extras"},
+    "lerobot_fbwm.sim": {"lerobot_fbwm.extras", "lerobot_fbwm.policy"},
+    "lerobot_fbwm.robot": {"lerobot_fbwm.extras", "lerobot_fbwm.policy", "lerobot_fbwm.sim"},
+    "lerobot_fbwm.bench": {"lerobot_fbwm.extras", "lerobot_fbwm.policy", "lerobot_fbwm.sim"},
+    "lerobot_fbwm.scripts": {
+        "lerobot_fbwm.extras",
+        "lerobot_fbwm.policy",
+        "lerobot_fbwm.sim",
+        "lerobot_fbwm.bench",
+    },
+    "lerobot_fbwm._plugin": set(),
+}
+
+
+def test_each_role_imports_only_what_its_layer_allows():
     packages = package_graph(import_graph())
-    # The bench and the command-line tools share the core (rollouts, training, collection), not each other.
-    assert "lerobot_fbwm.scripts" not in packages["lerobot_fbwm.bench"]
-    assert "lerobot_fbwm.bench" not in packages["lerobot_fbwm.scripts"]
+    assert set(packages) <= set(ALLOWED_IMPORTS), set(packages) - set(ALLOWED_IMPORTS)
+    for package, imported in packages.items():
+        assert imported <= ALLOWED_IMPORTS[package], (package, imported - ALLOWED_IMPORTS[package])
     assert find_cycle(packages) is None, find_cycle(packages)
+
+
+def test_the_layer_check_catches_a_policy_module_that_imports_the_bench():
+    graph = {"lerobot_fbwm.policy.guidance": {"lerobot_fbwm.bench.studies.oracle"}}
+    imported = package_graph(graph)["lerobot_fbwm.policy"]
+    assert not imported <= ALLOWED_IMPORTS["lerobot_fbwm.policy"]
 
 
 def test_the_wheel_holds_the_plugin_and_not_the_soak_harness():

@@ -58,7 +58,7 @@ def test_wheel_install_is_discovered(tmp_path):
     import zipfile
 
     names = zipfile.ZipFile(wheel).namelist()
-    assert "lerobot_policy_fbwm/__init__.py" in names and "lerobot_fbwm/modeling_fbwm.py" in names
+    assert "lerobot_policy_fbwm/__init__.py" in names and "lerobot_fbwm/policy/modeling_fbwm.py" in names
     assert not any(n.startswith("lerobot_fbwm/_plugin") for n in names)
     assert not any(n.startswith("tests/") for n in names)
     # A fresh venv that sees the current environment's packages through a .pth file (which does not

@@ -72,6 +72,25 @@ def test_off_reproduces_lerobot_diffusion_policy():
     assert torch.equal(outputs[0], outputs[1])
 
 
+def test_the_guided_sampler_is_built_as_its_class_with_lerobots_initial_weights():
+    from lerobot_fbwm.policy.guidance import GuidedDiffusionModel
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+
+    config = tiny_policy().config
+    base_config = DiffusionConfig(
+        **{f: getattr(config, f) for f in DiffusionConfig.__dataclass_fields__ if f != "type"}
+    )
+    torch.manual_seed(3)
+    base = DiffusionPolicy(base_config)
+    torch.manual_seed(3)
+    policy = FeedbackGuidedDiffusionPolicy(config)
+    # Built as the subclass (no class swap), with exactly the weights of LeRobot's own seeded build.
+    assert type(policy.diffusion) is GuidedDiffusionModel
+    base_state, state = base.diffusion.state_dict(), policy.diffusion.state_dict()
+    assert base_state.keys() == state.keys()
+    assert all(torch.equal(base_state[k], state[k]) for k in base_state)
+
+
 def test_observer_is_reset_and_records_prediction_errors():
     policy = tiny_policy(guidance="feedback")
     with torch.inference_mode():
@@ -86,7 +105,7 @@ def test_observer_is_reset_and_records_prediction_errors():
 
 
 def test_a_deployed_policy_keeps_no_history_and_skips_the_energy_record():
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     fresh = FeedbackGuidedDiffusionPolicy(tiny_policy().config)
     assert fresh.observer.record is False and fresh.guide.record is False  # the default is deployment
@@ -147,7 +166,7 @@ def test_missing_observation_key_is_refused():
 def test_config_refuses_features_the_policy_cannot_use():
     from lerobot.configs.types import FeatureType, PolicyFeature
 
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
     from tests.fbwm_helpers import tiny_config
 
     small = tiny_config(image_size=16)
@@ -178,7 +197,7 @@ def test_non_finite_actions_never_leave_the_policy():
 def test_constant_training_dimension_does_not_explode_out_of_distribution():
     import numpy as np
 
-    from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
+    from lerobot_fbwm.policy.processor_fbwm import make_fbwm_pre_post_processors
     from tests.fbwm_helpers import tiny_config
 
     config = tiny_config()
@@ -202,7 +221,7 @@ def test_nearly_constant_training_dimension_gets_its_feature_scale():
     """A joint the expert never moves but that jitters by 1e-3 (r1lite joint 5) must not become ~100."""
     import numpy as np
 
-    from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
+    from lerobot_fbwm.policy.processor_fbwm import make_fbwm_pre_post_processors
     from tests.fbwm_helpers import tiny_config
 
     config = tiny_config()

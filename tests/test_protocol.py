@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from lerobot_fbwm.robots import protocol as P
+from lerobot_fbwm.robot import protocol as P
 
 STATE_BODY = {
     "q": [0.0, 1.0, -1.0, 0.1, 0.2, 0.3],

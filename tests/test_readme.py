@@ -159,7 +159,7 @@ def test_the_documented_defaults_are_the_configs():
     """docs/configuration.md's defaults, read from its tables, equal FeedbackGuidedDiffusionConfig's."""
     import dataclasses
 
-    from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
+    from lerobot_fbwm.policy.configuration_fbwm import FeedbackGuidedDiffusionConfig
 
     defaults = {
         f.name: f.default

@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
-from lerobot_fbwm.robots import protocol as P
-from lerobot_fbwm.robots.links import CommandNotDeliveredError, CommandNotExecutedError, WatchdogError
-from lerobot_fbwm.robots.loopback import SimBridgeProcess
-from lerobot_fbwm.robots.safety import ACTION_KEYS, JOINT_LOWER, JOINT_UPPER
+from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+from lerobot_fbwm.robot import protocol as P
+from lerobot_fbwm.robot.links import CommandNotDeliveredError, CommandNotExecutedError, WatchdogError
+from lerobot_fbwm.robot.loopback import SimBridgeProcess
+from lerobot_fbwm.robot.safety import ACTION_KEYS, JOINT_LOWER, JOINT_UPPER
 from tests.fbwm_helpers import TINY_POLICY_FLAGS, TINY_TRAIN_FLAGS, pretrained_dir, run_cli, run_lerobot_train
 
 pytestmark = pytest.mark.slow

@@ -10,9 +10,9 @@ import pytest
 from lerobot.robots.utils import make_robot_from_config
 from lerobot.teleoperators.utils import make_teleoperator_from_config
 
-from lerobot_fbwm.robots import R1LiteCameraConfig, R1LiteFollowerConfig
-from lerobot_fbwm.robots.r1lite_follower import R1LiteFollower
-from lerobot_fbwm.robots.safety import (
+from lerobot_fbwm.robot import R1LiteCameraConfig, R1LiteFollowerConfig
+from lerobot_fbwm.robot.r1lite_follower import R1LiteFollower
+from lerobot_fbwm.robot.safety import (
     ACTION_KEYS,
     JOINT_LOWER,
     JOINT_UPPER,
@@ -23,8 +23,8 @@ from lerobot_fbwm.robots.safety import (
     make_safe_target,
     target_to_action,
 )
-from lerobot_fbwm.teleoperators import R1LitePassthroughConfig, R1LiteScriptedConfig
-from lerobot_fbwm.teleoperators.r1lite import R1LitePassthrough, R1LiteScripted
+from lerobot_fbwm.robot.teleoperators import R1LitePassthroughConfig, R1LiteScriptedConfig
+from lerobot_fbwm.robot.teleoperators.r1lite import R1LitePassthrough, R1LiteScripted
 
 MID = (JOINT_LOWER + JOINT_UPPER) / 2
 
@@ -83,7 +83,7 @@ def test_gripper_units_map_both_ways():
 
 
 def test_plugin_limits_match_the_simulated_arm():
-    from lerobot_fbwm.envs import r1lite
+    from lerobot_fbwm.sim.envs import r1lite
 
     np.testing.assert_allclose(JOINT_LOWER, r1lite.JOINT_LOWER, atol=1e-4)
     np.testing.assert_allclose(JOINT_UPPER, r1lite.JOINT_UPPER, atol=1e-4)
@@ -167,7 +167,7 @@ def test_registration_is_cheap():
     """Importing the plugin registers the configs without loading zmq, mujoco or the device modules."""
     code = (
         "import sys, lerobot_fbwm; "
-        "print(sorted(m for m in sys.modules if m.startswith(('lerobot_fbwm.robots', 'lerobot_fbwm.teleop'))), "
+        "print(sorted(m for m in sys.modules if m.startswith(('lerobot_fbwm.robot', 'lerobot_fbwm.teleop'))), "
         "'mujoco' in sys.modules, 'zmq' in sys.modules)"
     )
     out = subprocess.run(
@@ -176,11 +176,11 @@ def test_registration_is_cheap():
     modules, mujoco_loaded, zmq_loaded = out.stdout.strip().rsplit(" ", 2)
     assert modules == str(
         [
-            "lerobot_fbwm.robots",
-            "lerobot_fbwm.robots.config_r1lite_follower",
-            "lerobot_fbwm.robots.protocol",  # standard library only: the default ports live there
-            "lerobot_fbwm.teleoperators",
-            "lerobot_fbwm.teleoperators.config_r1lite",
+            "lerobot_fbwm.robot",
+            "lerobot_fbwm.robot.config_r1lite_follower",
+            "lerobot_fbwm.robot.protocol",  # standard library only: the default ports live there
+            "lerobot_fbwm.robot.teleoperators",
+            "lerobot_fbwm.robot.teleoperators.config_r1lite",
         ]
     )
     assert (mujoco_loaded, zmq_loaded) == ("False", "False")

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_fbwm.observer import FeedbackObserver
-from lerobot_fbwm.serving import ClientQueueReplay, align_chunk_to_client, register_async_inference
+from lerobot_fbwm.policy.observer import FeedbackObserver
+from lerobot_fbwm.robot.serving import ClientQueueReplay, align_chunk_to_client, register_async_inference
 from tests.fbwm_helpers import (
     TINY_POLICY_FLAGS,
     TINY_TRAIN_FLAGS,
@@ -224,7 +224,7 @@ def _free_port() -> int:
 
 
 def _robot_config(seed: int = 0):
-    from lerobot_fbwm.robots.config_r1lite_follower import R1LiteCameraConfig, R1LiteFollowerConfig
+    from lerobot_fbwm.robot.config_r1lite_follower import R1LiteCameraConfig, R1LiteFollowerConfig
 
     cameras = {"head": R1LiteCameraConfig(width=IMAGE, height=IMAGE)}
     return R1LiteFollowerConfig(transport="sim", cameras=cameras, sim_id=f"serve{seed}", sim_seed=seed)
@@ -276,13 +276,13 @@ def robot_checkpoint(tmp_path_factory) -> Path:
 
 
 class ServerProcess:
-    """``python -m lerobot_fbwm.serving`` on 127.0.0.1, logging to a file."""
+    """``python -m lerobot_fbwm.robot.serving`` on 127.0.0.1, logging to a file."""
 
     def __init__(self, cwd: Path):
         self.port = _free_port()
         self.log_path = cwd / "server.log"
         env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}
-        argv = [sys.executable, "-m", "lerobot_fbwm.serving", "--host=127.0.0.1", f"--port={self.port}"]
+        argv = [sys.executable, "-m", "lerobot_fbwm.robot.serving", "--host=127.0.0.1", f"--port={self.port}"]
         argv += [f"--fps={FPS}", "--inference_latency=0", "--obs_queue_timeout=1"]
         self.process = subprocess.Popen(
             argv, cwd=cwd, env=env, stdout=self.log_path.open("w"), stderr=subprocess.STDOUT
@@ -345,7 +345,7 @@ class ClientRun:
 
     def joints(self) -> np.ndarray:
         """The sim arm's joints, read without rendering (EGL contexts belong to the control thread)."""
-        from lerobot_fbwm.robots.sim_arm import lookup_sim
+        from lerobot_fbwm.robot.sim_arm import lookup_sim
 
         arm = lookup_sim(self.client.robot.config.sim_id)
         return np.append(arm.joint_positions(), arm.gripper_position())
@@ -429,7 +429,7 @@ class FakeContext:
 
 
 def _server(tmp_path, monkeypatch, **config):
-    from lerobot_fbwm.serving import FeedbackPolicyServerConfig, make_server_class
+    from lerobot_fbwm.robot.serving import FeedbackPolicyServerConfig, make_server_class
 
     monkeypatch.chdir(tmp_path)  # LeRobot's server module writes ./logs
     register_async_inference()
@@ -453,7 +453,7 @@ def test_the_server_serves_only_the_client_that_connected_last(tmp_path, monkeyp
     from lerobot.async_inference.helpers import TimedObservation
     from lerobot.transport import services_pb2
 
-    from lerobot_fbwm.serving import StaleSessionError
+    from lerobot_fbwm.robot.serving import StaleSessionError
 
     server = _server(tmp_path, monkeypatch)
     empty = services_pb2.Empty()
@@ -493,7 +493,7 @@ def test_a_reconnecting_client_reuses_the_loaded_policy_with_a_fresh_observer(
     from lerobot.async_inference.helpers import RemotePolicyConfig, map_robot_keys_to_lerobot_features
     from lerobot.transport import services_pb2
 
-    from lerobot_fbwm.robots.r1lite_follower import R1LiteFollower
+    from lerobot_fbwm.robot.r1lite_follower import R1LiteFollower
 
     server = _server(tmp_path, monkeypatch)
     features = map_robot_keys_to_lerobot_features(R1LiteFollower(_robot_config()))

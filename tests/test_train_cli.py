@@ -13,10 +13,10 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from lerobot_fbwm.base_policy import base_policy_stats
-from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
-from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
-from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
+from lerobot_fbwm.policy.base_policy import base_policy_stats
+from lerobot_fbwm.policy.expert_memory import EXPERT_MEMORY_FILE
+from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+from lerobot_fbwm.policy.processor_fbwm import make_fbwm_pre_post_processors
 from tests.fbwm_helpers import (
     TINY_POLICY_FLAGS,
     FolderHub,
@@ -322,7 +322,7 @@ def _record_io(event: str, args: tuple) -> None:
 def test_config_construction_does_no_file_or_network_io(state_checkpoint):
     import sys
 
-    from lerobot_fbwm.configuration_fbwm import FeedbackGuidedDiffusionConfig
+    from lerobot_fbwm.policy.configuration_fbwm import FeedbackGuidedDiffusionConfig
 
     global _IO_EVENTS
     FeedbackGuidedDiffusionConfig()  # the validation's lazy imports read files once; not what is tested

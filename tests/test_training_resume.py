@@ -11,7 +11,12 @@ from pathlib import Path
 import pytest
 from safetensors.torch import load_file
 
-from lerobot_fbwm.training import resumable_checkpoint, run_lerobot_train, train_args_record, training_record
+from lerobot_fbwm.bench.training import (
+    resumable_checkpoint,
+    run_lerobot_train,
+    train_args_record,
+    training_record,
+)
 from tests.fbwm_helpers import TINY_POLICY_FLAGS, TINY_TRAIN_FLAGS
 
 

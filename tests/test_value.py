@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_fbwm.bench.oracle import auroc
-from lerobot_fbwm.value import SUCCESS_FEATURE, SUCCESS_KEY, EpisodeOutcomes, calibration
+from lerobot_fbwm.bench.studies.oracle import auroc
+from lerobot_fbwm.policy.value import SUCCESS_FEATURE, SUCCESS_KEY, EpisodeOutcomes, calibration
 from tests.fbwm_helpers import (
     GOAL_DIM,
     STATE_DIM,
@@ -62,7 +62,7 @@ def test_value_energy_needs_a_value():
 
 
 def test_a_value_free_checkpoint_refuses_the_value_energy(tmp_path):
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     tiny_policy().save_pretrained(tmp_path / "ckpt")
     loaded = FeedbackGuidedDiffusionPolicy.from_pretrained(tmp_path / "ckpt")
@@ -250,8 +250,8 @@ def _labelled_dataset(root, episodes: int = 12, length: int = 24):
 def test_the_value_trains_on_labelled_rollouts_and_separates_success_from_failure(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
-    from lerobot_fbwm.training import world_model_training_flags
+    from lerobot_fbwm.bench.training import world_model_training_flags
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     dataset, outcomes = _labelled_dataset(tmp_path / "data")
     base = train_tiny(("local/value_labels", str(tmp_path / "data")), tmp_path / "base", 2)
@@ -280,7 +280,7 @@ def test_the_value_trains_on_labelled_rollouts_and_separates_success_from_failur
     for name, tensor in original.state_dict().items():
         if name.startswith(("diffusion.", "world_model.")):
             assert torch.equal(tensor, trained.state_dict()[name]), name
-    from lerobot_fbwm.processor_fbwm import make_fbwm_pre_post_processors
+    from lerobot_fbwm.policy.processor_fbwm import make_fbwm_pre_post_processors
 
     stats = LeRobotDataset("local/value_labels", root=tmp_path / "data").meta.stats
     preprocessor, _ = make_fbwm_pre_post_processors(trained.config, stats)
@@ -300,7 +300,7 @@ def test_collected_demos_carry_the_per_frame_success_label(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.envs.configs import EnvConfig
 
-    from lerobot_fbwm.collection import collect
+    from lerobot_fbwm.sim.collection import collect
 
     cfg = EnvConfig.get_choice_class("r1lite_sim")(task="pick_place")
     collect(

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from lerobot_fbwm.calibration import open_demo_dataset
+from lerobot_fbwm.policy.calibration import open_demo_dataset
 from tests.fbwm_helpers import GOAL_DIM, STATE_DIM, tiny_policy
 
 EPISODES = torch.tensor([0, 1, 0, 2, 3, 2])  # episodes >= 2 are world-model-only below
@@ -82,7 +82,7 @@ def test_expert_memory_is_built_from_the_demo_episodes_only(state_dataset):
 def test_lerobot_train_keeps_world_model_only_episodes_apart(state_dataset, tmp_path):
     """Through lerobot-train: the episode index reaches the policy, training runs, and the checkpoint's
     memory holds the demo episodes' frames only."""
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
     from tests.fbwm_helpers import train_tiny
 
     checkpoint = train_tiny(
@@ -96,7 +96,7 @@ def test_lerobot_train_keeps_world_model_only_episodes_apart(state_dataset, tmp_
 def test_adversarial_inputs_follow_the_fgsm_definition():
     """One FGSM step from a uniform start, inside the adaptive radii, that raises the one-step loss above
     the clean loss and above a random perturbation of the same size."""
-    from lerobot_fbwm.world_model import (
+    from lerobot_fbwm.policy.world_model import (
         LatentWorldModel,
         adversarial_inputs,
         adversarial_radii,

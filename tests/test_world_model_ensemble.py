@@ -7,8 +7,8 @@ import copy
 import pytest
 import torch
 
-from lerobot_fbwm.guidance import control_energy
-from lerobot_fbwm.world_model import (
+from lerobot_fbwm.policy.guidance import control_energy
+from lerobot_fbwm.policy.world_model import (
     LatentWorldModel,
     WorldModelEnsemble,
     disagreement,
@@ -78,7 +78,7 @@ def test_ensemble_predicts_the_members_mean_and_its_loss_is_the_members_mean_los
 
 def test_penalised_energy_is_the_members_mean_energy_at_penalty_one():
     """E_ctrl(mean) + U = mean_k sum_j w_j (f_k,j - n_j)^2 with n the expert latent nearest the mean."""
-    from lerobot_fbwm.expert_memory import ExpertLatentMemory
+    from lerobot_fbwm.policy.expert_memory import ExpertLatentMemory
 
     model = _spread_members(WorldModelEnsemble(MEMBERS, **MEMBER))
     latent, actions = _inputs()
@@ -94,7 +94,7 @@ def test_penalised_energy_is_the_members_mean_energy_at_penalty_one():
 
 
 def _ensemble_policy(seed: int = 0, **overrides):
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     torch.manual_seed(seed)
     fields = {"guidance_form": "step", **DDIM, **overrides}
@@ -112,7 +112,7 @@ def _conditioning(policy) -> torch.Tensor:
 
 
 def test_an_ensemble_policy_trains_every_member_and_saves_them(tmp_path):
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     policy = _ensemble_policy().train()
     horizon, n_obs = policy.config.horizon, policy.config.n_obs_steps

@@ -63,7 +63,7 @@ class PresetOverrides:
     guidance_form: str | None = None
     # Unguided ID episodes of the base policy that refit its OOD gate and calibrated feedback gain.
     calibration_episodes: int | None = None
-    # Decomposition rows (bench/oracle.py): N candidates, the noise sigma of the widened set (normalised
+    # Decomposition rows (bench/studies/oracle.py): N candidates, the noise sigma of the widened set (normalised
     # action units), and how many of the test seeds of each split they run on (the preset's None: all).
     oracle_candidates: int | None = None
     oracle_candidate_noise: float | None = None

@@ -35,17 +35,6 @@ from lerobot_fbwm.bench.methods import (
     rollout_baselines,
     tuned_methods,
 )
-from lerobot_fbwm.bench.oracle import (
-    MC_ROWS,
-    ORACLE_ROWS,
-    STATE_COPY_TOLERANCE,
-    evaluate_mc_rows,
-    evaluate_oracle_rows,
-    oracle_guidance,
-    oracle_row_label,
-    verify_lookahead,
-    verify_state_copy,
-)
 from lerobot_fbwm.bench.presets import (
     CALIBRATION_SEED,
     DEMO_SEED,
@@ -79,19 +68,30 @@ from lerobot_fbwm.bench.stats import (
     success_summary,
     white_residual_reduction,
 )
+from lerobot_fbwm.bench.studies.oracle import (
+    MC_ROWS,
+    ORACLE_ROWS,
+    STATE_COPY_TOLERANCE,
+    evaluate_mc_rows,
+    evaluate_oracle_rows,
+    oracle_guidance,
+    oracle_row_label,
+    verify_lookahead,
+    verify_state_copy,
+)
+from lerobot_fbwm.bench.studies.value_rows import ValueStages
+from lerobot_fbwm.bench.training import training_seed
 from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy
 from lerobot_fbwm.bench.tuning import coordinate_search, search_size
-from lerobot_fbwm.bench.value_rows import ValueStages
-from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
-from lerobot_fbwm.envs.phases import phase_classifier
-from lerobot_fbwm.rollouts import (
+from lerobot_fbwm.policy.configuration_fbwm import STRENGTH_FIELD
+from lerobot_fbwm.policy.value import SUCCESS_FEATURE
+from lerobot_fbwm.sim.envs.phases import phase_classifier
+from lerobot_fbwm.sim.rollouts import (
     TRAJECTORY_PREDICTIONS,
     EpisodeBatchResult,
     PolicyEvaluator,
     RolloutRecorder,
 )
-from lerobot_fbwm.training import training_seed
-from lerobot_fbwm.value import SUCCESS_FEATURE
 
 # The decomposition rows each world-model variant (``<row>@<variant>``) runs with its own checkpoint.
 VARIANT_ROWS = ("rank_wm", "rank_wm_wide")
@@ -181,7 +181,7 @@ def calibrated_one_step(result: EpisodeBatchResult, memory: Any) -> dict[str, An
 
     None without a calibrated gain or without a residual.
     """
-    from lerobot_fbwm.feedback_gain import one_step_errors
+    from lerobot_fbwm.policy.feedback_gain import one_step_errors
 
     chains = [c for c in result.residual_chains if len(c)]
     if memory.feedback_gain_dt.numel() == 0 or not chains:
@@ -527,7 +527,7 @@ class Benchmark:
     # ---------------------------------------------------------------- stages
     def _collect(self, name: str, episodes: int, seed: int, **options: Any) -> tuple[str, Path, Any]:
         """One scripted-expert collection in the ID env into ``data/<name>`` (replaced if it exists)."""
-        from lerobot_fbwm.collection import collect
+        from lerobot_fbwm.sim.collection import collect
 
         root = self.output_dir / "data" / name
         if root.exists():
@@ -677,7 +677,7 @@ class Benchmark:
         """``lerobot-fbwm-calibrate --rollout_env``'s pass on the base checkpoint: unguided ID rollouts on
         their own seeds refit the OOD gate and the calibrated feedback gain (the demo gain is ~0: on its
         training demos the world model's residual is white)."""
-        from lerobot_fbwm.rollouts import calibrate_checkpoint_on_rollouts
+        from lerobot_fbwm.sim.rollouts import calibrate_checkpoint_on_rollouts
 
         seeds = list(range(CALIBRATION_SEED, CALIBRATION_SEED + self.preset.calibration_episodes))
         summary = calibrate_checkpoint_on_rollouts(
@@ -784,7 +784,7 @@ class Benchmark:
             "guidance": guidance,
             "feedback_dt": feedback_dt,
             "diagnostics": diagnostics,
-            # Episodes per task phase reached (envs/phases.py); None for a task without object states.
+            # Episodes per task phase reached (sim/envs/phases.py); None for a task without object states.
             "phases": dict(Counter(result.phases)) if result.phases else None,
             # Mean nearest-expert distance of the latents observed inside the episodes (any method).
             "visited_distance": float(np.mean(result.visited_distances))
@@ -795,7 +795,7 @@ class Benchmark:
     def evaluate_oracle(
         self, checkpoint: str, settings: dict, setting: str, rows: tuple[str, ...] = tuple(ORACLE_ROWS)
     ) -> dict[str, Any]:
-        """The decomposition ``rows`` (bench/oracle.py) on the oracle seeds of ``setting``, after the state
+        """The decomposition ``rows`` (bench/studies/oracle.py) on the oracle seeds of ``setting``, after the state
         copy's self-check on this task (the rows are meaningless unless the copy is exact)."""
         env_config = self.envs[setting]
         deviation = verify_state_copy(env_config.make_env, seed=self.oracle_seeds[0])
@@ -847,7 +847,7 @@ class Benchmark:
         """``lerobot-fbwm-online-wm``'s rounds: rank_wm_wide's guided rollouts on their own seeds (half ID,
         half OOD), each followed by a frozen-policy fine-tune of the world model and the refit of the
         gate and gain on unguided ID rollouts."""
-        from lerobot_fbwm.online_world_model import run_online_rounds
+        from lerobot_fbwm.bench.studies.online_world_model import run_online_rounds
 
         p = self.preset
         return run_online_rounds(
@@ -873,7 +873,7 @@ class Benchmark:
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-        from lerobot_fbwm.training import demo_episode_count, train_world_model
+        from lerobot_fbwm.bench.training import demo_episode_count, train_world_model
 
         p = self.preset
         episodes = LeRobotDatasetMetadata(training_data["repo_id"], root=training_data["root"]).total_episodes
@@ -944,10 +944,10 @@ class Benchmark:
 
     def retrieval_goal_error(self, checkpoint: str, demos: dict[str, Any]) -> dict[str, Any] | None:
         """The retrieved expert frame's goal error along Base's OOD rollouts on the oracle seeds, with the
-        policy's own retrieval and every ``oracle_retrievals`` one (bench/retrieval.py)."""
+        policy's own retrieval and every ``oracle_retrievals`` one (bench/studies/retrieval.py)."""
         from lerobot.configs.policies import PreTrainedConfig
 
-        from lerobot_fbwm.bench.retrieval import retrieval_goal_errors
+        from lerobot_fbwm.bench.studies.retrieval import retrieval_goal_errors
 
         own = PreTrainedConfig.from_pretrained(checkpoint).expert_retrieval
         retrievals = list(dict.fromkeys([own, *self.preset.oracle_retrievals]))

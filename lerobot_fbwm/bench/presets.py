@@ -55,7 +55,7 @@ TASKS: dict[str, dict[str, Any]] = {
 }
 
 
-# ``--task=metaworld:<name>``: any MetaWorld v3 task (``lerobot_fbwm.envs.metaworld_ood``), state observations,
+# ``--task=metaworld:<name>``: any MetaWorld v3 task (``lerobot_fbwm.sim.envs.metaworld_ood``), state observations,
 # MetaWorld's own object and goal sampling per episode (the env's default scene).
 METAWORLD_TASK_PREFIX = "metaworld:"
 
@@ -65,7 +65,7 @@ def task_spec(task: str) -> dict[str, Any]:
     if task in TASKS:
         return dict(TASKS[task])
     if task.startswith(METAWORLD_TASK_PREFIX):
-        from lerobot_fbwm.envs.spec import metaworld_task_name
+        from lerobot_fbwm.sim.envs.spec import metaworld_task_name
 
         name = metaworld_task_name(task.removeprefix(METAWORLD_TASK_PREFIX))
         return {"type": "metaworld_ood", "task": name, "obs_type": "state", "scene": "mt1"}
@@ -108,7 +108,7 @@ class BenchPreset:
     # Unguided ID episodes of the base policy (seeds from CALIBRATION_SEED) that refit its OOD gate and
     # calibrated feedback gain (``lerobot-fbwm-calibrate --rollout_env``).
     calibration_episodes: int = 20
-    # The decomposition rows (bench/oracle.py): sample-and-rank over N candidates, the policy's own or one
+    # The decomposition rows (bench/studies/oracle.py): sample-and-rank over N candidates, the policy's own or one
     # sample and N - 1 copies with N(0, sigma^2) noise, ranked by the simulator's true energy or by the
     # learned one, on the first ``oracle_episodes`` test seeds of each split (None: all of them).
     oracle_candidates: int = 16
@@ -132,7 +132,7 @@ class BenchPreset:
     ensemble_steps: int | None = None
     ensemble_penalty: float = 1.0
     ensemble_gate: float | None = None
-    # The Monte-Carlo lookahead oracle rows (bench/oracle.py): ``mc_rows`` of ``oracle.MC_ROWS`` on the
+    # The Monte-Carlo lookahead oracle rows (bench/studies/oracle.py): ``mc_rows`` of ``oracle.MC_ROWS`` on the
     # first ``mc_episodes`` test seeds of each split (None: the oracle's), ``mc_draws`` noise draws per
     # candidate, continuations to the episode's end or ``mc_horizon_chunks`` chunks; ``mc_oracle=False``
     # leaves them out.
@@ -141,14 +141,14 @@ class BenchPreset:
     mc_episodes: int | None = None
     mc_draws: int = 1
     mc_horizon_chunks: int | None = None
-    # The learned success value (bench/value_rows.py): ``value_episodes`` unguided rollouts per split of
+    # The learned success value (bench/studies/value_rows.py): ``value_episodes`` unguided rollouts per split of
     # starts (0: no value stages), ``value_steps`` of value-only training per variant, and the rollout
     # baselines retrained on the same rollouts (``value_baselines``).
     value_episodes: int = 0
     value_steps: int = 1000
     value_baselines: bool = True
     # Demo style of the expert demos: "scripted" (deterministic) or "varied" (what a proficient human
-    # teleoperator varies, seeded per episode; envs/experts.py).
+    # teleoperator varies, seeded per episode; sim/envs/experts.py).
     demo_style: str = "scripted"
     # Camera size of image tasks (None: the task's own); state tasks ignore it.
     image_size: int | None = None
@@ -157,13 +157,13 @@ class BenchPreset:
     # lerobot-train --seed of every training run (model initialisation, data order); None: lerobot-train's
     # default (1000). ``--train_seeds`` sets it per seed directory.
     train_seed: int | None = None
-    # The scene of every env the bench makes (envs/spec.py SCENES: wide, narrow, fixed) and the OOD split's
+    # The scene of every env the bench makes (sim/envs/spec.py SCENES: wide, narrow, fixed) and the OOD split's
     # initial-joint sigma (rad; the paper's 0.1).
     scene: str | None = None  # None: the task's default (wide; MetaWorld: mt1)
     ood_joint_noise_std: float = OOD_JOINT_NOISE_STD
     # Expert retrievals besides the policy's own (--policy.expert_retrieval, default latent) whose
     # decomposition rows the run adds as ``<row>@<retrieval>`` on the same checkpoint with Ours' settings,
-    # with the retrieved frame's goal error along Base's OOD rollouts per retrieval (bench/retrieval.py).
+    # with the retrieved frame's goal error along Base's OOD rollouts per retrieval (bench/studies/retrieval.py).
     oracle_retrievals: list[str] = field(default_factory=list)
 
     def with_overrides(self, **overrides: Any) -> BenchPreset:

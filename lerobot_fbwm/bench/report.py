@@ -25,6 +25,7 @@ from lerobot_fbwm.bench.plots import (
 )
 from lerobot_fbwm.bench.schema import BenchResults, require_version
 from lerobot_fbwm.bench.stats import residual_bound, strength_curve, top_count, top_share
+from lerobot_fbwm.bench.studies.value_report import section_value
 from lerobot_fbwm.bench.tables import (
     DECOMPOSITION_COLUMNS,
     DIAGNOSTIC_HEADERS,
@@ -62,8 +63,7 @@ from lerobot_fbwm.bench.targets import (
     paired_tests,
     summarised_methods,
 )
-from lerobot_fbwm.bench.value_report import section_value
-from lerobot_fbwm.configuration_fbwm import STRENGTH_FIELD
+from lerobot_fbwm.policy.configuration_fbwm import STRENGTH_FIELD
 
 # Paired differences below this exact McNemar p count as significant in the report's reading.
 SIGNIFICANCE = 0.05
@@ -352,7 +352,7 @@ def _section_decomposition(results: Mapping[str, Any]) -> list[str]:
         "against Base on those episodes). The candidates are the policy's own N samples, or one sample and "
         f"N − 1 copies with N(0, {fmt(setup['candidate_noise'])}²) noise in normalised action units "
         "(`--policy.candidate_noise`). **Oracle** rows rank them by the true energy: each candidate runs in "
-        "an exact copy of the simulator state (`bench/oracle.py`; largest observation difference in the "
+        "an exact copy of the simulator state (`bench/studies/oracle.py`; largest observation difference in the "
         f"self-check {fmt(setup['state_copy_max_deviation'])}) and E_ctrl is taken of what the policy's "
         "encoder then observes. They use the simulator and cannot be deployed; they bound what a learned "
         f"world model with this energy can give. Learned rows rank by the energy of Ours' prediction "
@@ -502,7 +502,7 @@ def _section_diagnostics(results: Mapping[str, Any]) -> list[str]:
         ]
     if phases := phase_table(results):
         lines += [
-            "Where each method's test episodes stopped (`envs/phases.py`): the task phase reached, read "
+            "Where each method's test episodes stopped (`sim/envs/phases.py`): the task phase reached, read "
             "from the object states of each episode replayed from its seed and executed actions (never "
             "observed by the policy on image tasks); a failed episode counts under the last phase it reached.",
             "",

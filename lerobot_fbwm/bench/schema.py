@@ -288,7 +288,7 @@ class BenchResults(TypedDict):
     value: ValueResults | None
     stage_seconds: dict[str, float]
     analysis: str | None  # the run's analysis of missed targets (``--analysis``), quoted in the report
-    # The retrieved expert frame's goal error per expert retrieval (bench/retrieval.py), with
+    # The retrieved expert frame's goal error per expert retrieval (bench/studies/retrieval.py), with
     # ``--oracle_retrievals``; runs before it was measured have no key.
     retrieval: NotRequired[dict[str, Any] | None]
 

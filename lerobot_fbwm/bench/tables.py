@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from lerobot_fbwm.bench.stats import entry_reduction
-from lerobot_fbwm.envs.phases import SUCCESS
+from lerobot_fbwm.sim.envs.phases import SUCCESS
 
 HYPERPARAMETER_LABELS = {
     "guidance_scale": "λ (guidance_scale)",

@@ -250,7 +250,7 @@ def check_targets(results: Mapping[str, Any]) -> list[TargetCheck]:
     return [check(results, methods) for check in TARGET_CHECKS]
 
 
-# The Monte-Carlo rows rank by outcome, not by the energy: a headroom of their own (bench/value_report.py).
+# The Monte-Carlo rows rank by outcome, not by the energy: a headroom of their own (bench/studies/value_report.py).
 OUTCOME_ORACLE_PREFIX = "rank_mc_"
 
 

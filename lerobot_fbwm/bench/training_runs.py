@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_fbwm.bench.presets import BenchPreset
-from lerobot_fbwm.training import loader_workers, run_lerobot_train
+from lerobot_fbwm.bench.training import loader_workers, run_lerobot_train
 
 
 def rollout_save_freq(steps: int, checkpoints: int) -> int:
@@ -64,7 +64,7 @@ def calibrate_on_demos(checkpoint: str, demos: dict[str, Any]) -> str:
     Runs the CLI in a subprocess: its config takes ``--policy.path`` from the command line only
     (LeRobot's path-field convention), so it cannot be built in process without touching sys.argv.
     """
-    from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
+    from lerobot_fbwm.policy.expert_memory import EXPERT_MEMORY_FILE
 
     argv = [
         sys.executable,

@@ -29,8 +29,8 @@ def load_policy_and_dataset(policy_cfg: Any, dataset_cfg: Any) -> tuple[Any, Any
     """(policy, its preprocessor, the dataset with the world model's look-ahead frame)."""
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_fbwm.calibration import open_demo_dataset
-    from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+    from lerobot_fbwm.policy.calibration import open_demo_dataset
+    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     source = str(policy_cfg.pretrained_path)
     policy = FeedbackGuidedDiffusionPolicy.from_pretrained(source, config=policy_cfg)

@@ -22,9 +22,9 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.import_utils import register_third_party_plugins
 
-from lerobot_fbwm.expert_memory import EXPERT_MEMORY_FILE
-from lerobot_fbwm.rollouts import calibrate_checkpoint_on_rollouts
+from lerobot_fbwm.policy.expert_memory import EXPERT_MEMORY_FILE
 from lerobot_fbwm.scripts._checkpoint import fbwm_policy_config, load_policy_and_dataset
+from lerobot_fbwm.sim.rollouts import calibrate_checkpoint_on_rollouts
 
 
 @dataclass

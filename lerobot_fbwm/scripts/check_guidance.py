@@ -18,7 +18,7 @@ what the policy really executed). The world model never trained on them, so ever
 
 It ends with a verdict: feedback is worth trying when it lowers the one-step error by at least
 ``min_reduction``. The encoding, the residual chains and the gain fit are calibration's own
-(``calibration.py``, ``feedback_gain.py``); the energy is guidance's (``guidance.control_energy``).
+(``policy/calibration.py``, ``policy/feedback_gain.py``); the energy is guidance's (``guidance.control_energy``).
 Python use: :func:`check_guidance`.
 """
 
@@ -36,7 +36,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.utils.import_utils import register_third_party_plugins
 from torch import Tensor
 
-from lerobot_fbwm.configuration_fbwm import CALIBRATED_GAIN
+from lerobot_fbwm.policy.configuration_fbwm import CALIBRATED_GAIN
 from lerobot_fbwm.scripts._checkpoint import fbwm_policy_config, load_policy_and_dataset
 
 # Below this one-step error reduction feedback is not worth a robot session.
@@ -129,7 +129,7 @@ def spearman(a: Tensor, b: Tensor) -> float | None:
 
 
 def _one_step(chains: list[Tensor], scaled_gain: Tensor | None) -> OneStepError:
-    from lerobot_fbwm.feedback_gain import one_step_errors
+    from lerobot_fbwm.policy.feedback_gain import one_step_errors
 
     steps, dims = sum(len(c) for c in chains), chains[0].shape[-1]
     gain = torch.zeros(dims) if scaled_gain is None else scaled_gain
@@ -143,7 +143,7 @@ def _one_step(chains: list[Tensor], scaled_gain: Tensor | None) -> OneStepError:
 
 def _fitted_gain_error(chains_by_fold: list[list[Tensor]]) -> OneStepError | None:
     """Two-fold: the gain fitted on one half of the episodes, measured on the other, then the reverse."""
-    from lerobot_fbwm.feedback_gain import calibrate_gain, one_step_errors
+    from lerobot_fbwm.policy.feedback_gain import calibrate_gain, one_step_errors
 
     if not all(chains_by_fold):
         return None
@@ -164,7 +164,7 @@ def _fitted_gain_error(chains_by_fold: list[list[Tensor]]) -> OneStepError | Non
 
 def _configured_gain(policy: Any) -> tuple[Tensor | None, str]:
     """dt * L as ``guidance=feedback`` would run it with this checkpoint, and how to name it."""
-    from lerobot_fbwm.observer import gain_vector
+    from lerobot_fbwm.policy.observer import gain_vector
 
     cfg = policy.config
     if cfg.feedback_gain == CALIBRATED_GAIN:
@@ -211,10 +211,10 @@ def check_guidance(
 ) -> GuidanceCheck:
     """The numbers and the verdict for ``policy`` (an fbwm policy with its expert memory) on ``dataset``
     (``calibration.open_demo_dataset`` of the policy's recorded rollouts)."""
-    from lerobot_fbwm.calibration import demo_residual_chains, encode_demonstrations
-    from lerobot_fbwm.controllability import action_aware_weights
-    from lerobot_fbwm.expert_memory import CALIBRATE_HINT
-    from lerobot_fbwm.guidance import control_energy
+    from lerobot_fbwm.policy.calibration import demo_residual_chains, encode_demonstrations
+    from lerobot_fbwm.policy.controllability import action_aware_weights
+    from lerobot_fbwm.policy.expert_memory import CALIBRATE_HINT
+    from lerobot_fbwm.policy.guidance import control_energy
 
     cfg, memory = policy.config, policy.expert_memory
     if memory.is_empty:

@@ -15,11 +15,11 @@ holds still; the env's termination is ignored there): LeRobot's diffusion sample
 ``drop_n_last_frames`` frames of every episode as sample starts, so without that tail the final phase of
 the task (lower, release) would never be the current frame of a training sample. Keep it at least the
 policy's ``horizon``; 0 ends episodes at the success step. The loop runs as fast as the
-simulator allows (not paced to real time). Python use: :func:`lerobot_fbwm.collection.collect`.
+simulator allows (not paced to real time). Python use: :func:`lerobot_fbwm.sim.collection.collect`.
 
 ``--demo_style=varied`` draws, per episode from its seed, what a proficient teleoperator varies: the
 approach direction and height (a via-point), the speed profile, the grasp offset, short pauses and an
-occasional corrective re-approach (``envs/experts.py``: ``FetchPickVariation``, ``R1LiteVariation``).
+occasional corrective re-approach (``sim/envs/experts.py``: ``FetchPickVariation``, ``R1LiteVariation``).
 The default ``scripted`` style is deterministic. The summary's ``variety()`` measures the spread: per
 phase of the expert, the std of its duration over the kept episodes, and the std / mean of the episode
 length and of the gripper's path length.
@@ -41,8 +41,8 @@ from dataclasses import dataclass, field
 from lerobot.configs import parser
 from lerobot.envs.configs import EnvConfig
 
-from lerobot_fbwm.collection import DEFAULT_POST_SUCCESS_STEPS, CollectSummary, collect
-from lerobot_fbwm.envs.configs import R1LiteSimEnvConfig
+from lerobot_fbwm.sim.collection import DEFAULT_POST_SUCCESS_STEPS, CollectSummary, collect
+from lerobot_fbwm.sim.envs.configs import R1LiteSimEnvConfig
 
 
 @dataclass

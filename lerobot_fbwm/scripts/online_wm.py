@@ -31,8 +31,8 @@ on its own rollouts before and after its fine-tuning, and the rollouts' success 
 
 On a robot, record the guided policy with ``lerobot-record`` (``--policy.path=<this checkpoint>``) and
 pass that dataset as ``--recorded.repo_id=... --recorded.root=...`` instead of ``--env``: one round
-fine-tunes on it. Python use: :func:`lerobot_fbwm.online_world_model.run_online_rounds`,
-:func:`lerobot_fbwm.online_world_model.online_round`.
+fine-tunes on it. Python use: :func:`lerobot_fbwm.bench.studies.online_world_model.run_online_rounds`,
+:func:`lerobot_fbwm.bench.studies.online_world_model.online_round`.
 """
 
 # No `from __future__ import annotations`: lerobot's parser.wrap and draccus read real annotation types.
@@ -47,7 +47,12 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.import_utils import register_third_party_plugins
 
-from lerobot_fbwm.online_world_model import check_round_counts, guidance_of, online_round, run_online_rounds
+from lerobot_fbwm.bench.studies.online_world_model import (
+    check_round_counts,
+    guidance_of,
+    online_round,
+    run_online_rounds,
+)
 from lerobot_fbwm.scripts._checkpoint import fbwm_policy_config
 
 

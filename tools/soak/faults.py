@@ -3,7 +3,7 @@
 A plan fixes, from one seed, how many faults happen and where: fault ``i`` strikes ``offset_s`` seconds
 after the ``attempt``-th episode attempt (counted over the whole run, retries included) started
 recording, so it can land mid-episode, while an episode is saved, or as the next session connects. The
-injector carries the faults out on a :class:`~lerobot_fbwm.robots.loopback.SimBridgeProcess` in a thread
+injector carries the faults out on a :class:`~lerobot_fbwm.robot.loopback.SimBridgeProcess` in a thread
 of its own and records when each one began and ended.
 """
 
@@ -16,7 +16,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from lerobot_fbwm.robots.loopback import SimBridgeProcess
+from lerobot_fbwm.robot.loopback import SimBridgeProcess
 
 KINDS = ("kill", "stall")
 

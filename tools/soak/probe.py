@@ -92,8 +92,8 @@ def install(events: EventWriter) -> None:
     """Wrap the robot, the dataset writer and (when importable) the fbwm policy."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_fbwm.robots.links import ZmqLink
-    from lerobot_fbwm.robots.r1lite_follower import R1LiteFollower
+    from lerobot_fbwm.robot.links import ZmqLink
+    from lerobot_fbwm.robot.r1lite_follower import R1LiteFollower
 
     def connect(original):
         def probe(self, *args, **kwargs):
@@ -210,7 +210,7 @@ def install(events: EventWriter) -> None:
     _wrap(LeRobotDataset, "clear_episode_buffer", clear_episode_buffer)
 
     try:
-        from lerobot_fbwm.modeling_fbwm import FeedbackGuidedDiffusionPolicy
+        from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
     except ImportError:  # pragma: no cover - the policy is part of the package
         return
 

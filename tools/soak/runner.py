@@ -22,8 +22,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from lerobot_fbwm.robots.loopback import SimBridgeProcess
-from lerobot_fbwm.robots.protocol import write_keys
+from lerobot_fbwm.robot.loopback import SimBridgeProcess
+from lerobot_fbwm.robot.protocol import write_keys
 from tools.soak.faults import FaultInjector, FaultSpec, make_plan
 from tools.soak.probe import rss_mb
 

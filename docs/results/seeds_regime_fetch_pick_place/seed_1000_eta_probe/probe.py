@@ -6,7 +6,7 @@ from pathlib import Path
 
 from lerobot_fbwm.bench.pipeline import make_env_config
 from lerobot_fbwm.bench.presets import OOD_JOINT_NOISE_STD, TEST_SEED
-from lerobot_fbwm.rollouts import PolicyEvaluator
+from lerobot_fbwm.sim.rollouts import PolicyEvaluator
 
 ckpt = Path("/work/runs/seeds_regime_fetch/seed_1000/train/fbwm/checkpoints/last/pretrained_model")
 seeds = list(range(TEST_SEED, TEST_SEED + 100))

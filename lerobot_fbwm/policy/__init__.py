@@ -1,0 +1,1 @@
+"""The policy: what a LeRobot user installs (`--policy.type=fbwm`)."""

@@ -1,0 +1,1 @@
+"""The simulated tasks: envs, scripted experts, demo collection and rollouts."""
