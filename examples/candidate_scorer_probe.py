@@ -38,7 +38,8 @@ from torch import nn
 
 from lerobot_fbwm.bench.pipeline import make_env_config
 from lerobot_fbwm.bench.presets import OOD_JOINT_NOISE_STD, VALUE_SEED
-from lerobot_fbwm.bench.studies.oracle import MC_ROWS, MonteCarloDecision, auroc, evaluate_mc_rows
+from lerobot_fbwm.bench.studies.oracle import MonteCarloDecision, auroc, evaluate_mc_rows
+from lerobot_fbwm.bench.studies.rows import MC_ROWS
 from lerobot_fbwm.bench.studies.value_rows import VALUE_SPLIT_OFFSET
 from lerobot_fbwm.sim.rollouts import PolicyEvaluator
 

@@ -7,11 +7,16 @@ Importing this package registers, with LeRobot's registries:
 - the processor step ``fbwm_clamp_normalized_inputs`` that saved fbwm pipelines name.
 """
 
-# Registration side effects, one import per role (no mujoco, zmq or bench import).
-from lerobot_fbwm.policy import processor_fbwm  # noqa: F401
-from lerobot_fbwm.policy.configuration_fbwm import FeedbackGuidedDiffusionConfig
-from lerobot_fbwm.robot import teleoperators  # noqa: F401
-from lerobot_fbwm.sim import envs  # noqa: F401
+import importlib.util
+
+# Registration needs LeRobot, and LeRobot needs torch. Without them (re-rendering a bench report from
+# results.json, which reads plain JSON) there is nothing to register, and the policy names raise on use.
+if importlib.util.find_spec("torch") is not None and importlib.util.find_spec("lerobot") is not None:
+    # Registration side effects, one import per role (no mujoco, zmq or bench import).
+    from lerobot_fbwm.policy import processor_fbwm  # noqa: F401
+    from lerobot_fbwm.policy.configuration_fbwm import FeedbackGuidedDiffusionConfig
+    from lerobot_fbwm.robot import teleoperators  # noqa: F401
+    from lerobot_fbwm.sim import envs  # noqa: F401
 
 __all__ = ["FeedbackGuidedDiffusionConfig", "FeedbackGuidedDiffusionPolicy"]
 __version__ = "0.1.0"
@@ -23,4 +28,8 @@ def __getattr__(name: str):
         from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
         return FeedbackGuidedDiffusionPolicy
+    if name == "FeedbackGuidedDiffusionConfig":  # only without LeRobot: this import raises and says so
+        from lerobot_fbwm.policy.configuration_fbwm import FeedbackGuidedDiffusionConfig
+
+        return FeedbackGuidedDiffusionConfig
     raise AttributeError(name)

@@ -153,7 +153,7 @@ def test_readme_bench_commands_parse():
 
 def test_the_monte_carlo_rows_are_named_from_the_oracle_table(tmp_path):
     from lerobot_fbwm.bench.pipeline import Benchmark
-    from lerobot_fbwm.bench.studies.oracle import MC_ROWS
+    from lerobot_fbwm.bench.studies.rows import MC_ROWS
 
     # The main job runs the own-sample row only (its time); the long presets run both.
     assert PRESETS["quick"].mc_rows == ["rank_mc_oracle"]

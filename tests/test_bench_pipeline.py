@@ -85,7 +85,7 @@ def test_the_scene_reaches_every_env_and_the_records(bench_run):
 
 
 def test_context_retrieval_rows_and_the_retrieved_goal_error(bench_run):
-    from lerobot_fbwm.bench.studies.oracle import ORACLE_ROWS
+    from lerobot_fbwm.bench.studies.rows import ORACLE_ROWS
 
     output_dir, results = bench_run
     for name in ORACLE_ROWS:
@@ -179,7 +179,8 @@ def test_latent_mse_and_residual_are_consistent(bench_run):
 
 
 def test_oracle_rows_have_success_paired_tests_and_diagnostics(bench_run):
-    from lerobot_fbwm.bench.studies.oracle import ORACLE_ROWS, STATE_COPY_TOLERANCE
+    from lerobot_fbwm.bench.studies.oracle import STATE_COPY_TOLERANCE
+    from lerobot_fbwm.bench.studies.rows import ORACLE_ROWS
 
     output_dir, results = bench_run
     setup = results["oracle_config"]

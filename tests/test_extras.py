@@ -88,3 +88,39 @@ def test_asking_for_an_env_the_robot_or_the_bench_names_its_extra():
         assert line.startswith("ImportError:"), line
         assert f"needs the [{extra}] extra" in line
         assert f"pip install 'lerobot_policy_fbwm[{extra}]'" in line
+
+
+def test_a_report_renders_from_results_json_without_torch_lerobot_or_the_sims():
+    """Re-rendering a committed report needs the bench's own modules and matplotlib, not torch, LeRobot,
+    mujoco or zmq: its tables come out as committed."""
+    run = "regime_fetch_pick_place"
+    code = textwrap.dedent(
+        f"""
+        import sys, tempfile
+        for name in ("torch", "lerobot", "mujoco", "gymnasium_robotics", "zmq", "metaworld"):
+            sys.modules[name] = None
+        from pathlib import Path
+        from lerobot_fbwm.bench.report import write_report
+        from lerobot_fbwm.bench.schema import load_results
+        results = load_results(Path("docs/results/{run}/results.json"))
+        written = write_report(results, Path(tempfile.mkdtemp()))
+        print("".join(line + "\\n" for line in written["report"].read_text().splitlines() if line.startswith("|")))
+        """
+    )
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root)
+    assert done.returncode == 0, done.stderr[-3000:]
+    committed = [
+        line
+        for line in (root / "docs" / "results" / run / "report.md").read_text().splitlines()
+        if line.startswith("|")
+    ]
+    assert len(committed) > 20
+    assert done.stdout.splitlines()[: len(committed)] == committed
+
+
+def test_the_tables_name_for_success_is_the_phase_classifiers():
+    from lerobot_fbwm.bench.tables import SUCCESS_PHASE
+    from lerobot_fbwm.sim.envs.phases import SUCCESS
+
+    assert SUCCESS_PHASE == SUCCESS

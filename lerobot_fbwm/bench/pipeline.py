@@ -69,16 +69,14 @@ from lerobot_fbwm.bench.stats import (
     white_residual_reduction,
 )
 from lerobot_fbwm.bench.studies.oracle import (
-    MC_ROWS,
-    ORACLE_ROWS,
     STATE_COPY_TOLERANCE,
     evaluate_mc_rows,
     evaluate_oracle_rows,
     oracle_guidance,
-    oracle_row_label,
     verify_lookahead,
     verify_state_copy,
 )
+from lerobot_fbwm.bench.studies.rows import MC_ROWS, ORACLE_ROWS, oracle_row_label
 from lerobot_fbwm.bench.studies.value_rows import ValueStages
 from lerobot_fbwm.bench.training import training_seed
 from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy

@@ -63,7 +63,7 @@ from lerobot_fbwm.bench.targets import (
     paired_tests,
     summarised_methods,
 )
-from lerobot_fbwm.policy.configuration_fbwm import STRENGTH_FIELD
+from lerobot_fbwm.policy.field_names import STRENGTH_FIELD
 
 # Paired differences below this exact McNemar p count as significant in the report's reading.
 SIGNIFICANCE = 0.05

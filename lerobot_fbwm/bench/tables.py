@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from typing import Any
 
 from lerobot_fbwm.bench.stats import entry_reduction
-from lerobot_fbwm.sim.envs.phases import SUCCESS
 
 HYPERPARAMETER_LABELS = {
     "guidance_scale": "λ (guidance_scale)",
@@ -64,6 +63,9 @@ def success_cell(summary: Mapping[str, Any] | None) -> str:
     return text
 
 
+# The phase classifier's name for a success (sim/envs/phases.py SUCCESS; a test keeps them equal): the
+# tables read it from results.json, without the sims.
+SUCCESS_PHASE = "success"
 SUCCESS_HEADERS = ["Method", "ID success [95% CI]", "OOD success [95% CI]"]
 MSE_HEADERS = ["Split", "Episodes", "Open-loop MSE", "Feedback MSE", "Reduction"]
 ROLLOUT_MSE_HEADERS = [*MSE_HEADERS, "White-residual reference"]
@@ -262,7 +264,7 @@ def phase_table(results: Mapping[str, Any]) -> str | None:
                 phases.update(dict.fromkeys(counts))
     if not rows:
         return None
-    order = sorted(phases, key=lambda p: (p != SUCCESS, p))
+    order = sorted(phases, key=lambda p: (p != SUCCESS_PHASE, p))
     return markdown_table(
         ["Method (split)", *order], [[name, *(str(c.get(p, 0)) for p in order)] for name, c in rows]
     )

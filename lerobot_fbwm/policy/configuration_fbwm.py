@@ -13,11 +13,12 @@ from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
+from lerobot_fbwm.policy.field_names import STRENGTH_FIELD  # noqa: F401  (re-exported: the policy's name for it)
+
 GUIDANCE_MODES = ("off", "open_loop", "feedback")
 GUIDANCE_GRADIENTS = ("noisy_action", "x0")
 GUIDANCE_FORMS = ("score", "step")
 # The config field that holds the guidance strength of each form: lambda (score) or eta (step).
-STRENGTH_FIELD = {"score": "guidance_scale", "step": "guidance_step"}
 FEEDBACK_SOURCES = ("observation", "belief")
 # What guidance minimises (docs/method.md): the paper's E_ctrl, the learned success value -V, or both.
 ENERGIES = ("ctrl", "value", "mixed")

@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from lerobot_fbwm.bench.stats import success_summary
-from lerobot_fbwm.bench.studies.oracle import MC_ROWS
+from lerobot_fbwm.bench.studies.rows import MC_ROWS
 from lerobot_fbwm.bench.tables import (
     Column,
     _diagnostic_cell,

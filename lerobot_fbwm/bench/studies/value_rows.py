@@ -35,8 +35,9 @@ from lerobot_fbwm.bench.stages import (
 )
 from lerobot_fbwm.bench.stats import mcnemar_exact, success_summary
 from lerobot_fbwm.bench.studies.online_world_model import record_guided_rollouts
-from lerobot_fbwm.bench.studies.oracle import ORACLE_ROWS, auroc, oracle_guidance
+from lerobot_fbwm.bench.studies.oracle import auroc, oracle_guidance
 from lerobot_fbwm.bench.studies.retrieval import goal_layout, goal_mismatch
+from lerobot_fbwm.bench.studies.rows import ORACLE_ROWS
 from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy
 from lerobot_fbwm.policy.value import EpisodeOutcomes, calibration
 from lerobot_fbwm.sim.rollouts import PolicyEvaluator, episode_latents
