@@ -205,7 +205,7 @@ SIM_TASKS = [
     ("r1lite_sim", "two_stage"),
     ("fetch_ood", "FetchPickAndPlace-v4"),
     ("fetch_ood", "FetchPush-v4"),
-    ("metaworld_ood", "pick-place-v3"),  # one of the 50 (tests/test_envs_metaworld.py covers any)
+    ("metaworld_ood", "pick-place-v3"),  # one of the 50 (tests/sim/test_envs_metaworld.py covers any)
 ]
 
 

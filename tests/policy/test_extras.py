@@ -9,7 +9,7 @@ import sys
 import textwrap
 from pathlib import Path
 
-CHECKPOINT = Path(__file__).parent / "data" / "tiny_fbwm_checkpoint"
+CHECKPOINT = Path(__file__).parents[1] / "data" / "tiny_fbwm_checkpoint"
 # What the extras bring: blocked, so that importing any of them fails as on a core-only install.
 BLOCKED = ("mujoco", "gymnasium_robotics", "zmq", "matplotlib")
 
@@ -23,7 +23,7 @@ def _run_without_extras(code: str) -> subprocess.CompletedProcess:
         text=True,
         env=env,
         timeout=300,
-        cwd=Path(__file__).parents[1],
+        cwd=Path(__file__).parents[2],
     )
 
 
@@ -107,7 +107,7 @@ def test_a_report_renders_from_results_json_without_torch_lerobot_or_the_sims():
         print("".join(line + "\\n" for line in written["report"].read_text().splitlines() if line.startswith("|")))
         """
     )
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root)
     assert done.returncode == 0, done.stderr[-3000:]
     committed = [

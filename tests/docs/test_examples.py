@@ -16,7 +16,7 @@ import pytest
 # the full suite runs them, the developer's loop skips them.
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_benchmark_training_writes_both_policies_and_the_breakdown(tmp_path):

@@ -11,13 +11,12 @@ import pytest
 import torch
 
 from lerobot_fbwm.bench.studies.oracle import (
-    MC_ROWS,
     Lookahead,
     MonteCarloRanker,
     mc_diagnostics,
-    oracle_row_label,
     verify_lookahead,
 )
+from lerobot_fbwm.bench.studies.rows import MC_ROWS, oracle_row_label
 from tests.conftest import SIM_TASKS
 from tests.fbwm_helpers import observation, tiny_policy
 

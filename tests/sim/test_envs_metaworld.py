@@ -31,7 +31,7 @@ from lerobot_fbwm.sim.envs.spec import (
 )
 from tests.fbwm_helpers import run_cli
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 GOAL = slice(-3, None)  # the goal inside environment_state
 OBJECTS = slice(0, 14)  # up to two objects' positions and quaternions
 # The tasks of the expert-success test: a grasp and carry, a push, an articulated object.

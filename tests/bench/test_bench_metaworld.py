@@ -1,4 +1,4 @@
-"""``lerobot-fbwm-bench --task=metaworld:<name>``: the seconds-scale bench of tests/test_bench_seeds.py on
+"""``lerobot-fbwm-bench --task=metaworld:<name>``: the seconds-scale bench of tests/bench/test_bench_seeds.py on
 a MetaWorld task, end to end (demos from MetaWorld's expert, training, tuning, every method row, the
 decomposition and Monte-Carlo rows on the exact state copy, the report)."""
 
@@ -12,7 +12,7 @@ from lerobot_fbwm.bench.cli import parse_config, run_bench
 from lerobot_fbwm.bench.presets import task_observations, task_spec
 from lerobot_fbwm.bench.studies.oracle import STATE_COPY_TOLERANCE
 from lerobot_fbwm.sim.envs import spec as env_spec
-from tests.test_bench_seeds import SMALL, _refusal
+from tests.bench.test_bench_seeds import SMALL, _refusal
 
 TASK = "metaworld:coffee-button-v3"
 # MetaWorld's 500-step episodes would make every failed test episode of a 2-step policy 500 steps long;

@@ -10,7 +10,6 @@ import pytest
 import torch
 
 from lerobot_fbwm.bench.studies.oracle import (
-    ORACLE_ROWS,
     STATE_COPY_TOLERANCE,
     Decision,
     SimulatorRanker,
@@ -24,6 +23,7 @@ from lerobot_fbwm.bench.studies.oracle import (
     spearman,
     verify_state_copy,
 )
+from lerobot_fbwm.bench.studies.rows import ORACLE_ROWS
 from lerobot_fbwm.policy.guidance import control_energy
 from lerobot_fbwm.sim.envs._render import import_mujoco
 from tests.fbwm_helpers import observation, tiny_policy

@@ -39,7 +39,7 @@ from lerobot_fbwm.robot.safety import (
     make_safe_target,
     target_to_action,
 )
-from tests.test_bridge_server import HOME, FakeBackend, ServerThread, _poll_until_raises, _wait_until
+from tests.robot.test_bridge_server import HOME, FakeBackend, ServerThread, _poll_until_raises, _wait_until
 
 CONNECT_TIMEOUT_S = 3.0
 

@@ -1,5 +1,5 @@
 """The scripts' CLIs (lerobot-fbwm-calibrate, -check-guidance, -online-wm) on an untrained tiny checkpoint:
-no lerobot-train run, so they stay in the fast loop (tests/test_own_dataset.py and tests/test_online_wm.py
+no lerobot-train run, so they stay in the fast loop (tests/policy/test_own_dataset.py and tests/bench/test_online_wm.py
 run them after training)."""
 
 from __future__ import annotations

@@ -23,7 +23,7 @@ from tests.fbwm_helpers import TINY_POLICY_FLAGS, TINY_TRAIN_FLAGS, run_lerobot_
 
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 STATE_NAMES = ["base_yaw", "shoulder", "elbow", "wrist", "gripper"]
 ACTION_NAMES = ["shoulder_vel", "elbow_vel", "gripper_cmd"]
 FPS = 10

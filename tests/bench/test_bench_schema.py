@@ -16,7 +16,7 @@ from lerobot_fbwm.bench.presets import PRESETS
 from lerobot_fbwm.bench.report import write_report
 from lerobot_fbwm.bench.stages import Stage, StageRunner
 
-RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
 COMMITTED = sorted(RESULTS.glob("*/results.json"))
 # Reports whose report.md the current renderer wrote (the older ones predate the rollout-MSE target's
 # white-residual reference, so their target row reads as it was then).

@@ -1,4 +1,4 @@
-"""The soak checks flag what they are meant to flag (so tests/test_soak.py cannot pass vacuously)."""
+"""The soak checks flag what they are meant to flag (so tests/robot/test_soak.py cannot pass vacuously)."""
 
 from __future__ import annotations
 

@@ -138,7 +138,7 @@ def test_a_method_s_switches_win_over_tuned_settings():
 
 def test_readme_bench_commands_parse():
     """Every `lerobot-fbwm-bench` command line in the README and docs parses with the current flags."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     lines = []
     for doc in (root / "README.md", root / "docs" / "results" / "README.md"):
         text = doc.read_text().replace("\\\n", " ")

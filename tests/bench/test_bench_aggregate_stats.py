@@ -13,7 +13,7 @@ import pytest
 
 from lerobot_fbwm.bench import aggregate, schema, stats
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 # A committed run with method, decomposition, Monte-Carlo and value rows.
 COMMITTED = ROOT / "docs" / "results" / "regime_fetch_pick_place_value" / "results.json"
 

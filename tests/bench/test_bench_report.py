@@ -731,7 +731,7 @@ def test_the_mc_headroom_compares_with_base_on_the_mc_rows_own_starts():
     from lerobot_fbwm.bench.studies.value_report import value_targets
     from lerobot_fbwm.bench.targets import base_rate_on_same_starts
 
-    results_dir = Path(__file__).resolve().parents[1] / "docs" / "results"
+    results_dir = Path(__file__).resolve().parents[2] / "docs" / "results"
     two_stage = load_results(results_dir / "regime_r1lite_two_stage" / "results.json")
     own = two_stage["oracle"]["rank_mc_oracle"]["ood"]
     assert (own["successes"], own["episodes"]) == (12, 20)

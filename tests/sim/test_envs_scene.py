@@ -12,7 +12,7 @@ from lerobot_fbwm.sim.envs.configs import FetchOODEnvConfig, R1LiteSimEnvConfig
 from lerobot_fbwm.sim.envs.spec import NARROW_OBJECT_HALF_RANGE_M, NARROW_YAW_HALF_RANGE_RAD
 
 # Resets of seeds 0, 1, 2 (agent_pos then environment_state) written by the envs before scenes existed.
-GOLDEN = json.loads((Path(__file__).parent / "data" / "wide_scene_resets.json").read_text())
+GOLDEN = json.loads((Path(__file__).parents[1] / "data" / "wide_scene_resets.json").read_text())
 SEEDS = (0, 1, 2, 3, 4, 5)
 
 

@@ -13,7 +13,7 @@ from lerobot_fbwm.scripts import collect as collect_script
 from lerobot_fbwm.sim.collection import collect
 from lerobot_fbwm.sim.envs import FetchOODEnvConfig, R1LiteSimEnvConfig
 from tests.fbwm_helpers import TINY_TRAIN_FLAGS, pretrained_dir, run_cli, run_lerobot_train
-from tests.test_eval_e2e import POLICY_TRAIN_FLAGS
+from tests.sim.test_eval_e2e import POLICY_TRAIN_FLAGS
 
 
 @pytest.fixture(scope="module")
