@@ -198,7 +198,7 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     guidance: str = "off"
     # The step form on the last 3 denoising steps, because the paper's score form raised the executed
     # chunk's energy on the bench's checkpoints; eta is the step that lerobot-fbwm-bench's validation
-    # picks on its tasks (docs/results/README.md), larger steps lose there. Tune both on your own
+    # picks on its tasks (docs/results/), larger steps lose there. Tune both on your own
     # checkpoint's validation starts.
     guidance_form: str = "step"
     guidance_scale: float = 1.0

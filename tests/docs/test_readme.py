@@ -12,14 +12,16 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 README = ROOT / "README.md"
-# The docs the README hands its detail to: their links must resolve too.
-LINKED_DOCS = [
+# The docs the README hands its detail to: each has links, and they must resolve too.
+HANDOFF_DOCS = [
     README,
     ROOT / "docs" / "configuration.md",
     ROOT / "docs" / "training.md",
     ROOT / "docs" / "results" / "README.md",
     ROOT / "examples" / "README.md",
 ]
+# With the results index and its one page per study, whose links must resolve as well.
+LINKED_DOCS = [*HANDOFF_DOCS, *sorted(set((ROOT / "docs" / "results").glob("*.md")) - set(HANDOFF_DOCS))]
 LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
 
 
@@ -129,7 +131,7 @@ def test_a_stale_table_is_reported(tmp_path, monkeypatch, capsys):
 def test_figures_and_relative_links_resolve(doc: Path):
     text = re.sub(r"```.*?```", "", doc.read_text(), flags=re.S)
     links = [m.group(1) for m in LINK.finditer(text)]
-    assert links, f"{doc} has no links"
+    assert links or doc not in HANDOFF_DOCS, f"{doc} has no links"
     for link in links:
         if re.match(r"[a-z]+://", link) or link.startswith("mailto:"):
             continue
