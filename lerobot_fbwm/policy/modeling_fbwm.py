@@ -49,6 +49,17 @@ _LOADING_CHECKPOINT = contextvars.ContextVar("fbwm_loading_checkpoint", default=
 
 
 class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
+    """LeRobot's diffusion policy with a latent world model, an expert latent memory, action-aware
+    weights and a feedback observer (``--policy.type=fbwm``; docs/method.md).
+
+    Trained by ``lerobot-train`` like DiffusionPolicy: ``forward`` adds the world model's one-step latent
+    loss to the diffusion loss. At inference ``select_action`` samples a chunk whose last denoising steps
+    are guided by the energy of the (feedback-corrected) predicted latent against the nearest expert
+    latent; ``configure_guidance`` switches guidance, feedback and weighting on one checkpoint, so every
+    baseline and ablation of the paper runs from it. ``reset`` starts a new episode (the observer's state
+    is per episode). ``from_pretrained`` also loads the expert memory, and ``calibrate`` rebuilds it.
+    """
+
     config_class = FeedbackGuidedDiffusionConfig
     name = POLICY_TYPE
 
@@ -104,6 +115,8 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
     # ------------------------------------------------------------------ wrapping a diffusion checkpoint
     @property
     def policy_frozen(self) -> bool:
+        """Whether this policy wraps a diffusion checkpoint and keeps it frozen (only the world model,
+        and the value if asked for, train)."""
         return self.config.base_policy_path is not None and self.config.freeze_base_policy
 
     def _load_base_policy(self, path: str) -> None:
@@ -134,6 +147,8 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
         )
 
     def get_optim_params(self) -> list[dict]:
+        """LeRobot's optimizer parameter groups: the diffusion model (unless frozen), the world model with
+        its own learning rate and weight decay (unless frozen), and the success value when it trains."""
         cfg = self.config
         groups = [] if self.policy_frozen else [{"params": list(self.diffusion.parameters())}]
         if not cfg.freeze_world_model:
@@ -185,6 +200,12 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
 
     # ------------------------------------------------------------------ training
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        """The training loss: LeRobot's diffusion loss plus ``wm_loss_weight`` times the world model's
+        one-step latent MSE (and the value loss when the value trains), with the logged parts.
+
+        Each observation key holds ``n_obs_steps + 1`` frames: the policy's window plus the frame one
+        chunk later, the world model's target (``observation_delta_indices``).
+        """
         n_obs = self.config.n_obs_steps
         state = batch[OBS_STATE]
         if state.ndim != 3 or state.shape[1] != n_obs + 1:
@@ -402,6 +423,8 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """The next action, as DiffusionPolicy's, from a guided chunk when guidance is on. The observation
+        is checked first (feature shapes, NaN): bad input raises instead of producing an action."""
         self._check_observation(batch)
         self._selecting = True  # select_action queues the frame itself before predict_action_chunk
         try:
@@ -452,6 +475,9 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
     def from_pretrained(
         cls, pretrained_name_or_path: str | Path, **kwargs: Any
     ) -> FeedbackGuidedDiffusionPolicy:
+        """LeRobot's ``from_pretrained`` (a local folder or a Hub repo), plus the checkpoint's expert memory
+        and calibration. A checkpoint without them loads with a warning: guidance has no expert latents to
+        guide toward until ``calibrate`` (``lerobot-fbwm-calibrate``) builds them."""
         token = _LOADING_CHECKPOINT.set(True)
         try:
             policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
