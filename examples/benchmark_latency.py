@@ -9,8 +9,8 @@ Measures, side by side in one run (ratios are what count on noisy machines):
   N = 8 with the step form; with ``--wm_ensemble_size`` K > 1 also the step form and the noisy-copy
   N = 16 on a policy with a K-member world-model ensemble, its disagreement penalised and gated), for a
   state-only and a two-camera (96x96) config, with DDPM 100
-  steps and DDIM 10 steps, guidance on the last ``--guidance_steps`` (10) denoising steps, and an expert
-  memory of 100k latents (the bench: ``--down_dims 32 64 128 --guidance_steps 3 --memory_size 6000``);
+  steps and DDIM 10 steps, guidance on the last ``--guided_denoising_steps`` (10) denoising steps, and an expert
+  memory of 100k latents (the bench: ``--down_dims 32 64 128 --guided_denoising_steps 3 --memory_size 6000``);
 - p50/p95 of the exact nearest-neighbour search over 100k expert latents.
 Targets: gradient-guided / off <= 1.25 at the bench's settings; sample-and-rank N = 16 <= 2x off;
 noisy-copy proposals N = 16 <= 1.3x off; the value ranking N = 16 noisy copies <= 1.3x off, with H = 2
@@ -93,7 +93,7 @@ def make_policy(
     steps: int,
     down_dims: tuple[int, ...] = (256, 512, 1024),
     memory_size: int = MEMORY_SIZE,
-    guidance_steps: int = 10,
+    guided_denoising_steps: int = 10,
     wm_ensemble_size: int = 1,
 ) -> FeedbackGuidedDiffusionPolicy:
     inputs = {
@@ -115,7 +115,7 @@ def make_policy(
         noise_scheduler_type=scheduler,
         num_train_timesteps=100,
         num_inference_steps=steps,
-        guidance_steps=guidance_steps,
+        guided_denoising_steps=guided_denoising_steps,
         down_dims=down_dims,
         wm_ensemble_size=wm_ensemble_size,
         value_head=True,
@@ -160,18 +160,26 @@ def benchmark_select_action(
     down_dims: tuple[int, ...],
     memory_size: int,
     schedulers: list[str],
-    guidance_steps: int = 10,
+    guided_denoising_steps: int = 10,
     wm_ensemble_size: int = 1,
 ) -> list[dict]:
     rows = []
     for obs_name, with_cameras in (("state", False), ("2x96x96 cameras", True)):
         for sched_name in schedulers:
             scheduler, steps = SCHEDULERS[sched_name]
-            policy = make_policy(with_cameras, scheduler, steps, down_dims, memory_size, guidance_steps)
+            policy = make_policy(
+                with_cameras, scheduler, steps, down_dims, memory_size, guided_denoising_steps
+            )
             modes = {mode: (policy, overrides) for mode, overrides in MODES.items()}
             if wm_ensemble_size > 1:
                 ensemble = make_policy(
-                    with_cameras, scheduler, steps, down_dims, memory_size, guidance_steps, wm_ensemble_size
+                    with_cameras,
+                    scheduler,
+                    steps,
+                    down_dims,
+                    memory_size,
+                    guided_denoising_steps,
+                    wm_ensemble_size,
                 )
                 modes.update({mode: (ensemble, overrides) for mode, overrides in ENSEMBLE_MODES.items()})
             obs = observation(with_cameras)
@@ -192,7 +200,7 @@ def benchmark_select_action(
                     {
                         "observations": obs_name,
                         "scheduler": sched_name,
-                        "guidance_steps": policy.config.guidance_steps,
+                        "guided_denoising_steps": policy.config.guided_denoising_steps,
                         "mode": mode,
                         "wm_ensemble_size": modes[mode][0].config.wm_ensemble_size,
                         **stats,
@@ -234,7 +242,9 @@ def main() -> None:
     parser.add_argument("--down_dims", type=int, nargs="+", default=[256, 512, 1024], help="U-Net widths")
     parser.add_argument("--memory_size", type=int, default=MEMORY_SIZE, help="expert latents")
     parser.add_argument("--schedulers", nargs="+", default=list(SCHEDULERS), choices=list(SCHEDULERS))
-    parser.add_argument("--guidance_steps", type=int, default=10, help="guided denoising steps (tau_g)")
+    parser.add_argument(
+        "--guided_denoising_steps", type=int, default=10, help="guided denoising steps (tau_g)"
+    )
     parser.add_argument(
         "--wm_ensemble_size",
         type=int,
@@ -248,7 +258,7 @@ def main() -> None:
         tuple(args.down_dims),
         args.memory_size,
         args.schedulers,
-        args.guidance_steps,
+        args.guided_denoising_steps,
         args.wm_ensemble_size,
     )
     nn_stats = benchmark_nearest_neighbour(args.memory_size)
@@ -265,7 +275,7 @@ def main() -> None:
         )
     result = {
         "down_dims": args.down_dims,
-        "guidance_steps": args.guidance_steps,
+        "guided_denoising_steps": args.guided_denoising_steps,
         "wm_ensemble_size": args.wm_ensemble_size,
         "modes": {**MODES, **(ENSEMBLE_MODES if args.wm_ensemble_size > 1 else {})},
         "machine": {

@@ -64,7 +64,7 @@ def main() -> None:
     parser.add_argument("--dataset_repo_id", required=True)
     parser.add_argument("--dataset_root", default=None)
     parser.add_argument("--frames", type=int, default=32)
-    parser.add_argument("--guidance_steps", type=int, nargs="+", default=[3, 10])
+    parser.add_argument("--guided_denoising_steps", type=int, nargs="+", default=[3, 10])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=Path("outputs/benchmarks/guidance_strength.json"))
     args = parser.parse_args()
@@ -94,12 +94,17 @@ def main() -> None:
     # The off chunk's energy with the same prediction the guided methods use.
     _, off_energy = first_chunks(policy, cond, noise, {**base, "guidance": "feedback"})
     rows = []
-    for tau in args.guidance_steps:
+    for tau in args.guided_denoising_steps:
         if tau > cfg.resolved_num_inference_steps:
             continue
         for form, strengths in STRENGTHS.items():
             for strength in strengths:
-                fields = {**base, "guidance": "feedback", "guidance_form": form, "guidance_steps": tau}
+                fields = {
+                    **base,
+                    "guidance": "feedback",
+                    "guidance_form": form,
+                    "guided_denoising_steps": tau,
+                }
                 fields[STRENGTH_FIELD[form]] = strength
                 guided, stats = first_chunks(policy, cond, noise, fields)
                 change = (guided - off).abs()
@@ -107,7 +112,7 @@ def main() -> None:
                     {
                         "form": form,
                         "strength": strength,
-                        "guidance_steps": tau,
+                        "guided_denoising_steps": tau,
                         "mean_abs_change": float(change.mean()),
                         "mean_abs_change_physical": None
                         if half_range is None
@@ -125,7 +130,7 @@ def main() -> None:
         phys = "-" if r["mean_abs_change_physical"] is None else f"{r['mean_abs_change_physical']:.4f}"
         clip = "-" if r["clip_fraction"] is None else f"{r['clip_fraction']:.2f}"
         print(
-            f"{r['form']:<6} {r['strength']:>8g} {r['guidance_steps']:>5} {r['mean_abs_change']:>7.3f} "
+            f"{r['form']:<6} {r['strength']:>8g} {r['guided_denoising_steps']:>5} {r['mean_abs_change']:>7.3f} "
             f"{phys:>9} {r['energy']:>8.4f} {r['energy_ratio']:>6.2f} {clip:>5}"
         )
     args.output.parent.mkdir(parents=True, exist_ok=True)

@@ -48,7 +48,7 @@ class PresetOverrides:
     eval_batch_size: int | None = None
     # Tuning grid: strengths (lambda for guidance_form=score, eta for step; 0 = unguided), tau_g, L, beta.
     guidance_strengths: list[float] | None = None
-    guidance_steps: list[int] | None = None
+    guided_denoising_steps: list[int] | None = None
     feedback_gains: list[float] | None = None
     betas: list[float] | None = None
     # Run the rollout-data baselines (Mixed BC, Filtered BC, Rollout guidance).

@@ -95,19 +95,19 @@ METHODS: dict[str, Method] = {
             "std_guidance",
             "Std. guidance",
             {"guidance": "open_loop", "action_aware_beta": 0.0},
-            tuned_fields=(STRENGTH, "guidance_steps"),
+            tuned_fields=(STRENGTH, "guided_denoising_steps"),
         ),
         Method(
             "feedback_wm",
             "+ Feedback WM",
             {"guidance": "feedback", "action_aware_beta": 0.0},
-            tuned_fields=(STRENGTH, "guidance_steps", "feedback_gain"),
+            tuned_fields=(STRENGTH, "guided_denoising_steps", "feedback_gain"),
         ),
         Method(
             "ours",
             "+ Action-aware (ours)",
             {"guidance": "feedback"},
-            tuned_fields=(STRENGTH, "guidance_steps", "feedback_gain", "action_aware_beta"),
+            tuned_fields=(STRENGTH, "guided_denoising_steps", "feedback_gain", "action_aware_beta"),
         ),
         # Paper appendix: Std. guidance on the rollout-enhanced world model (same policy, frozen), with
         # the settings tuned for Std. guidance.

@@ -688,7 +688,7 @@ class Benchmark:
         p = self.preset
         return {
             STRENGTH_FIELD[p.guidance_form]: list(p.guidance_strengths),
-            "guidance_steps": list(p.guidance_steps),
+            "guided_denoising_steps": list(p.guided_denoising_steps),
             "feedback_gain": list(p.feedback_gains),
             "action_aware_beta": list(p.betas),
         }

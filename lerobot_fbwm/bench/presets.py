@@ -93,7 +93,7 @@ class BenchPreset:
     # (normalised action units) for guidance_form=step; the grid holds 0 (= Base) and is log-spaced up
     # to where guidance clearly hurts.
     guidance_strengths: list[float]
-    guidance_steps: list[int]
+    guided_denoising_steps: list[int]
     feedback_gains: list[float]
     betas: list[float]
     # Rollout-data baselines (paper appendix): intermediate checkpoints, rollouts per checkpoint,
@@ -215,7 +215,7 @@ PRESETS: dict[str, BenchPreset] = {
         # (10 episodes) chose 0.03-0.3 and the guided rows fell to 0.15-0.55 ID against Base's 0.90
         # (with it: 0.90-0.95 ID, 0.60-0.70 OOD; fresh clone, 2 cores).
         guidance_strengths=[0.0, 0.01, 0.03, 0.1, 0.3],
-        guidance_steps=[3],
+        guided_denoising_steps=[3],
         feedback_gains=[0.5],
         betas=[0.5],
         rollout_baselines=False,
@@ -241,7 +241,7 @@ PRESETS: dict[str, BenchPreset] = {
         # (examples/benchmark_eval_throughput.py, 2 cores).
         eval_batch_size=50,
         guidance_strengths=[0.0, 0.01, 0.03, 0.1, 0.3, 1.0],
-        guidance_steps=[3, 10],
+        guided_denoising_steps=[3, 10],
         feedback_gains=[0.3, 0.8],
         betas=[0.25, 0.75],
         rollout_baselines=True,
@@ -260,7 +260,7 @@ PRESETS: dict[str, BenchPreset] = {
         validation_episodes=20,
         eval_batch_size=50,
         guidance_strengths=[0.0, 0.01, 0.03, 0.1, 0.3],
-        guidance_steps=[3],
+        guided_denoising_steps=[3],
         feedback_gains=[0.5],
         betas=[0.5],
         rollout_baselines=True,

@@ -51,7 +51,7 @@ RETRAIN_FIELDS = (*TRAIN_FIELDS, "retrain_steps")
 EVAL_FIELDS = ("eval_episodes", "eval_batch_size")
 TUNE_FIELDS = (
     "guidance_strengths",
-    "guidance_steps",
+    "guided_denoising_steps",
     "feedback_gains",
     "betas",
     "guidance_form",

@@ -17,7 +17,8 @@ from lerobot_fbwm.bench.stats import entry_reduction
 HYPERPARAMETER_LABELS = {
     "guidance_scale": "λ (guidance_scale)",
     "guidance_step": "η (guidance_step)",
-    "guidance_steps": "τ_g (guidance_steps)",
+    "guided_denoising_steps": "τ_g (guided_denoising_steps)",
+    "guidance_steps": "τ_g (guidance_steps)",  # its name in results written before the rename
     "feedback_gain": "L (feedback_gain)",
     "action_aware_beta": "β (action_aware_beta)",
     "validation_success": "validation success",

@@ -19,7 +19,7 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
-STEPS_FIELD = "guidance_steps"
+STEPS_FIELD = "guided_denoising_steps"
 
 
 def _unique(options: Sequence[Any]) -> list[Any]:
@@ -54,7 +54,7 @@ def coordinate_search(
     score: Callable[[dict[str, Any]], float],
     strength_field: str,
 ) -> dict[str, Any]:
-    """Coordinate search over ``fields`` (``strength_field`` and ``guidance_steps`` first).
+    """Coordinate search over ``fields`` (``strength_field`` and ``guided_denoising_steps`` first).
 
     ``values``: the options of every field a candidate sets; fields that are not tuned stay at their
     first option. ``score`` gets the full candidate (every field of ``values``).

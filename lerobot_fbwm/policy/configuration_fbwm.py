@@ -7,6 +7,7 @@ them (``--policy.guidance``, ``--policy.action_aware_beta``, ``--policy.feedback
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
@@ -29,7 +30,7 @@ GUIDANCE_FIELDS = (
     "guidance_form",
     "guidance_scale",
     "guidance_step",
-    "guidance_steps",
+    "guided_denoising_steps",
     "action_aware_beta",
     "feedback_gain",
     "feedback_dt",
@@ -48,6 +49,14 @@ GUIDANCE_FIELDS = (
     "expert_retrieval",
     "context_demos",
 )
+# Renamed fields: old name -> (new name, the warning that reading the old one gives).
+DEPRECATED_FIELDS = {
+    "guidance_steps": (
+        "guided_denoising_steps",
+        "`guidance_steps` is deprecated: it is now `guided_denoising_steps` (tau_g, the number of guided "
+        "denoising steps; not `guidance_step`, eta). The old name still works for now.",
+    ),
+}
 # How the guidance energy finds its expert latent (expert_memory.py): the paper's nearest latent over the
 # whole memory, or the nearest among the frames of the demos nearest in episode context.
 EXPERT_RETRIEVALS = ("latent", "context")
@@ -73,7 +82,7 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
             ``guidance_step`` down the energy, re-noised by the sampler; see guidance.py).
         guidance_scale: lambda, the weight of the energy gradient in the guided score (``score`` form).
         guidance_step: eta, the step of the ``step`` form in normalised action units.
-        guidance_steps: tau_g, how many of the last (low-noise) denoising steps are guided.
+        guided_denoising_steps: tau_g, how many of the last (low-noise) denoising steps are guided.
         action_aware_beta: beta in [0, 1]; 0 gives uniform weights, 1 the full controllability weights.
         feedback_gain: L, a positive scalar, one value per latent dimension (diagonal gain, zeros
             allowed on single dimensions), or ``calibrated``: the per-dimension gain that calibration
@@ -203,7 +212,10 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     guidance_form: str = "step"
     guidance_scale: float = 1.0
     guidance_step: float = 0.01
-    guidance_steps: int = 3
+    guided_denoising_steps: int = 3
+    # Deprecated name of guided_denoising_steps (one letter from guidance_step, eta): still read from the
+    # command line and from checkpoints saved before the rename, with a warning.
+    guidance_steps: int | None = None
     action_aware_beta: float = 0.5
     feedback_gain: float | list[float] | str = 0.5
     feedback_dt: float = 1.0
@@ -278,6 +290,9 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     def __post_init__(self) -> None:
         # Validation only: no file or Hub access here (the wrapped checkpoint is read by
         # adopt_base_policy_architecture, at policy construction).
+        if self.guidance_steps is not None:
+            warnings.warn(DEPRECATED_FIELDS["guidance_steps"][1], FutureWarning, stacklevel=2)
+            self.guided_denoising_steps, self.guidance_steps = self.guidance_steps, None
         if self.base_policy_path is None and (self.load_base_world_model or not self.freeze_base_policy):
             raise ValueError(
                 "`load_base_world_model` and `freeze_base_policy=false` act on the checkpoint named by "
@@ -315,9 +330,9 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
             raise ValueError(f"`action_aware_beta` (beta) must lie in [0, 1], got {self.action_aware_beta}.")
         if self.guidance_scale < 0:
             raise ValueError(f"`guidance_scale` (lambda) must be >= 0, got {self.guidance_scale}.")
-        if not 0 <= self.guidance_steps <= self.resolved_num_inference_steps:
+        if not 0 <= self.guided_denoising_steps <= self.resolved_num_inference_steps:
             raise ValueError(
-                f"`guidance_steps` ({self.guidance_steps}) must lie in [0, number of denoising steps at "
+                f"`guided_denoising_steps` ({self.guided_denoising_steps}) must lie in [0, number of denoising steps at "
                 f"inference = {self.resolved_num_inference_steps}]."
             )
         if self.n_action_steps > self.horizon - self.n_obs_steps + 1:

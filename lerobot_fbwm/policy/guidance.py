@@ -9,7 +9,7 @@ or the open-loop f(z_t, A) (``guidance=open_loop``). With a world-model ensemble
     E(A) = E_ctrl(A) + lambda_U U(A),   U(A) = sum_j w_j^(beta) Var_k f_k(z_t, A)_j     (world_model.disagreement)
 
 with lambda_U = ``disagreement_penalty``; ``disagreement_gate`` = kappa admits a candidate or a step only
-where U <= kappa U(unguided chunk). Only the last ``guidance_steps`` denoising steps
+where U <= kappa U(unguided chunk). Only the last ``guided_denoising_steps`` denoising steps
 are guided, in one of two forms:
 
 ``guidance_form=score`` (the paper): lambda = ``guidance_scale``,
@@ -182,7 +182,7 @@ class FeedbackGuide:
     @property
     def active(self) -> bool:
         """Gradient guidance runs (sample-and-rank alone does not need it)."""
-        return self.config.guidance != "off" and self.strength > 0 and self.config.guidance_steps > 0
+        return self.config.guidance != "off" and self.strength > 0 and self.config.guided_denoising_steps > 0
 
     @property
     def num_candidates(self) -> int:
@@ -533,7 +533,7 @@ def x0_weight(scheduler: DDIMScheduler | DDPMScheduler, timestep: int) -> float:
 
 
 class GuidedDiffusionModel(DiffusionModel):
-    """LeRobot's DiffusionModel with world-model guidance on the last ``guidance_steps`` steps.
+    """LeRobot's DiffusionModel with world-model guidance on the last ``guided_denoising_steps`` steps.
 
     Only ``conditional_sample`` is overridden. With guidance inactive and one candidate it defers to
     LeRobot's own loop, so ``guidance=off`` (or strength 0) reproduces DiffusionPolicy exactly.
@@ -597,7 +597,7 @@ class GuidedDiffusionModel(DiffusionModel):
         sample = noise
         scheduler.set_timesteps(self.num_inference_steps)
         timesteps = scheduler.timesteps
-        first_guided = len(timesteps) - cfg.guidance_steps
+        first_guided = len(timesteps) - cfg.guided_denoising_steps
         alphas_cumprod = scheduler.alphas_cumprod.to(sample.device)
         for step_index, t in enumerate(timesteps):
             t_batch = torch.full(sample.shape[:1], t, dtype=torch.long, device=sample.device)

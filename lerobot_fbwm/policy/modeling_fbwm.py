@@ -12,6 +12,7 @@ import contextvars
 import dataclasses
 import logging
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +28,7 @@ from lerobot_fbwm.policy.base_policy import base_policy_weights_file, resolve_ch
 from lerobot_fbwm.policy.calibration import calibrate_policy, open_demo_dataset
 from lerobot_fbwm.policy.configuration_fbwm import (
     CALIBRATED_GAIN,
+    DEPRECATED_FIELDS,
     GUIDANCE_FIELDS,
     POLICY_TYPE,
     FeedbackGuidedDiffusionConfig,
@@ -319,7 +321,12 @@ class FeedbackGuidedDiffusionPolicy(DiffusionPolicy):
     def configure_guidance(self, **fields: Any) -> None:
         """Switch method at run time: any of ``GUIDANCE_FIELDS`` (``guidance``, ``guidance_step``,
         ``feedback_gain``, ...). Validates like the config does, rebuilds the observer and resets it.
+        A deprecated field name (``guidance_steps``) is taken as its new one, with a warning.
         """
+        for old in set(fields) & set(DEPRECATED_FIELDS):
+            new, message = DEPRECATED_FIELDS[old]
+            warnings.warn(message, FutureWarning, stacklevel=2)
+            fields[new] = fields.pop(old)
         other = sorted(set(fields) - set(GUIDANCE_FIELDS))
         if other:
             raise ValueError(

@@ -21,7 +21,7 @@ def test_flags_override_the_preset_lists_and_booleans_included(tmp_path):
             "--task=fetch_pick_place",
             f"--output_dir={tmp_path}",
             "--guidance_strengths=[0,0.1]",
-            "--guidance_steps=[3]",
+            "--guided_denoising_steps=[3]",
             "--rollout_baselines=false",
             "--train_steps=10",
             "--guidance_form=score",
@@ -30,7 +30,7 @@ def test_flags_override_the_preset_lists_and_booleans_included(tmp_path):
     )
     assert cfg.output_dir == tmp_path and cfg.task == "fetch_pick_place" and cfg.progress is False
     preset = cfg.resolved_preset()
-    assert preset.guidance_strengths == [0.0, 0.1] and preset.guidance_steps == [3]
+    assert preset.guidance_strengths == [0.0, 0.1] and preset.guided_denoising_steps == [3]
     assert preset.rollout_baselines is False and preset.train_steps == 10 and preset.guidance_form == "score"
     # Everything not given keeps the preset's value.
     full = PRESETS["full"]
@@ -140,7 +140,7 @@ def test_readme_bench_commands_parse():
     """Every `lerobot-fbwm-bench` command line in the README and docs parses with the current flags."""
     root = Path(__file__).resolve().parents[2]
     lines = []
-    for doc in (root / "README.md", root / "docs" / "results" / "README.md"):
+    for doc in (root / "README.md", *sorted((root / "docs" / "results").glob("*.md"))):
         text = doc.read_text().replace("\\\n", " ")
         lines += [
             line for line in text.splitlines() if "lerobot-fbwm-bench --" in line and "--output_dir" in line

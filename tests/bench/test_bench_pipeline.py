@@ -128,7 +128,11 @@ def test_results_json_has_every_method_with_intervals(bench_run):
         assert tuning["grid"][0]["guidance_step"] == 0.0
         assert tuning["chosen"]["guidance_step"] == 0.1 and tuning["chosen"]["guidance_form"] == "step"
         assert isinstance(tuning["no_gain"], bool)
-    assert set(tuned["std_guidance"]["grid"][0]) == {"guidance_step", "guidance_steps", "validation_success"}
+    assert set(tuned["std_guidance"]["grid"][0]) == {
+        "guidance_step",
+        "guided_denoising_steps",
+        "validation_success",
+    }
     assert tuned["std_guidance"]["chosen"]["action_aware_beta"] == 0.0
     # Each method is evaluated with its own settings; Rollout guidance with those of Std. guidance.
     for method, source in (

@@ -52,13 +52,13 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
             "methods": {
                 "std_guidance": {
                     "grid": [
-                        {"guidance_scale": 0.0, "guidance_steps": 5, "validation_success": 0.2},
-                        {"guidance_scale": 1.0, "guidance_steps": 5, "validation_success": 0.3},
-                        {"guidance_scale": 3.0, "guidance_steps": 5, "validation_success": 0.2},
+                        {"guidance_scale": 0.0, "guided_denoising_steps": 5, "validation_success": 0.2},
+                        {"guidance_scale": 1.0, "guided_denoising_steps": 5, "validation_success": 0.3},
+                        {"guidance_scale": 3.0, "guided_denoising_steps": 5, "validation_success": 0.2},
                     ],
                     "chosen": {
                         "guidance_scale": 1.0,
-                        "guidance_steps": 5,
+                        "guided_denoising_steps": 5,
                         "feedback_gain": 0.5,
                         "action_aware_beta": 0.0,
                     },
@@ -71,14 +71,14 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
                     "grid": [
                         {
                             "guidance_scale": 1.0,
-                            "guidance_steps": 5,
+                            "guided_denoising_steps": 5,
                             "feedback_gain": 0.5,
                             "action_aware_beta": 0.5,
                             "validation_success": 0.4,
                         },
                         {
                             "guidance_scale": 3.0,
-                            "guidance_steps": 10,
+                            "guided_denoising_steps": 10,
                             "feedback_gain": 1.5,
                             "action_aware_beta": 0.75,
                             "validation_success": 0.6,
@@ -86,7 +86,7 @@ def _results(ood: dict[str, int], id_: dict[str, int], reduction_mse: tuple[floa
                     ],
                     "chosen": {
                         "guidance_scale": 3.0,
-                        "guidance_steps": 10,
+                        "guided_denoising_steps": 10,
                         "feedback_gain": 1.5,
                         "action_aware_beta": 0.75,
                     },
@@ -538,10 +538,10 @@ def test_trajectory_plot_prefers_the_rollouts_and_starts_them_at_z0(meeting_resu
 
 def test_strength_curve_takes_the_best_row_per_strength_with_wilson_intervals():
     grid = [
-        {"guidance_step": 0.0, "guidance_steps": 3, "validation_success": 0.2},
-        {"guidance_step": 0.1, "guidance_steps": 3, "validation_success": 0.3},
-        {"guidance_step": 0.1, "guidance_steps": 10, "validation_success": 0.5},
-        {"guidance_step": 0.03, "guidance_steps": 3, "validation_success": 0.4},
+        {"guidance_step": 0.0, "guided_denoising_steps": 3, "validation_success": 0.2},
+        {"guidance_step": 0.1, "guided_denoising_steps": 3, "validation_success": 0.3},
+        {"guidance_step": 0.1, "guided_denoising_steps": 10, "validation_success": 0.5},
+        {"guidance_step": 0.03, "guided_denoising_steps": 3, "validation_success": 0.4},
         {"guidance_step": 0.1, "feedback_gain": 0.8, "validation_success": 0.4},
     ]
     curve = stats.strength_curve(grid, "guidance_step", 10)

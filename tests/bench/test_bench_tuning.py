@@ -16,10 +16,10 @@ from lerobot_fbwm.bench.presets import PRESETS
 from lerobot_fbwm.bench.tuning import coordinate_search, search_size
 
 STRENGTH = "guidance_step"
-ALL_FIELDS = (STRENGTH, "guidance_steps", "feedback_gain", "action_aware_beta")
+ALL_FIELDS = (STRENGTH, "guided_denoising_steps", "feedback_gain", "action_aware_beta")
 VALUES = {
     STRENGTH: [0.3, 0.0, 0.1],  # unsorted on purpose: the search runs from weak to strong
-    "guidance_steps": [10, 3],
+    "guided_denoising_steps": [10, 3],
     "feedback_gain": [0.5, 0.8],
     "action_aware_beta": [0.5, 0.25],
 }
@@ -38,7 +38,12 @@ class FakeScorer:
 
 
 def point(strength, steps, gain=0.5, beta=0.5) -> dict:
-    return {STRENGTH: strength, "guidance_steps": steps, "feedback_gain": gain, "action_aware_beta": beta}
+    return {
+        STRENGTH: strength,
+        "guided_denoising_steps": steps,
+        "feedback_gain": gain,
+        "action_aware_beta": beta,
+    }
 
 
 # ---- the pure search -------------------------------------------------------------------------------
@@ -49,7 +54,7 @@ def test_search_visits_zero_then_the_grid_then_each_field_in_turn():
     scorer = FakeScorer(
         lambda c: (
             c[STRENGTH]
-            + 0.01 * c["guidance_steps"]
+            + 0.01 * c["guided_denoising_steps"]
             + 0.5 * (c["feedback_gain"] == 0.8)
             + 0.2 * (c["action_aware_beta"] == 0.25)
         )
@@ -86,7 +91,7 @@ def test_a_later_tie_does_not_replace_the_best_point():
     scorer = FakeScorer(lambda c: c[STRENGTH] + (0.1 if c["action_aware_beta"] == 0.25 else 0.0))
     found = coordinate_search(VALUES, ALL_FIELDS, scorer, STRENGTH)
     assert found["best"]["feedback_gain"] == 0.5 and found["best"]["action_aware_beta"] == 0.25
-    assert found["best"][STRENGTH] == 0.3 and found["best"]["guidance_steps"] == 3
+    assert found["best"][STRENGTH] == 0.3 and found["best"]["guided_denoising_steps"] == 3
 
 
 def test_no_gain_when_guidance_scores_below_strength_zero():
@@ -99,7 +104,7 @@ def test_no_gain_when_guidance_scores_below_strength_zero():
 
 def test_strength_zero_is_scored_once_and_only_when_in_the_grid():
     scorer = FakeScorer(lambda c: 0.2)
-    values = {**VALUES, STRENGTH: [0.0, 0.0, 0.1], "guidance_steps": [3, 3, 10]}
+    values = {**VALUES, STRENGTH: [0.0, 0.0, 0.1], "guided_denoising_steps": [3, 3, 10]}
     coordinate_search(values, ALL_FIELDS, scorer, STRENGTH)
     assert sum(c[STRENGTH] == 0 for c in scorer.calls) == 1
     assert len({tuple(sorted(c.items())) for c in scorer.calls}) == len(scorer.calls)  # no repeats
@@ -113,7 +118,7 @@ def test_strength_zero_is_scored_once_and_only_when_in_the_grid():
 
 def test_untuned_fields_stay_at_their_first_option():
     scorer = FakeScorer(lambda c: c[STRENGTH])
-    fields = (STRENGTH, "guidance_steps")
+    fields = (STRENGTH, "guided_denoising_steps")
     found = coordinate_search(VALUES, fields, scorer, STRENGTH)
     assert {(c["feedback_gain"], c["action_aware_beta"]) for c in scorer.calls} == {(0.5, 0.5)}
     assert all(set(row) == {*fields, "validation_success"} for row in found["grid"])
@@ -125,7 +130,7 @@ def test_search_refuses_a_grid_without_guidance_or_a_wrong_field_order():
     with pytest.raises(ValueError, match="strength > 0"):
         coordinate_search({**VALUES, STRENGTH: [0.0]}, ALL_FIELDS, never, STRENGTH)
     with pytest.raises(ValueError, match="must start with"):
-        coordinate_search(VALUES, ("guidance_steps", STRENGTH), never, STRENGTH)
+        coordinate_search(VALUES, ("guided_denoising_steps", STRENGTH), never, STRENGTH)
     with pytest.raises(ValueError, match="No options"):
         coordinate_search({**VALUES, "action_aware_beta": []}, ALL_FIELDS, never, STRENGTH)
     assert never.calls == []
@@ -155,7 +160,7 @@ class ScoringEvaluator:
     def evaluate(self, setting: str, seeds: list[int], guidance: dict) -> SimpleNamespace:
         self.calls.append(dict(guidance))
         strength = guidance["guidance_step"]
-        rate = 0.3 * strength - 0.01 * guidance["guidance_steps"] if strength else 0.05
+        rate = 0.3 * strength - 0.01 * guidance["guided_denoising_steps"] if strength else 0.05
         if guidance["guidance"] == "feedback":
             rate += 0.3 if guidance["feedback_gain"] == 0.8 else 0.0
             rate += 0.2 * guidance["action_aware_beta"]
@@ -198,7 +203,7 @@ def test_bench_tuning_finds_the_best_setting_per_method(bench):
     assert ours["chosen"] == {
         "guidance_form": "step",
         "guidance_step": 1.0,
-        "guidance_steps": 3,
+        "guided_denoising_steps": 3,
         "feedback_gain": 0.8,
         "action_aware_beta": 0.75,
     }
@@ -211,7 +216,7 @@ def test_bench_tuning_finds_the_best_setting_per_method(bench):
 
 def test_bench_tuning_ties_go_to_the_weaker_setting_and_flat_results_say_no_gain(bench):
     std = bench.tune_method(FlatEvaluator(), METHODS["std_guidance"])
-    assert std["chosen"]["guidance_step"] == 0.01 and std["chosen"]["guidance_steps"] == 3
+    assert std["chosen"]["guidance_step"] == 0.01 and std["chosen"]["guided_denoising_steps"] == 3
     assert std["no_gain"] and std["validation_success"] == std["strength_zero_success"] == 0.5
 
 
@@ -219,7 +224,9 @@ def test_bench_tuning_only_varies_the_fields_a_method_uses(bench):
     evaluator = ScoringEvaluator()
     std = bench.tune_method(evaluator, METHODS["std_guidance"])
     assert len(std["grid"]) == 11
-    assert all(set(row) == {"guidance_step", "guidance_steps", "validation_success"} for row in std["grid"])
+    assert all(
+        set(row) == {"guidance_step", "guided_denoising_steps", "validation_success"} for row in std["grid"]
+    )
     # The method's own switches win over the candidate's values.
     assert all(
         call["guidance"] == "open_loop" and call["action_aware_beta"] == 0.0 for call in evaluator.calls

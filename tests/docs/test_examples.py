@@ -75,11 +75,11 @@ def test_benchmark_latency_lists_every_mode_and_writes_json(tmp_path):
     argv = ["--repeats=1", "--down_dims", "16", "32", "--memory_size=200", "--schedulers", "DDIM-10"]
     stdout = _run_example(
         "benchmark_latency.py",
-        [*argv, "--guidance_steps=3", "--wm_ensemble_size=3", f"--output={output}"],
+        [*argv, "--guided_denoising_steps=3", "--wm_ensemble_size=3", f"--output={output}"],
         tmp_path,
     )
     report = json.loads(output.read_text())
-    assert report["guidance_steps"] == 3 and report["wm_ensemble_size"] == 3
+    assert report["guided_denoising_steps"] == 3 and report["wm_ensemble_size"] == 3
     rows = report["select_action"]
     timed = set(MODES) | set(ENSEMBLE_MODES)
     assert {r["mode"] for r in rows} == timed >= {"off", "feedback", "step", "rank N=8", "step+ens"}
@@ -102,7 +102,7 @@ def test_guidance_strength_table_on_a_trained_checkpoint(state_dataset, tmp_path
         f"--dataset_repo_id={repo_id}",
         f"--dataset_root={root}",
         "--frames=6",
-        "--guidance_steps",
+        "--guided_denoising_steps",
         "3",
         f"--output={output}",
     ]

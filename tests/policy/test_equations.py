@@ -135,8 +135,8 @@ def test_config_refuses_unstable_gain_and_bad_beta_and_steps():
         tiny_config(feedback_gain=2.5)
     with pytest.raises(ValueError, match=r"beta\) must lie in \[0, 1\]"):
         tiny_config(action_aware_beta=1.5)
-    with pytest.raises(ValueError, match="guidance_steps"):
-        tiny_config(guidance_steps=11)  # 10 denoising steps
+    with pytest.raises(ValueError, match="guided_denoising_steps"):
+        tiny_config(guided_denoising_steps=11)  # 10 denoising steps
     with pytest.raises(ValueError, match="guidance"):
         tiny_config(guidance="closed_loop")
 

@@ -73,7 +73,7 @@ OURS_VALUE = Method(
     "ours_value",
     "Ours + value (energy = -V, tuned)",
     {"guidance": "feedback", "energy": "value"},
-    tuned_fields=(STRENGTH, "guidance_steps", "feedback_gain"),
+    tuned_fields=(STRENGTH, "guided_denoising_steps", "feedback_gain"),
 )
 VALUE_ROW_LABELS = {
     "rank_value": "policy's N samples, learned value",
