@@ -198,7 +198,8 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     # LeRobot defaults this to True, which makes every local training run require a Hub repo id.
     push_to_hub: bool = False
 
-    # Guidance (docs/method.md, "Equations").
+    # ---- Guidance, core: the paper's fields, the ones a user tunes (docs/configuration.md, "Guidance";
+    # equations in docs/method.md).
     # Off by default: no guided setting has yet beaten the unguided policy on the bench's tasks. On the
     # quick preset's r1lite pick_place policy (validation seeds 10000-10029, ID / OOD) off scored
     # 0.83 / 0.67 and feedback guidance at these defaults 0.47 / 0.33; a 0.95 OOD gate, eta = 0.03 or a
@@ -220,6 +221,7 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     feedback_gain: float | list[float] | str = 0.5
     feedback_dt: float = 1.0
     feedback_source: str = "observation"
+    # ---- Guidance, experimental: the project's additions beyond the paper, none on by default.
     guidance_grad: str = "noisy_action"
     num_candidates: int = 1
     candidate_noise: float = 0.0
@@ -235,7 +237,7 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     expert_retrieval: str = "latent"
     context_demos: int = 1
 
-    # Latent world model.
+    # ---- Latent world model, core.
     wm_dim: int = 128
     wm_depth: int = 2
     wm_heads: int = 4
@@ -244,13 +246,14 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     wm_weight_decay: float = 1e-5
     wm_loss_weight: float = 1.0
     wm_start_step: int = 0
+    # ---- Latent world model, experimental.
     wm_adversarial_latent_factor: float = 0.0
     wm_adversarial_action_factor: float = 0.0
     wm_ensemble_size: int = 1
     freeze_world_model: bool = False
     world_model_only_from_episode: int | None = None
 
-    # Learned success value V(z).
+    # ---- Learned success value V(z), experimental.
     value_head: bool = False
     value_dim: int = 128
     value_depth: int = 2
@@ -259,13 +262,14 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     value_discount: float = 0.95
     value_loss_weight: float = 1.0
 
-    # Expert latent memory and action-aware (controllability) weights.
+    # ---- Expert latent memory and action-aware (controllability) weights, core.
     memory_max_frames: int | None = None
     memory_on_save: bool = True
     controllability_num_states: int = 200
     controllability_num_actions: int = 32
     calibration_batch_size: int = 256
 
+    # ---- Normalisation and inputs, core.
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.MEAN_STD,
@@ -282,7 +286,7 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     # whose names differ: r1lite's delta and absolute modes share a shape but not a meaning.
     action_feature_names: list[str] | None = None
 
-    # Wrap an already trained LeRobot diffusion checkpoint (frozen) and train only the world model.
+    # ---- Wrapping an already trained LeRobot diffusion checkpoint (frozen; only the world model trains), core.
     base_policy_path: str | None = None
     freeze_base_policy: bool = True
     load_base_world_model: bool = False
