@@ -93,6 +93,7 @@ class PresetOverrides:
     value_episodes: int | None = None
     value_steps: int | None = None
     value_baselines: bool | None = None
+    value_variants: list[str] | None = None
     # Expert demo style (scripted or varied), camera size of image tasks, and their extra policy flags.
     demo_style: str | None = None
     image_size: int | None = None
@@ -158,7 +159,15 @@ class BenchConfig(PresetOverrides):
         unknown = sorted(set(from_file) - {f.name for f in dataclasses.fields(BenchPreset)})
         if unknown:
             raise ValueError(f"{self.config}: unknown preset fields {unknown}.")
-        return PRESETS[self.preset].with_overrides(**{**from_file, **self.overrides()})
+        preset = PRESETS[self.preset].with_overrides(**{**from_file, **self.overrides()})
+        from lerobot_fbwm.bench.studies.rows import VALUE_VARIANT_NAMES
+
+        unknown = sorted(set(preset.value_variants) - set(VALUE_VARIANT_NAMES))
+        if unknown or not preset.value_variants:
+            raise ValueError(
+                f"--value_variants needs one or more of {list(VALUE_VARIANT_NAMES)}, got {preset.value_variants}."
+            )
+        return preset
 
 
 def run_benchmark(cfg: BenchConfig, command: str) -> dict:

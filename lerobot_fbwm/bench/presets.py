@@ -147,6 +147,8 @@ class BenchPreset:
     value_episodes: int = 0
     value_steps: int = 1000
     value_baselines: bool = True
+    # Which of value_rows.VALUE_VARIANTS (the starts the value's rollouts saw) train a value and get rows.
+    value_variants: list[str] = field(default_factory=lambda: ["id", "mixed"])
     # Demo style of the expert demos: "scripted" (deterministic) or "varied" (what a proficient human
     # teleoperator varies, seeded per episode; sim/envs/experts.py).
     demo_style: str = "scripted"

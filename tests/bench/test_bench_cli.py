@@ -166,3 +166,12 @@ def test_the_monte_carlo_rows_are_named_from_the_oracle_table(tmp_path):
             Benchmark("r1lite_pick_place", "quick", preset, tmp_path, "cmd", progress=False)
     off = PRESETS["quick"].with_overrides(mc_oracle=False, mc_rows=[])
     assert "oracle_mc_ood" not in Benchmark("r1lite_pick_place", "quick", off, tmp_path, "cmd").stage_plan()
+
+
+def test_value_variants_default_to_both_and_refuse_an_unknown_one(tmp_path):
+    assert parse_config([f"--output_dir={tmp_path}"]).resolved_preset().value_variants == ["id", "mixed"]
+    chosen = parse_config([f"--output_dir={tmp_path}", "--value_variants=[mixed]"]).resolved_preset()
+    assert chosen.value_variants == ["mixed"]
+    for bad in ("[ood]", "[]"):
+        with pytest.raises(ValueError, match="value_variants"):
+            parse_config([f"--output_dir={tmp_path}", f"--value_variants={bad}"]).resolved_preset()

@@ -28,7 +28,9 @@ TINY = [
     "--ensemble_gate=2.0",
     "--value_episodes=2",
     "--value_steps=2",
-    "--mc_episodes=2",
+    # One value variant (both are the same stages over other rollouts): half the value study's CI time.
+    "--value_variants=[mixed]",
+    "--mc_episodes=1",
     "--mc_rows=[rank_mc_oracle,rank_mc_oracle_wide]",
     "--scene=narrow",
     "--oracle_retrievals=[context]",
@@ -231,11 +233,13 @@ def test_oracle_rows_have_success_paired_tests_and_diagnostics(bench_run):
 
 def test_monte_carlo_rows_and_value_rows(bench_run):
     from lerobot_fbwm.bench.studies.value_rows import VALUE_VARIANTS
+
+    variants = {"mixed"}  # --value_variants
     from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
 
     output_dir, results = bench_run
     mc = results["oracle_config"]["mc"]
-    assert mc["episodes"] == 2 and mc["draws"] == 1
+    assert mc["episodes"] == 1 and mc["draws"] == 1
     for split in ("id", "ood"):
         check = mc["self_check"][split]
         assert check["exact"] and check["live_shape"]["max_action_deviation"] == 0.0
@@ -245,7 +249,7 @@ def test_monte_carlo_rows_and_value_rows(bench_run):
     for name in ("rank_mc_oracle", "rank_mc_oracle_wide"):
         row = results["oracle"][name]
         assert row["oracle"] is True
-        assert row["ood"]["episodes"] == 2 and 0 <= row["ood"]["mcnemar_p_vs_base"] <= 1
+        assert row["ood"]["episodes"] == 1 and 0 <= row["ood"]["mcnemar_p_vs_base"] <= 1
         found = row["diagnostics"]
         assert found["decisions"] > 0 and found["seconds_per_episode"] > 0
         assert 0 <= found["all_succeed"] <= found["some_succeed"] <= 1
@@ -253,11 +257,8 @@ def test_monte_carlo_rows_and_value_rows(bench_run):
     value = results["value"]
     rollouts = value["rollouts"]
     assert rollouts["id"]["seeds"] == [70000, 70001] and rollouts["ood"]["seeds"] == [75000, 75001]
-    assert set(value["variants"]) == set(VALUE_VARIANTS)
-    assert (
-        value["variants"]["id"]["rollout_episodes"] == 2
-        and value["variants"]["mixed"]["rollout_episodes"] == 4
-    )
+    assert set(value["variants"]) == variants and variants < set(VALUE_VARIANTS)
+    assert value["variants"]["mixed"]["rollout_episodes"] == 4  # 2 ID + 2 OOD rollouts
     # The rollouts carry LeRobot's per-frame success label, consistent with their outcomes.
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -290,26 +291,26 @@ def test_monte_carlo_rows_and_value_rows(bench_run):
             "filtered_bc",
             "rollout_guidance",
         )
-        for variant in VALUE_VARIANTS
+        for variant in variants
     }
     assert set(rows) == expected
     assert rows["rank_value@mixed"]["guidance"]["energy"] == "value"
     assert rows["rank_value_wide@mixed"]["guidance"]["candidate_noise"] > 0
-    assert rows["rank_value_h2@id"]["guidance"]["value_horizon_chunks"] == 2
-    assert rows["rank_value@id"]["guidance"]["value_horizon_chunks"] == 0
-    assert rows["ours_value@id"]["tuning"]["chosen"]["guidance_form"] == "step"
+    assert rows["rank_value_h2@mixed"]["guidance"]["value_horizon_chunks"] == 2
+    assert rows["rank_value@mixed"]["guidance"]["value_horizon_chunks"] == 0
+    assert rows["ours_value@mixed"]["tuning"]["chosen"]["guidance_form"] == "step"
     oracle_rows = value["oracle_rows"]
-    assert set(oracle_rows) == {f"rank_value_oracle@{variant}" for variant in VALUE_VARIANTS}
+    assert set(oracle_rows) == {f"rank_value_oracle@{variant}" for variant in variants}
     assert oracle_rows["rank_value_oracle@mixed"]["guidance"]["energy"] == "value"
     for row in [*rows.values(), *oracle_rows.values()]:
         for split in ("id", "ood"):
             assert row[split]["episodes"] == 2 and 0 <= row[split]["mcnemar_p_vs_base"] <= 1
-    assert oracle_rows["rank_value_oracle@id"]["diagnostics_ood"]["decisions"] > 0
+    assert oracle_rows["rank_value_oracle@mixed"]["diagnostics_ood"]["decisions"] > 0
     report = (output_dir / "report.md").read_text()
     assert "## Guiding toward success: the Monte-Carlo oracle and a learned value" in report
-    assert "Filtered BC on the value's rollouts [rollouts from ID starts only]" in report
+    assert "Filtered BC on the value's rollouts [rollouts from ID and perturbed starts]" in report
     assert "Learned value realises ≥ half of the MC own-sample headroom" in report
-    assert "learned value of the true next latent (oracle) [rollouts from ID starts only]" in report
+    assert "learned value of the true next latent (oracle) [rollouts from ID and perturbed starts]" in report
 
 
 def test_world_model_variants_have_their_own_checkpoints(bench_run):

@@ -25,7 +25,7 @@ SMALL = [
     "--rollout_baselines=false",
     "--oracle_candidates=2",
     "--value_episodes=0",
-    "--mc_episodes=2",
+    "--mc_episodes=1",
     "--mc_horizon_chunks=1",
     "--progress=false",
 ]

@@ -59,3 +59,8 @@ def oracle_row_label(name: str) -> str:
     row, _, variant = name.partition("@")
     label = {**ORACLE_ROWS, **MC_ROWS}[row].label
     return f"{label} [{(WM_VARIANT_LABELS | RETRIEVAL_VARIANT_LABELS)[variant]}]" if variant else label
+
+
+# The value study's variants (bench/studies/value_rows.py VALUE_VARIANTS), by name: which starts the
+# value's rollouts saw. Here so that the bench's flags are checked without importing torch.
+VALUE_VARIANT_NAMES = ("id", "mixed")

@@ -37,7 +37,7 @@ from lerobot_fbwm.bench.stats import mcnemar_exact, success_summary
 from lerobot_fbwm.bench.studies.online_world_model import record_guided_rollouts
 from lerobot_fbwm.bench.studies.oracle import auroc, oracle_guidance
 from lerobot_fbwm.bench.studies.retrieval import goal_layout, goal_mismatch
-from lerobot_fbwm.bench.studies.rows import ORACLE_ROWS
+from lerobot_fbwm.bench.studies.rows import ORACLE_ROWS, VALUE_VARIANT_NAMES
 from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy
 from lerobot_fbwm.policy.value import EpisodeOutcomes, calibration
 from lerobot_fbwm.sim.rollouts import PolicyEvaluator, episode_latents
@@ -57,6 +57,7 @@ VALUE_VARIANTS = {
         ValueVariant("mixed", "rollouts from ID and perturbed starts", ("id", "ood")),
     )
 }
+assert tuple(VALUE_VARIANTS) == VALUE_VARIANT_NAMES
 # Seeds of the value's rollouts: one block per split, disjoint from every other range (presets.py).
 VALUE_SPLIT_OFFSET = {"id": 0, "ood": 5_000}
 
@@ -181,6 +182,8 @@ class ValueStages:
 
     def __init__(self, bench: Any):
         self.bench = bench
+        # The variants this run has (--value_variants), fixed when the run's stages are declared.
+        self.variants = [VALUE_VARIANTS[name] for name in bench.preset.value_variants]
 
     @property
     def preset(self) -> Any:
@@ -302,7 +305,7 @@ class ValueStages:
                 enabled,
             )
         ]
-        for variant in VALUE_VARIANTS.values():
+        for variant in self.variants:
             v, merged, trained = (
                 variant.name,
                 f"merge_value_all_{variant.name}",
@@ -401,7 +404,7 @@ class ValueStages:
         p = self.preset
         enabled, demos = bool(p.value_episodes and p.value_baselines), "collect_demos"
         stages = []
-        for variant in VALUE_VARIANTS.values():
+        for variant in self.variants:
             for name in VALUE_BASELINES:
                 method = METHODS[name]
                 merged = f"merge_value_{method.retraining.data}_{variant.name}"
@@ -509,7 +512,7 @@ class ValueStages:
         variants: dict[str, Any] = {}
         rows: dict[str, Any] = {}
         oracle_rows: dict[str, Any] = {}
-        for variant in VALUE_VARIANTS.values():
+        for variant in self.variants:
             v = variant.name
             variants[v] = {
                 "label": variant.label,
@@ -527,7 +530,7 @@ class ValueStages:
                 "tuning": results[f"tune_ours_value@{v}"],
             }
         if p.value_baselines:
-            for v in VALUE_VARIANTS:
+            for v in (variant.name for variant in self.variants):
                 for name in VALUE_BASELINES:
                     rows[f"{name}@{v}"] = self.row_entry(results, f"{name}@{v}")
         return {
