@@ -135,13 +135,6 @@ LONG_FILES = (
 )
 
 
-def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
-    """``-n auto`` (pyproject's addopts): one worker per core, plus one. About a quarter of the suite's wall
-    time is waiting, not computing (subprocess start-up, sockets, the soaks' fault timing; 51 CPU-minutes
-    in a 34-minute run on 2 cores with 2 workers), and the extra worker computes meanwhile."""
-    return len(os.sched_getaffinity(0)) + 1
-
-
 def _file_rank(item: pytest.Item) -> int:
     name = item.path.name
     return LONG_FILES.index(name) if name in LONG_FILES else len(LONG_FILES)

@@ -24,7 +24,13 @@ TINY_POLICY_FLAGS = TINY_POLICY
 
 def diffusion_flags() -> list[str]:
     """TINY_POLICY_FLAGS for a plain `--policy.type=diffusion` run (the same network, no fbwm fields)."""
-    fbwm_only = ("--policy.guidance", "--policy.wm_", "--policy.controllability", "--policy.push_to_hub")
+    fbwm_only = (
+        "--policy.guidance",
+        "--policy.guided_",
+        "--policy.wm_",
+        "--policy.controllability",
+        "--policy.push_to_hub",
+    )
     flags = [f for f in TINY_POLICY_FLAGS if not f.startswith(fbwm_only)]
     return [
         *flags,

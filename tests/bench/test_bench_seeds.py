@@ -19,11 +19,13 @@ from lerobot_fbwm.bench.training_runs import train_args
 from tests.fbwm_helpers import TINY_BENCH
 
 # The pipeline test's tiny bench without the stages that do not change with the seed: no rollout
-# baselines, world-model data, online rounds, ensemble or value rows; Monte-Carlo rows on 2 episodes.
+# baselines, world-model data, online rounds, ensemble or value rows; decomposition and Monte-Carlo rows
+# on the first test episode.
 SMALL = [
     *TINY_BENCH,
     "--rollout_baselines=false",
     "--oracle_candidates=2",
+    "--oracle_episodes=1",
     "--value_episodes=0",
     "--mc_episodes=1",
     "--mc_horizon_chunks=1",
