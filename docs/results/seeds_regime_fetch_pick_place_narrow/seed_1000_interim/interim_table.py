@@ -42,3 +42,31 @@ print("|---|---|---|---|---|")
 for method, label in METHOD_LABELS.items():
     (id_rate, id_paired), (ood_rate, ood_paired) = cells(method, "id"), cells(method, "ood")
     print(f"| {label} | {id_rate} | {ood_rate} | {ood_paired} | {id_paired} |")
+
+# The decomposition rows (bench/studies/oracle.py) on the first test starts, with latent and with context
+# retrieval, paired with Base's outcomes on the same starts.
+from lerobot_fbwm.bench.studies.rows import ORACLE_ROWS  # noqa: E402
+
+print()
+print("| decomposition row | retrieval | ID (vs Base) | OOD | OOD vs Base: won / lost, p |")
+print("|---|---|---|---|---|")
+for name, row in ORACLE_ROWS.items():
+    for retrieval, prefix in (("latent", "oracle"), ("context", "oracle_context")):
+        cells_of = {}
+        for split in ("id", "ood"):
+            path = stages / f"{prefix}_{split}.json"
+            if not path.exists():
+                cells_of[split] = None
+                continue
+            found = [int(x) for x in json.loads(path.read_text())["result"]["rows"][name]["successes"]]
+            base = outcomes("base", split)[: len(found)]
+            cells_of[split] = (found, base, mcnemar_exact(found, base))
+        if cells_of["ood"] is None:
+            continue
+        found, base, test = cells_of["ood"]
+        id_found, id_base, _ = cells_of["id"]
+        print(
+            f"| {row.label} | {retrieval} | {sum(id_found) / len(id_found):.2f} ({sum(id_base) / len(id_base):.2f}) "
+            f"| {sum(found) / len(found):.2f} (Base {sum(base) / len(base):.2f}, {len(found)} starts) "
+            f"| {test['a_only']} / {test['b_only']}, p = {test['p_value']:.2g} |"
+        )
