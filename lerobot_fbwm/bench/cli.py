@@ -160,12 +160,12 @@ class BenchConfig(PresetOverrides):
         if unknown:
             raise ValueError(f"{self.config}: unknown preset fields {unknown}.")
         preset = PRESETS[self.preset].with_overrides(**{**from_file, **self.overrides()})
-        from lerobot_fbwm.bench.studies.rows import VALUE_VARIANT_NAMES
+        from lerobot_fbwm.bench.studies.rows import VALUE_VARIANTS
 
-        unknown = sorted(set(preset.value_variants) - set(VALUE_VARIANT_NAMES))
+        unknown = sorted(set(preset.value_variants) - set(VALUE_VARIANTS))
         if unknown or not preset.value_variants:
             raise ValueError(
-                f"--value_variants needs one or more of {list(VALUE_VARIANT_NAMES)}, got {preset.value_variants}."
+                f"--value_variants needs one or more of {list(VALUE_VARIANTS)}, got {preset.value_variants}."
             )
         return preset
 

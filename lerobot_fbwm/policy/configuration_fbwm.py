@@ -294,9 +294,11 @@ class FeedbackGuidedDiffusionConfig(DiffusionConfig):
     def __post_init__(self) -> None:
         # Validation only: no file or Hub access here (the wrapped checkpoint is read by
         # adopt_base_policy_architecture, at policy construction).
-        if self.guidance_steps is not None:
-            warnings.warn(DEPRECATED_FIELDS["guidance_steps"][1], FutureWarning, stacklevel=2)
-            self.guided_denoising_steps, self.guidance_steps = self.guidance_steps, None
+        for old, (new, message) in DEPRECATED_FIELDS.items():
+            if getattr(self, old) is not None:
+                warnings.warn(message, FutureWarning, stacklevel=2)
+                setattr(self, new, getattr(self, old))
+                setattr(self, old, None)
         if self.base_policy_path is None and (self.load_base_world_model or not self.freeze_base_policy):
             raise ValueError(
                 "`load_base_world_model` and `freeze_base_policy=false` act on the checkpoint named by "

@@ -61,6 +61,19 @@ def oracle_row_label(name: str) -> str:
     return f"{label} [{(WM_VARIANT_LABELS | RETRIEVAL_VARIANT_LABELS)[variant]}]" if variant else label
 
 
-# The value study's variants (bench/studies/value_rows.py VALUE_VARIANTS), by name: which starts the
-# value's rollouts saw. Here so that the bench's flags are checked without importing torch.
-VALUE_VARIANT_NAMES = ("id", "mixed")
+# The value study's variants (bench/studies/value_rows.py runs them): which starts the value's rollouts saw.
+# Here, as data, so that the bench's flags are checked without importing torch.
+@dataclass(frozen=True)
+class ValueVariant:
+    name: str
+    label: str
+    settings: tuple[str, ...]  # the splits ("id", "ood") whose starts its rollouts use
+
+
+VALUE_VARIANTS = {
+    v.name: v
+    for v in (
+        ValueVariant("id", "rollouts from ID starts only", ("id",)),
+        ValueVariant("mixed", "rollouts from ID and perturbed starts", ("id", "ood")),
+    )
+}

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,27 +36,11 @@ from lerobot_fbwm.bench.stats import mcnemar_exact, success_summary
 from lerobot_fbwm.bench.studies.online_world_model import record_guided_rollouts
 from lerobot_fbwm.bench.studies.oracle import auroc, oracle_guidance
 from lerobot_fbwm.bench.studies.retrieval import goal_layout, goal_mismatch
-from lerobot_fbwm.bench.studies.rows import ORACLE_ROWS, VALUE_VARIANT_NAMES
+from lerobot_fbwm.bench.studies.rows import ORACLE_ROWS, VALUE_VARIANTS, ValueVariant
 from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy
 from lerobot_fbwm.policy.value import EpisodeOutcomes, calibration
 from lerobot_fbwm.sim.rollouts import PolicyEvaluator, episode_latents
 
-
-@dataclass(frozen=True)
-class ValueVariant:
-    name: str
-    label: str
-    settings: tuple[str, ...]  # the splits ("id", "ood") whose starts its rollouts use
-
-
-VALUE_VARIANTS = {
-    v.name: v
-    for v in (
-        ValueVariant("id", "rollouts from ID starts only", ("id",)),
-        ValueVariant("mixed", "rollouts from ID and perturbed starts", ("id", "ood")),
-    )
-}
-assert tuple(VALUE_VARIANTS) == VALUE_VARIANT_NAMES
 # Seeds of the value's rollouts: one block per split, disjoint from every other range (presets.py).
 VALUE_SPLIT_OFFSET = {"id": 0, "ood": 5_000}
 
