@@ -105,6 +105,12 @@ def resumable_checkpoint(output_dir: Path, args: list[str]) -> Path | None:
     return last.resolve()
 
 
+def training_threads(current: int, workers: int) -> int:
+    """Torch threads for a training with ``workers`` loader workers: a core each for the workers, at
+    most the ``current`` thread count, at least one."""
+    return max(1, min(current, (os.cpu_count() or 1) - workers))
+
+
 def run_lerobot_train(args: list[str], output_dir: Path, workers: int) -> Path:
     """``lerobot-train <args>`` in process (the config parsed from the flags, ``--output_dir`` among them,
     and ``--seed`` from an enclosing ``training_seed`` block); ``workers``: its ``--num_workers``. Returns
@@ -138,9 +144,10 @@ def run_lerobot_train(args: list[str], output_dir: Path, workers: int) -> Path:
     )
     # Each loader worker takes a core: with torch's default one thread per core they fight, and
     # OpenMP's spinning made the update 2x slower (2 cores, 1 worker: 0.41-0.46 s vs 0.19 s per update,
-    # 200 steps in 130 s vs 91 s).
+    # 200 steps in 130 s vs 91 s). Never more threads than the process already has: a process given one
+    # (OMP_NUM_THREADS=1 beside another on the same cores, e.g. a pytest-xdist worker) keeps one.
     threads = torch.get_num_threads()
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) - workers))
+    torch.set_num_threads(training_threads(threads, workers))
     try:
         with command_line(argv):
             train(cfg)

@@ -4,14 +4,12 @@ value stages both train through here."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from lerobot_fbwm.bench.presets import BenchPreset
-from lerobot_fbwm.bench.training import loader_workers, run_lerobot_train
+from lerobot_fbwm.bench.training import command_line, loader_workers, run_lerobot_train
 
 
 def rollout_save_freq(steps: int, checkpoints: int) -> int:
@@ -61,19 +59,19 @@ def train_policy(
 def calibrate_on_demos(checkpoint: str, demos: dict[str, Any]) -> str:
     """``lerobot-fbwm-calibrate`` on the demo set: the checkpoint's expert memory from the demos alone.
 
-    Runs the CLI in a subprocess: its config takes ``--policy.path`` from the command line only
-    (LeRobot's path-field convention), so it cannot be built in process without touching sys.argv.
+    In process, with the flags as its command line: the CLI's config takes ``--policy.path`` from
+    ``sys.argv`` only (LeRobot's path-field convention). A subprocess cost ~15 s of imports per call.
     """
     from lerobot_fbwm.policy.expert_memory import EXPERT_MEMORY_FILE
+    from lerobot_fbwm.scripts.calibrate import calibrate
 
     argv = [
-        sys.executable,
-        "-m",
-        "lerobot_fbwm.scripts.calibrate",
+        "lerobot-fbwm-calibrate",
         f"--policy.path={checkpoint}",
         f"--dataset.repo_id={demos['repo_id']}",
         f"--dataset.root={demos['root']}",
         "--dataset.video_backend=pyav",
     ]
-    subprocess.run(argv, check=True)
+    with command_line(argv):
+        calibrate()
     return str(Path(checkpoint) / EXPERT_MEMORY_FILE)

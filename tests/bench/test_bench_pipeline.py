@@ -32,6 +32,7 @@ TINY = [
     "--value_variants=[mixed]",
     "--mc_episodes=1",
     "--mc_rows=[rank_mc_oracle,rank_mc_oracle_wide]",
+    "--mc_horizon_chunks=1",
     "--scene=narrow",
     "--oracle_retrievals=[context]",
 ]
