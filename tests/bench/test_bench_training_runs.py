@@ -37,3 +37,17 @@ def test_train_args_pass_the_rollout_save_freq(tmp_path):
     args = train_args(("local/demos", tmp_path), tmp_path / "train", preset.train_steps, preset)
     assert f"--save_freq={preset.train_steps // (preset.rollout_checkpoints + 1)}" in args
     assert "--save_freq=1333" in args
+
+
+def test_a_training_takes_no_more_threads_than_its_process_has(monkeypatch):
+    from lerobot_fbwm.bench import training
+
+    monkeypatch.setattr(training.os, "cpu_count", lambda: 4)
+    # A pytest-xdist worker (OMP_NUM_THREADS=1) keeps its one thread: two threads per worker on shared
+    # cores made OpenMP spin against the other worker (a 2-step training took 87 s instead of 11 s).
+    assert training.training_threads(1, 0) == 1
+    # A process of its own: a core for each loader worker, the rest for torch, at least one.
+    assert training.training_threads(4, 0) == 4
+    assert training.training_threads(4, 2) == 2
+    assert training.training_threads(4, 6) == 1
+    assert training.training_threads(8, 0) == 4
