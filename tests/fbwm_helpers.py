@@ -287,4 +287,7 @@ TINY_BENCH = [
     "--eval_batch_size=2",
     "--guidance_strengths=[0,0.1]",
     "--calibration_episodes=2",
+    # Three chunks per policy episode: a 2-step policy never succeeds, so each runs to the cap (80 steps
+    # otherwise); the expert demos keep the task's.
+    "--episode_length=24",
 ]

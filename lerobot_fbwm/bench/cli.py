@@ -104,6 +104,8 @@ class PresetOverrides:
     # one scene) and the OOD split's initial-joint sigma in rad (the preset's: wide, 0.1).
     scene: str | None = None
     ood_joint_noise_std: float | None = None
+    # Steps per policy episode (None: the task's own cap; the expert demos always keep it): smoke runs.
+    episode_length: int | None = None
     # Expert retrievals besides the policy's own whose decomposition rows the run adds, e.g. '[context]'.
     oracle_retrievals: list[str] | None = None
 

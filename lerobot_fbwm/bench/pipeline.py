@@ -1,8 +1,9 @@
 """The benchmark pipeline: demos -> train -> (rollout baselines) -> tune -> evaluate -> report.
 
-The run is one declared list of stages (``Benchmark.declared_stages``): each names the preset fields and
-the upstream stages it reads, and writes ``stages/<name>.json`` in the output directory when it
-finishes. A re-run skips a finished stage whose inputs are unchanged and re-runs one whose inputs
+The run is one declared list of stages (``Benchmark.declared_stages``; the studies of ``bench/studies/``
+declare their own groups in it: decomposition and Monte-Carlo rows, world-model variants, the value):
+each names the preset fields and the upstream stages it reads, and writes ``stages/<name>.json`` in the
+output directory when it finishes. A re-run skips a finished stage whose inputs are unchanged and re-runs one whose inputs
 changed, with everything downstream of it (``bench/stages.py``), so an interrupted benchmark resumes
 where it stopped and a changed flag never leaves a stale row behind.
 """
@@ -13,7 +14,7 @@ import dataclasses
 import platform
 import shutil
 from collections import Counter
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from contextlib import contextmanager
 from importlib import metadata
 from pathlib import Path
@@ -52,8 +53,6 @@ from lerobot_fbwm.bench.schema import SCHEMA_VERSION, BenchResults, check_result
 from lerobot_fbwm.bench.stages import (
     BASE_STAGES,
     EVAL_FIELDS,
-    MC_FIELDS,
-    ORACLE_FIELDS,
     RETRAIN_FIELDS,
     TRAIN_FIELDS,
     TUNE_FIELDS,
@@ -68,16 +67,10 @@ from lerobot_fbwm.bench.stats import (
     success_summary,
     white_residual_reduction,
 )
-from lerobot_fbwm.bench.studies.oracle import (
-    STATE_COPY_TOLERANCE,
-    evaluate_mc_rows,
-    evaluate_oracle_rows,
-    oracle_guidance,
-    verify_lookahead,
-    verify_state_copy,
-)
+from lerobot_fbwm.bench.studies.oracle_stages import OracleStages
 from lerobot_fbwm.bench.studies.rows import MC_ROWS, ORACLE_ROWS, oracle_row_label
 from lerobot_fbwm.bench.studies.value_rows import ValueStages
+from lerobot_fbwm.bench.studies.world_model_variants import ONLINE_UNPERTURBED_SHARE, WorldModelVariantStages
 from lerobot_fbwm.bench.training import training_seed
 from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy
 from lerobot_fbwm.bench.tuning import coordinate_search, search_size
@@ -90,11 +83,6 @@ from lerobot_fbwm.sim.rollouts import (
     PolicyEvaluator,
     RolloutRecorder,
 )
-
-# The decomposition rows each world-model variant (``<row>@<variant>``) runs with its own checkpoint.
-VARIANT_ROWS = ("rank_wm", "rank_wm_wide")
-# Its guided rollouts in an online round: this share ID, the rest OOD.
-ONLINE_UNPERTURBED_SHARE = 0.5
 
 # Augmented data set of the rollout-data baselines (``Retraining.data``) -> the stage that builds it.
 MERGE_STAGES = {"all": "merge_mixed", "success": "merge_filtered"}
@@ -110,10 +98,14 @@ PROBE_DESCRIPTION = (
 
 
 def make_env_config(
-    task: str, joint_noise_std: float, image_size: int | None = None, scene: str | None = None
+    task: str,
+    joint_noise_std: float,
+    image_size: int | None = None,
+    scene: str | None = None,
+    episode_length: int | None = None,
 ):
     """The env config of a bench task; ``image_size`` replaces an image task's camera size, ``scene`` the
-    task's default scene."""
+    task's default scene, ``episode_length`` its episode cap."""
     from lerobot.envs.configs import EnvConfig
 
     spec = task_spec(task)
@@ -122,6 +114,8 @@ def make_env_config(
         spec["image_size"] = image_size
     if scene is not None:
         spec["scene"] = scene
+    if episode_length is not None:
+        spec["episode_length"] = episode_length
     return env_cls(**spec, joint_noise_std=joint_noise_std)
 
 
@@ -199,11 +193,6 @@ def calibrated_one_step(result: EpisodeBatchResult, memory: Any) -> dict[str, An
     }
 
 
-def ours_settings(results: Mapping[str, Any]) -> dict[str, Any]:
-    """The guidance settings tuned for Ours (``tune_guidance``'s): those of every ranked row."""
-    return results["tune_guidance"]["methods"]["ours"]["chosen"]
-
-
 class Benchmark:
     def __init__(
         self,
@@ -229,14 +218,20 @@ class Benchmark:
                 + (f" ({', '.join(unknown)} is not one)" if unknown else "")
                 + "; --mc_oracle=false leaves the Monte-Carlo rows out."
             )
-        # Every env the bench makes (collection, calibration, tuning, evaluation, oracle and Monte-Carlo
-        # rows) is one of these two, so the scene and the OOD sigma reach them all.
+        # Every policy env the bench makes (calibration, tuning, evaluation, oracle, Monte-Carlo and value
+        # rows) is one of these two, and the experts' is the ID one uncapped, so the scene and the OOD sigma
+        # reach them all.
         self.envs = {
-            setting: make_env_config(task, noise, preset.image_size, preset.scene)
+            setting: make_env_config(task, noise, preset.image_size, preset.scene, preset.episode_length)
             for setting, noise in (("id", 0.0), ("ood", preset.ood_joint_noise_std))
         }
+        # The scripted expert's env: the ID one at the task's own episode cap (a capped demo would end
+        # before the expert succeeds).
+        self.expert_env = make_env_config(task, 0.0, preset.image_size, preset.scene)
         self.phase_classifier = phase_classifier(spec["type"], spec["task"])
         self.methods = methods_to_run(preset.rollout_baselines)
+        self.oracle_stages = OracleStages(self)
+        self.wm_variant_stages = WorldModelVariantStages(self)
         self.value_stages = ValueStages(self)
         self.stages = StageRunner(
             self.output_dir, self.declared_stages(), self.context(), preset, self.reading
@@ -335,34 +330,12 @@ class Benchmark:
                         (*checkpoint, tuning),
                     )
                 )
-        # Ranked with the settings tuned for Ours (its beta and gain shape the learned energy).
-        stages += [
-            Stage(
-                f"oracle_{setting}",
-                lambda r, s=setting: self.evaluate_oracle(r["train_fbwm"], ours_settings(r), s),
-                ORACLE_FIELDS,
-                (*BASE_STAGES, tuning),
-            )
-            for setting in ("id", "ood")
-        ]
-        stages += self.world_model_variant_stages(data)
+        # The studies' stage groups (bench/studies/): each declares its stages and the fields they read.
+        stages += self.oracle_stages.stages()
+        stages += self.wm_variant_stages.stages(data)
+        stages += self.oracle_stages.retrieval_stages()
         stages += self.value_stages.stages()
-        # On the value checkpoint where there is one: the same policy, and V's ranking of the very
-        # candidates the lookahead scores.
-        mc_checkpoint = ("train_value_mixed",) if p.value_episodes else ()
-        stages += [
-            Stage(
-                f"oracle_mc_{setting}",
-                lambda r, s=setting: self.evaluate_mc_oracle(
-                    r[mc_checkpoint[0]] if mc_checkpoint else r["train_fbwm"], ours_settings(r), s
-                ),
-                MC_FIELDS,
-                (*BASE_STAGES, *mc_checkpoint, tuning),
-                enabled=p.mc_oracle,
-                scratch=self.mc_row_dir(setting),
-            )
-            for setting in ("id", "ood")
-        ]
+        stages += self.oracle_stages.mc_stages()
         # After the Monte-Carlo rows: the longest stages come last.
         return stages + self.value_stages.baseline_stages()
 
@@ -425,103 +398,6 @@ class Benchmark:
         ]
         return stages
 
-    def world_model_variant_stages(self, data: str) -> list[Stage]:
-        """The world-model variants (``online``, ``ensemble``) and their decomposition rows."""
-        p, tuning = self.preset, "tune_guidance"
-        online, ensemble = bool(p.online_rounds), p.ensemble_members > 1
-        stages = [
-            Stage(
-                "online_wm",
-                lambda r: self.online_world_model(
-                    r["train_fbwm"],
-                    r[data],
-                    oracle_guidance(
-                        ORACLE_ROWS["rank_wm_wide"],
-                        ours_settings(r),
-                        self.preset.oracle_candidates,
-                        self.preset.oracle_candidate_noise,
-                    ),
-                ),
-                (
-                    "oracle_candidates",
-                    "oracle_candidate_noise",
-                    "online_rounds",
-                    "online_episodes",
-                    "online_steps",
-                    "batch_size",
-                    "eval_batch_size",
-                    "calibration_episodes",
-                    "train_seed",
-                ),
-                (*BASE_STAGES, data, tuning),
-                online,
-            ),
-            Stage(
-                "train_wm_ensemble",
-                lambda r: self.train_ensemble(r["train_fbwm"], r[data]),
-                ("ensemble_members", "ensemble_steps", "train_steps", "batch_size", "train_seed"),
-                (*BASE_STAGES, data),
-                ensemble,
-            ),
-            Stage(
-                "calibrate_wm_ensemble",
-                lambda r: self.calibrate_own_rollouts(r["train_wm_ensemble"]),
-                ("calibration_episodes", "eval_batch_size"),
-                ("train_wm_ensemble",),
-                ensemble,
-            ),
-        ]
-        stages += [
-            Stage(
-                f"oracle_online_{setting}",
-                lambda r, s=setting: self.evaluate_oracle(
-                    r["online_wm"]["checkpoint"], ours_settings(r), s, VARIANT_ROWS
-                ),
-                ORACLE_FIELDS,
-                ("online_wm", tuning),
-                online,
-            )
-            for setting in ("id", "ood")
-        ]
-        stages += [
-            Stage(
-                f"oracle_ensemble_{setting}",
-                lambda r, s=setting: self.evaluate_oracle(
-                    r["train_wm_ensemble"], {**ours_settings(r), **self.ensemble_fields()}, s, VARIANT_ROWS
-                ),
-                (*ORACLE_FIELDS, "ensemble_penalty", "ensemble_gate"),
-                ("train_wm_ensemble", "calibrate_wm_ensemble", tuning),
-                ensemble,
-            )
-            for setting in ("id", "ood")
-        ]
-        # Another expert retrieval: every decomposition row on the base checkpoint with that retrieval.
-        stages += [
-            Stage(
-                f"oracle_{retrieval}_{setting}",
-                lambda r, retrieval=retrieval, s=setting: self.evaluate_oracle(
-                    r["train_fbwm"],
-                    {**ours_settings(r), "expert_retrieval": retrieval},
-                    s,
-                    tuple(ORACLE_ROWS),
-                ),
-                ORACLE_FIELDS,
-                (*BASE_STAGES, tuning),
-            )
-            for retrieval in p.oracle_retrievals
-            for setting in ("id", "ood")
-        ]
-        stages.append(
-            Stage(
-                "retrieval_goal_error",
-                lambda r: self.retrieval_goal_error(r["train_fbwm"], r["collect_demos"]),
-                (*ORACLE_FIELDS, "oracle_retrievals"),
-                (*BASE_STAGES, "collect_demos"),
-                bool(p.oracle_retrievals),
-            )
-        )
-        return stages
-
     # ---------------------------------------------------------------- stages
     def _collect(self, name: str, episodes: int, seed: int, **options: Any) -> tuple[str, Path, Any]:
         """One scripted-expert collection in the ID env into ``data/<name>`` (replaced if it exists)."""
@@ -532,7 +408,7 @@ class Benchmark:
             shutil.rmtree(root)
         repo_id = f"local/bench_{name}"
         summary = collect(
-            self.envs["id"],
+            self.expert_env,
             episodes,
             repo_id,
             root,
@@ -790,104 +666,6 @@ class Benchmark:
             else None,
         }
 
-    def evaluate_oracle(
-        self, checkpoint: str, settings: dict, setting: str, rows: tuple[str, ...] = tuple(ORACLE_ROWS)
-    ) -> dict[str, Any]:
-        """The decomposition ``rows`` (bench/studies/oracle.py) on the oracle seeds of ``setting``, after the state
-        copy's self-check on this task (the rows are meaningless unless the copy is exact)."""
-        env_config = self.envs[setting]
-        deviation = verify_state_copy(env_config.make_env, seed=self.oracle_seeds[0])
-        if deviation >= STATE_COPY_TOLERANCE:
-            raise RuntimeError(
-                f"The simulator-state copy of {self.task} is not exact (max |obs difference| {deviation:.3g}): "
-                "the oracle rows would not measure the true energy."
-            )
-        p = self.preset
-        evaluator = PolicyEvaluator(Path(checkpoint), {setting: env_config}, p.eval_batch_size)
-        try:
-            found = evaluate_oracle_rows(
-                evaluator,
-                setting,
-                self.oracle_seeds,
-                settings,
-                p.oracle_candidates,
-                p.oracle_candidate_noise,
-                [ORACLE_ROWS[name] for name in rows],
-            )
-        finally:
-            evaluator.close()
-        return {"rows": found, "state_copy_max_deviation": deviation}
-
-    # ---------------------------------------------------------------- world-model variants
-    def ensemble_fields(self) -> dict[str, Any]:
-        """The guidance fields the ensemble's rows add: its disagreement penalty and gate."""
-        return {
-            "disagreement_penalty": self.preset.ensemble_penalty,
-            "disagreement_gate": self.preset.ensemble_gate,
-        }
-
-    def world_model_variants(self, results: Mapping[str, Any]) -> dict[str, Any]:
-        """What the variants' stages measured (``wm_variants`` in results.json)."""
-        p, summaries = self.preset, {}
-        if p.online_rounds:
-            summaries["online"] = results["online_wm"]
-        if p.ensemble_members > 1:
-            summaries["ensemble"] = {
-                "checkpoint": results["train_wm_ensemble"],
-                "members": p.ensemble_members,
-                "steps": p.ensemble_steps or p.train_steps,
-                **self.ensemble_fields(),
-                "calibration": results["calibrate_wm_ensemble"],
-            }
-        return summaries
-
-    def online_world_model(self, checkpoint: str, training_data: dict[str, Any], guidance: dict) -> dict:
-        """``lerobot-fbwm-online-wm``'s rounds: rank_wm_wide's guided rollouts on their own seeds (half ID,
-        half OOD), each followed by a frozen-policy fine-tune of the world model and the refit of the
-        gate and gain on unguided ID rollouts."""
-        from lerobot_fbwm.bench.studies.online_world_model import run_online_rounds
-
-        p = self.preset
-        return run_online_rounds(
-            Path(checkpoint),
-            (training_data["repo_id"], Path(training_data["root"])),
-            self.envs["ood"],
-            guidance,
-            self.output_dir / "online_wm",
-            rounds=p.online_rounds,
-            episodes=p.online_episodes,
-            steps=p.online_steps,
-            batch_size=p.batch_size,
-            first_seed=ONLINE_SEED,
-            unperturbed_share=ONLINE_UNPERTURBED_SHARE,
-            rollout_batch_size=p.eval_batch_size,
-            calibration_episodes=p.calibration_episodes,
-            progress=self.progress,
-        )
-
-    def train_ensemble(self, checkpoint: str, training_data: dict[str, Any]) -> str:
-        """A ``ensemble_members``-member world model trained from scratch with the base policy frozen, on
-        the base policy's own training data."""
-        from lerobot.configs.policies import PreTrainedConfig
-        from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
-        from lerobot_fbwm.bench.training import demo_episode_count, train_world_model
-
-        p = self.preset
-        episodes = LeRobotDatasetMetadata(training_data["repo_id"], root=training_data["root"]).total_episodes
-        demo_episodes = demo_episode_count(PreTrainedConfig.from_pretrained(checkpoint), episodes)
-        tuned = train_world_model(
-            Path(checkpoint),
-            (training_data["repo_id"], Path(training_data["root"])),
-            self.output_dir / "train" / "wm_ensemble",
-            p.ensemble_steps or p.train_steps,
-            p.batch_size,
-            demo_episodes,
-            load_world_model=False,
-            overrides={"wm_ensemble_size": p.ensemble_members},
-        )
-        return str(tuned)
-
     # ---------------------------------------------------------------- the whole run
     def run(self) -> dict[str, Any]:
         """Every stage, each ``lerobot-train`` run with the preset's ``train_seed`` (``training_seed``)."""
@@ -901,33 +679,9 @@ class Benchmark:
             for m in self.methods
             for setting in ("id", "ood")
         }
-        oracle = {
-            setting: {**results[f"oracle_{setting}"], "rows": dict(results[f"oracle_{setting}"]["rows"])}
-            for setting in ("id", "ood")
-        }
-        variants = self.world_model_variants(results)
-        for variant in variants:
-            for setting in ("id", "ood"):
-                found = results[f"oracle_{variant}_{setting}"]["rows"]
-                oracle[setting]["rows"].update({f"{name}@{variant}": row for name, row in found.items()})
-        for retrieval in p.oracle_retrievals:
-            for setting in ("id", "ood"):
-                found = results[f"oracle_{retrieval}_{setting}"]["rows"]
-                oracle[setting]["rows"].update({f"{name}@{retrieval}": row for name, row in found.items()})
+        variants = self.wm_variant_stages.summaries(results)
+        oracle, mc_setup, retrieval = self.oracle_stages.assemble(results, variants)
         value = self.value_stages.assemble(results) if p.value_episodes else None
-        mc_setup = None
-        if p.mc_oracle:
-            for setting in ("id", "ood"):
-                found = results[f"oracle_mc_{setting}"]
-                oracle[setting]["rows"].update(found["rows"])
-                oracle[setting]["mc_self_check"] = found["self_check"]
-            mc_setup = {
-                "checkpoint": results["train_value_mixed"] if p.value_episodes else results["train_fbwm"],
-                "episodes": len(self.mc_seeds),
-                "draws": p.mc_draws,
-                "horizon_chunks": p.mc_horizon_chunks,
-                "self_check": {s: oracle[s]["mc_self_check"] for s in ("id", "ood")},
-            }
         return self.assemble(
             results["collect_demos"],
             results["tune_guidance"],
@@ -937,25 +691,7 @@ class Benchmark:
             wm_variants=variants or None,
             value=value,
             mc_setup=mc_setup,
-            retrieval=results["retrieval_goal_error"] if p.oracle_retrievals else None,
-        )
-
-    def retrieval_goal_error(self, checkpoint: str, demos: dict[str, Any]) -> dict[str, Any] | None:
-        """The retrieved expert frame's goal error along Base's OOD rollouts on the oracle seeds, with the
-        policy's own retrieval and every ``oracle_retrievals`` one (bench/studies/retrieval.py)."""
-        from lerobot.configs.policies import PreTrainedConfig
-
-        from lerobot_fbwm.bench.studies.retrieval import retrieval_goal_errors
-
-        own = PreTrainedConfig.from_pretrained(checkpoint).expert_retrieval
-        retrievals = list(dict.fromkeys([own, *self.preset.oracle_retrievals]))
-        return retrieval_goal_errors(
-            Path(checkpoint),
-            self.envs["ood"],
-            demos,
-            self.oracle_seeds,
-            self.preset.eval_batch_size,
-            retrievals,
+            retrieval=retrieval,
         )
 
     def train_base(self, data: dict[str, Any]) -> str:
@@ -986,39 +722,6 @@ class Benchmark:
         out = self.output_dir / "train" / method.name
         dataset = (data["repo_id"], Path(data["root"]))
         return str(train_policy(dataset, out, p.retrain_steps or p.train_steps, p, extra))
-
-    def evaluate_mc_oracle(self, checkpoint: str, settings: dict, setting: str) -> dict[str, Any]:
-        """The Monte-Carlo rows on the MC seeds of ``setting``, after the lookahead's self-check (in the
-        live batch shape it must reproduce the live episodes exactly)."""
-        p = self.preset
-        evaluator = PolicyEvaluator(Path(checkpoint), {setting: self.envs[setting]}, p.eval_batch_size)
-        try:
-            check = verify_lookahead(evaluator, setting, self.mc_seeds[: p.eval_batch_size])
-            if not check["exact"]:
-                raise RuntimeError(
-                    f"The Monte-Carlo lookahead does not reproduce the live rollout on {self.task} ({check}): "
-                    "its rows would not measure the outcome of the candidates."
-                )
-            rows = evaluate_mc_rows(
-                evaluator,
-                setting,
-                self.mc_seeds,
-                settings,
-                p.oracle_candidates,
-                p.oracle_candidate_noise,
-                draws=p.mc_draws,
-                horizon_chunks=p.mc_horizon_chunks,
-                rows=[MC_ROWS[name] for name in p.mc_rows],
-                row_dir=self.mc_row_dir(setting),
-            )
-        finally:
-            evaluator.close()
-        return {"rows": rows, "self_check": check}
-
-    def mc_row_dir(self, setting: str) -> Path:
-        """Where the rows of stage ``oracle_mc_<setting>`` are kept as they finish, until its record is
-        written (``Stage.scratch``)."""
-        return self.output_dir / "stages" / f"oracle_mc_{setting}.rows"
 
     def diagnostics(self, evaluations: dict) -> dict[str, Any]:
         """Per guided method: the ID and OOD diagnostics and the memory's residual autocorrelation."""
@@ -1134,6 +837,7 @@ class Benchmark:
                         "joint_noise_std": v.joint_noise_std,
                         "obs_type": v.obs_type,
                         "scene": v.scene,
+                        "episode_length": v.max_episode_steps,
                     }
                     for k, v in self.envs.items()
                 },

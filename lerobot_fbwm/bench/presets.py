@@ -163,6 +163,10 @@ class BenchPreset:
     # initial-joint sigma (rad; the paper's 0.1).
     scene: str | None = None  # None: the task's default (wide; MetaWorld: mt1)
     ood_joint_noise_std: float = OOD_JOINT_NOISE_STD
+    # Steps per policy episode (evaluation, tuning, calibration, rollouts, oracle and value rows; None: the
+    # task's own cap). The expert demos keep the task's cap, so a shorter one is for smoke runs and tests:
+    # a few-step policy never succeeds, so each of its episodes runs to the cap.
+    episode_length: int | None = None
     # Expert retrievals besides the policy's own (--policy.expert_retrieval, default latent) whose
     # decomposition rows the run adds as ``<row>@<retrieval>`` on the same checkpoint with Ours' settings,
     # with the retrieved frame's goal error along Base's OOD rollouts per retrieval (bench/studies/retrieval.py).

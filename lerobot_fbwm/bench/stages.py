@@ -58,9 +58,7 @@ TUNE_FIELDS = (
     "validation_episodes",
     "eval_batch_size",
 )
-# The decomposition rows on the oracle seeds (the first test seeds), and the Monte-Carlo rows.
-ORACLE_FIELDS = (*EVAL_FIELDS, "oracle_episodes", "oracle_candidates", "oracle_candidate_noise")
-MC_FIELDS = (*ORACLE_FIELDS, "mc_episodes", "mc_rows", "mc_draws", "mc_horizon_chunks")
+# The studies' stages declare their own (bench/studies/: oracle_stages, world_model_variants, value_rows).
 
 
 @dataclass(frozen=True)

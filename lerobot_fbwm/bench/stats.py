@@ -16,6 +16,9 @@ from typing import Any
 
 import numpy as np
 
+# Paired differences below this exact McNemar p count as significant in the reports' reading.
+SIGNIFICANCE = 0.05
+
 # Guards ``floor(fraction * num_dims)`` against float noise such as 0.05 * 60 = 3.0000000000000004.
 _FLOOR_SLACK = 1e-9
 

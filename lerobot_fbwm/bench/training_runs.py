@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_fbwm.bench.presets import BenchPreset
-from lerobot_fbwm.bench.training import command_line, loader_workers, run_lerobot_train
+from lerobot_fbwm.bench.training import loader_workers, run_lerobot_train
 
 
 def rollout_save_freq(steps: int, checkpoints: int) -> int:
@@ -57,21 +57,16 @@ def train_policy(
 
 
 def calibrate_on_demos(checkpoint: str, demos: dict[str, Any]) -> str:
-    """``lerobot-fbwm-calibrate`` on the demo set: the checkpoint's expert memory from the demos alone.
+    """The checkpoint's expert memory rebuilt from the demo set alone (what ``lerobot-fbwm-calibrate`` on
+    the demos writes), in process: a subprocess of the CLI cost ~15 s of imports per call."""
+    from lerobot.configs.policies import PreTrainedConfig
 
-    In process, with the flags as its command line: the CLI's config takes ``--policy.path`` from
-    ``sys.argv`` only (LeRobot's path-field convention). A subprocess cost ~15 s of imports per call.
-    """
-    from lerobot_fbwm.policy.expert_memory import EXPERT_MEMORY_FILE
-    from lerobot_fbwm.scripts.calibrate import calibrate
+    from lerobot_fbwm.policy.calibration import load_policy_and_demos
 
-    argv = [
-        "lerobot-fbwm-calibrate",
-        f"--policy.path={checkpoint}",
-        f"--dataset.repo_id={demos['repo_id']}",
-        f"--dataset.root={demos['root']}",
-        "--dataset.video_backend=pyav",
-    ]
-    with command_line(argv):
-        calibrate()
-    return str(Path(checkpoint) / EXPERT_MEMORY_FILE)
+    config = PreTrainedConfig.from_pretrained(checkpoint)
+    config.pretrained_path = Path(checkpoint)
+    policy, preprocessor, dataset = load_policy_and_demos(
+        config, demos["repo_id"], demos["root"], video_backend="pyav"
+    )
+    policy.calibrate(dataset, preprocessor)
+    return str(policy.expert_memory.save(Path(checkpoint)))

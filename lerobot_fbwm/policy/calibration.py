@@ -58,6 +58,25 @@ def open_demo_dataset(
     return LeRobotDataset(repo_id, root=root, delta_timestamps=delta_timestamps, video_backend=video_backend)
 
 
+def load_policy_and_demos(
+    policy_cfg: Any, repo_id: str, root: str | Path | None, video_backend: str | None = None
+) -> tuple[Any, Any, LeRobotDataset]:
+    """(fbwm policy of ``policy_cfg.pretrained_path``, its preprocessor, the demo dataset with the executed
+    chunk of each frame): what calibrating a checkpoint reads."""
+    # The class through LeRobot's registry: modeling_fbwm imports this module.
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    source = str(policy_cfg.pretrained_path)
+    policy = get_policy_class(policy_cfg.type).from_pretrained(source, config=policy_cfg)
+    preprocessor, _ = make_pre_post_processors(
+        policy_cfg,
+        pretrained_path=source,
+        preprocessor_overrides={"device_processor": {"device": policy_cfg.device}},
+    )
+    dataset = open_demo_dataset(repo_id, root, policy_cfg.n_action_steps, video_backend=video_backend)
+    return policy, preprocessor, dataset
+
+
 @torch.no_grad()
 def encode_demonstrations(
     policy: CalibratedPolicy, dataset: LeRobotDataset, preprocessor: Any, batch_size: int

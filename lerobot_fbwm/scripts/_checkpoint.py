@@ -27,22 +27,8 @@ def fbwm_policy_config(command: str, device: str | None = None) -> PreTrainedCon
 
 def load_policy_and_dataset(policy_cfg: Any, dataset_cfg: Any) -> tuple[Any, Any, Any]:
     """(policy, its preprocessor, the dataset with the world model's look-ahead frame)."""
-    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot_fbwm.policy.calibration import load_policy_and_demos
 
-    from lerobot_fbwm.policy.calibration import open_demo_dataset
-    from lerobot_fbwm.policy.modeling_fbwm import FeedbackGuidedDiffusionPolicy
-
-    source = str(policy_cfg.pretrained_path)
-    policy = FeedbackGuidedDiffusionPolicy.from_pretrained(source, config=policy_cfg)
-    preprocessor, _ = make_pre_post_processors(
-        policy_cfg,
-        pretrained_path=source,
-        preprocessor_overrides={"device_processor": {"device": policy_cfg.device}},
+    return load_policy_and_demos(
+        policy_cfg, dataset_cfg.repo_id, dataset_cfg.root, video_backend=dataset_cfg.video_backend
     )
-    dataset = open_demo_dataset(
-        dataset_cfg.repo_id,
-        dataset_cfg.root,
-        policy_cfg.n_action_steps,
-        video_backend=dataset_cfg.video_backend,
-    )
-    return policy, preprocessor, dataset

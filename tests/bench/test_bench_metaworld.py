@@ -55,6 +55,7 @@ def test_the_tiny_bench_runs_on_a_metaworld_task(metaworld_bench):
         "joint_noise_std": 0.1,
         "obs_type": "state",
         "scene": "mt1",
+        "episode_length": 24,  # --episode_length (SMALL); the expert's demos ran to EPISODE_CAP
     }
     demos = saved["config"]["demos"]
     assert demos["kept"] == 2 and demos["expert_success_rate"] > 0.5

@@ -83,6 +83,9 @@ def test_the_scene_reaches_every_env_and_the_records(bench_run):
     recorded = json.loads((output_dir / "data" / "demos" / "meta" / "fbwm_env.json").read_text())
     assert recorded["scene"] == "narrow" and recorded["type"] == "r1lite_sim"
     assert recorded["demo_style"] == demos["demo_style"]
+    # --episode_length caps the policy's envs, not the experts': their demos run to success, past the cap.
+    assert {env["episode_length"] for env in results["config"]["env"].values()} == {24}
+    assert demos["variety"]["steps"]["mean"] > 24
     report = (output_dir / "report.md").read_text()
     assert "Scene: narrow scene, OOD σ = 0.1 rad." in report.split("## Versions")[0]
 

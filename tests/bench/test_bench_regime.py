@@ -23,6 +23,7 @@ TINY_REGIME = [
     "--guidance_strengths=[0,0.1]",
     "--rollout_baselines=false",
     "--calibration_episodes=1",
+    "--episode_length=24",  # of the task's 50: the 2-step policy never succeeds
     # What these tests check is the regime's data, camera and policy inputs: the decomposition, Monte-Carlo
     # and value stages (the preset's 100 value rollouts per split made this the suite's longest file) are
     # left to test_bench_pipeline.py, which checks them.

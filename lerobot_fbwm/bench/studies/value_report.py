@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from lerobot_fbwm.bench.stats import success_summary
+from lerobot_fbwm.bench.stats import SIGNIFICANCE, success_summary
 from lerobot_fbwm.bench.studies.rows import MC_ROWS
 from lerobot_fbwm.bench.tables import (
     Column,
@@ -31,7 +31,6 @@ from lerobot_fbwm.bench.targets import (
 VALUE_GAIN_OVER_BASE = 0.15
 VALUE_MOONSHOT_GAIN = 0.25
 VALUE_ID_DROP_ALLOWED = 0.03
-VALUE_SIGNIFICANCE = 0.05
 # The share of the Monte-Carlo own-sample headroom the learned value must realise.
 VALUE_HEADROOM_SHARE = 0.5
 # The deployable value rows (``value.rows``) a target may pick from; the baselines are not guidance.
@@ -138,7 +137,7 @@ def value_targets(results: Mapping[str, Any]) -> list[TargetCheck]:
         p_value = row["ood"].get("mcnemar_p_vs_base")
         if ood + _TOLERANCE < base_ood + VALUE_GAIN_OVER_BASE:
             gaps.append(f"OOD {ood:.2f} is {100 * (ood - base_ood):+.0f} points over Base {base_ood:.2f}.")
-        if p_value is None or p_value >= VALUE_SIGNIFICANCE:
+        if p_value is None or p_value >= SIGNIFICANCE:
             gaps.append(f"McNemar p = {fmt(p_value)}.")
         if id_rate is None or id_rate + _TOLERANCE < base_id - VALUE_ID_DROP_ALLOWED:
             gaps.append(f"ID {fmt(id_rate)} against Base {base_id:.2f}.")

@@ -27,7 +27,6 @@ from lerobot_fbwm.bench.presets import VALUE_SEED
 from lerobot_fbwm.bench.stages import (
     BASE_STAGES,
     EVAL_FIELDS,
-    ORACLE_FIELDS,
     RETRAIN_FIELDS,
     TUNE_FIELDS,
     Stage,
@@ -35,6 +34,7 @@ from lerobot_fbwm.bench.stages import (
 from lerobot_fbwm.bench.stats import mcnemar_exact, success_summary
 from lerobot_fbwm.bench.studies.online_world_model import record_guided_rollouts
 from lerobot_fbwm.bench.studies.oracle import auroc, oracle_guidance
+from lerobot_fbwm.bench.studies.oracle_stages import ORACLE_FIELDS
 from lerobot_fbwm.bench.studies.retrieval import goal_layout, goal_mismatch
 from lerobot_fbwm.bench.studies.rows import ORACLE_ROWS, VALUE_VARIANTS, ValueVariant
 from lerobot_fbwm.bench.training_runs import calibrate_on_demos, train_policy
@@ -343,7 +343,7 @@ class ValueStages:
             stages += [
                 Stage(
                     f"oracle_value@{v}_{setting}",
-                    lambda r, trained=trained, s=setting: self.bench.evaluate_oracle(
+                    lambda r, trained=trained, s=setting: self.bench.oracle_stages.evaluate(
                         r[trained], self.rank_guidance("rank_value", r[tuning]), s, rows=("rank_oracle",)
                     ),
                     ORACLE_FIELDS,
