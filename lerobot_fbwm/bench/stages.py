@@ -61,6 +61,18 @@ TUNE_FIELDS = (
 # The studies' stages declare their own (bench/studies/: oracle_stages, world_model_variants, value_rows).
 
 
+class StudyStages:
+    """A study's group of stages in one ``Benchmark`` run (bench/studies/): its stage functions read the
+    bench's envs, seeds and ``preset`` (inside a stage: the fields that stage declared)."""
+
+    def __init__(self, bench: Any):
+        self.bench = bench
+
+    @property
+    def preset(self) -> Any:
+        return self.bench.preset
+
+
 @dataclass(frozen=True)
 class Stage:
     """One cached step of the bench: ``fn(upstream results)`` -> a JSON result.

@@ -10,7 +10,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from lerobot_fbwm.bench.stages import BASE_STAGES, EVAL_FIELDS, Stage
+from lerobot_fbwm.bench.stages import BASE_STAGES, EVAL_FIELDS, Stage, StudyStages
 from lerobot_fbwm.bench.studies.oracle import (
     STATE_COPY_TOLERANCE,
     evaluate_mc_rows,
@@ -34,16 +34,8 @@ def ours_settings(results: Mapping[str, Any]) -> dict[str, Any]:
     return results[TUNING]["methods"]["ours"]["chosen"]
 
 
-class OracleStages:
+class OracleStages(StudyStages):
     """The decomposition, retrieval and Monte-Carlo stages of one ``Benchmark`` run."""
-
-    def __init__(self, bench: Any):
-        self.bench = bench
-
-    @property
-    def preset(self) -> Any:
-        """The bench's preset (inside a stage: the fields it declared)."""
-        return self.bench.preset
 
     # ------------------------------------------------------------------ declared stages
     def stages(self) -> list[Stage]:

@@ -30,6 +30,7 @@ from lerobot_fbwm.bench.stages import (
     RETRAIN_FIELDS,
     TUNE_FIELDS,
     Stage,
+    StudyStages,
 )
 from lerobot_fbwm.bench.stats import mcnemar_exact, success_summary
 from lerobot_fbwm.bench.studies.online_world_model import record_guided_rollouts
@@ -159,19 +160,14 @@ def paired_entry(successes: list[bool], base_outcomes: list[int]) -> dict[str, A
     }
 
 
-class ValueStages:
+class ValueStages(StudyStages):
     """The value's stages of one ``Benchmark`` run: declared by ``stages`` and ``baseline_stages`` (the
     pipeline runs them in its list), their results read by ``assemble``."""
 
     def __init__(self, bench: Any):
-        self.bench = bench
+        super().__init__(bench)
         # The variants this run has (--value_variants), fixed when the run's stages are declared.
         self.variants = [VALUE_VARIANTS[name] for name in bench.preset.value_variants]
-
-    @property
-    def preset(self) -> Any:
-        """The bench's preset (inside a stage: the fields it declared)."""
-        return self.bench.preset
 
     # ------------------------------------------------------------------ data
     def record(self, checkpoint: str) -> dict[str, Any]:

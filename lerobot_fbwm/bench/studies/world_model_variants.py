@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_fbwm.bench.presets import ONLINE_SEED
-from lerobot_fbwm.bench.stages import BASE_STAGES, Stage
+from lerobot_fbwm.bench.stages import BASE_STAGES, Stage, StudyStages
 from lerobot_fbwm.bench.studies.oracle import oracle_guidance
 from lerobot_fbwm.bench.studies.oracle_stages import ORACLE_FIELDS, TUNING, ours_settings
 from lerobot_fbwm.bench.studies.rows import ORACLE_ROWS
@@ -33,16 +33,8 @@ ONLINE_FIELDS = (
 ENSEMBLE_FIELDS = ("ensemble_members", "ensemble_steps", "train_steps", "batch_size", "train_seed")
 
 
-class WorldModelVariantStages:
+class WorldModelVariantStages(StudyStages):
     """The online and ensemble world models of one ``Benchmark`` run and their decomposition rows."""
-
-    def __init__(self, bench: Any):
-        self.bench = bench
-
-    @property
-    def preset(self) -> Any:
-        """The bench's preset (inside a stage: the fields it declared)."""
-        return self.bench.preset
 
     def enabled(self) -> dict[str, bool]:
         p = self.bench.preset
