@@ -3,9 +3,9 @@
 The run is one declared list of stages (``Benchmark.declared_stages``; the studies of ``bench/studies/``
 declare their own groups in it: decomposition and Monte-Carlo rows, world-model variants, the value):
 each names the preset fields and the upstream stages it reads, and writes ``stages/<name>.json`` in the
-output directory when it finishes. A re-run skips a finished stage whose inputs are unchanged and re-runs one whose inputs
-changed, with everything downstream of it (``bench/stages.py``), so an interrupted benchmark resumes
-where it stopped and a changed flag never leaves a stale row behind.
+output directory when it finishes. A re-run skips a finished stage whose inputs are unchanged and re-runs
+one whose inputs changed, with everything downstream of it (``bench/stages.py``), so an interrupted
+benchmark resumes where it stopped and a changed flag never leaves a stale row behind.
 """
 
 from __future__ import annotations
@@ -227,7 +227,7 @@ class Benchmark:
         }
         # The scripted expert's env: the ID one at the task's own episode cap (a capped demo would end
         # before the expert succeeds).
-        self.expert_env = make_env_config(task, 0.0, preset.image_size, preset.scene)
+        self.expert_env = dataclasses.replace(self.envs["id"], episode_length=None)
         self.phase_classifier = phase_classifier(spec["type"], spec["task"])
         self.methods = methods_to_run(preset.rollout_baselines)
         self.oracle_stages = OracleStages(self)

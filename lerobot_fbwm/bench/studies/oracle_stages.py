@@ -53,7 +53,7 @@ class OracleStages(StudyStages):
     def retrieval_stages(self) -> list[Stage]:
         """Another expert retrieval: every decomposition row on the base checkpoint with that retrieval,
         then the retrieved frame's goal error with each retrieval."""
-        retrievals = self.bench.preset.oracle_retrievals
+        retrievals = self.preset.oracle_retrievals
         stages = [
             Stage(
                 f"oracle_{retrieval}_{setting}",
@@ -83,21 +83,22 @@ class OracleStages(StudyStages):
     def mc_stages(self) -> list[Stage]:
         """The Monte-Carlo rows, on the value checkpoint where there is one: the same policy, and V's
         ranking of the very candidates the lookahead scores."""
-        p = self.bench.preset
-        mc_checkpoint = ("train_value_mixed",) if p.value_episodes else ()
+        checkpoint = self.mc_checkpoint_stage()
         return [
             Stage(
                 f"oracle_mc_{setting}",
-                lambda r, s=setting: self.evaluate_mc(
-                    r[mc_checkpoint[0]] if mc_checkpoint else r["train_fbwm"], ours_settings(r), s
-                ),
+                lambda r, s=setting: self.evaluate_mc(r[checkpoint], ours_settings(r), s),
                 MC_FIELDS,
-                (*BASE_STAGES, *mc_checkpoint, TUNING),
-                enabled=p.mc_oracle,
+                tuple(dict.fromkeys((*BASE_STAGES, checkpoint, TUNING))),
+                enabled=self.preset.mc_oracle,
                 scratch=self.mc_row_dir(setting),
             )
             for setting in ("id", "ood")
         ]
+
+    def mc_checkpoint_stage(self) -> str:
+        """The stage whose checkpoint the Monte-Carlo rows run on: the value's where the run has one."""
+        return "train_value_mixed" if self.preset.value_episodes else "train_fbwm"
 
     # ------------------------------------------------------------------ stage functions
     def evaluate(
@@ -186,7 +187,7 @@ class OracleStages(StudyStages):
         """Per split, every row the run's stages measured (``<row>@<variant>`` for the world-model
         ``variants``, ``<row>@<retrieval>`` for the extra retrievals, the Monte-Carlo rows); the
         Monte-Carlo set-up and the retrieval goal errors (None where the run has none)."""
-        p = self.bench.preset
+        p = self.preset
         oracle = {
             setting: {**results[f"oracle_{setting}"], "rows": dict(results[f"oracle_{setting}"]["rows"])}
             for setting in ("id", "ood")
@@ -202,7 +203,7 @@ class OracleStages(StudyStages):
                 oracle[setting]["rows"].update(found["rows"])
                 oracle[setting]["mc_self_check"] = found["self_check"]
             mc_setup = {
-                "checkpoint": results["train_value_mixed"] if p.value_episodes else results["train_fbwm"],
+                "checkpoint": results[self.mc_checkpoint_stage()],
                 "episodes": len(self.bench.mc_seeds),
                 "draws": p.mc_draws,
                 "horizon_chunks": p.mc_horizon_chunks,

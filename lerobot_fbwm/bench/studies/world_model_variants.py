@@ -37,7 +37,7 @@ class WorldModelVariantStages(StudyStages):
     """The online and ensemble world models of one ``Benchmark`` run and their decomposition rows."""
 
     def enabled(self) -> dict[str, bool]:
-        p = self.bench.preset
+        p = self.preset
         return {"online": bool(p.online_rounds), "ensemble": p.ensemble_members > 1}
 
     def stages(self, data: str) -> list[Stage]:
@@ -158,7 +158,7 @@ class WorldModelVariantStages(StudyStages):
 
     def summaries(self, results: Mapping[str, Any]) -> dict[str, Any]:
         """What the variants' stages measured (``wm_variants`` in results.json), by variant."""
-        p, found = self.bench.preset, {}
+        p, found = self.preset, {}
         enabled = self.enabled()
         if enabled["online"]:
             found["online"] = results["online_wm"]
