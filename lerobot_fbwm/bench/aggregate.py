@@ -4,7 +4,10 @@
 ``<output_dir>/seed_<k>/`` (its own ``lerobot-train --seed=k``, the same demos, validation and test seeds),
 then writes this aggregate. It re-aggregates finished seed directories without running anything:
 
-    python -m lerobot_fbwm.bench.aggregate outputs/bench_seeds [--seeds 0 1 2]
+    python -m lerobot_fbwm.bench.aggregate outputs/bench_seeds [--seeds 0 1 2] [--rows base ours]
+
+Seeds whose presets differ (a later seed run with fewer rows) pool only the rows named by ``--rows``, each
+of which every seed ran; the report lists the pooled rows and the preset fields that differ.
 
 For every method row, decomposition (oracle, Monte-Carlo, world-model variant) row and value row, per
 split: the per-seed rates, the pooled rate over every episode with its 95 % Wilson interval, the mean
@@ -186,6 +189,34 @@ def aggregate_split(
     }
 
 
+def design_differences(runs: Mapping[int, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The preset fields (``config.preset``, the training seed aside) whose values differ between the
+    seeds' runs: field -> seed (as a string) -> that run's value. Empty for one design."""
+    presets = {seed: dict(run["config"]["preset"] or {}) for seed, run in runs.items()}
+    fields = sorted({k for preset in presets.values() for k in preset} - {"train_seed"})
+    return {
+        field: {str(seed): presets[seed].get(field) for seed in sorted(presets)}
+        for field in fields
+        if len({json.dumps(presets[seed].get(field), sort_keys=True) for seed in presets}) > 1
+    }
+
+
+def _check_rows(runs: Mapping[int, Mapping[str, Any]], rows: Sequence[str] | None) -> None:
+    """Seeds of different designs pool only chosen rows (``rows``), each of which every seed ran."""
+    differences = design_differences(runs)
+    if differences and rows is None:
+        raise ValueError(
+            f"The seeds' runs differ in {sorted(differences)}: pooling every row would mix designs. Choose "
+            "the rows to pool that every seed ran alike (--rows, e.g. --rows base ours)."
+        )
+    for name in rows or ():
+        lacking = [s for s, run in runs.items() if not any(name in g for g in _row_groups(run).values())]
+        if lacking:
+            raise ValueError(
+                f"Row {name!r} is not in the runs of seed(s) {sorted(lacking)}: it cannot be pooled."
+            )
+
+
 def _check_runs(runs: Mapping[int, Mapping[str, Any]]) -> None:
     """The seeds' runs must be one design: the same task, preset and test seeds, each its own seed."""
     first_seed = min(runs)
@@ -203,17 +234,25 @@ def _check_runs(runs: Mapping[int, Mapping[str, Any]]) -> None:
             raise ValueError(f"{SEED_DIR.format(seed)} was trained with --seed={used}.")
 
 
-def aggregate(runs: Mapping[int, BenchResults], command: str | None = None) -> AggregateResults:
-    """The aggregate (``schema.AggregateResults``) of ``runs``: training seed -> that run's results."""
+def aggregate(
+    runs: Mapping[int, BenchResults], command: str | None = None, rows: Sequence[str] | None = None
+) -> AggregateResults:
+    """The aggregate (``schema.AggregateResults``) of ``runs``: training seed -> that run's results.
+
+    ``rows``: pool only these rows (each on every seed). Seeds whose presets differ (e.g. a later seed run
+    without the decomposition rows) pool only chosen rows; the differences are recorded and reported."""
     if not runs:
         raise ValueError("Nothing to aggregate: no seed's results.")
     _check_runs(runs)
+    _check_rows(runs, rows)
     seeds = sorted(runs)
     ordered = [runs[s] for s in seeds]
     groups: dict[str, dict[str, Any]] = {}
     for group in GROUPS:
-        rows: dict[str, Any] = {}
+        pooled_rows: dict[str, Any] = {}
         for name in _ordered_names(group, ordered):
+            if rows is not None and name not in rows:
+                continue
             present = {
                 s: _row_groups(runs[s])[group][name] for s in seeds if name in _row_groups(runs[s])[group]
             }
@@ -240,8 +279,8 @@ def aggregate(runs: Mapping[int, BenchResults], command: str | None = None) -> A
                             raise ValueError(f"Seed {s} has no Base {split.upper()} outcomes to pair with.")
                         base[s] = found
                 row[split] = aggregate_split(entries, base)
-            rows[name] = row
-        groups[group] = rows
+            pooled_rows[name] = row
+        groups[group] = pooled_rows
     not_repeated = [
         {"group": group, "row": name, "label": row["label"], "split": split, "reason": reason}
         for group in GROUPS
@@ -266,6 +305,8 @@ def aggregate(runs: Mapping[int, BenchResults], command: str | None = None) -> A
         **groups,
         "mde": _ours_mde(groups["methods"]),
         "not_repeated": not_repeated,
+        "rows": None if rows is None else list(rows),
+        "design_differences": design_differences(runs),
     }
     results["headline"] = headline(results)
     return check_aggregate(results, "the aggregate")
@@ -414,6 +455,23 @@ def _table_rows(rows: Mapping[str, Any]) -> list[list[str]]:
     return table
 
 
+def _design_section(results: Mapping[str, Any]) -> list[str]:
+    """Where the seeds' runs differ in design, which rows were pooled and which preset fields differ."""
+    differences = results.get("design_differences") or {}  # absent from aggregates written before it
+    if not differences and results.get("rows") is None:
+        return []
+    lines = ["## Design", ""]
+    if results.get("rows") is not None:
+        lines.append(
+            f"- Pooled rows (`--rows`): {', '.join(f'`{r}`' for r in results['rows'])}; the others are left out."
+        )
+    lines += [
+        f"- `{field}` differs: " + ", ".join(f"seed {seed}: `{json.dumps(v)}`" for seed, v in values.items())
+        for field, values in differences.items()
+    ]
+    return [*lines, ""]
+
+
 def format_report(results: AggregateResults) -> str:
     """``report.md`` of an aggregate."""
     seeds = results["train_seeds"]
@@ -422,6 +480,7 @@ def format_report(results: AggregateResults) -> str:
         "",
         results["headline"],
         "",
+        *_design_section(results),
         "## Not repeated",
         "",
     ]
@@ -484,11 +543,14 @@ def load_seed_results(output_dir: Path, seeds: Sequence[int] | None = None) -> d
 
 
 def write_aggregate(
-    output_dir: Path, seeds: Sequence[int] | None = None, command: str | None = None
+    output_dir: Path,
+    seeds: Sequence[int] | None = None,
+    command: str | None = None,
+    rows: Sequence[str] | None = None,
 ) -> AggregateResults:
     """Aggregate the seeds under ``output_dir`` into its ``results.json`` and ``report.md``."""
     output_dir = Path(output_dir)
-    results = aggregate(load_seed_results(output_dir, seeds), command)
+    results = aggregate(load_seed_results(output_dir, seeds), command, rows)
     (output_dir / RESULTS_FILE).write_text(json.dumps(results, indent=2) + "\n")
     (output_dir / REPORT_FILE).write_text(format_report(results) + "\n")
     return results
@@ -506,8 +568,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--seeds", type=int, nargs="+", help="the training seeds (default: every finished one)"
     )
+    parser.add_argument(
+        "--rows",
+        nargs="+",
+        help="pool only these rows (e.g. base std_guidance feedback_wm ours); needed where the seeds' "
+        "presets differ",
+    )
     args = parser.parse_args(argv)
-    results = write_aggregate(args.output_dir, args.seeds)
+    results = write_aggregate(args.output_dir, args.seeds, rows=args.rows)
     print(results["headline"])
     print(f"wrote {args.output_dir / RESULTS_FILE} and {args.output_dir / REPORT_FILE}")
     return 0

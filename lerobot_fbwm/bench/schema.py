@@ -398,6 +398,10 @@ class AggregateResults(TypedDict):
     mde: MinimumDetectableEffect | None  # Ours - Base OOD; None without both rows
     not_repeated: list[NotRepeated]
     headline: str
+    # The pooled rows where chosen (``--rows``; None: every row), and the preset fields whose values
+    # differ between the seeds' runs (field -> seed -> value). Absent from aggregates written before them.
+    rows: NotRequired[list[str] | None]
+    design_differences: NotRequired[dict[str, dict[str, Any]]]
 
 
 def is_aggregate(results: Mapping[str, Any]) -> bool:

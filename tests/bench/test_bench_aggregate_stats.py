@@ -248,6 +248,32 @@ def test_aggregate_refuses_runs_that_do_not_pair():
         aggregate.aggregate({1: _run(5, BASE_0, OURS_0, ORACLE_0, BASE_0)})
 
 
+def test_seeds_of_different_designs_pool_only_the_chosen_rows_and_the_report_says_so():
+    cheaper = _run(1, BASE_1, OURS_1, ORACLE_1, BASE_1)
+    cheaper["config"]["preset"].update(mc_oracle=False, oracle_episodes=1)
+    del cheaper["value"]["rows"]["rank_value@mixed"]
+    runs = {0: _run(0, BASE_0, OURS_0, ORACLE_0, BASE_0), 1: cheaper}
+    assert aggregate.design_differences(runs) == {
+        "mc_oracle": {"0": None, "1": False},
+        "oracle_episodes": {"0": None, "1": 1},
+    }
+    with pytest.raises(ValueError, match=r"differ in \['mc_oracle', 'oracle_episodes'\].*--rows"):
+        aggregate.aggregate(runs)
+    with pytest.raises(ValueError, match=r"'rank_value@mixed' is not in the runs of seed\(s\) \[1\]"):
+        aggregate.aggregate(runs, rows=["base", "rank_value@mixed"])
+    found = aggregate.aggregate(runs, rows=["base", "ours"])
+    assert list(found["methods"]) == ["base", "ours"] and found["oracle"] == {} and found["value"] == {}
+    assert found["methods"]["ours"]["ood"]["vs_base"]["won"] == 8  # the same pooled test as every row
+    assert found["rows"] == ["base", "ours"] and found["design_differences"]["oracle_episodes"]["1"] == 1
+    report = aggregate.format_report(schema.check_aggregate(json.loads(json.dumps(found))))
+    design = report.split("## Design\n\n")[1].split("\n\n")[0]
+    assert "`base`, `ours`" in design and "`oracle_episodes` differs: seed 0: `null`, seed 1: `1`" in design
+    # One design: every row, and no design section.
+    same = aggregate.aggregate({0: runs[0], 1: _run(1, BASE_1, OURS_1, ORACLE_1, BASE_1)})
+    assert same["rows"] is None and same["design_differences"] == {}
+    assert "## Design" not in aggregate.format_report(same)
+
+
 def test_cli_reaggregates_committed_seed_dirs_and_the_checkers_tell_the_kinds_apart(tmp_path, capsys):
     results = json.loads(COMMITTED.read_text())
     second = copy.deepcopy(results)
