@@ -243,11 +243,27 @@ def minimum_detectable_effect(
     """
     if not 0 < step <= 1:
         raise ValueError(f"`step` must be in (0, 1], got {step}.")
-    for index in range(1, int(round(1 / step)) + 1):
-        delta = round(index * step, 12)
-        if mcnemar_power(pairs, delta, discordance, alpha) >= power:
-            return delta
-    return None
+    return _minimum_detectable_effect(int(pairs), float(discordance), float(alpha), float(power), float(step))
+
+
+@functools.lru_cache(maxsize=4096)
+def _minimum_detectable_effect(
+    pairs: int, discordance: float, alpha: float, power: float, step: float
+) -> float | None:
+    """The grid search of ``minimum_detectable_effect``, by bisection: the power grows with Δ (the win
+    probability (1 + Δ/q)/2 >= 1/2 grows, and past Δ = d so do the discordant pairs), so the smallest grid
+    point that reaches ``power`` is found in ~10 power evaluations instead of a scan of the grid."""
+
+    def reaches(index: int) -> bool:
+        return mcnemar_power(pairs, round(index * step, 12), discordance, alpha) >= power
+
+    low, high = 0, int(round(1 / step))  # reaches(low) is taken as False (Δ = 0 has power <= alpha)
+    if not reaches(high):
+        return None
+    while high - low > 1:
+        middle = (low + high) // 2
+        low, high = (low, middle) if reaches(middle) else (middle, high)
+    return round(high * step, 12)
 
 
 def white_residual_reduction(gain_dt: float | Sequence[float], chunks_per_episode: Sequence[int]) -> float:

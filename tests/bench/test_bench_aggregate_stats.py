@@ -119,6 +119,23 @@ def test_mde_shrinks_with_episodes_and_grows_with_discordance():
     assert stats.minimum_detectable_effect(2, 0.5) is None
 
 
+@pytest.mark.parametrize(
+    "pairs, discordance", [(6, 0.0), (20, 0.05), (40, 0.275), (75, 0.5), (100, 0.12), (150, 1.0)]
+)
+def test_the_mde_search_finds_the_first_grid_point_that_a_scan_finds(pairs, discordance):
+    """The bisection returns what a scan of the whole grid from 0.001 up returns (its definition)."""
+    scanned = next(
+        (
+            round(i * 0.001, 12)
+            for i in range(1, 1001)
+            if stats.mcnemar_power(pairs, round(i * 0.001, 12), discordance) >= 0.8
+        ),
+        None,
+    )
+    assert scanned is not None
+    assert stats.minimum_detectable_effect(pairs, discordance) == scanned
+
+
 # ------------------------------------------------------------------------------------------ aggregate
 def _run(seed: int, base: list[int], ours: list[int], oracle: list[int], value: list[int]) -> dict:
     """A minimal one-seed results dict: what the aggregate reads."""
