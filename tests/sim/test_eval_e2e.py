@@ -1,4 +1,4 @@
-"""End to end: expert demos -> lerobot-train -> lerobot-eval on r1lite_sim with sigma = 0.1 starts.
+"""End to end: expert demos -> lerobot-train -> lerobot-eval with sigma = 0.1 starts, on r1lite_sim and on a MetaWorld task.
 
 The policy type is a parameter: add an entry to POLICY_TRAIN_FLAGS to run the same pipeline for it.
 """
@@ -126,3 +126,37 @@ def test_lerobot_eval_resets_fbwm_observer_for_every_batch(demos, tmp_path, monk
     assert resets[1]["live_before"] and resets[1]["steps_before"] == EVAL_EPISODE_LENGTH // 4
     info = json.loads((eval_dir / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 4
+
+
+@pytest.mark.slow
+def test_collect_train_then_lerobot_eval_on_a_metaworld_task(tmp_path) -> None:
+    """MetaWorld's scripted expert -> lerobot-train -> lerobot-eval --env.type=metaworld_ood, the task by
+    LeRobot's name, from perturbed starts in the fixed scene."""
+    pytest.importorskip("metaworld")
+    from lerobot.scripts import lerobot_eval
+
+    from lerobot_fbwm.sim.envs import MetaWorldOODEnvConfig
+
+    root = tmp_path / "demos"
+    summary = collect(
+        MetaWorldOODEnvConfig(task="pick-place-v3", scene="fixed"),
+        3,
+        "local/e2e_metaworld",
+        root,
+        progress=False,
+    )
+    assert summary.episodes_kept == 3
+    train_dir, eval_dir = _train_tiny("fbwm", ("local/e2e_metaworld", root), tmp_path), tmp_path / "eval"
+    argv = _eval_argv(train_dir, eval_dir, EVAL_EPISODES)
+    argv[argv.index("--env.type=r1lite_sim")] = "--env.type=metaworld_ood"
+    argv += ["--env.task=metaworld-pick-place-v3", "--env.scene=fixed"]
+    run_cli(lerobot_eval.main, argv)
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == EVAL_EPISODES
+    (task,) = info["per_task"]
+    assert task["task_group"] == "metaworld_ood"
+    metrics = task["metrics"]
+    assert len(metrics["successes"]) == EVAL_EPISODES and all(
+        s in (True, False) for s in metrics["successes"]
+    )
+    assert len(info["overall"]["video_paths"]) == EVAL_EPISODES
