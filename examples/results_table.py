@@ -146,13 +146,19 @@ def best_guided(results: Mapping[str, Any]) -> dict[str, Any]:
     return max(rows, key=lambda r: (r["ood"], r["id"]))  # max keeps the first of equal rows
 
 
+def starts_note(episodes: int, total: int) -> str:
+    """How many of the test starts a decomposition row ran on, where it ran on fewer than the methods."""
+    return f", {episodes} of {total} starts" if episodes < total else ""
+
+
 def outcome_headroom(results: Mapping[str, Any]) -> str:
     """``rank_mc_oracle`` minus Base on the same OOD starts, or a dash."""
     own = ((results["oracle"] or {}).get("rank_mc_oracle") or {}).get("ood")
     if own is None:
         return "—"
     gain = own["rate"] - base_rate_on_same_starts(own)
-    return f"{100 * gain:+.0f} points (p = {own['mcnemar_p_vs_base']:.2g})"
+    note = starts_note(own["episodes"], results["methods"]["base"]["ood"]["episodes"])
+    return f"{100 * gain:+.0f} points (p = {own['mcnemar_p_vs_base']:.2g}{note})"
 
 
 def table_row(results: Mapping[str, Any]) -> list[str]:
@@ -163,7 +169,8 @@ def table_row(results: Mapping[str, Any]) -> list[str]:
     if headroom is not None and "oracle" in headroom:
         best_oracle = headroom["oracle"]
         label = rank_label(best_oracle["row"], best_oracle, results["oracle_config"]["candidates"])
-        room = f"{100 * headroom['headroom']:+.0f} points ({label})"
+        note = starts_note(best_oracle["episodes"], base["ood"]["episodes"])
+        room = f"{100 * headroom['headroom']:+.0f} points ({label}{note})"
     return [
         results["task"],
         regime(results),
@@ -198,17 +205,23 @@ def aggregate_row(results: Mapping[str, Any], first_seed: Mapping[str, Any]) -> 
         for name, row in results["oracle"].items()
         if row["oracle"] and not name.startswith(OUTCOME_ORACLE_PREFIX) and "ood" in row
     ]
+    base = results["methods"]["base"]
+    total = base["ood"]["pooled"]["episodes"]
     room = "—"
     if energy_oracles:
         name, row = max(energy_oracles, key=lambda item: item[1]["ood"]["vs_base"]["difference"])
+        versus = row["ood"]["vs_base"]
         room = (
-            f"{100 * row['ood']['vs_base']['difference']:+.0f} points ({rank_label(name, row, candidates)})"
+            f"{100 * versus['difference']:+.0f} points ({rank_label(name, row, candidates)}"
+            f"{starts_note(versus['pairs'], total)})"
         )
     outcome = "—"
     if "ood" in (mc := results["oracle"].get("rank_mc_oracle") or {}):
         versus = mc["ood"]["vs_base"]
-        outcome = f"{100 * versus['difference']:+.0f} points (p = {versus['p_value']:.2g})"
-    base = results["methods"]["base"]
+        outcome = (
+            f"{100 * versus['difference']:+.0f} points (p = {versus['p_value']:.2g}"
+            f"{starts_note(versus['pairs'], total)})"
+        )
     return [
         first_seed["task"],
         regime(first_seed, seeds=len(results["train_seeds"])),

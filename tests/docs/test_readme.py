@@ -111,8 +111,11 @@ def test_a_training_seed_aggregate_gets_one_row_of_pooled_numbers(tmp_path):
         f"Ours: {ours['id']['rate']:.2f} / {successes / 200:.2f} [{low:.2f}, {high:.2f}] "
         f"(p = {found['p_value']:.2g}; MDE {100 * mde:+.0f})"
     )
-    # The headrooms are differences on the same pairs: equal to the single run's, with the pooled p.
-    assert pooled[4] == alone[4] and pooled[5].startswith(alone[5].split(" (")[0])
+    # The headrooms are differences on the same pairs: equal to the single run's, with the pooled p; the
+    # decomposition rows ran on the first 50 of the 100 test starts per seed, and the cells say so.
+    assert alone[4].endswith(", 50 of 100 starts)")
+    assert pooled[4] == alone[4].replace("50 of 100 starts", "100 of 200 starts")
+    assert pooled[5].startswith(alone[5].split(" (")[0]) and pooled[5].endswith(", 100 of 200 starts) |")
 
 
 def test_a_stale_table_is_reported(tmp_path, monkeypatch, capsys):
