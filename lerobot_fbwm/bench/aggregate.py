@@ -201,9 +201,11 @@ def design_differences(runs: Mapping[int, Mapping[str, Any]]) -> dict[str, dict[
     }
 
 
-def _check_rows(runs: Mapping[int, Mapping[str, Any]], rows: Sequence[str] | None) -> None:
-    """Seeds of different designs pool only chosen rows (``rows``), each of which every seed ran."""
-    differences = design_differences(runs)
+def _check_rows(
+    runs: Mapping[int, Mapping[str, Any]], rows: Sequence[str] | None, differences: Mapping[str, Any]
+) -> None:
+    """Seeds of different designs (``differences``, from ``design_differences``) pool only chosen rows
+    (``rows``), each of which every seed ran."""
     if differences and rows is None:
         raise ValueError(
             f"The seeds' runs differ in {sorted(differences)}: pooling every row would mix designs. Choose "
@@ -244,7 +246,8 @@ def aggregate(
     if not runs:
         raise ValueError("Nothing to aggregate: no seed's results.")
     _check_runs(runs)
-    _check_rows(runs, rows)
+    differences = design_differences(runs)
+    _check_rows(runs, rows, differences)
     seeds = sorted(runs)
     ordered = [runs[s] for s in seeds]
     groups: dict[str, dict[str, Any]] = {}
@@ -306,7 +309,7 @@ def aggregate(
         "mde": _ours_mde(groups["methods"]),
         "not_repeated": not_repeated,
         "rows": None if rows is None else list(rows),
-        "design_differences": design_differences(runs),
+        "design_differences": differences,
     }
     results["headline"] = headline(results)
     return check_aggregate(results, "the aggregate")

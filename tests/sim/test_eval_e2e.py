@@ -59,13 +59,16 @@ def _train_tiny(policy_type: str, demos: tuple[str, Path], tmp_path: Path) -> Pa
     return train_dir
 
 
-def _eval_argv(train_dir: Path, eval_dir: Path, episodes: int) -> list[str]:
-    """lerobot-eval on r1lite_sim with sigma = 0.1 starts, two envs per batch, short episodes."""
+def _eval_argv(
+    train_dir: Path, eval_dir: Path, episodes: int, env: tuple[str, ...] = ("--env.type=r1lite_sim",)
+) -> list[str]:
+    """lerobot-eval on ``env`` (default r1lite_sim) with sigma = 0.1 starts, two envs per batch, short
+    episodes."""
     return [
         "lerobot-eval",
         f"--policy.path={pretrained_dir(train_dir)}",
         "--policy.device=cpu",
-        "--env.type=r1lite_sim",
+        *env,
         "--env.joint_noise_std=0.1",
         f"--env.episode_length={EVAL_EPISODE_LENGTH}",
         f"--eval.n_episodes={episodes}",
@@ -147,10 +150,8 @@ def test_collect_train_then_lerobot_eval_on_a_metaworld_task(tmp_path) -> None:
     )
     assert summary.episodes_kept == 3
     train_dir, eval_dir = _train_tiny("fbwm", ("local/e2e_metaworld", root), tmp_path), tmp_path / "eval"
-    argv = _eval_argv(train_dir, eval_dir, EVAL_EPISODES)
-    argv[argv.index("--env.type=r1lite_sim")] = "--env.type=metaworld_ood"
-    argv += ["--env.task=metaworld-pick-place-v3", "--env.scene=fixed"]
-    run_cli(lerobot_eval.main, argv)
+    env = ("--env.type=metaworld_ood", "--env.task=metaworld-pick-place-v3", "--env.scene=fixed")
+    run_cli(lerobot_eval.main, _eval_argv(train_dir, eval_dir, EVAL_EPISODES, env))
     info = json.loads((eval_dir / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == EVAL_EPISODES
     (task,) = info["per_task"]
